@@ -1,0 +1,830 @@
+//! Instance and device: selection, features, validation, the queue and its timeline.
+//!
+//! A [`Device`] either owns its Vulkan instance and device ([`Device::new`]) or borrows a
+//! host application's ([`Device::from_external`], the render-farm embedding path), in
+//! which case it never destroys them.
+use crate::error::{EngineError, Result, VkResultExt};
+use crate::kernel::KernelCache;
+use ash::vk;
+use gpu_allocator::vulkan::{Allocator, AllocatorCreateDesc};
+use std::ffi::{c_void, CStr, CString};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+const VALIDATION_LAYER: &CStr = c"VK_LAYER_KHRONOS_validation";
+
+/// How to create a device.
+#[derive(Debug, Clone, Default)]
+pub struct DeviceOptions {
+    /// Device index or case-insensitive name substring. `None`: `DSTYLE_DEVICE`, then
+    /// the best device (discrete > integrated > virtual > CPU).
+    pub selector: Option<String>,
+    /// Enable the Khronos validation layer. `None`: on when `DSTYLE_VALIDATION=1`.
+    pub validation: Option<bool>,
+    /// Where to persist the `VkPipelineCache`. `None`: `$XDG_CACHE_HOME/dstyle-vk` or
+    /// `~/.cache/dstyle-vk`; `DSTYLE_PIPELINE_CACHE=off` disables persistence.
+    pub pipeline_cache_dir: Option<std::path::PathBuf>,
+}
+
+/// Optional capabilities this engine uses when present. Kernels pick variants from these.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Features {
+    /// 16-bit storage buffers (f16 tensors).
+    pub storage_f16: bool,
+    /// f16 arithmetic in shaders.
+    pub shader_f16: bool,
+    /// 64-bit integers in shaders (radix-sort keys).
+    pub shader_int64: bool,
+    /// `atomicAdd` on f32 in storage buffers (scatter of gradients).
+    pub atomic_float_add: bool,
+    /// Buffer device addresses.
+    pub buffer_device_address: bool,
+    /// Pipelines may require a subgroup size.
+    pub subgroup_size_control: bool,
+    /// Pipelines may require full subgroups.
+    pub compute_full_subgroups: bool,
+    /// Timestamp queries on the compute queue.
+    pub timestamps: bool,
+}
+
+/// Limits and facts that matter to kernels.
+#[derive(Debug, Clone)]
+pub struct DeviceInfo {
+    /// Device name.
+    pub name: String,
+    /// Driver name and info.
+    pub driver: String,
+    /// Vulkan API version the device reports.
+    pub api_version: u32,
+    /// Device type.
+    pub device_type: vk::PhysicalDeviceType,
+    /// Vendor and device ids.
+    pub vendor_id: u32,
+    /// Device id.
+    pub device_id: u32,
+    /// Pipeline cache UUID.
+    pub pipeline_cache_uuid: [u8; 16],
+    /// Default subgroup size.
+    pub subgroup_size: u32,
+    /// Subgroup size range when `subgroup_size_control` is on.
+    pub subgroup_size_range: (u32, u32),
+    /// `maxStorageBufferRange`: the most bytes one storage-buffer descriptor may cover.
+    pub max_storage_buffer_range: u64,
+    /// `minStorageBufferOffsetAlignment`.
+    pub min_storage_offset_alignment: u64,
+    /// `maxMemoryAllocationSize`.
+    pub max_allocation_size: u64,
+    /// `maxComputeWorkGroupCount`.
+    pub max_workgroup_count: [u32; 3],
+    /// `maxComputeWorkGroupInvocations`.
+    pub max_workgroup_invocations: u32,
+    /// `maxComputeSharedMemorySize`.
+    pub max_shared_memory: u32,
+    /// `maxPushConstantsSize`.
+    pub max_push_constants: u32,
+    /// Nanoseconds per timestamp tick.
+    pub timestamp_period_ns: f32,
+    /// Size of the largest device-local heap.
+    pub device_local_heap: u64,
+}
+
+/// Collected validation-layer messages.
+#[derive(Debug, Default)]
+pub struct ValidationLog {
+    errors: AtomicUsize,
+    warnings: AtomicUsize,
+    messages: Mutex<Vec<String>>,
+}
+
+impl ValidationLog {
+    /// Number of validation errors so far.
+    pub fn error_count(&self) -> usize {
+        self.errors.load(Ordering::SeqCst)
+    }
+    /// Number of validation warnings so far.
+    pub fn warning_count(&self) -> usize {
+        self.warnings.load(Ordering::SeqCst)
+    }
+    /// The error messages so far (at most the first 100 are kept).
+    pub fn messages(&self) -> Vec<String> {
+        self.messages.lock().unwrap().clone()
+    }
+}
+
+unsafe extern "system" fn debug_callback(
+    severity: vk::DebugUtilsMessageSeverityFlagsEXT,
+    types: vk::DebugUtilsMessageTypeFlagsEXT,
+    data: *const vk::DebugUtilsMessengerCallbackDataEXT<'_>,
+    user: *mut c_void,
+) -> vk::Bool32 {
+    // SAFETY: `user` is the `ValidationLog` kept alive by the device for the messenger's life.
+    let log = unsafe { &*(user as *const ValidationLog) };
+    // SAFETY: the layer passes a valid callback-data pointer for the duration of the call.
+    let msg = unsafe {
+        let d = &*data;
+        if d.p_message.is_null() {
+            String::new()
+        } else {
+            CStr::from_ptr(d.p_message).to_string_lossy().into_owned()
+        }
+    };
+    if severity.contains(vk::DebugUtilsMessageSeverityFlagsEXT::ERROR) {
+        log.errors.fetch_add(1, Ordering::SeqCst);
+        eprintln!("[vulkan validation error] {msg}");
+        let mut m = log.messages.lock().unwrap();
+        if m.len() < 100 {
+            m.push(msg);
+        }
+    } else if severity.contains(vk::DebugUtilsMessageSeverityFlagsEXT::WARNING)
+        && types.contains(vk::DebugUtilsMessageTypeFlagsEXT::VALIDATION)
+    {
+        log.warnings.fetch_add(1, Ordering::SeqCst);
+        log::warn!("[vulkan validation warning] {msg}");
+    }
+    vk::FALSE
+}
+
+/// A host application's Vulkan objects to build an engine on (the embedding path).
+///
+/// The host must have created the device with Vulkan 1.3 and enabled at least
+/// `timelineSemaphore` and `synchronization2`; it states what else it enabled in
+/// `features`. The engine never destroys these objects.
+#[derive(Clone)]
+pub struct ExternalDevice {
+    /// The loader entry.
+    pub entry: ash::Entry,
+    /// The host's instance.
+    pub instance: ash::Instance,
+    /// The physical device the host's device was created on.
+    pub physical_device: vk::PhysicalDevice,
+    /// The host's device.
+    pub device: ash::Device,
+    /// Family of `queue`; must support compute.
+    pub queue_family_index: u32,
+    /// The queue the engine submits to. The host must not submit to it concurrently
+    /// with the engine (Vulkan requires external synchronisation of queues).
+    pub queue: vk::Queue,
+    /// Optional features the host enabled.
+    pub features: Features,
+}
+
+pub(crate) struct Timeline {
+    pub semaphore: vk::Semaphore,
+    /// Last value handed to a submission.
+    pub last: u64,
+}
+
+/// Shared state of a device. Use through [`Device`] (a cheap, clonable handle).
+pub struct DeviceInner {
+    pub(crate) entry: ash::Entry,
+    pub(crate) instance: ash::Instance,
+    pub(crate) physical: vk::PhysicalDevice,
+    pub(crate) raw: ash::Device,
+    pub(crate) queue_family: u32,
+    pub(crate) queue: Mutex<vk::Queue>,
+    pub(crate) timeline: Mutex<Timeline>,
+    pub(crate) timeline_sem: vk::Semaphore,
+    pub(crate) allocator: Mutex<Option<Allocator>>,
+    pub(crate) debug_utils: Option<ash::ext::debug_utils::Device>,
+    debug_instance: Option<(ash::ext::debug_utils::Instance, vk::DebugUtilsMessengerEXT)>,
+    validation: Arc<ValidationLog>,
+    pub(crate) info: DeviceInfo,
+    pub(crate) features: Features,
+    pub(crate) kernels: KernelCache,
+    owned: bool,
+    pub(crate) recorded_command_buffers: AtomicU64,
+    pub(crate) next_id: AtomicU64,
+    pub(crate) default_timeout: Duration,
+}
+
+/// A Vulkan device with its queue, allocator, pipeline cache and timeline semaphore.
+#[derive(Clone)]
+pub struct Device(pub(crate) Arc<DeviceInner>);
+
+impl std::fmt::Debug for Device {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Device({})", self.0.info.name)
+    }
+}
+
+impl std::ops::Deref for Device {
+    type Target = DeviceInner;
+    fn deref(&self) -> &DeviceInner {
+        &self.0
+    }
+}
+
+/// A physical device as listed by [`enumerate_devices`].
+#[derive(Debug, Clone)]
+pub struct AdapterInfo {
+    /// Index in enumeration order (what `--device N` takes).
+    pub index: usize,
+    /// Facts about it.
+    pub info: DeviceInfo,
+    /// Optional features it supports.
+    pub features: Features,
+}
+
+fn load_entry() -> Result<ash::Entry> {
+    // SAFETY: loading the system Vulkan loader; no other code runs during the load.
+    unsafe { ash::Entry::load() }.map_err(|e| EngineError::NoLoader(e.to_string()))
+}
+
+fn create_instance(entry: &ash::Entry, validation: bool) -> Result<(ash::Instance, bool)> {
+    // SAFETY: plain enumeration calls on a loaded entry.
+    let layers = unsafe { entry.enumerate_instance_layer_properties() }
+        .vk(|| "enumerating instance layers".into())?;
+    let exts = unsafe { entry.enumerate_instance_extension_properties(None) }
+        .vk(|| "enumerating instance extensions".into())?;
+    let has_ext = |name: &CStr| {
+        exts.iter()
+            .any(|e| e.extension_name_as_c_str().is_ok_and(|n| n == name))
+    };
+    let has_validation = layers
+        .iter()
+        .any(|l| l.layer_name_as_c_str().is_ok_and(|n| n == VALIDATION_LAYER));
+    if validation && !has_validation {
+        return Err(EngineError::NoValidationLayer);
+    }
+    let debug_utils = has_ext(ash::ext::debug_utils::NAME);
+    let app = vk::ApplicationInfo::default()
+        .application_name(c"dstyle-vk")
+        .engine_name(c"dstyle-engine")
+        .api_version(vk::API_VERSION_1_3);
+    let mut ext_names = vec![];
+    if debug_utils {
+        ext_names.push(ash::ext::debug_utils::NAME.as_ptr());
+    }
+    let layer_names = if validation {
+        vec![VALIDATION_LAYER.as_ptr()]
+    } else {
+        vec![]
+    };
+    let ci = vk::InstanceCreateInfo::default()
+        .application_info(&app)
+        .enabled_extension_names(&ext_names)
+        .enabled_layer_names(&layer_names);
+    // SAFETY: valid create info with pointers that outlive the call.
+    let instance =
+        unsafe { entry.create_instance(&ci, None) }.vk(|| "creating the Vulkan instance".into())?;
+    Ok((instance, debug_utils))
+}
+
+fn query_adapter(
+    instance: &ash::Instance,
+    pd: vk::PhysicalDevice,
+    index: usize,
+) -> Option<AdapterInfo> {
+    // SAFETY: queries on a valid physical device.
+    unsafe {
+        let props = instance.get_physical_device_properties(pd);
+        if props.api_version < vk::API_VERSION_1_3 {
+            return None;
+        }
+        let mut driver = vk::PhysicalDeviceDriverProperties::default();
+        let mut sub = vk::PhysicalDeviceSubgroupProperties::default();
+        let mut ssc = vk::PhysicalDeviceSubgroupSizeControlProperties::default();
+        let mut p2 = vk::PhysicalDeviceProperties2::default()
+            .push_next(&mut driver)
+            .push_next(&mut sub)
+            .push_next(&mut ssc);
+        instance.get_physical_device_properties2(pd, &mut p2);
+        let props = p2.properties;
+
+        let mut f11 = vk::PhysicalDeviceVulkan11Features::default();
+        let mut f12 = vk::PhysicalDeviceVulkan12Features::default();
+        let mut f13 = vk::PhysicalDeviceVulkan13Features::default();
+        let mut fa = vk::PhysicalDeviceShaderAtomicFloatFeaturesEXT::default();
+        let exts = instance
+            .enumerate_device_extension_properties(pd)
+            .unwrap_or_default();
+        let has_atomic_float = exts.iter().any(|e| {
+            e.extension_name_as_c_str()
+                .is_ok_and(|n| n == ash::ext::shader_atomic_float::NAME)
+        });
+        let mut f2 = vk::PhysicalDeviceFeatures2::default()
+            .push_next(&mut f11)
+            .push_next(&mut f12)
+            .push_next(&mut f13);
+        if has_atomic_float {
+            f2 = f2.push_next(&mut fa);
+        }
+        instance.get_physical_device_features2(pd, &mut f2);
+        let base = f2.features;
+        if f12.timeline_semaphore == 0 || f13.synchronization2 == 0 {
+            return None;
+        }
+        let qf = instance.get_physical_device_queue_family_properties(pd);
+        let family = qf
+            .iter()
+            .position(|q| q.queue_flags.contains(vk::QueueFlags::COMPUTE))?;
+        let mem = instance.get_physical_device_memory_properties(pd);
+        let device_local_heap = mem.memory_heaps[..mem.memory_heap_count as usize]
+            .iter()
+            .filter(|h| h.flags.contains(vk::MemoryHeapFlags::DEVICE_LOCAL))
+            .map(|h| h.size)
+            .max()
+            .unwrap_or(0);
+        let mut maint3 = vk::PhysicalDeviceMaintenance3Properties::default();
+        let mut p2b = vk::PhysicalDeviceProperties2::default().push_next(&mut maint3);
+        instance.get_physical_device_properties2(pd, &mut p2b);
+
+        let lim = props.limits;
+        let name = props
+            .device_name_as_c_str()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let drv = format!(
+            "{} {}",
+            driver
+                .driver_name_as_c_str()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            driver
+                .driver_info_as_c_str()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default()
+        );
+        let info = DeviceInfo {
+            name,
+            driver: drv.trim().to_string(),
+            api_version: props.api_version,
+            device_type: props.device_type,
+            vendor_id: props.vendor_id,
+            device_id: props.device_id,
+            pipeline_cache_uuid: props.pipeline_cache_uuid,
+            subgroup_size: sub.subgroup_size,
+            subgroup_size_range: (ssc.min_subgroup_size, ssc.max_subgroup_size),
+            max_storage_buffer_range: lim.max_storage_buffer_range as u64,
+            min_storage_offset_alignment: lim.min_storage_buffer_offset_alignment,
+            max_allocation_size: maint3.max_memory_allocation_size,
+            max_workgroup_count: lim.max_compute_work_group_count,
+            max_workgroup_invocations: lim.max_compute_work_group_invocations,
+            max_shared_memory: lim.max_compute_shared_memory_size,
+            max_push_constants: lim.max_push_constants_size,
+            timestamp_period_ns: lim.timestamp_period,
+            device_local_heap,
+        };
+        let features = Features {
+            storage_f16: f11.storage_buffer16_bit_access != 0,
+            shader_f16: f12.shader_float16 != 0,
+            shader_int64: base.shader_int64 != 0,
+            atomic_float_add: has_atomic_float && fa.shader_buffer_float32_atomic_add != 0,
+            buffer_device_address: f12.buffer_device_address != 0,
+            subgroup_size_control: f13.subgroup_size_control != 0,
+            compute_full_subgroups: f13.compute_full_subgroups != 0,
+            timestamps: qf[family].timestamp_valid_bits > 0
+                && lim.timestamp_compute_and_graphics != 0,
+        };
+        Some(AdapterInfo {
+            index,
+            info,
+            features,
+        })
+    }
+}
+
+/// Lists the Vulkan devices this engine can use (Vulkan 1.3 with timeline semaphores and
+/// synchronization2).
+pub fn enumerate_devices() -> Result<Vec<AdapterInfo>> {
+    let entry = load_entry()?;
+    let (instance, _) = create_instance(&entry, false)?;
+    // SAFETY: the instance is valid; it is destroyed before returning.
+    let pds = unsafe { instance.enumerate_physical_devices() }
+        .vk(|| "enumerating physical devices".into());
+    let out = pds.map(|pds| {
+        pds.iter()
+            .enumerate()
+            .filter_map(|(i, &pd)| query_adapter(&instance, pd, i))
+            .collect()
+    });
+    unsafe { instance.destroy_instance(None) };
+    out
+}
+
+fn type_rank(t: vk::PhysicalDeviceType) -> u32 {
+    match t {
+        vk::PhysicalDeviceType::DISCRETE_GPU => 0,
+        vk::PhysicalDeviceType::INTEGRATED_GPU => 1,
+        vk::PhysicalDeviceType::VIRTUAL_GPU => 2,
+        vk::PhysicalDeviceType::CPU => 3,
+        _ => 4,
+    }
+}
+
+fn env_flag(name: &str) -> Option<bool> {
+    std::env::var(name)
+        .ok()
+        .map(|v| matches!(v.as_str(), "1" | "true" | "on" | "yes"))
+}
+
+impl Device {
+    /// Creates an instance and a device, choosing the device by `options.selector`,
+    /// `DSTYLE_DEVICE`, or preference (discrete first).
+    pub fn new(options: &DeviceOptions) -> Result<Device> {
+        let validation = options
+            .validation
+            .or_else(|| env_flag("DSTYLE_VALIDATION"))
+            .unwrap_or(false);
+        let entry = load_entry()?;
+        let (instance, has_debug_utils) = create_instance(&entry, validation)?;
+        let result = Self::new_on_instance(&entry, &instance, has_debug_utils, validation, options);
+        if result.is_err() {
+            // SAFETY: nothing else was created from this instance (or it was destroyed).
+            unsafe { instance.destroy_instance(None) };
+        }
+        result
+    }
+
+    fn new_on_instance(
+        entry: &ash::Entry,
+        instance: &ash::Instance,
+        has_debug_utils: bool,
+        validation: bool,
+        options: &DeviceOptions,
+    ) -> Result<Device> {
+        // SAFETY: valid instance.
+        let pds = unsafe { instance.enumerate_physical_devices() }
+            .vk(|| "enumerating physical devices".into())?;
+        let adapters: Vec<_> = pds
+            .iter()
+            .enumerate()
+            .filter_map(|(i, &pd)| query_adapter(instance, pd, i).map(|a| (pd, a)))
+            .collect();
+        if adapters.is_empty() {
+            return Err(EngineError::NoDevice(format!(
+                " ({} physical device(s), none with Vulkan 1.3, timeline semaphores and synchronization2)",
+                pds.len()
+            )));
+        }
+        let selector = options
+            .selector
+            .clone()
+            .or_else(|| std::env::var("DSTYLE_DEVICE").ok())
+            .filter(|s| !s.is_empty());
+        let (pd, adapter) = match &selector {
+            Some(sel) => {
+                let by_index = sel.parse::<usize>().ok();
+                let lower = sel.to_lowercase();
+                adapters
+                    .iter()
+                    .find(|(_, a)| {
+                        by_index == Some(a.index)
+                            || (by_index.is_none() && a.info.name.to_lowercase().contains(&lower))
+                    })
+                    .cloned()
+                    .ok_or_else(|| EngineError::DeviceNotFound {
+                        selector: sel.clone(),
+                        available: adapters
+                            .iter()
+                            .map(|(_, a)| format!("{}: {}", a.index, a.info.name))
+                            .collect::<Vec<_>>()
+                            .join(", "),
+                    })?
+            }
+            None => adapters
+                .iter()
+                .min_by_key(|(_, a)| (type_rank(a.info.device_type), a.index))
+                .cloned()
+                .unwrap(),
+        };
+        let family = {
+            // SAFETY: valid physical device.
+            let qf = unsafe { instance.get_physical_device_queue_family_properties(pd) };
+            // Prefer a compute-only family (async compute on GPUs), else any compute family.
+            qf.iter()
+                .position(|q| {
+                    q.queue_flags.contains(vk::QueueFlags::COMPUTE)
+                        && !q.queue_flags.contains(vk::QueueFlags::GRAPHICS)
+                })
+                .or_else(|| {
+                    qf.iter()
+                        .position(|q| q.queue_flags.contains(vk::QueueFlags::COMPUTE))
+                })
+                .unwrap() as u32
+        };
+        let f = adapter.features;
+        let mut f11 = vk::PhysicalDeviceVulkan11Features::default()
+            .storage_buffer16_bit_access(f.storage_f16);
+        let mut f12 = vk::PhysicalDeviceVulkan12Features::default()
+            .timeline_semaphore(true)
+            .shader_float16(f.shader_f16)
+            .buffer_device_address(f.buffer_device_address);
+        let mut f13 = vk::PhysicalDeviceVulkan13Features::default()
+            .synchronization2(true)
+            .subgroup_size_control(f.subgroup_size_control)
+            .compute_full_subgroups(f.compute_full_subgroups);
+        let mut fa = vk::PhysicalDeviceShaderAtomicFloatFeaturesEXT::default()
+            .shader_buffer_float32_atomic_add(true);
+        let base = vk::PhysicalDeviceFeatures::default().shader_int64(f.shader_int64);
+        let prio = [1.0f32];
+        let qci = [vk::DeviceQueueCreateInfo::default()
+            .queue_family_index(family)
+            .queue_priorities(&prio)];
+        let mut ext_names = vec![];
+        if f.atomic_float_add {
+            ext_names.push(ash::ext::shader_atomic_float::NAME.as_ptr());
+        }
+        let mut dci = vk::DeviceCreateInfo::default()
+            .queue_create_infos(&qci)
+            .enabled_extension_names(&ext_names)
+            .enabled_features(&base)
+            .push_next(&mut f11)
+            .push_next(&mut f12)
+            .push_next(&mut f13);
+        if f.atomic_float_add {
+            dci = dci.push_next(&mut fa);
+        }
+        // SAFETY: valid create info; features were checked as supported.
+        let raw = unsafe { instance.create_device(pd, &dci, None) }
+            .vk(|| format!("creating device '{}'", adapter.info.name))?;
+        // SAFETY: the family index was requested with one queue.
+        let queue = unsafe { raw.get_device_queue(family, 0) };
+        let messenger = if has_debug_utils && validation {
+            let du = ash::ext::debug_utils::Instance::new(entry, instance);
+            Some(du)
+        } else {
+            None
+        };
+        Self::assemble(
+            entry.clone(),
+            instance.clone(),
+            pd,
+            raw,
+            family,
+            queue,
+            adapter,
+            has_debug_utils,
+            messenger,
+            true,
+            options,
+        )
+    }
+
+    /// Builds an engine on a host application's instance, device and queue. The engine
+    /// never destroys them; dropping the last [`Device`] handle only frees what the engine
+    /// created (its allocator's memory, pipelines, semaphores).
+    pub fn from_external(ext: ExternalDevice, options: &DeviceOptions) -> Result<Device> {
+        let mut adapter =
+            query_adapter(&ext.instance, ext.physical_device, 0).ok_or_else(|| {
+                EngineError::MissingFeature {
+                    device: "host device".into(),
+                    what: "Vulkan 1.3 with timeline semaphores and synchronization2".into(),
+                }
+            })?;
+        // Only what the host says it enabled may be used.
+        let sup = adapter.features;
+        let want = ext.features;
+        adapter.features = Features {
+            storage_f16: sup.storage_f16 && want.storage_f16,
+            shader_f16: sup.shader_f16 && want.shader_f16,
+            shader_int64: sup.shader_int64 && want.shader_int64,
+            atomic_float_add: sup.atomic_float_add && want.atomic_float_add,
+            buffer_device_address: sup.buffer_device_address && want.buffer_device_address,
+            subgroup_size_control: sup.subgroup_size_control && want.subgroup_size_control,
+            compute_full_subgroups: sup.compute_full_subgroups && want.compute_full_subgroups,
+            timestamps: sup.timestamps,
+        };
+        Self::assemble(
+            ext.entry,
+            ext.instance,
+            ext.physical_device,
+            ext.device,
+            ext.queue_family_index,
+            ext.queue,
+            adapter,
+            false,
+            None,
+            false,
+            options,
+        )
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn assemble(
+        entry: ash::Entry,
+        instance: ash::Instance,
+        physical: vk::PhysicalDevice,
+        raw: ash::Device,
+        queue_family: u32,
+        queue: vk::Queue,
+        adapter: AdapterInfo,
+        has_debug_utils: bool,
+        messenger_loader: Option<ash::ext::debug_utils::Instance>,
+        owned: bool,
+        options: &DeviceOptions,
+    ) -> Result<Device> {
+        let validation = Arc::new(ValidationLog::default());
+        let debug_instance = match messenger_loader {
+            Some(du) => {
+                let ci = vk::DebugUtilsMessengerCreateInfoEXT::default()
+                    .message_severity(
+                        vk::DebugUtilsMessageSeverityFlagsEXT::ERROR
+                            | vk::DebugUtilsMessageSeverityFlagsEXT::WARNING,
+                    )
+                    .message_type(
+                        vk::DebugUtilsMessageTypeFlagsEXT::VALIDATION
+                            | vk::DebugUtilsMessageTypeFlagsEXT::PERFORMANCE
+                            | vk::DebugUtilsMessageTypeFlagsEXT::GENERAL,
+                    )
+                    .pfn_user_callback(Some(debug_callback))
+                    .user_data(Arc::as_ptr(&validation) as *mut c_void);
+                // SAFETY: the log outlives the messenger (destroyed first in Drop).
+                let m = unsafe { du.create_debug_utils_messenger(&ci, None) }
+                    .vk(|| "creating the debug messenger".into())?;
+                Some((du, m))
+            }
+            None => None,
+        };
+        let debug_utils =
+            has_debug_utils.then(|| ash::ext::debug_utils::Device::new(&instance, &raw));
+        let allocator = Allocator::new(&AllocatorCreateDesc {
+            instance: instance.clone(),
+            device: raw.clone(),
+            physical_device: physical,
+            debug_settings: Default::default(),
+            buffer_device_address: adapter.features.buffer_device_address,
+            allocation_sizes: Default::default(),
+        })
+        .map_err(|e| EngineError::Alloc {
+            name: "allocator".into(),
+            bytes: 0,
+            reason: e.to_string(),
+        })?;
+        let mut tci = vk::SemaphoreTypeCreateInfo::default()
+            .semaphore_type(vk::SemaphoreType::TIMELINE)
+            .initial_value(0);
+        let sci = vk::SemaphoreCreateInfo::default().push_next(&mut tci);
+        // SAFETY: valid device.
+        let timeline_sem = unsafe { raw.create_semaphore(&sci, None) }
+            .vk(|| "creating the timeline semaphore".into())?;
+        let kernels = KernelCache::new(&raw, &adapter.info, options.pipeline_cache_dir.clone())?;
+        let timeout_s = std::env::var("DSTYLE_TIMEOUT_S")
+            .ok()
+            .and_then(|v| v.parse::<u64>().ok())
+            .unwrap_or(600);
+        let inner = DeviceInner {
+            entry,
+            instance,
+            physical,
+            raw,
+            queue_family,
+            queue: Mutex::new(queue),
+            timeline: Mutex::new(Timeline {
+                semaphore: timeline_sem,
+                last: 0,
+            }),
+            timeline_sem,
+            allocator: Mutex::new(Some(allocator)),
+            debug_utils,
+            debug_instance,
+            validation,
+            info: adapter.info,
+            features: adapter.features,
+            kernels,
+            owned,
+            recorded_command_buffers: AtomicU64::new(0),
+            next_id: AtomicU64::new(1),
+            default_timeout: Duration::from_secs(timeout_s),
+        };
+        let dev = Device(Arc::new(inner));
+        dev.set_name(timeline_sem, "engine.timeline");
+        Ok(dev)
+    }
+
+    /// Facts about the device.
+    pub fn info(&self) -> &DeviceInfo {
+        &self.0.info
+    }
+    /// Optional features enabled on the device.
+    pub fn features(&self) -> &Features {
+        &self.0.features
+    }
+    /// The validation-layer log (empty counters when validation is off).
+    pub fn validation(&self) -> &ValidationLog {
+        &self.0.validation
+    }
+    /// Whether the validation layer is on.
+    pub fn validation_enabled(&self) -> bool {
+        self.0.debug_instance.is_some()
+    }
+    /// The physical device.
+    pub fn physical_device(&self) -> vk::PhysicalDevice {
+        self.0.physical
+    }
+    /// The raw `ash` device, for hosts that interoperate.
+    pub fn raw(&self) -> &ash::Device {
+        &self.0.raw
+    }
+    /// How many command buffers graphs have recorded on this device (tests read this to
+    /// prove replays do not re-record).
+    pub fn command_buffers_recorded(&self) -> u64 {
+        self.0.recorded_command_buffers.load(Ordering::SeqCst)
+    }
+    /// The default host-wait timeout (`DSTYLE_TIMEOUT_S`, 600 s unless set).
+    pub fn default_timeout(&self) -> Duration {
+        self.0.default_timeout
+    }
+
+    pub(crate) fn next_id(&self) -> u64 {
+        self.0.next_id.fetch_add(1, Ordering::Relaxed)
+    }
+
+    /// Gives a Vulkan object a debug name (no-op without debug utils).
+    pub fn set_name<H: vk::Handle>(&self, handle: H, name: &str) {
+        if let Some(du) = &self.0.debug_utils {
+            let Ok(cname) = CString::new(name.replace('\0', " ")) else {
+                return;
+            };
+            let info = vk::DebugUtilsObjectNameInfoEXT::default()
+                .object_handle(handle)
+                .object_name(&cname);
+            // SAFETY: valid handle of this device.
+            let _ = unsafe { du.set_debug_utils_object_name(&info) };
+        }
+    }
+
+    /// Submits command buffers, signalling the timeline with a fresh value, and returns it.
+    pub(crate) fn submit(&self, cbs: &[vk::CommandBuffer], what: &str) -> Result<u64> {
+        let queue = self.0.queue.lock().unwrap();
+        let mut tl = self.0.timeline.lock().unwrap();
+        let value = tl.last + 1;
+        let cb_infos: Vec<_> = cbs
+            .iter()
+            .map(|&cb| vk::CommandBufferSubmitInfo::default().command_buffer(cb))
+            .collect();
+        let sig = [vk::SemaphoreSubmitInfo::default()
+            .semaphore(tl.semaphore)
+            .value(value)
+            .stage_mask(vk::PipelineStageFlags2::ALL_COMMANDS)];
+        let submit = [vk::SubmitInfo2::default()
+            .command_buffer_infos(&cb_infos)
+            .signal_semaphore_infos(&sig)];
+        // SAFETY: queue access is serialised by the mutex; command buffers are executable.
+        unsafe { self.0.raw.queue_submit2(*queue, &submit, vk::Fence::null()) }
+            .vk(|| format!("submitting {what}"))?;
+        tl.last = value;
+        Ok(value)
+    }
+
+    /// The timeline value most recently handed to a submission.
+    pub fn last_submitted(&self) -> u64 {
+        self.0.timeline.lock().unwrap().last
+    }
+
+    /// The timeline value the device has reached.
+    pub fn completed_value(&self) -> Result<u64> {
+        // SAFETY: valid semaphore.
+        unsafe { self.0.raw.get_semaphore_counter_value(self.0.timeline_sem) }
+            .vk(|| "reading the timeline".into())
+    }
+
+    /// Waits until the timeline reaches `value`, or fails with [`EngineError::Timeout`].
+    pub fn wait_value(&self, value: u64, timeout: Duration, what: &str) -> Result<()> {
+        let sems = [self.0.timeline_sem];
+        let vals = [value];
+        let wi = vk::SemaphoreWaitInfo::default()
+            .semaphores(&sems)
+            .values(&vals);
+        let ns = u64::try_from(timeout.as_nanos()).unwrap_or(u64::MAX);
+        // SAFETY: valid semaphore; waiting on the host.
+        match unsafe { self.0.raw.wait_semaphores(&wi, ns) } {
+            Ok(()) => Ok(()),
+            Err(vk::Result::TIMEOUT) => Err(EngineError::Timeout {
+                what: what.to_string(),
+                waited_ms: timeout.as_millis() as u64,
+            }),
+            Err(result) => Err(EngineError::Vk {
+                what: format!("waiting for {what}"),
+                result,
+            }),
+        }
+    }
+
+    /// Waits for all submitted work.
+    pub fn wait_idle(&self) -> Result<()> {
+        let v = self.last_submitted();
+        self.wait_value(v, self.default_timeout(), "all submitted work")
+    }
+}
+
+impl Drop for DeviceInner {
+    fn drop(&mut self) {
+        // SAFETY: the last handle is gone; nothing else uses these objects.
+        unsafe {
+            let _ = self.raw.device_wait_idle();
+            self.kernels.destroy(&self.raw);
+            self.raw.destroy_semaphore(self.timeline_sem, None);
+            drop(self.allocator.lock().unwrap().take());
+            if self.owned {
+                self.raw.destroy_device(None);
+                if let Some((du, m)) = self.debug_instance.take() {
+                    du.destroy_debug_utils_messenger(m, None);
+                }
+                self.instance.destroy_instance(None);
+            }
+        }
+        let _ = &self.entry;
+    }
+}

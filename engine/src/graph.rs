@@ -1,0 +1,868 @@
+//! The graph recorder.
+//!
+//! A [`Graph`] is a list of named nodes (kernel dispatches, fills, copies). Each node
+//! declares the tensor ranges it reads and writes; [`Graph::build`] derives the barriers
+//! from those declarations, allocates every descriptor set once, and records the whole
+//! graph into ONE command buffer. The resulting [`Exec`] is replayed with
+//! [`Exec::submit`] any number of times without re-recording; values that change per
+//! replay live in GPU buffers (see [`Graph::replay_counter`]).
+use crate::device::Device;
+use crate::error::{EngineError, Result, VkResultExt};
+use crate::kernel::Kernel;
+use crate::memory::Buffer;
+use crate::tensor::{Access, Bound, DType, Tensor, TensorRange};
+use ash::vk;
+use std::collections::HashSet;
+use std::ffi::CString;
+use std::fmt;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+enum Op {
+    Dispatch {
+        kernel: Arc<Kernel>,
+        groups: [u32; 3],
+        push: Vec<u8>,
+        slots: Vec<(u32, bool)>,
+    },
+    Fill {
+        value: u32,
+    },
+    Copy,
+}
+
+struct Node {
+    name: String,
+    op: Op,
+    /// For dispatches: one per slot, in slot order. Fill: [dst]. Copy: [src, dst].
+    bounds: Vec<Bound>,
+}
+
+impl Node {
+    fn stage(&self) -> vk::PipelineStageFlags2 {
+        match self.op {
+            Op::Dispatch { .. } => vk::PipelineStageFlags2::COMPUTE_SHADER,
+            _ => vk::PipelineStageFlags2::TRANSFER,
+        }
+    }
+    fn write_access(&self) -> vk::AccessFlags2 {
+        match self.op {
+            Op::Dispatch { .. } => vk::AccessFlags2::SHADER_STORAGE_WRITE,
+            _ => vk::AccessFlags2::TRANSFER_WRITE,
+        }
+    }
+}
+
+/// A graph under construction.
+pub struct Graph {
+    device: Device,
+    name: String,
+    nodes: Vec<Node>,
+    replay_counter: Option<Tensor>,
+}
+
+impl fmt::Debug for Graph {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "Graph({}, {} nodes)", self.name, self.nodes.len())
+    }
+}
+
+/// Splits a 1-D workgroup count over x and y so that neither exceeds 65,535 (the
+/// minimum every device supports). Shaders recover the linear index as
+/// `gl_WorkGroupID.y * gl_NumWorkGroups.x + gl_WorkGroupID.x` and return past the end.
+pub fn groups_1d(groups: u64) -> [u32; 3] {
+    const MAX: u64 = 65_535;
+    if groups <= MAX {
+        [groups as u32, 1, 1]
+    } else {
+        let y = groups.div_ceil(MAX);
+        let x = groups.div_ceil(y);
+        [x as u32, y as u32, 1]
+    }
+}
+
+impl Graph {
+    /// An empty graph.
+    pub fn new(device: &Device, name: &str) -> Graph {
+        Graph {
+            device: device.clone(),
+            name: name.to_string(),
+            nodes: vec![],
+            replay_counter: None,
+        }
+    }
+
+    /// The device.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// The graph's name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// Number of nodes so far.
+    pub fn len(&self) -> usize {
+        self.nodes.len()
+    }
+
+    /// Whether the graph has no nodes.
+    pub fn is_empty(&self) -> bool {
+        self.nodes.is_empty()
+    }
+
+    /// A `u32` tensor holding how many times this graph has run to completion: 0 during
+    /// the first replay, 1 during the second, and so on. The graph increments it as its
+    /// last node. Kernels read per-replay values (iteration index, schedules) from it.
+    pub fn replay_counter(&mut self) -> Result<Tensor> {
+        if let Some(t) = &self.replay_counter {
+            return Ok(t.clone());
+        }
+        let t = Tensor::new(
+            &self.device,
+            &format!("{}.replay_counter", self.name),
+            &[1],
+            DType::U32,
+        )?;
+        t.upload_u32(&self.device, &[0])?;
+        self.replay_counter = Some(t.clone());
+        Ok(t)
+    }
+
+    fn range_checks(&self, node: &str, kernel: &str, b: &TensorRange) -> Result<()> {
+        let info = self.device.info();
+        if b.size > info.max_storage_buffer_range {
+            return Err(EngineError::Binding {
+                node: node.into(),
+                kernel: kernel.into(),
+                reason: format!(
+                    "tensor '{}' binds {} bytes, more than maxStorageBufferRange ({}); the op must split it into ranges",
+                    b.name, b.size, info.max_storage_buffer_range
+                ),
+            });
+        }
+        if b.offset % info.min_storage_offset_alignment.max(1) != 0 {
+            return Err(EngineError::Binding {
+                node: node.into(),
+                kernel: kernel.into(),
+                reason: format!(
+                    "tensor '{}' is bound at byte offset {}, not a multiple of {}",
+                    b.name, b.offset, info.min_storage_offset_alignment
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// Adds a kernel dispatch. `bindings` name every binding of the kernel exactly once
+    /// with its declared access; `push` is the kernel's push-constant struct, whose size
+    /// must equal the shader's block.
+    pub fn dispatch<P: bytemuck::Pod>(
+        &mut self,
+        name: &str,
+        kernel: &Arc<Kernel>,
+        groups: [u32; 3],
+        push: &P,
+        bindings: &[(&str, Bound)],
+    ) -> Result<()> {
+        let label = kernel.label();
+        let berr = |reason: String| EngineError::Binding {
+            node: name.into(),
+            kernel: label.clone(),
+            reason,
+        };
+        let push = bytemuck::bytes_of(push).to_vec();
+        if push.len() as u32 != kernel.reflection.push_constant_size {
+            return Err(berr(format!(
+                "push constants are {} bytes, the shader's block is {}",
+                push.len(),
+                kernel.reflection.push_constant_size
+            )));
+        }
+        let maxg = self.device.info().max_workgroup_count;
+        if groups.iter().zip(maxg).any(|(&g, m)| g > m) {
+            return Err(berr(format!(
+                "workgroup count {groups:?} exceeds the device limit {maxg:?}"
+            )));
+        }
+        let mut seen = HashSet::new();
+        let mut slots = vec![];
+        let mut bounds = vec![];
+        for (bname, bound) in bindings {
+            let info = kernel.reflection.binding(bname).ok_or_else(|| {
+                berr(format!(
+                    "the shader has no binding '{bname}'; it has {:?}",
+                    kernel
+                        .reflection
+                        .bindings
+                        .iter()
+                        .map(|b| &b.name)
+                        .collect::<Vec<_>>()
+                ))
+            })?;
+            if !seen.insert(*bname) {
+                return Err(berr(format!("binding '{bname}' given twice")));
+            }
+            match (bound.access, info.readonly) {
+                (Access::Write, true) => return Err(berr(format!("'{bname}' is declared written but the shader declares it readonly"))),
+                (Access::Read, false) => return Err(berr(format!("'{bname}' is declared read-only but the shader may write it; declare it written"))),
+                _ => {}
+            }
+            self.range_checks(name, &label, &bound.range)?;
+            slots.push((info.binding, info.uniform));
+            bounds.push(bound.clone());
+        }
+        if let Some(missing) = kernel
+            .reflection
+            .bindings
+            .iter()
+            .find(|b| !seen.contains(b.name.as_str()))
+        {
+            return Err(berr(format!("binding '{}' is not given", missing.name)));
+        }
+        self.nodes.push(Node {
+            name: name.into(),
+            op: Op::Dispatch {
+                kernel: kernel.clone(),
+                groups,
+                push,
+                slots,
+            },
+            bounds,
+        });
+        Ok(())
+    }
+
+    /// Fills a range with a repeated 32-bit pattern (`f32::to_bits` for floats).
+    pub fn fill(&mut self, name: &str, dst: TensorRange, value: u32) -> Result<()> {
+        if dst.offset % 4 != 0 || dst.size % 4 != 0 {
+            return Err(EngineError::Graph {
+                graph: self.name.clone(),
+                reason: format!("fill '{name}' of '{}' is not 4-byte aligned", dst.name),
+            });
+        }
+        self.nodes.push(Node {
+            name: name.into(),
+            op: Op::Fill { value },
+            bounds: vec![Bound {
+                range: dst,
+                access: Access::Write,
+            }],
+        });
+        Ok(())
+    }
+
+    /// Copies `src` into `dst` (equal sizes, non-overlapping).
+    pub fn copy(&mut self, name: &str, src: TensorRange, dst: TensorRange) -> Result<()> {
+        if src.size != dst.size || src.overlaps(&dst) {
+            return Err(EngineError::Graph {
+                graph: self.name.clone(),
+                reason: format!("copy '{name}' from '{}' ({} bytes) to '{}' ({} bytes): sizes differ or ranges overlap", src.name, src.size, dst.name, dst.size),
+            });
+        }
+        self.nodes.push(Node {
+            name: name.into(),
+            op: Op::Copy,
+            bounds: vec![
+                Bound {
+                    range: src,
+                    access: Access::Read,
+                },
+                Bound {
+                    range: dst,
+                    access: Access::Write,
+                },
+            ],
+        });
+        Ok(())
+    }
+
+    /// Derives where barriers go: before node i when it reads what an unsynchronised
+    /// earlier node wrote (RAW), writes what one wrote (WAW) or read (WAR). Returns, per
+    /// node, the source stages and accesses the barrier must cover (empty: none).
+    fn derive_barriers(&self) -> Vec<Option<(vk::PipelineStageFlags2, vk::AccessFlags2)>> {
+        let mut pending_reads: Vec<(&TensorRange, vk::PipelineStageFlags2)> = vec![];
+        let mut pending_writes: Vec<(&TensorRange, vk::PipelineStageFlags2, vk::AccessFlags2)> =
+            vec![];
+        let mut out = vec![];
+        for node in &self.nodes {
+            let mut hazard = false;
+            for b in &node.bounds {
+                let raw_or_waw = pending_writes.iter().any(|(w, _, _)| w.overlaps(&b.range));
+                let war = b.access == Access::Write
+                    && pending_reads.iter().any(|(r, _)| r.overlaps(&b.range));
+                hazard |= raw_or_waw || war;
+            }
+            if hazard {
+                let mut stages = vk::PipelineStageFlags2::empty();
+                let mut access = vk::AccessFlags2::empty();
+                for (_, s, a) in &pending_writes {
+                    stages |= *s;
+                    access |= *a;
+                }
+                for (_, s) in &pending_reads {
+                    stages |= *s;
+                }
+                out.push(Some((stages, access)));
+                pending_reads.clear();
+                pending_writes.clear();
+            } else {
+                out.push(None);
+            }
+            for b in &node.bounds {
+                match b.access {
+                    Access::Read => pending_reads.push((&b.range, node.stage())),
+                    Access::Write => {
+                        pending_writes.push((&b.range, node.stage(), node.write_access()))
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// Allocates descriptors, records the command buffer once and returns the
+    /// executable graph.
+    pub fn build(mut self) -> Result<Exec> {
+        if let Some(counter) = self.replay_counter.clone() {
+            let k = self.device.kernel("engine/counter_increment", "", &[])?;
+            let name = format!("{}.replay_counter.increment", self.name);
+            self.dispatch(&name, &k, [1, 1, 1], &(), &[("counter", counter.write())])?;
+        }
+        let barriers = self.derive_barriers();
+        let dev = self.device.clone();
+        let raw = &dev.raw;
+        let gname = self.name.clone();
+        let gerr = |what: &str| format!("graph '{gname}': {what}");
+
+        let mut exec = Exec {
+            device: dev.clone(),
+            name: self.name.clone(),
+            pool: vk::CommandPool::null(),
+            cb: vk::CommandBuffer::null(),
+            dpool: vk::DescriptorPool::null(),
+            query_pool: vk::QueryPool::null(),
+            node_names: self.nodes.iter().map(|n| n.name.clone()).collect(),
+            barrier_before: barriers.iter().map(|b| b.is_some()).collect(),
+            last_submit: AtomicU64::new(0),
+            _kernels: vec![],
+            _buffers: vec![],
+            replay_counter: self.replay_counter.clone(),
+            recordings: AtomicU64::new(0),
+        };
+        let mut buffers: Vec<Arc<Buffer>> = vec![];
+        let mut seen_buf = HashSet::new();
+        for n in &self.nodes {
+            for b in &n.bounds {
+                if seen_buf.insert(b.range.buffer.id) {
+                    buffers.push(b.range.buffer.clone());
+                }
+            }
+        }
+        exec._buffers = buffers;
+
+        // Descriptor pool sized for exactly this graph; sets allocated once.
+        let dispatches: Vec<&Node> = self
+            .nodes
+            .iter()
+            .filter(|n| matches!(n.op, Op::Dispatch { .. }))
+            .collect();
+        let (mut n_storage, mut n_uniform) = (0u32, 0u32);
+        for n in &dispatches {
+            if let Op::Dispatch { slots, .. } = &n.op {
+                for (_, u) in slots {
+                    if *u {
+                        n_uniform += 1
+                    } else {
+                        n_storage += 1
+                    }
+                }
+            }
+        }
+        let mut sizes = vec![];
+        if n_storage > 0 {
+            sizes.push(vk::DescriptorPoolSize {
+                ty: vk::DescriptorType::STORAGE_BUFFER,
+                descriptor_count: n_storage,
+            });
+        }
+        if n_uniform > 0 {
+            sizes.push(vk::DescriptorPoolSize {
+                ty: vk::DescriptorType::UNIFORM_BUFFER,
+                descriptor_count: n_uniform,
+            });
+        }
+        let mut sets = vec![];
+        // SAFETY: all handles are created here and owned by `exec`, which destroys them.
+        unsafe {
+            if !dispatches.is_empty() {
+                let dpci = vk::DescriptorPoolCreateInfo::default()
+                    .max_sets(dispatches.len() as u32)
+                    .pool_sizes(&sizes);
+                exec.dpool = raw
+                    .create_descriptor_pool(&dpci, None)
+                    .vk(|| gerr("creating the descriptor pool"))?;
+                dev.set_name(exec.dpool, &format!("{}.descriptors", self.name));
+                let layouts: Vec<_> = dispatches
+                    .iter()
+                    .map(|n| match &n.op {
+                        Op::Dispatch { kernel, .. } => kernel.set_layout,
+                        _ => unreachable!(),
+                    })
+                    .collect();
+                sets = raw
+                    .allocate_descriptor_sets(
+                        &vk::DescriptorSetAllocateInfo::default()
+                            .descriptor_pool(exec.dpool)
+                            .set_layouts(&layouts),
+                    )
+                    .vk(|| gerr("allocating descriptor sets"))?;
+                let mut infos: Vec<[vk::DescriptorBufferInfo; 1]> = vec![];
+                let mut meta = vec![];
+                for (si, n) in dispatches.iter().enumerate() {
+                    if let Op::Dispatch { slots, .. } = &n.op {
+                        for ((binding, uniform), b) in slots.iter().zip(&n.bounds) {
+                            infos.push([vk::DescriptorBufferInfo {
+                                buffer: b.range.buffer.raw,
+                                offset: b.range.offset,
+                                range: b.range.size,
+                            }]);
+                            meta.push((sets[si], *binding, *uniform));
+                        }
+                    }
+                    dev.set_name(sets[si], &n.name);
+                }
+                let writes: Vec<_> = infos
+                    .iter()
+                    .zip(&meta)
+                    .map(|(info, &(set, binding, uniform))| {
+                        vk::WriteDescriptorSet::default()
+                            .dst_set(set)
+                            .dst_binding(binding)
+                            .descriptor_type(if uniform {
+                                vk::DescriptorType::UNIFORM_BUFFER
+                            } else {
+                                vk::DescriptorType::STORAGE_BUFFER
+                            })
+                            .buffer_info(info)
+                    })
+                    .collect();
+                raw.update_descriptor_sets(&writes, &[]);
+            }
+
+            let timestamps = dev.features().timestamps && !self.nodes.is_empty();
+            if timestamps {
+                let qci = vk::QueryPoolCreateInfo::default()
+                    .query_type(vk::QueryType::TIMESTAMP)
+                    .query_count(self.nodes.len() as u32 + 1);
+                exec.query_pool = raw
+                    .create_query_pool(&qci, None)
+                    .vk(|| gerr("creating the timestamp query pool"))?;
+                dev.set_name(exec.query_pool, &format!("{}.timestamps", self.name));
+            }
+
+            let pci = vk::CommandPoolCreateInfo::default().queue_family_index(dev.queue_family);
+            exec.pool = raw
+                .create_command_pool(&pci, None)
+                .vk(|| gerr("creating the command pool"))?;
+            exec.cb = raw
+                .allocate_command_buffers(
+                    &vk::CommandBufferAllocateInfo::default()
+                        .command_pool(exec.pool)
+                        .command_buffer_count(1)
+                        .level(vk::CommandBufferLevel::PRIMARY),
+                )
+                .vk(|| gerr("allocating the command buffer"))?[0];
+            dev.set_name(exec.cb, &self.name);
+            let cb = exec.cb;
+            raw.begin_command_buffer(
+                cb,
+                &vk::CommandBufferBeginInfo::default()
+                    .flags(vk::CommandBufferUsageFlags::SIMULTANEOUS_USE),
+            )
+            .vk(|| gerr("beginning the command buffer"))?;
+            if timestamps {
+                raw.cmd_reset_query_pool(cb, exec.query_pool, 0, self.nodes.len() as u32 + 1);
+            }
+            let all_dst_stage =
+                vk::PipelineStageFlags2::COMPUTE_SHADER | vk::PipelineStageFlags2::TRANSFER;
+            let all_dst_access = vk::AccessFlags2::SHADER_STORAGE_READ
+                | vk::AccessFlags2::SHADER_STORAGE_WRITE
+                | vk::AccessFlags2::UNIFORM_READ
+                | vk::AccessFlags2::TRANSFER_READ
+                | vk::AccessFlags2::TRANSFER_WRITE;
+            // Earlier submissions (previous replays, uploads) complete before this one
+            // touches memory: the queue gives order, this barrier gives visibility.
+            let mb = [vk::MemoryBarrier2::default()
+                .src_stage_mask(vk::PipelineStageFlags2::ALL_COMMANDS)
+                .src_access_mask(vk::AccessFlags2::MEMORY_WRITE)
+                .dst_stage_mask(all_dst_stage)
+                .dst_access_mask(all_dst_access)];
+            raw.cmd_pipeline_barrier2(cb, &vk::DependencyInfo::default().memory_barriers(&mb));
+            if timestamps {
+                raw.cmd_write_timestamp2(
+                    cb,
+                    vk::PipelineStageFlags2::ALL_COMMANDS,
+                    exec.query_pool,
+                    0,
+                );
+            }
+            let mut set_iter = sets.iter();
+            let mut bound_pipeline = vk::Pipeline::null();
+            let mut kernels: Vec<Arc<Kernel>> = vec![];
+            for (i, node) in self.nodes.iter().enumerate() {
+                if let Some((src_stage, src_access)) = barriers[i] {
+                    let mb = [vk::MemoryBarrier2::default()
+                        .src_stage_mask(src_stage)
+                        .src_access_mask(src_access)
+                        .dst_stage_mask(all_dst_stage)
+                        .dst_access_mask(all_dst_access)];
+                    raw.cmd_pipeline_barrier2(
+                        cb,
+                        &vk::DependencyInfo::default().memory_barriers(&mb),
+                    );
+                }
+                let label = dev.debug_utils.as_ref().and_then(|du| {
+                    CString::new(node.name.replace('\0', " "))
+                        .ok()
+                        .map(|c| (du, c))
+                });
+                if let Some((du, c)) = &label {
+                    du.cmd_begin_debug_utils_label(
+                        cb,
+                        &vk::DebugUtilsLabelEXT::default().label_name(c),
+                    );
+                }
+                match &node.op {
+                    Op::Dispatch {
+                        kernel,
+                        groups,
+                        push,
+                        ..
+                    } => {
+                        let set = *set_iter.next().unwrap();
+                        if kernel.pipeline != bound_pipeline {
+                            raw.cmd_bind_pipeline(
+                                cb,
+                                vk::PipelineBindPoint::COMPUTE,
+                                kernel.pipeline,
+                            );
+                            bound_pipeline = kernel.pipeline;
+                        }
+                        raw.cmd_bind_descriptor_sets(
+                            cb,
+                            vk::PipelineBindPoint::COMPUTE,
+                            kernel.layout,
+                            0,
+                            &[set],
+                            &[],
+                        );
+                        if !push.is_empty() {
+                            raw.cmd_push_constants(
+                                cb,
+                                kernel.layout,
+                                vk::ShaderStageFlags::COMPUTE,
+                                0,
+                                push,
+                            );
+                        }
+                        if groups.iter().all(|&g| g > 0) {
+                            raw.cmd_dispatch(cb, groups[0], groups[1], groups[2]);
+                        }
+                        if !kernels.iter().any(|k| Arc::ptr_eq(k, kernel)) {
+                            kernels.push(kernel.clone());
+                        }
+                    }
+                    Op::Fill { value } => {
+                        let r = &node.bounds[0].range;
+                        raw.cmd_fill_buffer(cb, r.buffer.raw, r.offset, r.size, *value);
+                    }
+                    Op::Copy => {
+                        let (s, d) = (&node.bounds[0].range, &node.bounds[1].range);
+                        raw.cmd_copy_buffer(
+                            cb,
+                            s.buffer.raw,
+                            d.buffer.raw,
+                            &[vk::BufferCopy {
+                                src_offset: s.offset,
+                                dst_offset: d.offset,
+                                size: s.size,
+                            }],
+                        );
+                    }
+                }
+                if let Some((du, _)) = &label {
+                    du.cmd_end_debug_utils_label(cb);
+                }
+                if timestamps {
+                    raw.cmd_write_timestamp2(
+                        cb,
+                        vk::PipelineStageFlags2::ALL_COMMANDS,
+                        exec.query_pool,
+                        i as u32 + 1,
+                    );
+                }
+            }
+            // Results become visible to the host (readback tensors) and to later work.
+            let mb = [vk::MemoryBarrier2::default()
+                .src_stage_mask(all_dst_stage)
+                .src_access_mask(
+                    vk::AccessFlags2::SHADER_STORAGE_WRITE | vk::AccessFlags2::TRANSFER_WRITE,
+                )
+                .dst_stage_mask(vk::PipelineStageFlags2::HOST | all_dst_stage)
+                .dst_access_mask(vk::AccessFlags2::HOST_READ | all_dst_access)];
+            raw.cmd_pipeline_barrier2(cb, &vk::DependencyInfo::default().memory_barriers(&mb));
+            raw.end_command_buffer(cb)
+                .vk(|| gerr("ending the command buffer"))?;
+            exec._kernels = kernels;
+        }
+        dev.recorded_command_buffers.fetch_add(1, Ordering::SeqCst);
+        exec.recordings.fetch_add(1, Ordering::SeqCst);
+        Ok(exec)
+    }
+}
+
+/// A recorded graph: one command buffer, replayed by [`Exec::submit`].
+pub struct Exec {
+    device: Device,
+    name: String,
+    pool: vk::CommandPool,
+    cb: vk::CommandBuffer,
+    dpool: vk::DescriptorPool,
+    query_pool: vk::QueryPool,
+    node_names: Vec<String>,
+    barrier_before: Vec<bool>,
+    last_submit: AtomicU64,
+    _kernels: Vec<Arc<Kernel>>,
+    _buffers: Vec<Arc<Buffer>>,
+    replay_counter: Option<Tensor>,
+    recordings: AtomicU64,
+}
+
+impl fmt::Debug for Exec {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "Exec({}, {} nodes, {} barriers)",
+            self.name,
+            self.node_names.len(),
+            self.barrier_count()
+        )
+    }
+}
+
+/// Time spent in one node of a replay.
+#[derive(Debug, Clone)]
+pub struct NodeTime {
+    /// Node name.
+    pub name: String,
+    /// Milliseconds.
+    pub ms: f64,
+}
+
+/// Per-node timings of the last completed replay.
+#[derive(Debug, Clone, Default)]
+pub struct Profile {
+    /// In execution order.
+    pub nodes: Vec<NodeTime>,
+}
+
+impl Profile {
+    /// Total milliseconds.
+    pub fn total_ms(&self) -> f64 {
+        self.nodes.iter().map(|n| n.ms).sum()
+    }
+    /// Sums nodes whose name starts with `prefix`.
+    pub fn sum_prefix(&self, prefix: &str) -> f64 {
+        self.nodes
+            .iter()
+            .filter(|n| n.name.starts_with(prefix))
+            .map(|n| n.ms)
+            .sum()
+    }
+}
+
+impl fmt::Display for Profile {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let total = self.total_ms().max(1e-12);
+        let w = self
+            .nodes
+            .iter()
+            .map(|n| n.name.len())
+            .max()
+            .unwrap_or(4)
+            .clamp(4, 72);
+        writeln!(f, "{:<w$}  {:>10}  {:>6}", "node", "ms", "%")?;
+        for n in &self.nodes {
+            writeln!(
+                f,
+                "{:<w$}  {:>10.4}  {:>5.1}%",
+                n.name,
+                n.ms,
+                100.0 * n.ms / total
+            )?;
+        }
+        write!(f, "{:<w$}  {:>10.4}", "total", self.total_ms())
+    }
+}
+
+impl Exec {
+    /// The graph's name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+    /// Node names in execution order.
+    pub fn node_names(&self) -> &[String] {
+        &self.node_names
+    }
+    /// Number of barriers the recorder derived (not counting the fixed one at the start
+    /// and end of the command buffer).
+    pub fn barrier_count(&self) -> usize {
+        self.barrier_before.iter().filter(|b| **b).count()
+    }
+    /// Whether a barrier precedes node `i`.
+    pub fn barrier_before(&self, i: usize) -> bool {
+        self.barrier_before[i]
+    }
+    /// How many times this graph's command buffer has been recorded (1: replays never
+    /// re-record).
+    pub fn recordings(&self) -> u64 {
+        self.recordings.load(Ordering::SeqCst)
+    }
+    /// The replay counter, if the graph asked for one.
+    pub fn replay_counter(&self) -> Option<&Tensor> {
+        self.replay_counter.as_ref()
+    }
+
+    /// Submits one replay and returns its timeline value. Several replays may be in
+    /// flight; they execute in submission order.
+    pub fn submit(&self) -> Result<u64> {
+        let v = self
+            .device
+            .submit(&[self.cb], &format!("graph '{}'", self.name))
+            .map_err(|e| self.map_lost(e))?;
+        self.last_submit.store(v, Ordering::SeqCst);
+        Ok(v)
+    }
+
+    /// Waits for the replay with timeline value `value`.
+    pub fn wait(&self, value: u64, timeout: Duration) -> Result<()> {
+        self.device
+            .wait_value(
+                value,
+                timeout,
+                &format!("graph '{}' (timeline value {value})", self.name),
+            )
+            .map_err(|e| self.map_lost(e))
+    }
+
+    /// Whether the replay with timeline value `value` has completed.
+    pub fn is_done(&self, value: u64) -> Result<bool> {
+        Ok(self
+            .device
+            .completed_value()
+            .map_err(|e| self.map_lost(e))?
+            >= value)
+    }
+
+    /// Submits one replay and waits for it (with the device's default timeout).
+    pub fn run(&self) -> Result<()> {
+        let v = self.submit()?;
+        self.wait(v, self.device.default_timeout())
+    }
+
+    fn map_lost(&self, e: EngineError) -> EngineError {
+        match e {
+            EngineError::Vk {
+                result: vk::Result::ERROR_DEVICE_LOST,
+                ..
+            } => EngineError::DeviceLost {
+                graph: self.name.clone(),
+                last_node: self.last_completed_node(),
+            },
+            other => other,
+        }
+    }
+
+    /// Best-effort name of the last node whose end timestamp was written (for device-loss
+    /// reports).
+    fn last_completed_node(&self) -> String {
+        if self.query_pool == vk::QueryPool::null() {
+            return "unknown (no timestamp queries on this device)".into();
+        }
+        let n = self.node_names.len() + 1;
+        let mut data = vec![[0u64; 2]; n];
+        // SAFETY: valid pool; results with availability are 2 u64 per query.
+        let r = unsafe {
+            self.device.raw.get_query_pool_results(
+                self.query_pool,
+                0,
+                &mut data,
+                vk::QueryResultFlags::TYPE_64 | vk::QueryResultFlags::WITH_AVAILABILITY,
+            )
+        };
+        if r.is_err() && r != Err(vk::Result::NOT_READY) {
+            return "unknown (timestamps unreadable)".into();
+        }
+        match data.iter().rposition(|d| d[1] != 0) {
+            Some(0) | None => "none (lost before the first node completed)".into(),
+            Some(i) => self.node_names[i - 1].clone(),
+        }
+    }
+
+    /// Per-node times of the last completed replay (call after waiting for it).
+    pub fn profile(&self) -> Result<Profile> {
+        if self.query_pool == vk::QueryPool::null() {
+            return Ok(Profile::default());
+        }
+        let n = self.node_names.len() + 1;
+        let mut data = vec![0u64; n];
+        // SAFETY: valid pool; the replay completed.
+        unsafe {
+            self.device.raw.get_query_pool_results(
+                self.query_pool,
+                0,
+                &mut data,
+                vk::QueryResultFlags::TYPE_64 | vk::QueryResultFlags::WAIT,
+            )
+        }
+        .vk(|| format!("reading timestamps of graph '{}'", self.name))?;
+        let period = self.device.info().timestamp_period_ns as f64;
+        let nodes = self
+            .node_names
+            .iter()
+            .enumerate()
+            .map(|(i, name)| NodeTime {
+                name: name.clone(),
+                ms: data[i + 1].saturating_sub(data[i]) as f64 * period * 1e-6,
+            })
+            .collect();
+        Ok(Profile { nodes })
+    }
+}
+
+impl Drop for Exec {
+    fn drop(&mut self) {
+        let v = self.last_submit.load(Ordering::SeqCst);
+        if v > 0 {
+            let _ =
+                self.device
+                    .wait_value(v, self.device.default_timeout(), "a graph being dropped");
+        }
+        let raw = &self.device.raw;
+        // SAFETY: the last replay has completed; these objects belong to this graph.
+        unsafe {
+            if self.pool != vk::CommandPool::null() {
+                raw.destroy_command_pool(self.pool, None);
+            }
+            if self.dpool != vk::DescriptorPool::null() {
+                raw.destroy_descriptor_pool(self.dpool, None);
+            }
+            if self.query_pool != vk::QueryPool::null() {
+                raw.destroy_query_pool(self.query_pool, None);
+            }
+        }
+    }
+}

@@ -1,0 +1,349 @@
+//! Compute kernels: a reflected shader, its descriptor-set layout and pipeline, created
+//! once per (shader, variant, specialization) and shared by every graph of the device.
+//! Pipelines go through a `VkPipelineCache` persisted on disk.
+use crate::device::{Device, DeviceInfo};
+use crate::error::{EngineError, Result, VkResultExt};
+use crate::reflect::{reflect, Reflection};
+use ash::vk;
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+
+/// A specialization-constant value.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Spec {
+    /// Unsigned integer.
+    U32(u32),
+    /// Signed integer.
+    I32(i32),
+    /// Boolean.
+    Bool(bool),
+    /// Float (stored as bits so that the key hashes).
+    F32Bits(u32),
+}
+
+impl Spec {
+    fn bits(self) -> u32 {
+        match self {
+            Spec::U32(v) => v,
+            Spec::I32(v) => v as u32,
+            Spec::Bool(b) => u32::from(b),
+            Spec::F32Bits(b) => b,
+        }
+    }
+}
+
+/// A compute pipeline with its reflected interface.
+pub struct Kernel {
+    /// Shader name (`core/gemm`).
+    pub name: String,
+    /// Variant (`""` = portable).
+    pub variant: String,
+    /// Reflected interface.
+    pub reflection: Reflection,
+    /// Workgroup size after specialization.
+    pub workgroup_size: [u32; 3],
+    pub(crate) pipeline: vk::Pipeline,
+    pub(crate) layout: vk::PipelineLayout,
+    pub(crate) set_layout: vk::DescriptorSetLayout,
+}
+
+impl std::fmt::Debug for Kernel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "Kernel({}{})",
+            self.name,
+            if self.variant.is_empty() {
+                String::new()
+            } else {
+                format!("@{}", self.variant)
+            }
+        )
+    }
+}
+
+impl Kernel {
+    /// `name@variant` for messages.
+    pub fn label(&self) -> String {
+        if self.variant.is_empty() {
+            self.name.clone()
+        } else {
+            format!("{}@{}", self.name, self.variant)
+        }
+    }
+}
+
+type Key = (String, String, Vec<(String, Spec)>, Option<u32>);
+
+/// The device's kernels and pipeline cache.
+pub struct KernelCache {
+    cache: vk::PipelineCache,
+    path: Option<PathBuf>,
+    kernels: Mutex<HashMap<Key, Arc<Kernel>>>,
+}
+
+fn cache_path(info: &DeviceInfo, dir: Option<PathBuf>) -> Option<PathBuf> {
+    if std::env::var("DSTYLE_PIPELINE_CACHE").is_ok_and(|v| v == "off") {
+        return None;
+    }
+    let dir = dir.or_else(|| {
+        std::env::var_os("XDG_CACHE_HOME")
+            .map(PathBuf::from)
+            .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
+            .map(|d| d.join("dstyle-vk"))
+    })?;
+    let uuid: String = info
+        .pipeline_cache_uuid
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect();
+    Some(dir.join(format!(
+        "pipelines-{:04x}-{:04x}-{uuid}.bin",
+        info.vendor_id, info.device_id
+    )))
+}
+
+impl KernelCache {
+    pub(crate) fn new(
+        raw: &ash::Device,
+        info: &DeviceInfo,
+        dir: Option<PathBuf>,
+    ) -> Result<KernelCache> {
+        let path = cache_path(info, dir);
+        // The driver validates the header (vendor, device, UUID) and ignores stale data.
+        let initial = path
+            .as_ref()
+            .and_then(|p| std::fs::read(p).ok())
+            .unwrap_or_default();
+        let ci = vk::PipelineCacheCreateInfo::default().initial_data(&initial);
+        // SAFETY: valid device; initial data is a byte blob the driver validates.
+        let cache = match unsafe { raw.create_pipeline_cache(&ci, None) } {
+            Ok(c) => c,
+            Err(_) => {
+                unsafe { raw.create_pipeline_cache(&vk::PipelineCacheCreateInfo::default(), None) }
+                    .vk(|| "creating the pipeline cache".into())?
+            }
+        };
+        Ok(KernelCache {
+            cache,
+            path,
+            kernels: Mutex::new(HashMap::new()),
+        })
+    }
+
+    /// Writes the pipeline cache to disk atomically (temporary file, then rename).
+    pub(crate) fn save(&self, raw: &ash::Device) {
+        let Some(path) = &self.path else { return };
+        // SAFETY: valid cache.
+        let Ok(data) = (unsafe { raw.get_pipeline_cache_data(self.cache) }) else {
+            return;
+        };
+        if let Some(dir) = path.parent() {
+            let _ = std::fs::create_dir_all(dir);
+        }
+        let tmp = path.with_extension(format!("tmp{}", std::process::id()));
+        if std::fs::write(&tmp, &data).is_ok() {
+            let _ = std::fs::rename(&tmp, path);
+        }
+    }
+
+    pub(crate) fn destroy(&self, raw: &ash::Device) {
+        self.save(raw);
+        let mut k = self.kernels.lock().unwrap();
+        for (_, kernel) in k.drain() {
+            // SAFETY: the device is idle; graphs holding kernels are gone (they hold the device).
+            unsafe {
+                raw.destroy_pipeline(kernel.pipeline, None);
+                raw.destroy_pipeline_layout(kernel.layout, None);
+                raw.destroy_descriptor_set_layout(kernel.set_layout, None);
+            }
+        }
+        // SAFETY: no pipeline creation is in flight.
+        unsafe { raw.destroy_pipeline_cache(self.cache, None) };
+    }
+}
+
+impl Device {
+    /// The kernel for a shader variant with specialization constants given by name.
+    /// Created once and cached on the device.
+    pub fn kernel(&self, name: &str, variant: &str, spec: &[(&str, Spec)]) -> Result<Arc<Kernel>> {
+        self.kernel_with(name, variant, spec, None)
+    }
+
+    /// As [`Device::kernel`], requiring a subgroup size (when the device can require one;
+    /// otherwise the device's default subgroup size must equal it).
+    pub fn kernel_with(
+        &self,
+        name: &str,
+        variant: &str,
+        spec: &[(&str, Spec)],
+        subgroup: Option<u32>,
+    ) -> Result<Arc<Kernel>> {
+        let key: Key = (
+            name.into(),
+            variant.into(),
+            spec.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
+            subgroup,
+        );
+        if let Some(k) = self.kernels.kernels.lock().unwrap().get(&key) {
+            return Ok(k.clone());
+        }
+        let shader = dstyle_glsl::find(name, variant).ok_or_else(|| EngineError::NoShader {
+            name: name.into(),
+            variant: variant.into(),
+            known: dstyle_glsl::SHADERS
+                .iter()
+                .map(|s| {
+                    if s.variant.is_empty() {
+                        s.name.to_string()
+                    } else {
+                        format!("{}@{}", s.name, s.variant)
+                    }
+                })
+                .collect::<Vec<_>>()
+                .join(", "),
+        })?;
+        let label = if variant.is_empty() {
+            name.to_string()
+        } else {
+            format!("{name}@{variant}")
+        };
+        let words = shader.words();
+        let refl = reflect(&label, &words)?;
+
+        // Specialization by name.
+        let mut entries = vec![];
+        let mut data: Vec<u32> = vec![];
+        let mut by_id = HashMap::new();
+        for (sname, value) in spec {
+            let info = refl
+                .spec_constants
+                .iter()
+                .find(|s| s.name == *sname)
+                .ok_or_else(|| EngineError::Reflect {
+                    shader: label.clone(),
+                    reason: format!(
+                        "no specialization constant '{sname}'; it has {:?}",
+                        refl.spec_constants
+                            .iter()
+                            .map(|s| &s.name)
+                            .collect::<Vec<_>>()
+                    ),
+                })?;
+            entries.push(vk::SpecializationMapEntry {
+                constant_id: info.id,
+                offset: (data.len() * 4) as u32,
+                size: 4,
+            });
+            data.push(value.bits());
+            by_id.insert(info.id, value.bits());
+        }
+        let workgroup_size = refl.workgroup_size(&by_id);
+        let invocations: u32 = workgroup_size.iter().product();
+        if invocations > self.info().max_workgroup_invocations {
+            return Err(EngineError::Reflect {
+                shader: label,
+                reason: format!(
+                    "workgroup {workgroup_size:?} exceeds the device's {} invocations",
+                    self.info().max_workgroup_invocations
+                ),
+            });
+        }
+        let raw = &self.0.raw;
+        let lb: Vec<_> = refl
+            .bindings
+            .iter()
+            .map(|b| {
+                vk::DescriptorSetLayoutBinding::default()
+                    .binding(b.binding)
+                    .descriptor_count(1)
+                    .descriptor_type(if b.uniform {
+                        vk::DescriptorType::UNIFORM_BUFFER
+                    } else {
+                        vk::DescriptorType::STORAGE_BUFFER
+                    })
+                    .stage_flags(vk::ShaderStageFlags::COMPUTE)
+            })
+            .collect();
+        // SAFETY: valid create infos; objects are destroyed with the cache.
+        unsafe {
+            let set_layout = raw
+                .create_descriptor_set_layout(
+                    &vk::DescriptorSetLayoutCreateInfo::default().bindings(&lb),
+                    None,
+                )
+                .vk(|| format!("descriptor set layout of {label}"))?;
+            let pcr = [vk::PushConstantRange {
+                stage_flags: vk::ShaderStageFlags::COMPUTE,
+                offset: 0,
+                size: refl.push_constant_size,
+            }];
+            let sl = [set_layout];
+            let mut plci = vk::PipelineLayoutCreateInfo::default().set_layouts(&sl);
+            if refl.push_constant_size > 0 {
+                plci = plci.push_constant_ranges(&pcr);
+            }
+            let layout = raw
+                .create_pipeline_layout(&plci, None)
+                .vk(|| format!("pipeline layout of {label}"))?;
+            let module = raw
+                .create_shader_module(&vk::ShaderModuleCreateInfo::default().code(&words), None)
+                .vk(|| format!("shader module of {label}"))?;
+            let spec_bytes: &[u8] = bytemuck::cast_slice(&data);
+            let si = vk::SpecializationInfo::default()
+                .map_entries(&entries)
+                .data(spec_bytes);
+            let mut req = vk::PipelineShaderStageRequiredSubgroupSizeCreateInfo::default();
+            let mut stage = vk::PipelineShaderStageCreateInfo::default()
+                .stage(vk::ShaderStageFlags::COMPUTE)
+                .module(module)
+                .name(c"main")
+                .specialization_info(&si);
+            if let Some(sg) = subgroup {
+                let f = self.features();
+                let (lo, hi) = self.info().subgroup_size_range;
+                if f.subgroup_size_control && sg >= lo && sg <= hi {
+                    req = req.required_subgroup_size(sg);
+                    stage = stage.push_next(&mut req);
+                    if f.compute_full_subgroups && workgroup_size[0] % sg == 0 {
+                        stage =
+                            stage.flags(vk::PipelineShaderStageCreateFlags::REQUIRE_FULL_SUBGROUPS);
+                    }
+                } else if sg != self.info().subgroup_size {
+                    raw.destroy_shader_module(module, None);
+                    return Err(EngineError::MissingFeature {
+                        device: self.info().name.clone(),
+                        what: format!("subgroup size {sg} for {label}"),
+                    });
+                }
+            }
+            let ci = [vk::ComputePipelineCreateInfo::default()
+                .stage(stage)
+                .layout(layout)];
+            let res = raw.create_compute_pipelines(self.kernels.cache, &ci, None);
+            raw.destroy_shader_module(module, None);
+            let pipeline = res.map_err(|(_, r)| EngineError::Vk {
+                what: format!("creating pipeline {label}"),
+                result: r,
+            })?[0];
+            self.set_name(pipeline, &label);
+            let k = Arc::new(Kernel {
+                name: name.into(),
+                variant: variant.into(),
+                reflection: refl,
+                workgroup_size,
+                pipeline,
+                layout,
+                set_layout,
+            });
+            self.kernels.kernels.lock().unwrap().insert(key, k.clone());
+            Ok(k)
+        }
+    }
+
+    /// Persists the pipeline cache now (it is also saved when the device is dropped).
+    pub fn save_pipeline_cache(&self) {
+        self.kernels.save(&self.0.raw);
+    }
+}

@@ -1,0 +1,26 @@
+//! `dstyle-engine`: the Vulkan compute runtime of dstyle-vk.
+//!
+//! - [`Device`]: instance/device selection (or a host's device), features, validation,
+//!   the queue and its timeline semaphore.
+//! - [`Tensor`]: typed, named GPU memory with staging upload/download; large tensors are
+//!   bound in ranges (see the [`tensor`] module docs).
+//! - [`Kernel`]: a reflected compute pipeline, bound by name, specialised by name.
+//! - [`Graph`] / [`Exec`]: nodes that declare their reads and writes, barriers derived
+//!   from them, recorded once into one command buffer and replayed.
+pub mod device;
+pub mod error;
+pub mod graph;
+pub mod kernel;
+pub mod memory;
+pub mod reflect;
+pub mod tensor;
+
+pub use ash::vk;
+pub use device::{
+    enumerate_devices, AdapterInfo, Device, DeviceInfo, DeviceOptions, ExternalDevice, Features,
+};
+pub use error::{EngineError, Result};
+pub use graph::{groups_1d, Exec, Graph, NodeTime, Profile};
+pub use kernel::{Kernel, Spec};
+pub use memory::{Buffer, MemoryKind};
+pub use tensor::{Access, Bound, DType, Tensor, TensorRange};

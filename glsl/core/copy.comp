@@ -1,0 +1,29 @@
+#version 450
+// Strided 4-D copy: out[i0,i1,i2,i3] = in[i0,i1,i2,i3] with separate element strides,
+// for explicit layout conversions (NCHW <-> tokens-major) and slicing.
+// @variant f16: STORAGE_F16
+#include "common.glsl"
+layout(local_size_x = 256) in;
+layout(binding = 0) readonly buffer In { STORE_T v[]; } in_;
+layout(binding = 1) writeonly buffer Out { STORE_T v[]; } out_;
+layout(push_constant) uniform Push {
+    uvec4 shape;
+    uvec4 src_stride;
+    uvec4 dst_stride;
+    uint src_offset;
+    uint dst_offset;
+    uint n;
+} p;
+void main() {
+    uint i = linear_group() * 256u + gl_LocalInvocationID.x;
+    if (i >= p.n) return;
+    uint r = i;
+    uint i3 = r % p.shape.w; r /= p.shape.w;
+    uint i2 = r % p.shape.z; r /= p.shape.z;
+    uint i1 = r % p.shape.y;
+    uint i0 = r / p.shape.y;
+    uvec4 idx = uvec4(i0, i1, i2, i3);
+    uint s = p.src_offset + idx.x * p.src_stride.x + idx.y * p.src_stride.y + idx.z * p.src_stride.z + idx.w * p.src_stride.w;
+    uint d = p.dst_offset + idx.x * p.dst_stride.x + idx.y * p.dst_stride.y + idx.z * p.dst_stride.z + idx.w * p.dst_stride.w;
+    out_.v[d] = in_.v[s];
+}

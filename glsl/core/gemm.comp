@@ -1,0 +1,84 @@
+#version 450
+// Batched strided GEMM, portable path:
+//   C[b] = alpha * op(A[b]) op(B[b]) + beta * C[b]
+// op(A) is M x K (A stored M x K with leading dimension lda, or K x M when TRANS_A),
+// op(B) is K x N (B stored K x N, or N x K when TRANS_B); all row-major.
+//
+// Register tiling without shared memory: a subgroup owns an SG x (SG*TN) tile of C. At
+// every k each lane loads one element of A (its row) and TN elements of B (its
+// columns), and the A values are shared through subgroupBroadcast. On llvmpipe a
+// subgroup is one SIMD register, so broadcasts are register shuffles and loads stay
+// vector loads; shared-memory tiles would be scalarised there. Real GPUs get faster
+// variants of this op (shared-memory tiles, cooperative matrices) selected by device
+// features; this one stays the reference every variant is tested against.
+// @variant f16: STORAGE_F16
+#extension GL_KHR_shader_subgroup_basic : require
+#extension GL_KHR_shader_subgroup_ballot : require
+#include "common.glsl"
+
+layout(constant_id = 0) const uint SG = 8;        // subgroup size: rows per broadcast step
+layout(constant_id = 1) const uint NSUB = 8;      // subgroups per workgroup, stacked along M
+layout(constant_id = 2) const uint TN = 4;        // columns per lane
+layout(constant_id = 3) const bool TRANS_A = false;
+layout(constant_id = 4) const bool TRANS_B = false;
+layout(constant_id = 5) const uint WG = 64;       // = SG * NSUB
+layout(local_size_x_id = 5) in;
+
+layout(binding = 0) readonly buffer A { STORE_T v[]; } a;
+layout(binding = 1) readonly buffer B { STORE_T v[]; } b;
+layout(binding = 2) buffer C { STORE_T v[]; } c;
+
+layout(push_constant) uniform Push {
+    uint M; uint N; uint K;
+    uint lda; uint ldb; uint ldc;
+    uint stride_a; uint stride_b; uint stride_c;
+    float alpha; float beta;
+} p;
+
+void main() {
+    uint lane = gl_SubgroupInvocationID;
+    uint sub = gl_SubgroupID;
+    uint batch = gl_WorkGroupID.z;
+    uint m0 = (gl_WorkGroupID.y * NSUB + sub) * SG;
+    uint n0 = gl_WorkGroupID.x * (SG * TN);
+    uint base_a = batch * p.stride_a;
+    uint base_b = batch * p.stride_b;
+    uint base_c = batch * p.stride_c;
+
+    float acc[SG][TN];
+    for (uint r = 0u; r < SG; ++r)
+        for (uint t = 0u; t < TN; ++t) acc[r][t] = 0.0;
+
+    uint my_row = m0 + lane;
+    bool row_ok = my_row < p.M;
+    uint a_idx = base_a + (TRANS_A ? my_row : my_row * p.lda);
+    uint a_step = TRANS_A ? p.lda : 1u;
+
+    for (uint k = 0u; k < p.K; ++k) {
+        float av = row_ok ? float(a.v[a_idx]) : 0.0;
+        a_idx += a_step;
+        float bv[TN];
+        for (uint t = 0u; t < TN; ++t) {
+            uint n = n0 + lane + SG * t;
+            bv[t] = (n < p.N) ? float(b.v[base_b + (TRANS_B ? n * p.ldb + k : k * p.ldb + n)]) : 0.0;
+        }
+        for (uint r = 0u; r < SG; ++r) {
+            float ar = subgroupBroadcast(av, r);
+            for (uint t = 0u; t < TN; ++t) acc[r][t] = fma(ar, bv[t], acc[r][t]);
+        }
+    }
+
+    for (uint r = 0u; r < SG; ++r) {
+        uint m = m0 + r;
+        if (m >= p.M) break;
+        for (uint t = 0u; t < TN; ++t) {
+            uint n = n0 + lane + SG * t;
+            if (n < p.N) {
+                uint ci = base_c + m * p.ldc + n;
+                float v = p.alpha * acc[r][t];
+                if (p.beta != 0.0) v += p.beta * float(c.v[ci]);
+                c.v[ci] = TO_STORE(v);
+            }
+        }
+    }
+}

@@ -1,0 +1,355 @@
+//! Fill, copy and elementwise ops (`glsl/core/{fill,copy,unary,binary}.comp`).
+use crate::{max_binding_elems, same_dtype, variant_for};
+use bytemuck::{Pod, Zeroable};
+use dstyle_engine::{groups_1d, EngineError, Graph, Result, Spec, Tensor};
+
+const WG: u64 = 256;
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct FillPush {
+    n: u32,
+    value: f32,
+}
+
+/// `out[..] = value`.
+pub fn fill(g: &mut Graph, name: &str, out: &Tensor, value: f32) -> Result<()> {
+    let dev = g.device().clone();
+    let k = dev.kernel("core/fill", variant_for(&dev, out)?, &[])?;
+    let n = out.len();
+    let max = max_binding_elems(&dev, out.dtype(), 1);
+    for (ci, start) in (0..n.max(1)).step_by(max).enumerate() {
+        let len = max.min(n - start.min(n));
+        let nm = if n > max {
+            format!("{name}.{ci}")
+        } else {
+            name.to_string()
+        };
+        g.dispatch(
+            &nm,
+            &k,
+            groups_1d((len as u64).div_ceil(WG)),
+            &FillPush {
+                n: len as u32,
+                value,
+            },
+            &[("out_", bound_w(out, start, len)?)],
+        )?;
+    }
+    Ok(())
+}
+
+fn bound_r(t: &Tensor, start: usize, len: usize) -> Result<dstyle_engine::Bound> {
+    Ok(dstyle_engine::Bound {
+        range: t.elem_range(start, len)?,
+        access: dstyle_engine::Access::Read,
+    })
+}
+fn bound_w(t: &Tensor, start: usize, len: usize) -> Result<dstyle_engine::Bound> {
+    Ok(dstyle_engine::Bound {
+        range: t.elem_range(start, len)?,
+        access: dstyle_engine::Access::Write,
+    })
+}
+
+/// `dst = src` (same dtype and element count): a transfer node.
+pub fn copy(g: &mut Graph, name: &str, src: &Tensor, dst: &Tensor) -> Result<()> {
+    same_dtype(&[src, dst])?;
+    if src.len() != dst.len() {
+        return Err(EngineError::Tensor {
+            tensor: dst.name().into(),
+            reason: format!(
+                "copy of {} elements from '{}' into {}",
+                src.len(),
+                src.name(),
+                dst.len()
+            ),
+        });
+    }
+    g.copy(name, src.range(), dst.range())
+}
+
+/// A 4-D strided view for [`copy_strided`] (element units).
+#[derive(Debug, Clone, Copy)]
+pub struct Strided4 {
+    /// Extent of each of the 4 dimensions (use 1 for unused leading ones).
+    pub shape: [usize; 4],
+    /// Source strides.
+    pub src_stride: [usize; 4],
+    /// Destination strides.
+    pub dst_stride: [usize; 4],
+    /// Source start element.
+    pub src_offset: usize,
+    /// Destination start element.
+    pub dst_offset: usize,
+}
+
+impl Strided4 {
+    /// Contiguous row-major strides of a shape.
+    pub fn contiguous(shape: [usize; 4]) -> [usize; 4] {
+        [
+            shape[1] * shape[2] * shape[3],
+            shape[2] * shape[3],
+            shape[3],
+            1,
+        ]
+    }
+    fn extent(&self, stride: &[usize; 4], offset: usize) -> usize {
+        if self.shape.contains(&0) {
+            return 0;
+        }
+        offset
+            + self
+                .shape
+                .iter()
+                .zip(stride)
+                .map(|(s, st)| (s - 1) * st)
+                .sum::<usize>()
+            + 1
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct CopyPush {
+    shape: [u32; 4],
+    src_stride: [u32; 4],
+    dst_stride: [u32; 4],
+    src_offset: u32,
+    dst_offset: u32,
+    n: u32,
+    _pad: u32,
+}
+
+/// Strided copy (layout conversions, slices): `dst[o_d + Σ i·sd] = src[o_s + Σ i·ss]`.
+pub fn copy_strided(
+    g: &mut Graph,
+    name: &str,
+    src: &Tensor,
+    dst: &Tensor,
+    s: &Strided4,
+) -> Result<()> {
+    same_dtype(&[src, dst])?;
+    let dev = g.device().clone();
+    if s.extent(&s.src_stride, s.src_offset) > src.len() {
+        return Err(EngineError::Tensor {
+            tensor: src.name().into(),
+            reason: format!("strided read {s:?} exceeds {} elements", src.len()),
+        });
+    }
+    if s.extent(&s.dst_stride, s.dst_offset) > dst.len() {
+        return Err(EngineError::Tensor {
+            tensor: dst.name().into(),
+            reason: format!("strided write {s:?} exceeds {} elements", dst.len()),
+        });
+    }
+    let k = dev.kernel("core/copy", variant_for(&dev, src)?, &[])?;
+    let n: usize = s.shape.iter().product();
+    let u = |a: [usize; 4]| a.map(|v| v as u32);
+    let push = CopyPush {
+        shape: u(s.shape),
+        src_stride: u(s.src_stride),
+        dst_stride: u(s.dst_stride),
+        src_offset: s.src_offset as u32,
+        dst_offset: s.dst_offset as u32,
+        n: n as u32,
+        _pad: 0,
+    };
+    g.dispatch(
+        name,
+        &k,
+        groups_1d((n as u64).div_ceil(WG)),
+        &push,
+        &[("in_", src.read()), ("out_", dst.write())],
+    )
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct UnaryPush {
+    n: u32,
+    alpha: f32,
+    beta: f32,
+}
+
+/// `out = alpha * a + beta` (scale and shift).
+pub fn scale(
+    g: &mut Graph,
+    name: &str,
+    a: &Tensor,
+    out: &Tensor,
+    alpha: f32,
+    beta: f32,
+) -> Result<()> {
+    same_dtype(&[a, out])?;
+    same_len(a, out)?;
+    let dev = g.device().clone();
+    let k = dev.kernel("core/unary", variant_for(&dev, a)?, &[])?;
+    let n = a.len();
+    let max = max_binding_elems(&dev, a.dtype(), 1);
+    for (ci, start) in (0..n.max(1)).step_by(max).enumerate() {
+        let len = max.min(n - start.min(n));
+        let nm = if n > max {
+            format!("{name}.{ci}")
+        } else {
+            name.to_string()
+        };
+        g.dispatch(
+            &nm,
+            &k,
+            groups_1d((len as u64).div_ceil(WG)),
+            &UnaryPush {
+                n: len as u32,
+                alpha,
+                beta,
+            },
+            &[
+                ("a", bound_r(a, start, len)?),
+                ("out_", bound_w(out, start, len)?),
+            ],
+        )?;
+    }
+    Ok(())
+}
+
+fn same_len(a: &Tensor, b: &Tensor) -> Result<()> {
+    if a.len() != b.len() {
+        return Err(EngineError::Tensor {
+            tensor: b.name().into(),
+            reason: format!("{} elements, '{}' has {}", b.len(), a.name(), a.len()),
+        });
+    }
+    Ok(())
+}
+
+/// Binary elementwise operation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BinaryOp {
+    /// `alpha * a + beta * b`.
+    AddScaled,
+    /// `alpha * a * b`.
+    Mul,
+}
+
+/// How `b` is broadcast against `a`: `b[(i / div) % len]`. For a per-channel bias of
+/// an NCHW tensor: `len = C`, `div = H*W`.
+#[derive(Debug, Clone, Copy)]
+pub struct Broadcast {
+    /// Elements of b.
+    pub len: usize,
+    /// Consecutive elements of a that share one element of b.
+    pub div: usize,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct BinaryPush {
+    n: u32,
+    b_len: u32,
+    b_div: u32,
+    alpha: f32,
+    beta: f32,
+}
+
+/// General binary op with broadcasting of `b` (`None`: same shape as `a`).
+pub fn binary(
+    g: &mut Graph,
+    name: &str,
+    op: BinaryOp,
+    a: &Tensor,
+    b: &Tensor,
+    out: &Tensor,
+    alpha: f32,
+    beta: f32,
+    bc: Option<Broadcast>,
+) -> Result<()> {
+    same_dtype(&[a, b, out])?;
+    same_len(a, out)?;
+    let bc = bc.unwrap_or(Broadcast {
+        len: a.len(),
+        div: 1,
+    });
+    if bc.len != b.len() || bc.len == 0 && a.len() > 0 || bc.div == 0 {
+        return Err(EngineError::Tensor {
+            tensor: b.name().into(),
+            reason: format!("broadcast {bc:?} does not fit its {} elements", b.len()),
+        });
+    }
+    let broadcast = bc.len != a.len() || bc.div != 1;
+    if broadcast && b.range().overlaps(&out.range()) {
+        return Err(EngineError::Tensor {
+            tensor: out.name().into(),
+            reason: format!("output aliases the broadcast operand '{}'", b.name()),
+        });
+    }
+    let dev = g.device().clone();
+    let opc = match op {
+        BinaryOp::AddScaled => 0,
+        BinaryOp::Mul => 1,
+    };
+    let k = dev.kernel(
+        "core/binary",
+        variant_for(&dev, a)?,
+        &[("OP", Spec::U32(opc))],
+    )?;
+    let n = a.len();
+    let period = if broadcast { bc.len * bc.div } else { 1 };
+    let max = max_binding_elems(&dev, a.dtype(), period);
+    if max == 0 {
+        return Err(EngineError::Tensor {
+            tensor: b.name().into(),
+            reason: "broadcast period exceeds one binding's range".into(),
+        });
+    }
+    for (ci, start) in (0..n.max(1)).step_by(max).enumerate() {
+        let len = max.min(n - start.min(n));
+        let nm = if n > max {
+            format!("{name}.{ci}")
+        } else {
+            name.to_string()
+        };
+        let bb = if broadcast {
+            b.read()
+        } else {
+            bound_r(b, start, len)?
+        };
+        let push = BinaryPush {
+            n: len as u32,
+            b_len: if broadcast {
+                bc.len as u32
+            } else {
+                len.max(1) as u32
+            },
+            b_div: bc.div as u32,
+            alpha,
+            beta,
+        };
+        g.dispatch(
+            &nm,
+            &k,
+            groups_1d((len as u64).div_ceil(WG)),
+            &push,
+            &[
+                ("a", bound_r(a, start, len)?),
+                ("b", bb),
+                ("out_", bound_w(out, start, len)?),
+            ],
+        )?;
+    }
+    Ok(())
+}
+
+/// `out = a + b`.
+pub fn add(g: &mut Graph, name: &str, a: &Tensor, b: &Tensor, out: &Tensor) -> Result<()> {
+    binary(g, name, BinaryOp::AddScaled, a, b, out, 1.0, 1.0, None)
+}
+
+/// `out = a * b`.
+pub fn mul(g: &mut Graph, name: &str, a: &Tensor, b: &Tensor, out: &Tensor) -> Result<()> {
+    binary(g, name, BinaryOp::Mul, a, b, out, 1.0, 1.0, None)
+}
+
+/// `y = alpha * x + y`.
+pub fn axpy(g: &mut Graph, name: &str, alpha: f32, x: &Tensor, y: &Tensor) -> Result<()> {
+    binary(g, name, BinaryOp::AddScaled, x, y, y, alpha, 1.0, None)
+}

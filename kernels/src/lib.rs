@@ -1,0 +1,69 @@
+//! `dstyle-kernels`: typed GPU ops that add nodes to an engine [`Graph`].
+//!
+//! Each op checks shapes and dtypes (errors name the tensors), picks the shader variant
+//! for the tensors' dtype (f32, or f16 storage with f32 arithmetic) and the device, and
+//! splits work that exceeds one binding's range (`maxStorageBufferRange`) into several
+//! dispatches. Push constants are `#[repr(C)]` structs whose size the engine checks
+//! against the shader's reflected block.
+pub mod core;
+pub mod gemm;
+pub mod reduce;
+
+pub use dstyle_engine as engine;
+use dstyle_engine::{DType, Device, EngineError, Result, Tensor};
+
+/// The shader variant for a dtype on this device.
+pub(crate) fn variant_for(device: &Device, t: &Tensor) -> Result<&'static str> {
+    match t.dtype() {
+        DType::F32 => Ok(""),
+        DType::F16 if device.features().storage_f16 => Ok("f16"),
+        DType::F16 => Err(EngineError::MissingFeature {
+            device: device.info().name.clone(),
+            what: format!("16-bit storage buffers (tensor '{}' is f16)", t.name()),
+        }),
+        DType::U32 => Err(EngineError::Tensor {
+            tensor: t.name().into(),
+            reason: "this op takes float tensors".into(),
+        }),
+    }
+}
+
+/// Fails unless all tensors share the first one's dtype.
+pub(crate) fn same_dtype(ts: &[&Tensor]) -> Result<()> {
+    let d = ts[0].dtype();
+    for t in ts {
+        if t.dtype() != d {
+            return Err(EngineError::Tensor {
+                tensor: t.name().into(),
+                reason: format!(
+                    "dtype {:?} differs from '{}' ({d:?})",
+                    t.dtype(),
+                    ts[0].name()
+                ),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Largest element count one binding may cover for this dtype, rounded down to a
+/// multiple of `quantum` elements and of the offset alignment.
+pub(crate) fn max_binding_elems(device: &Device, dtype: DType, quantum: usize) -> usize {
+    let info = device.info();
+    let align_elems = (info.min_storage_offset_alignment.max(4) / dtype.size()).max(1) as usize;
+    let q = lcm(quantum.max(1), align_elems);
+    let max = (info.max_storage_buffer_range / dtype.size()) as usize;
+    (max / q) * q
+}
+
+fn gcd(a: usize, b: usize) -> usize {
+    if b == 0 {
+        a
+    } else {
+        gcd(b, a % b)
+    }
+}
+
+fn lcm(a: usize, b: usize) -> usize {
+    a / gcd(a, b) * b
+}

@@ -1,0 +1,391 @@
+//! The engine: device, tensors, binding checks, the recorder's barriers, replays,
+//! timeline timeouts, profiling, large tensors and the embedding path.
+use dstyle_engine::{
+    vk, DType, Device, DeviceOptions, EngineError, ExternalDevice, Features, Graph, Spec, Tensor,
+};
+use dstyle_kernels::core::{fill, scale};
+use dstyle_tests::{assert_no_validation_errors, device, Guarded};
+use std::time::Duration;
+
+#[test]
+fn device_reports_limits_that_kernels_rely_on() {
+    let d = device();
+    let i = d.info();
+    assert!(
+        i.subgroup_size >= 1 && i.subgroup_size.is_power_of_two(),
+        "{i:?}"
+    );
+    assert!(i.max_storage_buffer_range >= 1 << 27, "{i:?}");
+    assert!(i.max_workgroup_invocations >= 256);
+    assert!(
+        d.features().storage_f16,
+        "f16 storage expected on lavapipe/NVIDIA"
+    );
+    assert_no_validation_errors();
+}
+
+#[test]
+fn upload_download_roundtrip_f32_f16_u32() {
+    let d = device();
+    let data: Vec<f32> = (0..1001).map(|i| i as f32 * 0.25 - 7.0).collect();
+    let t = Tensor::new(d, "rt.f32", &[1001], DType::F32).unwrap();
+    t.upload_f32(d, &data).unwrap();
+    assert_eq!(t.download_f32(d).unwrap(), data);
+    let h = Tensor::new(d, "rt.f16", &[1001], DType::F16).unwrap();
+    h.upload_f32(d, &data).unwrap();
+    assert_eq!(
+        h.download_f32(d).unwrap(),
+        data,
+        "these values are exact in f16"
+    );
+    let u = Tensor::new(d, "rt.u32", &[3], DType::U32).unwrap();
+    u.upload_u32(d, &[1, u32::MAX, 7]).unwrap();
+    assert_eq!(u.download_u32(d).unwrap(), vec![1, u32::MAX, 7]);
+    let err = t.upload_f32(d, &data[..10]).unwrap_err().to_string();
+    assert!(err.contains("rt.f32") && err.contains("10 values"), "{err}");
+    assert_no_validation_errors();
+}
+
+/// A ping-pong chain: node i reads what node i-1 wrote (RAW) and overwrites what node
+/// i-2 read (WAR). Every node needs a barrier before it; the answer is exact.
+#[test]
+fn chain_of_1000_dependent_nodes_gets_the_right_answer() {
+    let d = device();
+    let n = 4099;
+    let a = Tensor::new(d, "chain.a", &[n], DType::F32).unwrap();
+    let b = Tensor::new(d, "chain.b", &[n], DType::F32).unwrap();
+    let mut g = Graph::new(d, "chain");
+    fill(&mut g, "chain.init", &a, 0.0).unwrap();
+    for i in 0..1000 {
+        let (src, dst) = if i % 2 == 0 { (&a, &b) } else { (&b, &a) };
+        scale(&mut g, &format!("chain.step.{i}"), src, dst, 1.0, 1.0).unwrap();
+    }
+    let exec = g.build().unwrap();
+    assert_eq!(exec.barrier_count(), 1000, "one barrier before each step");
+    exec.run().unwrap();
+    let got = a.download_f32(d).unwrap();
+    assert!(got.iter().all(|&v| v == 1000.0), "first {:?}", &got[..4]);
+    assert_no_validation_errors();
+}
+
+#[test]
+fn independent_nodes_get_no_barriers() {
+    let d = device();
+    let t = Tensor::new(d, "indep", &[64 * 10], DType::F32).unwrap();
+    let mut g = Graph::new(d, "independent");
+    for i in 0..10 {
+        let v = t.view(&format!("indep.{i}"), i * 64, &[64]).unwrap();
+        fill(&mut g, &format!("indep.fill.{i}"), &v, i as f32).unwrap();
+    }
+    // A reader of all of them needs exactly one barrier.
+    let out = Tensor::new(d, "indep.out", &[640], DType::F32).unwrap();
+    scale(&mut g, "indep.read", &t, &out, 2.0, 0.0).unwrap();
+    let exec = g.build().unwrap();
+    assert_eq!(exec.barrier_count(), 1);
+    assert!(exec.barrier_before(10));
+    exec.run().unwrap();
+    let got = out.download_f32(d).unwrap();
+    for i in 0..10 {
+        assert!(got[i * 64..(i + 1) * 64]
+            .iter()
+            .all(|&v| v == 2.0 * i as f32));
+    }
+    assert_no_validation_errors();
+}
+
+/// Replays read the iteration from the replay counter; the command buffer is recorded
+/// once; 100 replays are in flight at once.
+#[test]
+fn graph_replayed_100_times_without_rerecording() {
+    let d = device();
+    let acc = Tensor::new(d, "replay.acc", &[257], DType::F32).unwrap();
+    acc.upload_f32(d, &vec![0.0; 257]).unwrap();
+    let mut g = Graph::new(d, "replay");
+    let counter = g.replay_counter().unwrap();
+    scale(&mut g, "replay.inc", &acc, &acc, 1.0, 0.5).unwrap();
+    let exec = g.build().unwrap();
+    let mut last = 0;
+    for _ in 0..100 {
+        last = exec.submit().unwrap();
+    }
+    exec.wait(last, Duration::from_secs(60)).unwrap();
+    assert_eq!(exec.recordings(), 1, "replays must not record");
+    assert_eq!(counter.download_u32(d).unwrap(), vec![100]);
+    assert!(acc.download_f32(d).unwrap().iter().all(|&v| v == 50.0));
+    let prof = exec.profile().unwrap();
+    assert_eq!(prof.nodes.len(), 2);
+    assert_eq!(prof.nodes[0].name, "replay.inc");
+    assert!(prof.nodes.iter().all(|n| n.ms >= 0.0 && n.ms.is_finite()));
+    assert!(prof.to_string().contains("replay.inc"));
+    assert_no_validation_errors();
+}
+
+#[test]
+fn timeline_wait_that_times_out_is_reported() {
+    let d = device();
+    let never = d.last_submitted() + 1_000_000;
+    let err = d
+        .wait_value(never, Duration::from_millis(20), "a value nobody signals")
+        .unwrap_err();
+    match &err {
+        EngineError::Timeout { waited_ms, what } => {
+            assert_eq!(*waited_ms, 20);
+            assert!(what.contains("nobody signals"));
+        }
+        other => panic!("expected a timeout, got {other}"),
+    }
+    assert!(err.to_string().contains("timed out after 20 ms"));
+    assert_no_validation_errors();
+}
+
+#[test]
+fn bindings_are_checked_by_name_access_and_push_size() {
+    let d = device();
+    let k = d.kernel("core/unary", "", &[]).unwrap();
+    let a = Tensor::new(d, "bind.a", &[8], DType::F32).unwrap();
+    let o = Tensor::new(d, "bind.o", &[8], DType::F32).unwrap();
+    #[repr(C)]
+    #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+    struct P {
+        n: u32,
+        alpha: f32,
+        beta: f32,
+    }
+    let p = P {
+        n: 8,
+        alpha: 1.0,
+        beta: 0.0,
+    };
+    let mut g = Graph::new(d, "bind");
+    let e = g
+        .dispatch(
+            "node.x",
+            &k,
+            [1, 1, 1],
+            &p,
+            &[("a", a.read()), ("wrong", o.write())],
+        )
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("node.x") && e.contains("core/unary") && e.contains("no binding 'wrong'"),
+        "{e}"
+    );
+    let e = g
+        .dispatch(
+            "node.y",
+            &k,
+            [1, 1, 1],
+            &p,
+            &[("a", a.read()), ("out_", o.read())],
+        )
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("declared read-only but the shader may write"),
+        "{e}"
+    );
+    let e = g
+        .dispatch(
+            "node.z",
+            &k,
+            [1, 1, 1],
+            &p,
+            &[("a", a.write()), ("out_", o.write())],
+        )
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("shader declares it readonly"), "{e}");
+    let e = g
+        .dispatch(
+            "node.w",
+            &k,
+            [1, 1, 1],
+            &[1u32, 2],
+            &[("a", a.read()), ("out_", o.write())],
+        )
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("push constants are 8 bytes, the shader's block is 12"),
+        "{e}"
+    );
+    let e = g
+        .dispatch("node.v", &k, [1, 1, 1], &p, &[("a", a.read())])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("binding 'out_' is not given"), "{e}");
+    let e = d
+        .kernel("core/reduce", "", &[("NOPE", Spec::U32(1))])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("no specialization constant 'NOPE'"), "{e}");
+    let e = d
+        .kernel("core/nonexistent", "", &[])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("not embedded"), "{e}");
+    assert!(g.is_empty());
+    assert_no_validation_errors();
+}
+
+/// A tensor larger than `maxStorageBufferRange` is bound in ranges by the op; binding it
+/// whole is a clear error.
+#[test]
+fn tensor_larger_than_one_binding_range() {
+    let d = device();
+    let max = d.info().max_storage_buffer_range as usize;
+    let n = max / 4 + 4099;
+    let t = Tensor::new(d, "big", &[n], DType::F32).unwrap();
+    let mut g = Graph::new(d, "big");
+    fill(&mut g, "big.fill", &t, 3.0).unwrap();
+    assert!(g.len() >= 2, "the fill must be split");
+    let k = d.kernel("core/fill", "", &[]).unwrap();
+    let e = g
+        .dispatch(
+            "big.whole",
+            &k,
+            [1, 1, 1],
+            &[n as u32, 0u32],
+            &[("out_", t.write())],
+        )
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("'big'") && e.contains("maxStorageBufferRange"),
+        "{e}"
+    );
+    g.build().unwrap().run().unwrap();
+    let got = t.download_f32(d).unwrap();
+    assert!(got.iter().all(|&v| v == 3.0));
+    assert_no_validation_errors();
+}
+
+#[test]
+fn device_selector_errors_list_the_devices() {
+    let e = Device::new(&DeviceOptions {
+        selector: Some("no-such-gpu-xyz".into()),
+        validation: Some(false),
+        ..Default::default()
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("no-such-gpu-xyz") && e.contains("available: 0:"),
+        "{e}"
+    );
+}
+
+#[test]
+fn views_are_checked() {
+    let t = Tensor::new(device(), "v", &[10], DType::F32).unwrap();
+    let e = t.view("v.bad", 8, &[3]).unwrap_err().to_string();
+    assert!(e.contains("'v'") && e.contains("v.bad"), "{e}");
+    assert!(t.reshape(&[3, 3]).is_err());
+    assert_eq!(t.reshape(&[2, 5]).unwrap().shape(), &[2, 5]);
+}
+
+/// The embedding path: a host creates its own instance, device and queue; the engine
+/// runs on them and, when dropped, leaves them alive for the host to destroy.
+#[test]
+fn engine_on_a_host_owned_device() {
+    // SAFETY: plain Vulkan setup by the "host"; objects are destroyed at the end.
+    unsafe {
+        let entry = ash::Entry::load().unwrap();
+        let app = vk::ApplicationInfo::default().api_version(vk::API_VERSION_1_3);
+        let instance = entry
+            .create_instance(
+                &vk::InstanceCreateInfo::default().application_info(&app),
+                None,
+            )
+            .unwrap();
+        let pd = instance.enumerate_physical_devices().unwrap()[0];
+        let family = instance
+            .get_physical_device_queue_family_properties(pd)
+            .iter()
+            .position(|q| q.queue_flags.contains(vk::QueueFlags::COMPUTE))
+            .unwrap() as u32;
+        let mut f11 =
+            vk::PhysicalDeviceVulkan11Features::default().storage_buffer16_bit_access(true);
+        let mut f12 = vk::PhysicalDeviceVulkan12Features::default().timeline_semaphore(true);
+        let mut f13 = vk::PhysicalDeviceVulkan13Features::default().synchronization2(true);
+        let prio = [1.0];
+        let qci = [vk::DeviceQueueCreateInfo::default()
+            .queue_family_index(family)
+            .queue_priorities(&prio)];
+        let dci = vk::DeviceCreateInfo::default()
+            .queue_create_infos(&qci)
+            .push_next(&mut f11)
+            .push_next(&mut f12)
+            .push_next(&mut f13);
+        let raw = instance.create_device(pd, &dci, None).unwrap();
+        let queue = raw.get_device_queue(family, 0);
+        {
+            let ext = ExternalDevice {
+                entry: entry.clone(),
+                instance: instance.clone(),
+                physical_device: pd,
+                device: raw.clone(),
+                queue_family_index: family,
+                queue,
+                features: Features {
+                    storage_f16: true,
+                    ..Default::default()
+                },
+            };
+            let d = Device::from_external(ext, &DeviceOptions::default()).unwrap();
+            assert!(
+                d.features().storage_f16 && !d.features().atomic_float_add,
+                "only what the host enabled"
+            );
+            let t = Tensor::new(&d, "host.t", &[33], DType::F16).unwrap();
+            let mut g = Graph::new(&d, "host");
+            fill(&mut g, "host.fill", &t, 1.5).unwrap();
+            g.build().unwrap().run().unwrap();
+            assert_eq!(t.download_f32(&d).unwrap(), vec![1.5; 33]);
+        }
+        // The host's objects are still valid after the engine is gone.
+        raw.device_wait_idle().unwrap();
+        raw.destroy_device(None);
+        instance.destroy_instance(None);
+    }
+}
+
+#[test]
+fn guarded_tensors_catch_out_of_bounds_writes() {
+    // The harness itself must be able to fail: write past the view on purpose.
+    let d = device();
+    let gt = Guarded::new("oob", &[16], DType::F32);
+    let wider = gt.whole.view("oob.wider", 0, &[gt.whole.len()]).unwrap();
+    let mut g = Graph::new(d, "oob");
+    fill(&mut g, "oob.fill", &wider, 0.0).unwrap();
+    g.build().unwrap().run().unwrap();
+    let r = std::panic::catch_unwind(|| gt.check_guards());
+    assert!(r.is_err(), "an overwritten guard must be detected");
+}
+
+/// The validation layer really reports errors into the log the tests check.
+#[test]
+fn validation_layer_catches_an_invalid_call() {
+    let d = Device::new(&DeviceOptions {
+        validation: Some(true),
+        ..Default::default()
+    })
+    .unwrap();
+    assert_eq!(d.validation().error_count(), 0);
+    // A zero-sized buffer violates VUID-VkBufferCreateInfo-size-00912.
+    let ci = vk::BufferCreateInfo::default()
+        .size(0)
+        .usage(vk::BufferUsageFlags::STORAGE_BUFFER);
+    // SAFETY: deliberately invalid for the layer to catch; the result is destroyed if made.
+    unsafe {
+        if let Ok(b) = d.raw().create_buffer(&ci, None) {
+            d.raw().destroy_buffer(b, None);
+        }
+    }
+    assert!(
+        d.validation().error_count() > 0,
+        "the layer must report the zero-sized buffer"
+    );
+    assert!(d.validation().messages().iter().any(|m| m.contains("size")));
+}
