@@ -311,5 +311,18 @@ pub fn reflect(shader: &str, words: &[u32]) -> Result<Reflection> {
     } else if let Some(l) = literal_local {
         refl.local_size = l.map(LocalDim::Literal);
     }
+    // A spec constant used only as `local_size_*_id` loses its name to the optimiser:
+    // name it after the dimension.
+    for (k, dim) in refl.local_size.iter().enumerate() {
+        if let LocalDim::Spec(id, _) = dim {
+            if let Some(sc) = refl
+                .spec_constants
+                .iter_mut()
+                .find(|s| s.id == *id && s.name.is_empty())
+            {
+                sc.name = ["local_size_x", "local_size_y", "local_size_z"][k].to_string();
+            }
+        }
+    }
     Ok(refl)
 }

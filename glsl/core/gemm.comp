@@ -21,8 +21,7 @@ layout(constant_id = 1) const uint NSUB = 8;      // subgroups per workgroup, st
 layout(constant_id = 2) const uint TN = 4;        // columns per lane
 layout(constant_id = 3) const bool TRANS_A = false;
 layout(constant_id = 4) const bool TRANS_B = false;
-layout(constant_id = 5) const uint WG = 64;       // = SG * NSUB
-layout(local_size_x_id = 5) in;
+layout(local_size_x_id = 5) in;                  // = SG * NSUB (spec name local_size_x)
 
 layout(binding = 0) readonly buffer A { STORE_T v[]; } a;
 layout(binding = 1) readonly buffer B { STORE_T v[]; } b;

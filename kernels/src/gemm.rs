@@ -207,7 +207,7 @@ impl Gemm {
             ("TN", Spec::U32(path.tn)),
             ("TRANS_A", Spec::Bool(self.trans_a)),
             ("TRANS_B", Spec::Bool(self.trans_b)),
-            ("WG", Spec::U32(path.sg * path.nsub)),
+            ("local_size_x", Spec::U32(path.sg * path.nsub)),
         ];
         let k = dev.kernel_with("core/gemm", variant_for(&dev, a)?, &spec, Some(path.sg))?;
         let push = GemmPush {

@@ -1,0 +1,85 @@
+//! `dstyle-vk info` and `dstyle-vk selfcheck`.
+use super::Global;
+use dstyle_vk::engine::{enumerate_devices, vk};
+
+/// Options of `info`.
+#[derive(Debug, clap::Args)]
+pub struct InfoArgs {}
+
+/// Options of `selfcheck`.
+#[derive(Debug, clap::Args)]
+pub struct SelfcheckArgs {}
+
+fn mib(b: u64) -> String {
+    format!("{:.0} MiB", b as f64 / (1u64 << 20) as f64)
+}
+
+pub fn info(_g: &Global, _a: &InfoArgs) -> anyhow::Result<()> {
+    let devices = enumerate_devices()?;
+    if devices.is_empty() {
+        anyhow::bail!("no Vulkan 1.3 device with timeline semaphores and synchronization2 (install mesa-vulkan-drivers from bookworm-backports for lavapipe: scripts/setup.sh)");
+    }
+    for a in &devices {
+        let i = &a.info;
+        let f = &a.features;
+        println!("device {}: {} ({:?})", a.index, i.name, i.device_type);
+        println!("  driver                 {}", i.driver);
+        println!(
+            "  api                    {}.{}.{}",
+            vk::api_version_major(i.api_version),
+            vk::api_version_minor(i.api_version),
+            vk::api_version_patch(i.api_version)
+        );
+        println!(
+            "  subgroup size          {} (range {}..{})",
+            i.subgroup_size, i.subgroup_size_range.0, i.subgroup_size_range.1
+        );
+        println!(
+            "  max storage range      {}",
+            mib(i.max_storage_buffer_range)
+        );
+        println!("  max allocation         {}", mib(i.max_allocation_size));
+        println!("  device-local heap      {}", mib(i.device_local_heap));
+        println!(
+            "  shared memory          {} KiB",
+            i.max_shared_memory / 1024
+        );
+        println!("  workgroup invocations  {}", i.max_workgroup_invocations);
+        println!("  workgroup count        {:?}", i.max_workgroup_count);
+        println!("  push constants         {} bytes", i.max_push_constants);
+        println!("  timestamp period       {} ns", i.timestamp_period_ns);
+        let yn = |b: bool| if b { "yes" } else { "no" };
+        println!(
+            "  features               f16 storage {}, f16 math {}, int64 {}, f32 atomic add {}, device address {}, subgroup size control {}, timestamps {}",
+            yn(f.storage_f16),
+            yn(f.shader_f16),
+            yn(f.shader_int64),
+            yn(f.atomic_float_add),
+            yn(f.buffer_device_address),
+            yn(f.subgroup_size_control),
+            yn(f.timestamps)
+        );
+    }
+    Ok(())
+}
+
+pub fn selfcheck(g: &Global, _a: &SelfcheckArgs) -> anyhow::Result<()> {
+    let dev = g.open_device()?;
+    println!("self-check on {} ({})", dev.info().name, dev.info().driver);
+    let report = dstyle_vk::selfcheck::run(&dev)?;
+    let mut failed = 0;
+    for r in &report {
+        println!(
+            "  {:<40} {:<4} {}",
+            r.name,
+            if r.ok { "ok" } else { "FAIL" },
+            r.detail
+        );
+        failed += usize::from(!r.ok);
+    }
+    if failed > 0 {
+        anyhow::bail!("{failed} of {} checks failed", report.len());
+    }
+    println!("all {} checks passed", report.len());
+    Ok(())
+}

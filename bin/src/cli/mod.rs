@@ -1,0 +1,76 @@
+//! Subcommands. Each lives in its own file; this file only dispatches.
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+mod info;
+
+/// Global options shared by every subcommand.
+#[derive(Debug, clap::Args, Clone)]
+pub struct Global {
+    /// Vulkan device: index or name substring (default: DSTYLE_DEVICE, then the best GPU).
+    #[arg(long, global = true)]
+    pub device: Option<String>,
+    /// Turn on the Khronos validation layer.
+    #[arg(long, global = true)]
+    pub validate: bool,
+}
+
+impl Global {
+    /// Opens the device these options select.
+    pub fn open_device(&self) -> anyhow::Result<dstyle_vk::engine::Device> {
+        let opts = dstyle_vk::engine::DeviceOptions {
+            selector: self.device.clone(),
+            validation: self.validate.then_some(true),
+            ..Default::default()
+        };
+        Ok(dstyle_vk::engine::Device::new(&opts)?)
+    }
+}
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "dstyle-vk",
+    version,
+    about = "DiffStyle3D stylisation of 3D Gaussian Splatting scenes on a headless Vulkan compute engine"
+)]
+struct Cli {
+    #[command(flatten)]
+    global: Global,
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// List Vulkan devices, drivers, and the features and limits that matter here.
+    Info(info::InfoArgs),
+    /// Run every kernel family on the device against CPU references and report.
+    Selfcheck(info::SelfcheckArgs),
+}
+
+/// Exit codes: 0 success, 1 runtime failure, 2 bad usage or input (clap uses 2 too),
+/// 3 no usable Vulkan device.
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let res = match &cli.cmd {
+        Cmd::Info(a) => info::info(&cli.global, a),
+        Cmd::Selfcheck(a) => info::selfcheck(&cli.global, a),
+    };
+    match res {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            let no_device = e
+                .downcast_ref::<dstyle_vk::engine::EngineError>()
+                .is_some_and(|e| {
+                    matches!(
+                        e,
+                        dstyle_vk::engine::EngineError::NoLoader(_)
+                            | dstyle_vk::engine::EngineError::NoDevice(_)
+                            | dstyle_vk::engine::EngineError::DeviceNotFound { .. }
+                    )
+                });
+            ExitCode::from(if no_device { 3 } else { 1 })
+        }
+    }
+}

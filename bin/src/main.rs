@@ -1,0 +1,6 @@
+//! The `dstyle-vk` command line.
+mod cli;
+
+fn main() -> std::process::ExitCode {
+    cli::main()
+}
