@@ -118,7 +118,6 @@ struct CopyPush {
     src_offset: u32,
     dst_offset: u32,
     n: u32,
-    _pad: u32,
 }
 
 /// Strided copy (layout conversions, slices): `dst[o_d + Σ i·sd] = src[o_s + Σ i·ss]`.
@@ -153,7 +152,6 @@ pub fn copy_strided(
         src_offset: s.src_offset as u32,
         dst_offset: s.dst_offset as u32,
         n: n as u32,
-        _pad: 0,
     };
     g.dispatch(
         name,
