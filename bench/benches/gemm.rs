@@ -60,21 +60,16 @@ fn main() {
     let submit = time_exec(&one, 3, 50);
     let mut g = Graph::new(&dev, "bench.dispatch");
     for i in 0..1000 {
-        fill(
-            &mut g,
-            &format!("tiny.{i}"),
-            &t.view("v", i * 64, &[64]).unwrap(),
-            1.0,
-        )
-        .unwrap();
+        fill(&mut g, &format!("tiny.{i}"), &t.view("v", i * 64, &[64]).unwrap(), 1.0).unwrap();
     }
     let many = g.build().unwrap();
     let t0 = Instant::now();
     let disp = time_exec(&many, 2, 10);
     let _ = t0;
+    println!("submit + wait of a 1-dispatch graph: {:.1} µs (wall)", submit.wall_ms * 1e3);
     println!(
-        "submit + wait of a 1-dispatch graph: {:.1} µs (wall)",
-        submit.wall_ms * 1e3
+        "per dispatch (1000 independent tiny dispatches): {:.2} µs (wall), {:.2} µs (device timestamps)",
+        (disp.wall_ms - submit.wall_ms) * 1e3 / 999.0,
+        disp.device_ms * 1e3 / 1000.0
     );
-    println!("per dispatch (1000 independent tiny dispatches): {:.2} µs (wall), {:.2} µs (device timestamps)", (disp.wall_ms - submit.wall_ms) * 1e3 / 999.0, disp.device_ms * 1e3 / 1000.0);
 }

@@ -9,11 +9,7 @@ use std::time::Instant;
 
 /// The benchmark device (no validation: it costs time).
 pub fn device() -> Device {
-    Device::new(&DeviceOptions {
-        validation: Some(false),
-        ..Default::default()
-    })
-    .unwrap_or_else(|e| panic!("no Vulkan device: {e}"))
+    Device::new(&DeviceOptions { validation: Some(false), ..Default::default() }).unwrap_or_else(|e| panic!("no Vulkan device: {e}"))
 }
 
 /// Timing of a replayed graph.
@@ -38,10 +34,7 @@ pub fn time_exec(exec: &Exec, warmup: usize, iters: usize) -> Timing {
         wall.push(t.elapsed().as_secs_f64() * 1e3);
         dev.push(exec.profile().map(|p| p.total_ms()).unwrap_or(f64::NAN));
     }
-    Timing {
-        wall_ms: median(&mut wall),
-        device_ms: median(&mut dev),
-    }
+    Timing { wall_ms: median(&mut wall), device_ms: median(&mut dev) }
 }
 
 /// Median (sorts in place).
@@ -59,13 +52,8 @@ pub fn median(v: &mut [f64]) -> f64 {
 /// packages are missing. The peer runs in the same process tree, on the same machine,
 /// right after our kernel.
 pub fn peer(script: &str, args: &[String]) -> Option<Vec<(String, f64)>> {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("peers")
-        .join(script);
-    let out = Command::new(std::env::var("DSTYLE_PYTHON").unwrap_or_else(|_| "python3".into()))
-        .arg(&path)
-        .args(args)
-        .output();
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("peers").join(script);
+    let out = Command::new(std::env::var("DSTYLE_PYTHON").unwrap_or_else(|_| "python3".into())).arg(&path).args(args).output();
     match out {
         Ok(o) if o.status.success() => Some(
             String::from_utf8_lossy(&o.stdout)
@@ -77,13 +65,7 @@ pub fn peer(script: &str, args: &[String]) -> Option<Vec<(String, f64)>> {
                 .collect(),
         ),
         Ok(o) => {
-            eprintln!(
-                "peer {script} failed: {}",
-                String::from_utf8_lossy(&o.stderr)
-                    .lines()
-                    .last()
-                    .unwrap_or("")
-            );
+            eprintln!("peer {script} failed: {}", String::from_utf8_lossy(&o.stderr).lines().last().unwrap_or(""));
             None
         }
         Err(e) => {

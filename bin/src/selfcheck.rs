@@ -17,24 +17,12 @@ pub struct Check {
 }
 
 fn lcg(seed: &mut u64) -> f32 {
-    *seed = seed
-        .wrapping_mul(6364136223846793005)
-        .wrapping_add(1442695040888963407);
+    *seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
     ((*seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
 }
 
 fn nmse(got: &[f32], want: &[f64]) -> f64 {
-    let num: f64 = got
-        .iter()
-        .zip(want)
-        .map(|(&g, &w)| {
-            if g.is_nan() {
-                f64::INFINITY
-            } else {
-                (g as f64 - w).powi(2)
-            }
-        })
-        .sum();
+    let num: f64 = got.iter().zip(want).map(|(&g, &w)| if g.is_nan() { f64::INFINITY } else { (g as f64 - w).powi(2) }).sum();
     let den: f64 = want.iter().map(|w| w * w).sum();
     num / den.max(1e-30)
 }
@@ -61,9 +49,7 @@ pub fn run(dev: &Device) -> Result<Vec<Check>> {
         let mut want = vec![0f64; m * n];
         for i in 0..m {
             for j in 0..n {
-                want[i * n + j] = (0..k)
-                    .map(|p| ar[i * k + p] as f64 * br[p * n + j] as f64)
-                    .sum();
+                want[i * n + j] = (0..k).map(|p| ar[i * k + p] as f64 * br[p * n + j] as f64).sum();
             }
         }
         let ta = Tensor::new(dev, "selfcheck.a", &[m, k], dtype)?;
@@ -81,10 +67,7 @@ pub fn run(dev: &Device) -> Result<Vec<Check>> {
         out.push(Check {
             name: format!("gemm {m}x{n}x{k} {dtype:?}"),
             ok: e <= tol,
-            detail: format!(
-                "nmse {e:.2e} (tol {tol:.0e}), {:.1} ms",
-                t0.elapsed().as_secs_f64() * 1e3
-            ),
+            detail: format!("nmse {e:.2e} (tol {tol:.0e}), {:.1} ms", t0.elapsed().as_secs_f64() * 1e3),
         });
     }
     // Elementwise + reduction.
@@ -105,17 +88,8 @@ pub fn run(dev: &Device) -> Result<Vec<Check>> {
     let want_max = x.iter().map(|&v| 2.0 * v + 1.0).fold(f32::MIN, f32::max);
     let got_sum = ts.download_f32(dev)?[0] as f64;
     let got_max = tm.download_f32(dev)?[0];
-    let rel =
-        (got_sum - want_sum).abs() / x.iter().map(|&v| (2.0 * v as f64 + 1.0).abs()).sum::<f64>();
-    out.push(Check {
-        name: format!("axpy + sum over {len}"),
-        ok: rel < 1e-6,
-        detail: format!("relative error {rel:.2e}"),
-    });
-    out.push(Check {
-        name: format!("max over {len}"),
-        ok: got_max == want_max,
-        detail: format!("{got_max} vs {want_max}"),
-    });
+    let rel = (got_sum - want_sum).abs() / x.iter().map(|&v| (2.0 * v as f64 + 1.0).abs()).sum::<f64>();
+    out.push(Check { name: format!("axpy + sum over {len}"), ok: rel < 1e-6, detail: format!("relative error {rel:.2e}") });
+    out.push(Check { name: format!("max over {len}"), ok: got_max == want_max, detail: format!("{got_max} vs {want_max}") });
     Ok(out)
 }

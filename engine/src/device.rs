@@ -233,49 +233,27 @@ fn load_entry() -> Result<ash::Entry> {
 
 fn create_instance(entry: &ash::Entry, validation: bool) -> Result<(ash::Instance, bool)> {
     // SAFETY: plain enumeration calls on a loaded entry.
-    let layers = unsafe { entry.enumerate_instance_layer_properties() }
-        .vk(|| "enumerating instance layers".into())?;
-    let exts = unsafe { entry.enumerate_instance_extension_properties(None) }
-        .vk(|| "enumerating instance extensions".into())?;
-    let has_ext = |name: &CStr| {
-        exts.iter()
-            .any(|e| e.extension_name_as_c_str().is_ok_and(|n| n == name))
-    };
-    let has_validation = layers
-        .iter()
-        .any(|l| l.layer_name_as_c_str().is_ok_and(|n| n == VALIDATION_LAYER));
+    let layers = unsafe { entry.enumerate_instance_layer_properties() }.vk(|| "enumerating instance layers".into())?;
+    let exts = unsafe { entry.enumerate_instance_extension_properties(None) }.vk(|| "enumerating instance extensions".into())?;
+    let has_ext = |name: &CStr| exts.iter().any(|e| e.extension_name_as_c_str().is_ok_and(|n| n == name));
+    let has_validation = layers.iter().any(|l| l.layer_name_as_c_str().is_ok_and(|n| n == VALIDATION_LAYER));
     if validation && !has_validation {
         return Err(EngineError::NoValidationLayer);
     }
     let debug_utils = has_ext(ash::ext::debug_utils::NAME);
-    let app = vk::ApplicationInfo::default()
-        .application_name(c"dstyle-vk")
-        .engine_name(c"dstyle-engine")
-        .api_version(vk::API_VERSION_1_3);
+    let app = vk::ApplicationInfo::default().application_name(c"dstyle-vk").engine_name(c"dstyle-engine").api_version(vk::API_VERSION_1_3);
     let mut ext_names = vec![];
     if debug_utils {
         ext_names.push(ash::ext::debug_utils::NAME.as_ptr());
     }
-    let layer_names = if validation {
-        vec![VALIDATION_LAYER.as_ptr()]
-    } else {
-        vec![]
-    };
-    let ci = vk::InstanceCreateInfo::default()
-        .application_info(&app)
-        .enabled_extension_names(&ext_names)
-        .enabled_layer_names(&layer_names);
+    let layer_names = if validation { vec![VALIDATION_LAYER.as_ptr()] } else { vec![] };
+    let ci = vk::InstanceCreateInfo::default().application_info(&app).enabled_extension_names(&ext_names).enabled_layer_names(&layer_names);
     // SAFETY: valid create info with pointers that outlive the call.
-    let instance =
-        unsafe { entry.create_instance(&ci, None) }.vk(|| "creating the Vulkan instance".into())?;
+    let instance = unsafe { entry.create_instance(&ci, None) }.vk(|| "creating the Vulkan instance".into())?;
     Ok((instance, debug_utils))
 }
 
-fn query_adapter(
-    instance: &ash::Instance,
-    pd: vk::PhysicalDevice,
-    index: usize,
-) -> Option<AdapterInfo> {
+fn query_adapter(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) -> Option<AdapterInfo> {
     // SAFETY: queries on a valid physical device.
     unsafe {
         let props = instance.get_physical_device_properties(pd);
@@ -285,10 +263,7 @@ fn query_adapter(
         let mut driver = vk::PhysicalDeviceDriverProperties::default();
         let mut sub = vk::PhysicalDeviceSubgroupProperties::default();
         let mut ssc = vk::PhysicalDeviceSubgroupSizeControlProperties::default();
-        let mut p2 = vk::PhysicalDeviceProperties2::default()
-            .push_next(&mut driver)
-            .push_next(&mut sub)
-            .push_next(&mut ssc);
+        let mut p2 = vk::PhysicalDeviceProperties2::default().push_next(&mut driver).push_next(&mut sub).push_next(&mut ssc);
         instance.get_physical_device_properties2(pd, &mut p2);
         let props = p2.properties;
 
@@ -296,17 +271,9 @@ fn query_adapter(
         let mut f12 = vk::PhysicalDeviceVulkan12Features::default();
         let mut f13 = vk::PhysicalDeviceVulkan13Features::default();
         let mut fa = vk::PhysicalDeviceShaderAtomicFloatFeaturesEXT::default();
-        let exts = instance
-            .enumerate_device_extension_properties(pd)
-            .unwrap_or_default();
-        let has_atomic_float = exts.iter().any(|e| {
-            e.extension_name_as_c_str()
-                .is_ok_and(|n| n == ash::ext::shader_atomic_float::NAME)
-        });
-        let mut f2 = vk::PhysicalDeviceFeatures2::default()
-            .push_next(&mut f11)
-            .push_next(&mut f12)
-            .push_next(&mut f13);
+        let exts = instance.enumerate_device_extension_properties(pd).unwrap_or_default();
+        let has_atomic_float = exts.iter().any(|e| e.extension_name_as_c_str().is_ok_and(|n| n == ash::ext::shader_atomic_float::NAME));
+        let mut f2 = vk::PhysicalDeviceFeatures2::default().push_next(&mut f11).push_next(&mut f12).push_next(&mut f13);
         if has_atomic_float {
             f2 = f2.push_next(&mut fa);
         }
@@ -316,9 +283,7 @@ fn query_adapter(
             return None;
         }
         let qf = instance.get_physical_device_queue_family_properties(pd);
-        let family = qf
-            .iter()
-            .position(|q| q.queue_flags.contains(vk::QueueFlags::COMPUTE))?;
+        let family = qf.iter().position(|q| q.queue_flags.contains(vk::QueueFlags::COMPUTE))?;
         let mem = instance.get_physical_device_memory_properties(pd);
         let device_local_heap = mem.memory_heaps[..mem.memory_heap_count as usize]
             .iter()
@@ -331,20 +296,11 @@ fn query_adapter(
         instance.get_physical_device_properties2(pd, &mut p2b);
 
         let lim = props.limits;
-        let name = props
-            .device_name_as_c_str()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_default();
+        let name = props.device_name_as_c_str().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
         let drv = format!(
             "{} {}",
-            driver
-                .driver_name_as_c_str()
-                .map(|s| s.to_string_lossy().into_owned())
-                .unwrap_or_default(),
-            driver
-                .driver_info_as_c_str()
-                .map(|s| s.to_string_lossy().into_owned())
-                .unwrap_or_default()
+            driver.driver_name_as_c_str().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
+            driver.driver_info_as_c_str().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
         );
         let info = DeviceInfo {
             name,
@@ -374,14 +330,9 @@ fn query_adapter(
             buffer_device_address: f12.buffer_device_address != 0,
             subgroup_size_control: f13.subgroup_size_control != 0,
             compute_full_subgroups: f13.compute_full_subgroups != 0,
-            timestamps: qf[family].timestamp_valid_bits > 0
-                && lim.timestamp_compute_and_graphics != 0,
+            timestamps: qf[family].timestamp_valid_bits > 0 && lim.timestamp_compute_and_graphics != 0,
         };
-        Some(AdapterInfo {
-            index,
-            info,
-            features,
-        })
+        Some(AdapterInfo { index, info, features })
     }
 }
 
@@ -391,14 +342,8 @@ pub fn enumerate_devices() -> Result<Vec<AdapterInfo>> {
     let entry = load_entry()?;
     let (instance, _) = create_instance(&entry, false)?;
     // SAFETY: the instance is valid; it is destroyed before returning.
-    let pds = unsafe { instance.enumerate_physical_devices() }
-        .vk(|| "enumerating physical devices".into());
-    let out = pds.map(|pds| {
-        pds.iter()
-            .enumerate()
-            .filter_map(|(i, &pd)| query_adapter(&instance, pd, i))
-            .collect()
-    });
+    let pds = unsafe { instance.enumerate_physical_devices() }.vk(|| "enumerating physical devices".into());
+    let out = pds.map(|pds| pds.iter().enumerate().filter_map(|(i, &pd)| query_adapter(&instance, pd, i)).collect());
     unsafe { instance.destroy_instance(None) };
     out
 }
@@ -414,19 +359,14 @@ fn type_rank(t: vk::PhysicalDeviceType) -> u32 {
 }
 
 fn env_flag(name: &str) -> Option<bool> {
-    std::env::var(name)
-        .ok()
-        .map(|v| matches!(v.as_str(), "1" | "true" | "on" | "yes"))
+    std::env::var(name).ok().map(|v| matches!(v.as_str(), "1" | "true" | "on" | "yes"))
 }
 
 impl Device {
     /// Creates an instance and a device, choosing the device by `options.selector`,
     /// `DSTYLE_DEVICE`, or preference (discrete first).
     pub fn new(options: &DeviceOptions) -> Result<Device> {
-        let validation = options
-            .validation
-            .or_else(|| env_flag("DSTYLE_VALIDATION"))
-            .unwrap_or(false);
+        let validation = options.validation.or_else(|| env_flag("DSTYLE_VALIDATION")).unwrap_or(false);
         let entry = load_entry()?;
         let (instance, has_debug_utils) = create_instance(&entry, validation)?;
         let result = Self::new_on_instance(&entry, &instance, has_debug_utils, validation, options);
@@ -445,68 +385,41 @@ impl Device {
         options: &DeviceOptions,
     ) -> Result<Device> {
         // SAFETY: valid instance.
-        let pds = unsafe { instance.enumerate_physical_devices() }
-            .vk(|| "enumerating physical devices".into())?;
-        let adapters: Vec<_> = pds
-            .iter()
-            .enumerate()
-            .filter_map(|(i, &pd)| query_adapter(instance, pd, i).map(|a| (pd, a)))
-            .collect();
+        let pds = unsafe { instance.enumerate_physical_devices() }.vk(|| "enumerating physical devices".into())?;
+        let adapters: Vec<_> = pds.iter().enumerate().filter_map(|(i, &pd)| query_adapter(instance, pd, i).map(|a| (pd, a))).collect();
         if adapters.is_empty() {
             return Err(EngineError::NoDevice(format!(
                 " ({} physical device(s), none with Vulkan 1.3, timeline semaphores and synchronization2)",
                 pds.len()
             )));
         }
-        let selector = options
-            .selector
-            .clone()
-            .or_else(|| std::env::var("DSTYLE_DEVICE").ok())
-            .filter(|s| !s.is_empty());
+        let selector = options.selector.clone().or_else(|| std::env::var("DSTYLE_DEVICE").ok()).filter(|s| !s.is_empty());
         let (pd, adapter) = match &selector {
             Some(sel) => {
                 let by_index = sel.parse::<usize>().ok();
                 let lower = sel.to_lowercase();
                 adapters
                     .iter()
-                    .find(|(_, a)| {
-                        by_index == Some(a.index)
-                            || (by_index.is_none() && a.info.name.to_lowercase().contains(&lower))
-                    })
+                    .find(|(_, a)| by_index == Some(a.index) || (by_index.is_none() && a.info.name.to_lowercase().contains(&lower)))
                     .cloned()
                     .ok_or_else(|| EngineError::DeviceNotFound {
                         selector: sel.clone(),
-                        available: adapters
-                            .iter()
-                            .map(|(_, a)| format!("{}: {}", a.index, a.info.name))
-                            .collect::<Vec<_>>()
-                            .join(", "),
+                        available: adapters.iter().map(|(_, a)| format!("{}: {}", a.index, a.info.name)).collect::<Vec<_>>().join(", "),
                     })?
             }
-            None => adapters
-                .iter()
-                .min_by_key(|(_, a)| (type_rank(a.info.device_type), a.index))
-                .cloned()
-                .unwrap(),
+            None => adapters.iter().min_by_key(|(_, a)| (type_rank(a.info.device_type), a.index)).cloned().unwrap(),
         };
         let family = {
             // SAFETY: valid physical device.
             let qf = unsafe { instance.get_physical_device_queue_family_properties(pd) };
             // Prefer a compute-only family (async compute on GPUs), else any compute family.
             qf.iter()
-                .position(|q| {
-                    q.queue_flags.contains(vk::QueueFlags::COMPUTE)
-                        && !q.queue_flags.contains(vk::QueueFlags::GRAPHICS)
-                })
-                .or_else(|| {
-                    qf.iter()
-                        .position(|q| q.queue_flags.contains(vk::QueueFlags::COMPUTE))
-                })
+                .position(|q| q.queue_flags.contains(vk::QueueFlags::COMPUTE) && !q.queue_flags.contains(vk::QueueFlags::GRAPHICS))
+                .or_else(|| qf.iter().position(|q| q.queue_flags.contains(vk::QueueFlags::COMPUTE)))
                 .unwrap() as u32
         };
         let f = adapter.features;
-        let mut f11 = vk::PhysicalDeviceVulkan11Features::default()
-            .storage_buffer16_bit_access(f.storage_f16);
+        let mut f11 = vk::PhysicalDeviceVulkan11Features::default().storage_buffer16_bit_access(f.storage_f16);
         let mut f12 = vk::PhysicalDeviceVulkan12Features::default()
             .timeline_semaphore(true)
             .shader_float16(f.shader_f16)
@@ -515,13 +428,10 @@ impl Device {
             .synchronization2(true)
             .subgroup_size_control(f.subgroup_size_control)
             .compute_full_subgroups(f.compute_full_subgroups);
-        let mut fa = vk::PhysicalDeviceShaderAtomicFloatFeaturesEXT::default()
-            .shader_buffer_float32_atomic_add(true);
+        let mut fa = vk::PhysicalDeviceShaderAtomicFloatFeaturesEXT::default().shader_buffer_float32_atomic_add(true);
         let base = vk::PhysicalDeviceFeatures::default().shader_int64(f.shader_int64);
         let prio = [1.0f32];
-        let qci = [vk::DeviceQueueCreateInfo::default()
-            .queue_family_index(family)
-            .queue_priorities(&prio)];
+        let qci = [vk::DeviceQueueCreateInfo::default().queue_family_index(family).queue_priorities(&prio)];
         let mut ext_names = vec![];
         if f.atomic_float_add {
             ext_names.push(ash::ext::shader_atomic_float::NAME.as_ptr());
@@ -537,8 +447,7 @@ impl Device {
             dci = dci.push_next(&mut fa);
         }
         // SAFETY: valid create info; features were checked as supported.
-        let raw = unsafe { instance.create_device(pd, &dci, None) }
-            .vk(|| format!("creating device '{}'", adapter.info.name))?;
+        let raw = unsafe { instance.create_device(pd, &dci, None) }.vk(|| format!("creating device '{}'", adapter.info.name))?;
         // SAFETY: the family index was requested with one queue.
         let queue = unsafe { raw.get_device_queue(family, 0) };
         let messenger = if has_debug_utils && validation {
@@ -547,32 +456,17 @@ impl Device {
         } else {
             None
         };
-        Self::assemble(
-            entry.clone(),
-            instance.clone(),
-            pd,
-            raw,
-            family,
-            queue,
-            adapter,
-            has_debug_utils,
-            messenger,
-            true,
-            options,
-        )
+        Self::assemble(entry.clone(), instance.clone(), pd, raw, family, queue, adapter, has_debug_utils, messenger, true, options)
     }
 
     /// Builds an engine on a host application's instance, device and queue. The engine
     /// never destroys them; dropping the last [`Device`] handle only frees what the engine
     /// created (its allocator's memory, pipelines, semaphores).
     pub fn from_external(ext: ExternalDevice, options: &DeviceOptions) -> Result<Device> {
-        let mut adapter =
-            query_adapter(&ext.instance, ext.physical_device, 0).ok_or_else(|| {
-                EngineError::MissingFeature {
-                    device: "host device".into(),
-                    what: "Vulkan 1.3 with timeline semaphores and synchronization2".into(),
-                }
-            })?;
+        let mut adapter = query_adapter(&ext.instance, ext.physical_device, 0).ok_or_else(|| EngineError::MissingFeature {
+            device: "host device".into(),
+            what: "Vulkan 1.3 with timeline semaphores and synchronization2".into(),
+        })?;
         // Only what the host says it enabled may be used.
         let sup = adapter.features;
         let want = ext.features;
@@ -619,10 +513,7 @@ impl Device {
         let debug_instance = match messenger_loader {
             Some(du) => {
                 let ci = vk::DebugUtilsMessengerCreateInfoEXT::default()
-                    .message_severity(
-                        vk::DebugUtilsMessageSeverityFlagsEXT::ERROR
-                            | vk::DebugUtilsMessageSeverityFlagsEXT::WARNING,
-                    )
+                    .message_severity(vk::DebugUtilsMessageSeverityFlagsEXT::ERROR | vk::DebugUtilsMessageSeverityFlagsEXT::WARNING)
                     .message_type(
                         vk::DebugUtilsMessageTypeFlagsEXT::VALIDATION
                             | vk::DebugUtilsMessageTypeFlagsEXT::PERFORMANCE
@@ -631,14 +522,12 @@ impl Device {
                     .pfn_user_callback(Some(debug_callback))
                     .user_data(Arc::as_ptr(&validation) as *mut c_void);
                 // SAFETY: the log outlives the messenger (destroyed first in Drop).
-                let m = unsafe { du.create_debug_utils_messenger(&ci, None) }
-                    .vk(|| "creating the debug messenger".into())?;
+                let m = unsafe { du.create_debug_utils_messenger(&ci, None) }.vk(|| "creating the debug messenger".into())?;
                 Some((du, m))
             }
             None => None,
         };
-        let debug_utils =
-            has_debug_utils.then(|| ash::ext::debug_utils::Device::new(&instance, &raw));
+        let debug_utils = has_debug_utils.then(|| ash::ext::debug_utils::Device::new(&instance, &raw));
         let allocator = Allocator::new(&AllocatorCreateDesc {
             instance: instance.clone(),
             device: raw.clone(),
@@ -647,23 +536,13 @@ impl Device {
             buffer_device_address: adapter.features.buffer_device_address,
             allocation_sizes: Default::default(),
         })
-        .map_err(|e| EngineError::Alloc {
-            name: "allocator".into(),
-            bytes: 0,
-            reason: e.to_string(),
-        })?;
-        let mut tci = vk::SemaphoreTypeCreateInfo::default()
-            .semaphore_type(vk::SemaphoreType::TIMELINE)
-            .initial_value(0);
+        .map_err(|e| EngineError::Alloc { name: "allocator".into(), bytes: 0, reason: e.to_string() })?;
+        let mut tci = vk::SemaphoreTypeCreateInfo::default().semaphore_type(vk::SemaphoreType::TIMELINE).initial_value(0);
         let sci = vk::SemaphoreCreateInfo::default().push_next(&mut tci);
         // SAFETY: valid device.
-        let timeline_sem = unsafe { raw.create_semaphore(&sci, None) }
-            .vk(|| "creating the timeline semaphore".into())?;
+        let timeline_sem = unsafe { raw.create_semaphore(&sci, None) }.vk(|| "creating the timeline semaphore".into())?;
         let kernels = KernelCache::new(&raw, &adapter.info, options.pipeline_cache_dir.clone())?;
-        let timeout_s = std::env::var("DSTYLE_TIMEOUT_S")
-            .ok()
-            .and_then(|v| v.parse::<u64>().ok())
-            .unwrap_or(600);
+        let timeout_s = std::env::var("DSTYLE_TIMEOUT_S").ok().and_then(|v| v.parse::<u64>().ok()).unwrap_or(600);
         let inner = DeviceInner {
             entry,
             instance,
@@ -671,10 +550,7 @@ impl Device {
             raw,
             queue_family,
             queue: Mutex::new(queue),
-            timeline: Mutex::new(Timeline {
-                semaphore: timeline_sem,
-                last: 0,
-            }),
+            timeline: Mutex::new(Timeline { semaphore: timeline_sem, last: 0 }),
             timeline_sem,
             allocator: Mutex::new(Some(allocator)),
             debug_utils,
@@ -737,9 +613,7 @@ impl Device {
             let Ok(cname) = CString::new(name.replace('\0', " ")) else {
                 return;
             };
-            let info = vk::DebugUtilsObjectNameInfoEXT::default()
-                .object_handle(handle)
-                .object_name(&cname);
+            let info = vk::DebugUtilsObjectNameInfoEXT::default().object_handle(handle).object_name(&cname);
             // SAFETY: valid handle of this device.
             let _ = unsafe { du.set_debug_utils_object_name(&info) };
         }
@@ -750,20 +624,12 @@ impl Device {
         let queue = self.0.queue.lock().unwrap();
         let mut tl = self.0.timeline.lock().unwrap();
         let value = tl.last + 1;
-        let cb_infos: Vec<_> = cbs
-            .iter()
-            .map(|&cb| vk::CommandBufferSubmitInfo::default().command_buffer(cb))
-            .collect();
-        let sig = [vk::SemaphoreSubmitInfo::default()
-            .semaphore(tl.semaphore)
-            .value(value)
-            .stage_mask(vk::PipelineStageFlags2::ALL_COMMANDS)];
-        let submit = [vk::SubmitInfo2::default()
-            .command_buffer_infos(&cb_infos)
-            .signal_semaphore_infos(&sig)];
+        let cb_infos: Vec<_> = cbs.iter().map(|&cb| vk::CommandBufferSubmitInfo::default().command_buffer(cb)).collect();
+        let sig =
+            [vk::SemaphoreSubmitInfo::default().semaphore(tl.semaphore).value(value).stage_mask(vk::PipelineStageFlags2::ALL_COMMANDS)];
+        let submit = [vk::SubmitInfo2::default().command_buffer_infos(&cb_infos).signal_semaphore_infos(&sig)];
         // SAFETY: queue access is serialised by the mutex; command buffers are executable.
-        unsafe { self.0.raw.queue_submit2(*queue, &submit, vk::Fence::null()) }
-            .vk(|| format!("submitting {what}"))?;
+        unsafe { self.0.raw.queue_submit2(*queue, &submit, vk::Fence::null()) }.vk(|| format!("submitting {what}"))?;
         tl.last = value;
         Ok(value)
     }
@@ -776,29 +642,20 @@ impl Device {
     /// The timeline value the device has reached.
     pub fn completed_value(&self) -> Result<u64> {
         // SAFETY: valid semaphore.
-        unsafe { self.0.raw.get_semaphore_counter_value(self.0.timeline_sem) }
-            .vk(|| "reading the timeline".into())
+        unsafe { self.0.raw.get_semaphore_counter_value(self.0.timeline_sem) }.vk(|| "reading the timeline".into())
     }
 
     /// Waits until the timeline reaches `value`, or fails with [`EngineError::Timeout`].
     pub fn wait_value(&self, value: u64, timeout: Duration, what: &str) -> Result<()> {
         let sems = [self.0.timeline_sem];
         let vals = [value];
-        let wi = vk::SemaphoreWaitInfo::default()
-            .semaphores(&sems)
-            .values(&vals);
+        let wi = vk::SemaphoreWaitInfo::default().semaphores(&sems).values(&vals);
         let ns = u64::try_from(timeout.as_nanos()).unwrap_or(u64::MAX);
         // SAFETY: valid semaphore; waiting on the host.
         match unsafe { self.0.raw.wait_semaphores(&wi, ns) } {
             Ok(()) => Ok(()),
-            Err(vk::Result::TIMEOUT) => Err(EngineError::Timeout {
-                what: what.to_string(),
-                waited_ms: timeout.as_millis() as u64,
-            }),
-            Err(result) => Err(EngineError::Vk {
-                what: format!("waiting for {what}"),
-                result,
-            }),
+            Err(vk::Result::TIMEOUT) => Err(EngineError::Timeout { what: what.to_string(), waited_ms: timeout.as_millis() as u64 }),
+            Err(result) => Err(EngineError::Vk { what: format!("waiting for {what}"), result }),
         }
     }
 

@@ -27,11 +27,7 @@ pub enum EngineError {
     Vk { what: String, result: vk::Result },
     /// Device memory allocation failed.
     #[error("allocating {bytes} bytes for '{name}': {reason}")]
-    Alloc {
-        name: String,
-        bytes: u64,
-        reason: String,
-    },
+    Alloc { name: String, bytes: u64, reason: String },
     /// A host wait ran out of time: the device is hung or the work is far longer than expected.
     #[error("timed out after {waited_ms} ms waiting for {what}")]
     Timeout { what: String, waited_ms: u64 },
@@ -40,21 +36,13 @@ pub enum EngineError {
     DeviceLost { graph: String, last_node: String },
     /// A shader is missing from the embedded set.
     #[error("shader '{name}' (variant '{variant}') is not embedded; known: {known}")]
-    NoShader {
-        name: String,
-        variant: String,
-        known: String,
-    },
+    NoShader { name: String, variant: String, known: String },
     /// The SPIR-V of a shader could not be understood.
     #[error("reflecting shader '{shader}': {reason}")]
     Reflect { shader: String, reason: String },
     /// A node's bindings do not match its kernel.
     #[error("node '{node}' (kernel '{kernel}'): {reason}")]
-    Binding {
-        node: String,
-        kernel: String,
-        reason: String,
-    },
+    Binding { node: String, kernel: String, reason: String },
     /// A tensor's shape, size or dtype does not fit the operation.
     #[error("tensor '{tensor}': {reason}")]
     Tensor { tensor: String, reason: String },
@@ -69,9 +57,6 @@ pub(crate) trait VkResultExt<T> {
 
 impl<T> VkResultExt<T> for std::result::Result<T, vk::Result> {
     fn vk(self, what: impl FnOnce() -> String) -> Result<T> {
-        self.map_err(|result| EngineError::Vk {
-            what: what(),
-            result,
-        })
+        self.map_err(|result| EngineError::Vk { what: what(), result })
     }
 }

@@ -10,25 +10,32 @@ use crate::device::Device;
 use crate::error::{EngineError, Result, VkResultExt};
 use crate::kernel::Kernel;
 use crate::memory::Buffer;
-use crate::tensor::{Access, Bound, DType, Tensor, TensorRange};
+use crate::planner::{self, MemoryReport, Use};
+use crate::tensor::{Access, Bound, DType, Storage, Tensor, TensorRange};
 use ash::vk;
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 use std::ffi::CString;
 use std::fmt;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
+/// A bound range resolved to memory.
+struct Res {
+    buffer: Arc<Buffer>,
+    offset: u64,
+    size: u64,
+}
+
+impl Res {
+    fn overlaps(&self, o: &Res) -> bool {
+        self.buffer.id == o.buffer.id && self.offset < o.offset + o.size && o.offset < self.offset + self.size
+    }
+}
+
 enum Op {
-    Dispatch {
-        kernel: Arc<Kernel>,
-        groups: [u32; 3],
-        push: Vec<u8>,
-        slots: Vec<(u32, bool)>,
-    },
-    Fill {
-        value: u32,
-    },
+    Dispatch { kernel: Arc<Kernel>, groups: [u32; 3], push: Vec<u8>, slots: Vec<(u32, bool)> },
+    Fill { value: u32 },
     Copy,
 }
 
@@ -85,12 +92,7 @@ pub fn groups_1d(groups: u64) -> [u32; 3] {
 impl Graph {
     /// An empty graph.
     pub fn new(device: &Device, name: &str) -> Graph {
-        Graph {
-            device: device.clone(),
-            name: name.to_string(),
-            nodes: vec![],
-            replay_counter: None,
-        }
+        Graph { device: device.clone(), name: name.to_string(), nodes: vec![], replay_counter: None }
     }
 
     /// The device.
@@ -120,12 +122,7 @@ impl Graph {
         if let Some(t) = &self.replay_counter {
             return Ok(t.clone());
         }
-        let t = Tensor::new(
-            &self.device,
-            &format!("{}.replay_counter", self.name),
-            &[1],
-            DType::U32,
-        )?;
+        let t = Tensor::new(&self.device, &format!("{}.replay_counter", self.name), &[1], DType::U32)?;
         t.upload_u32(&self.device, &[0])?;
         self.replay_counter = Some(t.clone());
         Ok(t)
@@ -168,11 +165,7 @@ impl Graph {
         bindings: &[(&str, Bound)],
     ) -> Result<()> {
         let label = kernel.label();
-        let berr = |reason: String| EngineError::Binding {
-            node: name.into(),
-            kernel: label.clone(),
-            reason,
-        };
+        let berr = |reason: String| EngineError::Binding { node: name.into(), kernel: label.clone(), reason };
         let push = bytemuck::bytes_of(push).to_vec();
         if push.len() as u32 != kernel.reflection.push_constant_size {
             return Err(berr(format!(
@@ -183,9 +176,7 @@ impl Graph {
         }
         let maxg = self.device.info().max_workgroup_count;
         if groups.iter().zip(maxg).any(|(&g, m)| g > m) {
-            return Err(berr(format!(
-                "workgroup count {groups:?} exceeds the device limit {maxg:?}"
-            )));
+            return Err(berr(format!("workgroup count {groups:?} exceeds the device limit {maxg:?}")));
         }
         let mut seen = HashSet::new();
         let mut slots = vec![];
@@ -194,12 +185,7 @@ impl Graph {
             let info = kernel.reflection.binding(bname).ok_or_else(|| {
                 berr(format!(
                     "the shader has no binding '{bname}'; it has {:?}",
-                    kernel
-                        .reflection
-                        .bindings
-                        .iter()
-                        .map(|b| &b.name)
-                        .collect::<Vec<_>>()
+                    kernel.reflection.bindings.iter().map(|b| &b.name).collect::<Vec<_>>()
                 ))
             })?;
             if !seen.insert(*bname) {
@@ -207,31 +193,19 @@ impl Graph {
             }
             match (bound.access, info.readonly) {
                 (Access::Write, true) => return Err(berr(format!("'{bname}' is declared written but the shader declares it readonly"))),
-                (Access::Read, false) => return Err(berr(format!("'{bname}' is declared read-only but the shader may write it; declare it written"))),
+                (Access::Read, false) => {
+                    return Err(berr(format!("'{bname}' is declared read-only but the shader may write it; declare it written")))
+                }
                 _ => {}
             }
             self.range_checks(name, &label, &bound.range)?;
             slots.push((info.binding, info.uniform));
             bounds.push(bound.clone());
         }
-        if let Some(missing) = kernel
-            .reflection
-            .bindings
-            .iter()
-            .find(|b| !seen.contains(b.name.as_str()))
-        {
+        if let Some(missing) = kernel.reflection.bindings.iter().find(|b| !seen.contains(b.name.as_str())) {
             return Err(berr(format!("binding '{}' is not given", missing.name)));
         }
-        self.nodes.push(Node {
-            name: name.into(),
-            op: Op::Dispatch {
-                kernel: kernel.clone(),
-                groups,
-                push,
-                slots,
-            },
-            bounds,
-        });
+        self.nodes.push(Node { name: name.into(), op: Op::Dispatch { kernel: kernel.clone(), groups, push, slots }, bounds });
         Ok(())
     }
 
@@ -243,14 +217,7 @@ impl Graph {
                 reason: format!("fill '{name}' of '{}' is not 4-byte aligned", dst.name),
             });
         }
-        self.nodes.push(Node {
-            name: name.into(),
-            op: Op::Fill { value },
-            bounds: vec![Bound {
-                range: dst,
-                access: Access::Write,
-            }],
-        });
+        self.nodes.push(Node { name: name.into(), op: Op::Fill { value }, bounds: vec![Bound { range: dst, access: Access::Write }] });
         Ok(())
     }
 
@@ -259,22 +226,16 @@ impl Graph {
         if src.size != dst.size || src.overlaps(&dst) {
             return Err(EngineError::Graph {
                 graph: self.name.clone(),
-                reason: format!("copy '{name}' from '{}' ({} bytes) to '{}' ({} bytes): sizes differ or ranges overlap", src.name, src.size, dst.name, dst.size),
+                reason: format!(
+                    "copy '{name}' from '{}' ({} bytes) to '{}' ({} bytes): sizes differ or ranges overlap",
+                    src.name, src.size, dst.name, dst.size
+                ),
             });
         }
         self.nodes.push(Node {
             name: name.into(),
             op: Op::Copy,
-            bounds: vec![
-                Bound {
-                    range: src,
-                    access: Access::Read,
-                },
-                Bound {
-                    range: dst,
-                    access: Access::Write,
-                },
-            ],
+            bounds: vec![Bound { range: src, access: Access::Read }, Bound { range: dst, access: Access::Write }],
         });
         Ok(())
     }
@@ -282,17 +243,15 @@ impl Graph {
     /// Derives where barriers go: before node i when it reads what an unsynchronised
     /// earlier node wrote (RAW), writes what one wrote (WAW) or read (WAR). Returns, per
     /// node, the source stages and accesses the barrier must cover (empty: none).
-    fn derive_barriers(&self) -> Vec<Option<(vk::PipelineStageFlags2, vk::AccessFlags2)>> {
-        let mut pending_reads: Vec<(&TensorRange, vk::PipelineStageFlags2)> = vec![];
-        let mut pending_writes: Vec<(&TensorRange, vk::PipelineStageFlags2, vk::AccessFlags2)> =
-            vec![];
+    fn derive_barriers(&self, res: &[Vec<Res>]) -> Vec<Option<(vk::PipelineStageFlags2, vk::AccessFlags2)>> {
+        let mut pending_reads: Vec<(&Res, vk::PipelineStageFlags2)> = vec![];
+        let mut pending_writes: Vec<(&Res, vk::PipelineStageFlags2, vk::AccessFlags2)> = vec![];
         let mut out = vec![];
-        for node in &self.nodes {
+        for (node, rs) in self.nodes.iter().zip(res) {
             let mut hazard = false;
-            for b in &node.bounds {
-                let raw_or_waw = pending_writes.iter().any(|(w, _, _)| w.overlaps(&b.range));
-                let war = b.access == Access::Write
-                    && pending_reads.iter().any(|(r, _)| r.overlaps(&b.range));
+            for (b, r) in node.bounds.iter().zip(rs) {
+                let raw_or_waw = pending_writes.iter().any(|(w, _, _)| w.overlaps(r));
+                let war = b.access == Access::Write && pending_reads.iter().any(|(p, _)| p.overlaps(r));
                 hazard |= raw_or_waw || war;
             }
             if hazard {
@@ -311,16 +270,58 @@ impl Graph {
             } else {
                 out.push(None);
             }
-            for b in &node.bounds {
+            for (b, r) in node.bounds.iter().zip(rs) {
                 match b.access {
-                    Access::Read => pending_reads.push((&b.range, node.stage())),
-                    Access::Write => {
-                        pending_writes.push((&b.range, node.stage(), node.write_access()))
-                    }
+                    Access::Read => pending_reads.push((r, node.stage())),
+                    Access::Write => pending_writes.push((r, node.stage(), node.write_access())),
                 }
             }
         }
         out
+    }
+
+    /// Plans the transients and resolves every bound range to a buffer and offset.
+    fn resolve(&self) -> Result<(Vec<Vec<Res>>, Vec<Arc<Buffer>>, MemoryReport)> {
+        let mut uses: Vec<Use> = vec![];
+        let mut index: HashMap<u64, usize> = HashMap::new();
+        let mut report = MemoryReport::default();
+        let mut persistent = HashSet::new();
+        for (i, n) in self.nodes.iter().enumerate() {
+            for b in &n.bounds {
+                match &b.range.storage {
+                    Storage::Transient(slot) => {
+                        let k = *index.entry(slot.id).or_insert_with(|| {
+                            uses.push(Use { slot: slot.clone(), first: i, last: i });
+                            uses.len() - 1
+                        });
+                        uses[k].last = i;
+                    }
+                    Storage::Owned(buf) => {
+                        if persistent.insert(buf.id) {
+                            report.persistent_bytes += buf.size;
+                        }
+                    }
+                }
+            }
+        }
+        report.transient_count = uses.len();
+        report.transient_bytes = uses.iter().map(|u| u.slot.bytes).sum();
+        let (arenas, arena_bytes) = planner::plan(&self.device, &self.name, &uses)?;
+        report.arena_bytes = arena_bytes;
+        let res = self
+            .nodes
+            .iter()
+            .map(|n| {
+                n.bounds
+                    .iter()
+                    .map(|b| {
+                        let (buffer, base) = b.range.storage.resolve().expect("planned above");
+                        Res { buffer, offset: base + b.range.offset, size: b.range.size }
+                    })
+                    .collect()
+            })
+            .collect();
+        Ok((res, arenas, report))
     }
 
     /// Allocates descriptors, records the command buffer once and returns the
@@ -331,7 +332,8 @@ impl Graph {
             let name = format!("{}.replay_counter.increment", self.name);
             self.dispatch(&name, &k, [1, 1, 1], &(), &[("counter", counter.write())])?;
         }
-        let barriers = self.derive_barriers();
+        let (res, arenas, memory) = self.resolve()?;
+        let barriers = self.derive_barriers(&res);
         let dev = self.device.clone();
         let raw = &dev.raw;
         let gname = self.name.clone();
@@ -351,24 +353,24 @@ impl Graph {
             _buffers: vec![],
             replay_counter: self.replay_counter.clone(),
             recordings: AtomicU64::new(0),
+            memory: MemoryReport::default(),
         };
-        let mut buffers: Vec<Arc<Buffer>> = vec![];
+        let mut buffers: Vec<Arc<Buffer>> = arenas;
         let mut seen_buf = HashSet::new();
-        for n in &self.nodes {
-            for b in &n.bounds {
-                if seen_buf.insert(b.range.buffer.id) {
-                    buffers.push(b.range.buffer.clone());
+        for rs in &res {
+            for r in rs {
+                if seen_buf.insert(r.buffer.id) {
+                    buffers.push(r.buffer.clone());
                 }
             }
         }
         exec._buffers = buffers;
+        exec.memory = memory;
 
         // Descriptor pool sized for exactly this graph; sets allocated once.
-        let dispatches: Vec<&Node> = self
-            .nodes
-            .iter()
-            .filter(|n| matches!(n.op, Op::Dispatch { .. }))
-            .collect();
+        let dispatch_res: Vec<&Vec<Res>> =
+            self.nodes.iter().zip(&res).filter(|(n, _)| matches!(n.op, Op::Dispatch { .. })).map(|(_, r)| r).collect();
+        let dispatches: Vec<&Node> = self.nodes.iter().filter(|n| matches!(n.op, Op::Dispatch { .. })).collect();
         let (mut n_storage, mut n_uniform) = (0u32, 0u32);
         for n in &dispatches {
             if let Op::Dispatch { slots, .. } = &n.op {
@@ -383,27 +385,17 @@ impl Graph {
         }
         let mut sizes = vec![];
         if n_storage > 0 {
-            sizes.push(vk::DescriptorPoolSize {
-                ty: vk::DescriptorType::STORAGE_BUFFER,
-                descriptor_count: n_storage,
-            });
+            sizes.push(vk::DescriptorPoolSize { ty: vk::DescriptorType::STORAGE_BUFFER, descriptor_count: n_storage });
         }
         if n_uniform > 0 {
-            sizes.push(vk::DescriptorPoolSize {
-                ty: vk::DescriptorType::UNIFORM_BUFFER,
-                descriptor_count: n_uniform,
-            });
+            sizes.push(vk::DescriptorPoolSize { ty: vk::DescriptorType::UNIFORM_BUFFER, descriptor_count: n_uniform });
         }
         let mut sets = vec![];
         // SAFETY: all handles are created here and owned by `exec`, which destroys them.
         unsafe {
             if !dispatches.is_empty() {
-                let dpci = vk::DescriptorPoolCreateInfo::default()
-                    .max_sets(dispatches.len() as u32)
-                    .pool_sizes(&sizes);
-                exec.dpool = raw
-                    .create_descriptor_pool(&dpci, None)
-                    .vk(|| gerr("creating the descriptor pool"))?;
+                let dpci = vk::DescriptorPoolCreateInfo::default().max_sets(dispatches.len() as u32).pool_sizes(&sizes);
+                exec.dpool = raw.create_descriptor_pool(&dpci, None).vk(|| gerr("creating the descriptor pool"))?;
                 dev.set_name(exec.dpool, &format!("{}.descriptors", self.name));
                 let layouts: Vec<_> = dispatches
                     .iter()
@@ -413,22 +405,14 @@ impl Graph {
                     })
                     .collect();
                 sets = raw
-                    .allocate_descriptor_sets(
-                        &vk::DescriptorSetAllocateInfo::default()
-                            .descriptor_pool(exec.dpool)
-                            .set_layouts(&layouts),
-                    )
+                    .allocate_descriptor_sets(&vk::DescriptorSetAllocateInfo::default().descriptor_pool(exec.dpool).set_layouts(&layouts))
                     .vk(|| gerr("allocating descriptor sets"))?;
                 let mut infos: Vec<[vk::DescriptorBufferInfo; 1]> = vec![];
                 let mut meta = vec![];
                 for (si, n) in dispatches.iter().enumerate() {
                     if let Op::Dispatch { slots, .. } = &n.op {
-                        for ((binding, uniform), b) in slots.iter().zip(&n.bounds) {
-                            infos.push([vk::DescriptorBufferInfo {
-                                buffer: b.range.buffer.raw,
-                                offset: b.range.offset,
-                                range: b.range.size,
-                            }]);
+                        for ((binding, uniform), r) in slots.iter().zip(dispatch_res[si]) {
+                            infos.push([vk::DescriptorBufferInfo { buffer: r.buffer.raw, offset: r.offset, range: r.size }]);
                             meta.push((sets[si], *binding, *uniform));
                         }
                     }
@@ -441,11 +425,7 @@ impl Graph {
                         vk::WriteDescriptorSet::default()
                             .dst_set(set)
                             .dst_binding(binding)
-                            .descriptor_type(if uniform {
-                                vk::DescriptorType::UNIFORM_BUFFER
-                            } else {
-                                vk::DescriptorType::STORAGE_BUFFER
-                            })
+                            .descriptor_type(if uniform { vk::DescriptorType::UNIFORM_BUFFER } else { vk::DescriptorType::STORAGE_BUFFER })
                             .buffer_info(info)
                     })
                     .collect();
@@ -454,19 +434,13 @@ impl Graph {
 
             let timestamps = dev.features().timestamps && !self.nodes.is_empty();
             if timestamps {
-                let qci = vk::QueryPoolCreateInfo::default()
-                    .query_type(vk::QueryType::TIMESTAMP)
-                    .query_count(self.nodes.len() as u32 + 1);
-                exec.query_pool = raw
-                    .create_query_pool(&qci, None)
-                    .vk(|| gerr("creating the timestamp query pool"))?;
+                let qci = vk::QueryPoolCreateInfo::default().query_type(vk::QueryType::TIMESTAMP).query_count(self.nodes.len() as u32 + 1);
+                exec.query_pool = raw.create_query_pool(&qci, None).vk(|| gerr("creating the timestamp query pool"))?;
                 dev.set_name(exec.query_pool, &format!("{}.timestamps", self.name));
             }
 
             let pci = vk::CommandPoolCreateInfo::default().queue_family_index(dev.queue_family);
-            exec.pool = raw
-                .create_command_pool(&pci, None)
-                .vk(|| gerr("creating the command pool"))?;
+            exec.pool = raw.create_command_pool(&pci, None).vk(|| gerr("creating the command pool"))?;
             exec.cb = raw
                 .allocate_command_buffers(
                     &vk::CommandBufferAllocateInfo::default()
@@ -477,17 +451,12 @@ impl Graph {
                 .vk(|| gerr("allocating the command buffer"))?[0];
             dev.set_name(exec.cb, &self.name);
             let cb = exec.cb;
-            raw.begin_command_buffer(
-                cb,
-                &vk::CommandBufferBeginInfo::default()
-                    .flags(vk::CommandBufferUsageFlags::SIMULTANEOUS_USE),
-            )
-            .vk(|| gerr("beginning the command buffer"))?;
+            raw.begin_command_buffer(cb, &vk::CommandBufferBeginInfo::default().flags(vk::CommandBufferUsageFlags::SIMULTANEOUS_USE))
+                .vk(|| gerr("beginning the command buffer"))?;
             if timestamps {
                 raw.cmd_reset_query_pool(cb, exec.query_pool, 0, self.nodes.len() as u32 + 1);
             }
-            let all_dst_stage =
-                vk::PipelineStageFlags2::COMPUTE_SHADER | vk::PipelineStageFlags2::TRANSFER;
+            let all_dst_stage = vk::PipelineStageFlags2::COMPUTE_SHADER | vk::PipelineStageFlags2::TRANSFER;
             let all_dst_access = vk::AccessFlags2::SHADER_STORAGE_READ
                 | vk::AccessFlags2::SHADER_STORAGE_WRITE
                 | vk::AccessFlags2::UNIFORM_READ
@@ -502,12 +471,7 @@ impl Graph {
                 .dst_access_mask(all_dst_access)];
             raw.cmd_pipeline_barrier2(cb, &vk::DependencyInfo::default().memory_barriers(&mb));
             if timestamps {
-                raw.cmd_write_timestamp2(
-                    cb,
-                    vk::PipelineStageFlags2::ALL_COMMANDS,
-                    exec.query_pool,
-                    0,
-                );
+                raw.cmd_write_timestamp2(cb, vk::PipelineStageFlags2::ALL_COMMANDS, exec.query_pool, 0);
             }
             let mut set_iter = sets.iter();
             let mut bound_pipeline = vk::Pipeline::null();
@@ -519,54 +483,22 @@ impl Graph {
                         .src_access_mask(src_access)
                         .dst_stage_mask(all_dst_stage)
                         .dst_access_mask(all_dst_access)];
-                    raw.cmd_pipeline_barrier2(
-                        cb,
-                        &vk::DependencyInfo::default().memory_barriers(&mb),
-                    );
+                    raw.cmd_pipeline_barrier2(cb, &vk::DependencyInfo::default().memory_barriers(&mb));
                 }
-                let label = dev.debug_utils.as_ref().and_then(|du| {
-                    CString::new(node.name.replace('\0', " "))
-                        .ok()
-                        .map(|c| (du, c))
-                });
+                let label = dev.debug_utils.as_ref().and_then(|du| CString::new(node.name.replace('\0', " ")).ok().map(|c| (du, c)));
                 if let Some((du, c)) = &label {
-                    du.cmd_begin_debug_utils_label(
-                        cb,
-                        &vk::DebugUtilsLabelEXT::default().label_name(c),
-                    );
+                    du.cmd_begin_debug_utils_label(cb, &vk::DebugUtilsLabelEXT::default().label_name(c));
                 }
                 match &node.op {
-                    Op::Dispatch {
-                        kernel,
-                        groups,
-                        push,
-                        ..
-                    } => {
+                    Op::Dispatch { kernel, groups, push, .. } => {
                         let set = *set_iter.next().unwrap();
                         if kernel.pipeline != bound_pipeline {
-                            raw.cmd_bind_pipeline(
-                                cb,
-                                vk::PipelineBindPoint::COMPUTE,
-                                kernel.pipeline,
-                            );
+                            raw.cmd_bind_pipeline(cb, vk::PipelineBindPoint::COMPUTE, kernel.pipeline);
                             bound_pipeline = kernel.pipeline;
                         }
-                        raw.cmd_bind_descriptor_sets(
-                            cb,
-                            vk::PipelineBindPoint::COMPUTE,
-                            kernel.layout,
-                            0,
-                            &[set],
-                            &[],
-                        );
+                        raw.cmd_bind_descriptor_sets(cb, vk::PipelineBindPoint::COMPUTE, kernel.layout, 0, &[set], &[]);
                         if !push.is_empty() {
-                            raw.cmd_push_constants(
-                                cb,
-                                kernel.layout,
-                                vk::ShaderStageFlags::COMPUTE,
-                                0,
-                                push,
-                            );
+                            raw.cmd_push_constants(cb, kernel.layout, vk::ShaderStageFlags::COMPUTE, 0, push);
                         }
                         if groups.iter().all(|&g| g > 0) {
                             raw.cmd_dispatch(cb, groups[0], groups[1], groups[2]);
@@ -576,20 +508,16 @@ impl Graph {
                         }
                     }
                     Op::Fill { value } => {
-                        let r = &node.bounds[0].range;
+                        let r = &res[i][0];
                         raw.cmd_fill_buffer(cb, r.buffer.raw, r.offset, r.size, *value);
                     }
                     Op::Copy => {
-                        let (s, d) = (&node.bounds[0].range, &node.bounds[1].range);
+                        let (s, d) = (&res[i][0], &res[i][1]);
                         raw.cmd_copy_buffer(
                             cb,
                             s.buffer.raw,
                             d.buffer.raw,
-                            &[vk::BufferCopy {
-                                src_offset: s.offset,
-                                dst_offset: d.offset,
-                                size: s.size,
-                            }],
+                            &[vk::BufferCopy { src_offset: s.offset, dst_offset: d.offset, size: s.size }],
                         );
                     }
                 }
@@ -597,25 +525,17 @@ impl Graph {
                     du.cmd_end_debug_utils_label(cb);
                 }
                 if timestamps {
-                    raw.cmd_write_timestamp2(
-                        cb,
-                        vk::PipelineStageFlags2::ALL_COMMANDS,
-                        exec.query_pool,
-                        i as u32 + 1,
-                    );
+                    raw.cmd_write_timestamp2(cb, vk::PipelineStageFlags2::ALL_COMMANDS, exec.query_pool, i as u32 + 1);
                 }
             }
             // Results become visible to the host (readback tensors) and to later work.
             let mb = [vk::MemoryBarrier2::default()
                 .src_stage_mask(all_dst_stage)
-                .src_access_mask(
-                    vk::AccessFlags2::SHADER_STORAGE_WRITE | vk::AccessFlags2::TRANSFER_WRITE,
-                )
+                .src_access_mask(vk::AccessFlags2::SHADER_STORAGE_WRITE | vk::AccessFlags2::TRANSFER_WRITE)
                 .dst_stage_mask(vk::PipelineStageFlags2::HOST | all_dst_stage)
                 .dst_access_mask(vk::AccessFlags2::HOST_READ | all_dst_access)];
             raw.cmd_pipeline_barrier2(cb, &vk::DependencyInfo::default().memory_barriers(&mb));
-            raw.end_command_buffer(cb)
-                .vk(|| gerr("ending the command buffer"))?;
+            raw.end_command_buffer(cb).vk(|| gerr("ending the command buffer"))?;
             exec._kernels = kernels;
         }
         dev.recorded_command_buffers.fetch_add(1, Ordering::SeqCst);
@@ -639,17 +559,12 @@ pub struct Exec {
     _buffers: Vec<Arc<Buffer>>,
     replay_counter: Option<Tensor>,
     recordings: AtomicU64,
+    memory: MemoryReport,
 }
 
 impl fmt::Debug for Exec {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(
-            f,
-            "Exec({}, {} nodes, {} barriers)",
-            self.name,
-            self.node_names.len(),
-            self.barrier_count()
-        )
+        write!(f, "Exec({}, {} nodes, {} barriers)", self.name, self.node_names.len(), self.barrier_count())
     }
 }
 
@@ -676,33 +591,17 @@ impl Profile {
     }
     /// Sums nodes whose name starts with `prefix`.
     pub fn sum_prefix(&self, prefix: &str) -> f64 {
-        self.nodes
-            .iter()
-            .filter(|n| n.name.starts_with(prefix))
-            .map(|n| n.ms)
-            .sum()
+        self.nodes.iter().filter(|n| n.name.starts_with(prefix)).map(|n| n.ms).sum()
     }
 }
 
 impl fmt::Display for Profile {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let total = self.total_ms().max(1e-12);
-        let w = self
-            .nodes
-            .iter()
-            .map(|n| n.name.len())
-            .max()
-            .unwrap_or(4)
-            .clamp(4, 72);
+        let w = self.nodes.iter().map(|n| n.name.len()).max().unwrap_or(4).clamp(4, 72);
         writeln!(f, "{:<w$}  {:>10}  {:>6}", "node", "ms", "%")?;
         for n in &self.nodes {
-            writeln!(
-                f,
-                "{:<w$}  {:>10.4}  {:>5.1}%",
-                n.name,
-                n.ms,
-                100.0 * n.ms / total
-            )?;
+            writeln!(f, "{:<w$}  {:>10.4}  {:>5.1}%", n.name, n.ms, 100.0 * n.ms / total)?;
         }
         write!(f, "{:<w$}  {:>10.4}", "total", self.total_ms())
     }
@@ -726,6 +625,10 @@ impl Exec {
     pub fn barrier_before(&self, i: usize) -> bool {
         self.barrier_before[i]
     }
+    /// Device memory the graph uses (persistent tensors and planned arenas).
+    pub fn memory(&self) -> MemoryReport {
+        self.memory
+    }
     /// How many times this graph's command buffer has been recorded (1: replays never
     /// re-record).
     pub fn recordings(&self) -> u64 {
@@ -739,32 +642,19 @@ impl Exec {
     /// Submits one replay and returns its timeline value. Several replays may be in
     /// flight; they execute in submission order.
     pub fn submit(&self) -> Result<u64> {
-        let v = self
-            .device
-            .submit(&[self.cb], &format!("graph '{}'", self.name))
-            .map_err(|e| self.map_lost(e))?;
+        let v = self.device.submit(&[self.cb], &format!("graph '{}'", self.name)).map_err(|e| self.map_lost(e))?;
         self.last_submit.store(v, Ordering::SeqCst);
         Ok(v)
     }
 
     /// Waits for the replay with timeline value `value`.
     pub fn wait(&self, value: u64, timeout: Duration) -> Result<()> {
-        self.device
-            .wait_value(
-                value,
-                timeout,
-                &format!("graph '{}' (timeline value {value})", self.name),
-            )
-            .map_err(|e| self.map_lost(e))
+        self.device.wait_value(value, timeout, &format!("graph '{}' (timeline value {value})", self.name)).map_err(|e| self.map_lost(e))
     }
 
     /// Whether the replay with timeline value `value` has completed.
     pub fn is_done(&self, value: u64) -> Result<bool> {
-        Ok(self
-            .device
-            .completed_value()
-            .map_err(|e| self.map_lost(e))?
-            >= value)
+        Ok(self.device.completed_value().map_err(|e| self.map_lost(e))? >= value)
     }
 
     /// Submits one replay and waits for it (with the device's default timeout).
@@ -775,13 +665,9 @@ impl Exec {
 
     fn map_lost(&self, e: EngineError) -> EngineError {
         match e {
-            EngineError::Vk {
-                result: vk::Result::ERROR_DEVICE_LOST,
-                ..
-            } => EngineError::DeviceLost {
-                graph: self.name.clone(),
-                last_node: self.last_completed_node(),
-            },
+            EngineError::Vk { result: vk::Result::ERROR_DEVICE_LOST, .. } => {
+                EngineError::DeviceLost { graph: self.name.clone(), last_node: self.last_completed_node() }
+            }
             other => other,
         }
     }
@@ -834,10 +720,7 @@ impl Exec {
             .node_names
             .iter()
             .enumerate()
-            .map(|(i, name)| NodeTime {
-                name: name.clone(),
-                ms: data[i + 1].saturating_sub(data[i]) as f64 * period * 1e-6,
-            })
+            .map(|(i, name)| NodeTime { name: name.clone(), ms: data[i + 1].saturating_sub(data[i]) as f64 * period * 1e-6 })
             .collect();
         Ok(Profile { nodes })
     }
@@ -847,9 +730,7 @@ impl Drop for Exec {
     fn drop(&mut self) {
         let v = self.last_submit.load(Ordering::SeqCst);
         if v > 0 {
-            let _ =
-                self.device
-                    .wait_value(v, self.device.default_timeout(), "a graph being dropped");
+            let _ = self.device.wait_value(v, self.device.default_timeout(), "a graph being dropped");
         }
         let raw = &self.device.raw;
         // SAFETY: the last replay has completed; these objects belong to this graph.

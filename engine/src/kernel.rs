@@ -50,16 +50,7 @@ pub struct Kernel {
 
 impl std::fmt::Debug for Kernel {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "Kernel({}{})",
-            self.name,
-            if self.variant.is_empty() {
-                String::new()
-            } else {
-                format!("@{}", self.variant)
-            }
-        )
+        write!(f, "Kernel({}{})", self.name, if self.variant.is_empty() { String::new() } else { format!("@{}", self.variant) })
     }
 }
 
@@ -93,43 +84,23 @@ fn cache_path(info: &DeviceInfo, dir: Option<PathBuf>) -> Option<PathBuf> {
             .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
             .map(|d| d.join("dstyle-vk"))
     })?;
-    let uuid: String = info
-        .pipeline_cache_uuid
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect();
-    Some(dir.join(format!(
-        "pipelines-{:04x}-{:04x}-{uuid}.bin",
-        info.vendor_id, info.device_id
-    )))
+    let uuid: String = info.pipeline_cache_uuid.iter().map(|b| format!("{b:02x}")).collect();
+    Some(dir.join(format!("pipelines-{:04x}-{:04x}-{uuid}.bin", info.vendor_id, info.device_id)))
 }
 
 impl KernelCache {
-    pub(crate) fn new(
-        raw: &ash::Device,
-        info: &DeviceInfo,
-        dir: Option<PathBuf>,
-    ) -> Result<KernelCache> {
+    pub(crate) fn new(raw: &ash::Device, info: &DeviceInfo, dir: Option<PathBuf>) -> Result<KernelCache> {
         let path = cache_path(info, dir);
         // The driver validates the header (vendor, device, UUID) and ignores stale data.
-        let initial = path
-            .as_ref()
-            .and_then(|p| std::fs::read(p).ok())
-            .unwrap_or_default();
+        let initial = path.as_ref().and_then(|p| std::fs::read(p).ok()).unwrap_or_default();
         let ci = vk::PipelineCacheCreateInfo::default().initial_data(&initial);
         // SAFETY: valid device; initial data is a byte blob the driver validates.
         let cache = match unsafe { raw.create_pipeline_cache(&ci, None) } {
             Ok(c) => c,
-            Err(_) => {
-                unsafe { raw.create_pipeline_cache(&vk::PipelineCacheCreateInfo::default(), None) }
-                    .vk(|| "creating the pipeline cache".into())?
-            }
+            Err(_) => unsafe { raw.create_pipeline_cache(&vk::PipelineCacheCreateInfo::default(), None) }
+                .vk(|| "creating the pipeline cache".into())?,
         };
-        Ok(KernelCache {
-            cache,
-            path,
-            kernels: Mutex::new(HashMap::new()),
-        })
+        Ok(KernelCache { cache, path, kernels: Mutex::new(HashMap::new()) })
     }
 
     /// Writes the pipeline cache to disk atomically (temporary file, then rename).
@@ -173,19 +144,8 @@ impl Device {
 
     /// As [`Device::kernel`], requiring a subgroup size (when the device can require one;
     /// otherwise the device's default subgroup size must equal it).
-    pub fn kernel_with(
-        &self,
-        name: &str,
-        variant: &str,
-        spec: &[(&str, Spec)],
-        subgroup: Option<u32>,
-    ) -> Result<Arc<Kernel>> {
-        let key: Key = (
-            name.into(),
-            variant.into(),
-            spec.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
-            subgroup,
-        );
+    pub fn kernel_with(&self, name: &str, variant: &str, spec: &[(&str, Spec)], subgroup: Option<u32>) -> Result<Arc<Kernel>> {
+        let key: Key = (name.into(), variant.into(), spec.iter().map(|(k, v)| (k.to_string(), *v)).collect(), subgroup);
         if let Some(k) = self.kernels.kernels.lock().unwrap().get(&key) {
             return Ok(k.clone());
         }
@@ -194,21 +154,11 @@ impl Device {
             variant: variant.into(),
             known: dstyle_glsl::SHADERS
                 .iter()
-                .map(|s| {
-                    if s.variant.is_empty() {
-                        s.name.to_string()
-                    } else {
-                        format!("{}@{}", s.name, s.variant)
-                    }
-                })
+                .map(|s| if s.variant.is_empty() { s.name.to_string() } else { format!("{}@{}", s.name, s.variant) })
                 .collect::<Vec<_>>()
                 .join(", "),
         })?;
-        let label = if variant.is_empty() {
-            name.to_string()
-        } else {
-            format!("{name}@{variant}")
-        };
+        let label = if variant.is_empty() { name.to_string() } else { format!("{name}@{variant}") };
         let words = shader.words();
         let refl = reflect(&label, &words)?;
 
@@ -217,25 +167,14 @@ impl Device {
         let mut data: Vec<u32> = vec![];
         let mut by_id = HashMap::new();
         for (sname, value) in spec {
-            let info = refl
-                .spec_constants
-                .iter()
-                .find(|s| s.name == *sname)
-                .ok_or_else(|| EngineError::Reflect {
-                    shader: label.clone(),
-                    reason: format!(
-                        "no specialization constant '{sname}'; it has {:?}",
-                        refl.spec_constants
-                            .iter()
-                            .map(|s| &s.name)
-                            .collect::<Vec<_>>()
-                    ),
-                })?;
-            entries.push(vk::SpecializationMapEntry {
-                constant_id: info.id,
-                offset: (data.len() * 4) as u32,
-                size: 4,
-            });
+            let info = refl.spec_constants.iter().find(|s| s.name == *sname).ok_or_else(|| EngineError::Reflect {
+                shader: label.clone(),
+                reason: format!(
+                    "no specialization constant '{sname}'; it has {:?}",
+                    refl.spec_constants.iter().map(|s| &s.name).collect::<Vec<_>>()
+                ),
+            })?;
+            entries.push(vk::SpecializationMapEntry { constant_id: info.id, offset: (data.len() * 4) as u32, size: 4 });
             data.push(value.bits());
             by_id.insert(info.id, value.bits());
         }
@@ -244,10 +183,7 @@ impl Device {
         if invocations > self.info().max_workgroup_invocations {
             return Err(EngineError::Reflect {
                 shader: label,
-                reason: format!(
-                    "workgroup {workgroup_size:?} exceeds the device's {} invocations",
-                    self.info().max_workgroup_invocations
-                ),
+                reason: format!("workgroup {workgroup_size:?} exceeds the device's {} invocations", self.info().max_workgroup_invocations),
             });
         }
         let raw = &self.0.raw;
@@ -258,42 +194,27 @@ impl Device {
                 vk::DescriptorSetLayoutBinding::default()
                     .binding(b.binding)
                     .descriptor_count(1)
-                    .descriptor_type(if b.uniform {
-                        vk::DescriptorType::UNIFORM_BUFFER
-                    } else {
-                        vk::DescriptorType::STORAGE_BUFFER
-                    })
+                    .descriptor_type(if b.uniform { vk::DescriptorType::UNIFORM_BUFFER } else { vk::DescriptorType::STORAGE_BUFFER })
                     .stage_flags(vk::ShaderStageFlags::COMPUTE)
             })
             .collect();
         // SAFETY: valid create infos; objects are destroyed with the cache.
         unsafe {
             let set_layout = raw
-                .create_descriptor_set_layout(
-                    &vk::DescriptorSetLayoutCreateInfo::default().bindings(&lb),
-                    None,
-                )
+                .create_descriptor_set_layout(&vk::DescriptorSetLayoutCreateInfo::default().bindings(&lb), None)
                 .vk(|| format!("descriptor set layout of {label}"))?;
-            let pcr = [vk::PushConstantRange {
-                stage_flags: vk::ShaderStageFlags::COMPUTE,
-                offset: 0,
-                size: refl.push_constant_size,
-            }];
+            let pcr = [vk::PushConstantRange { stage_flags: vk::ShaderStageFlags::COMPUTE, offset: 0, size: refl.push_constant_size }];
             let sl = [set_layout];
             let mut plci = vk::PipelineLayoutCreateInfo::default().set_layouts(&sl);
             if refl.push_constant_size > 0 {
                 plci = plci.push_constant_ranges(&pcr);
             }
-            let layout = raw
-                .create_pipeline_layout(&plci, None)
-                .vk(|| format!("pipeline layout of {label}"))?;
+            let layout = raw.create_pipeline_layout(&plci, None).vk(|| format!("pipeline layout of {label}"))?;
             let module = raw
                 .create_shader_module(&vk::ShaderModuleCreateInfo::default().code(&words), None)
                 .vk(|| format!("shader module of {label}"))?;
             let spec_bytes: &[u8] = bytemuck::cast_slice(&data);
-            let si = vk::SpecializationInfo::default()
-                .map_entries(&entries)
-                .data(spec_bytes);
+            let si = vk::SpecializationInfo::default().map_entries(&entries).data(spec_bytes);
             let mut req = vk::PipelineShaderStageRequiredSubgroupSizeCreateInfo::default();
             let mut stage = vk::PipelineShaderStageCreateInfo::default()
                 .stage(vk::ShaderStageFlags::COMPUTE)
@@ -307,8 +228,7 @@ impl Device {
                     req = req.required_subgroup_size(sg);
                     stage = stage.push_next(&mut req);
                     if f.compute_full_subgroups && workgroup_size[0] % sg == 0 {
-                        stage =
-                            stage.flags(vk::PipelineShaderStageCreateFlags::REQUIRE_FULL_SUBGROUPS);
+                        stage = stage.flags(vk::PipelineShaderStageCreateFlags::REQUIRE_FULL_SUBGROUPS);
                     }
                 } else if sg != self.info().subgroup_size {
                     raw.destroy_shader_module(module, None);
@@ -318,15 +238,10 @@ impl Device {
                     });
                 }
             }
-            let ci = [vk::ComputePipelineCreateInfo::default()
-                .stage(stage)
-                .layout(layout)];
+            let ci = [vk::ComputePipelineCreateInfo::default().stage(stage).layout(layout)];
             let res = raw.create_compute_pipelines(self.kernels.cache, &ci, None);
             raw.destroy_shader_module(module, None);
-            let pipeline = res.map_err(|(_, r)| EngineError::Vk {
-                what: format!("creating pipeline {label}"),
-                result: r,
-            })?[0];
+            let pipeline = res.map_err(|(_, r)| EngineError::Vk { what: format!("creating pipeline {label}"), result: r })?[0];
             self.set_name(pipeline, &label);
             let k = Arc::new(Kernel {
                 name: name.into(),

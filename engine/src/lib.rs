@@ -12,15 +12,15 @@ pub mod error;
 pub mod graph;
 pub mod kernel;
 pub mod memory;
+pub mod planner;
 pub mod reflect;
 pub mod tensor;
 
 pub use ash::vk;
-pub use device::{
-    enumerate_devices, AdapterInfo, Device, DeviceInfo, DeviceOptions, ExternalDevice, Features,
-};
+pub use device::{enumerate_devices, AdapterInfo, Device, DeviceInfo, DeviceOptions, ExternalDevice, Features};
 pub use error::{EngineError, Result};
 pub use graph::{groups_1d, Exec, Graph, NodeTime, Profile};
 pub use kernel::{Kernel, Spec};
 pub use memory::{Buffer, MemoryKind};
+pub use planner::MemoryReport;
 pub use tensor::{Access, Bound, DType, Tensor, TensorRange};

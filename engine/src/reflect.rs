@@ -97,10 +97,7 @@ enum Ty {
 
 /// Reflects a SPIR-V module.
 pub fn reflect(shader: &str, words: &[u32]) -> Result<Reflection> {
-    let err = |reason: String| EngineError::Reflect {
-        shader: shader.to_string(),
-        reason,
-    };
+    let err = |reason: String| EngineError::Reflect { shader: shader.to_string(), reason };
     if words.len() < 5 || words[0] != 0x0723_0203 {
         return Err(err("not a SPIR-V module (bad magic)".into()));
     }
@@ -127,14 +124,8 @@ pub fn reflect(shader: &str, words: &[u32]) -> Result<Reflection> {
                 names.insert(a[0], string_at(&a[1..]));
             }
             16 if a.len() >= 5 && a[1] == 17 => literal_local = Some([a[2], a[3], a[4]]),
-            71 if a.len() >= 2 => decorations
-                .entry(a[0])
-                .or_default()
-                .push((a[1], a[2..].to_vec())),
-            72 if a.len() >= 3 => member_decorations
-                .entry((a[0], a[1]))
-                .or_default()
-                .push((a[2], a[3..].to_vec())),
+            71 if a.len() >= 2 => decorations.entry(a[0]).or_default().push((a[1], a[2..].to_vec())),
+            72 if a.len() >= 3 => member_decorations.entry((a[0], a[1])).or_default().push((a[2], a[3..].to_vec())),
             20 => {
                 types.insert(a[0], Ty::Scalar(4));
             }
@@ -178,12 +169,7 @@ pub fn reflect(shader: &str, words: &[u32]) -> Result<Reflection> {
         i += wc;
     }
 
-    let deco = |id: u32, d: u32| {
-        decorations
-            .get(&id)
-            .and_then(|v| v.iter().find(|(k, _)| *k == d))
-            .map(|(_, args)| args.clone())
-    };
+    let deco = |id: u32, d: u32| decorations.get(&id).and_then(|v| v.iter().find(|(k, _)| *k == d)).map(|(_, args)| args.clone());
     let size_of = |id: u32| -> Result<u32> {
         fn go(
             id: u32,
@@ -200,9 +186,7 @@ pub fn reflect(shader: &str, words: &[u32]) -> Result<Reflection> {
                 Ty::Vector(c, n) => Some(go(*c, types, constants, deco, depth + 1)? * n),
                 Ty::Matrix(c, n) => Some(go(*c, types, constants, deco, depth + 1)? * n),
                 Ty::Array(e, len) => {
-                    let stride = deco(id, 6)
-                        .and_then(|v| v.first().copied())
-                        .or_else(|| go(*e, types, constants, deco, depth + 1))?;
+                    let stride = deco(id, 6).and_then(|v| v.first().copied()).or_else(|| go(*e, types, constants, deco, depth + 1))?;
                     Some(stride * constants.get(len)?)
                 }
                 _ => None,
@@ -223,9 +207,7 @@ pub fn reflect(shader: &str, words: &[u32]) -> Result<Reflection> {
                 };
                 let set = deco(var, 34).and_then(|v| v.first().copied()).unwrap_or(0);
                 if set != 0 {
-                    return Err(err(format!(
-                        "binding {binding} uses descriptor set {set}; only set 0 is supported"
-                    )));
+                    return Err(err(format!("binding {binding} uses descriptor set {set}; only set 0 is supported")));
                 }
                 let is_buffer_block = deco(pointee, 3).is_some();
                 let uniform = storage == 2 && !is_buffer_block;
@@ -235,23 +217,14 @@ pub fn reflect(shader: &str, words: &[u32]) -> Result<Reflection> {
                 };
                 let var_ro = deco(var, 24).is_some();
                 let members_ro = members > 0
-                    && (0..members).all(|m| {
-                        member_decorations
-                            .get(&(pointee, m))
-                            .is_some_and(|v| v.iter().any(|(d, _)| *d == 24))
-                    });
+                    && (0..members).all(|m| member_decorations.get(&(pointee, m)).is_some_and(|v| v.iter().any(|(d, _)| *d == 24)));
                 let name = names
                     .get(&var)
                     .filter(|n| !n.is_empty())
                     .or_else(|| names.get(&pointee))
                     .cloned()
                     .unwrap_or_else(|| format!("binding{binding}"));
-                refl.bindings.push(BindingInfo {
-                    name,
-                    binding,
-                    readonly: uniform || var_ro || members_ro,
-                    uniform,
-                });
+                refl.bindings.push(BindingInfo { name, binding, readonly: uniform || var_ro || members_ro, uniform });
             }
             9 => {
                 if let Some(Ty::Struct(members)) = types.get(&pointee) {
@@ -261,9 +234,7 @@ pub fn reflect(shader: &str, words: &[u32]) -> Result<Reflection> {
                             .get(&(pointee, m as u32))
                             .and_then(|v| v.iter().find(|(d, _)| *d == 35))
                             .and_then(|(_, a)| a.first().copied())
-                            .ok_or_else(|| {
-                                err(format!("push-constant member {m} has no offset"))
-                            })?;
+                            .ok_or_else(|| err(format!("push-constant member {m} has no offset")))?;
                         end = end.max(off + size_of(mty)?);
                     }
                     refl.push_constant_size = end;
@@ -275,37 +246,23 @@ pub fn reflect(shader: &str, words: &[u32]) -> Result<Reflection> {
     refl.bindings.sort_by_key(|b| b.binding);
     for w in refl.bindings.windows(2) {
         if w[0].binding == w[1].binding {
-            return Err(err(format!(
-                "bindings '{}' and '{}' share number {}",
-                w[0].name, w[1].name, w[0].binding
-            )));
+            return Err(err(format!("bindings '{}' and '{}' share number {}", w[0].name, w[1].name, w[0].binding)));
         }
     }
     for (&id, &(default, is_bool)) in &spec_consts {
         if let Some(spec_id) = deco(id, 1).and_then(|v| v.first().copied()) {
-            refl.spec_constants.push(SpecInfo {
-                name: names.get(&id).cloned().unwrap_or_default(),
-                id: spec_id,
-                default,
-                is_bool,
-            });
+            refl.spec_constants.push(SpecInfo { name: names.get(&id).cloned().unwrap_or_default(), id: spec_id, default, is_bool });
         }
     }
     refl.spec_constants.sort_by_key(|s| s.id);
 
     // Workgroup size: a WorkgroupSize built-in (possibly from spec constants) wins.
-    let wg_builtin = decorations
-        .iter()
-        .find(|(_, v)| v.iter().any(|(d, a)| *d == 11 && a.first() == Some(&25)))
-        .map(|(id, _)| *id);
+    let wg_builtin = decorations.iter().find(|(_, v)| v.iter().any(|(d, a)| *d == 11 && a.first() == Some(&25))).map(|(id, _)| *id);
     if let Some(comp) = wg_builtin.and_then(|id| composites.get(&id)) {
         for (k, &c) in comp.iter().take(3).enumerate() {
             refl.local_size[k] = match (spec_consts.get(&c), deco(c, 1)) {
                 (Some(&(def, _)), Some(sid)) => LocalDim::Spec(sid[0], def),
-                _ => constants
-                    .get(&c)
-                    .map(|&v| LocalDim::Literal(v))
-                    .unwrap_or(LocalDim::Unknown),
+                _ => constants.get(&c).map(|&v| LocalDim::Literal(v)).unwrap_or(LocalDim::Unknown),
             };
         }
     } else if let Some(l) = literal_local {
@@ -315,11 +272,7 @@ pub fn reflect(shader: &str, words: &[u32]) -> Result<Reflection> {
     // name it after the dimension.
     for (k, dim) in refl.local_size.iter().enumerate() {
         if let LocalDim::Spec(id, _) = dim {
-            if let Some(sc) = refl
-                .spec_constants
-                .iter_mut()
-                .find(|s| s.id == *id && s.name.is_empty())
-            {
+            if let Some(sc) = refl.spec_constants.iter_mut().find(|s| s.id == *id && s.name.is_empty()) {
                 sc.name = ["local_size_x", "local_size_y", "local_size_z"][k].to_string();
             }
         }

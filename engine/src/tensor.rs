@@ -12,7 +12,7 @@ use crate::device::Device;
 use crate::error::{EngineError, Result};
 use crate::memory::{one_shot, Buffer, MemoryKind};
 use ash::vk;
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 /// Element type of a tensor.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -44,11 +44,46 @@ pub enum Access {
     Write,
 }
 
-/// A byte range of a buffer, as bound to one descriptor.
+/// Memory of a transient tensor: given an address by the graph planner when the graph
+/// that uses it is built (lifetimes that do not overlap share memory).
+#[derive(Debug)]
+pub struct Slot {
+    pub(crate) id: u64,
+    pub(crate) bytes: u64,
+    pub(crate) name: String,
+    pub(crate) resolved: OnceLock<(Arc<Buffer>, u64)>,
+}
+
+/// Where a tensor's bytes live.
+#[derive(Debug, Clone)]
+pub(crate) enum Storage {
+    /// A buffer of its own (persistent: weights, parameters, optimiser state, outputs).
+    Owned(Arc<Buffer>),
+    /// Planned memory (activations).
+    Transient(Arc<Slot>),
+}
+
+impl Storage {
+    pub(crate) fn key(&self) -> (bool, u64) {
+        match self {
+            Storage::Owned(b) => (false, b.id),
+            Storage::Transient(s) => (true, s.id),
+        }
+    }
+    /// The buffer and the byte offset of the storage's start, once known.
+    pub(crate) fn resolve(&self) -> Option<(Arc<Buffer>, u64)> {
+        match self {
+            Storage::Owned(b) => Some((b.clone(), 0)),
+            Storage::Transient(s) => s.resolved.get().cloned(),
+        }
+    }
+}
+
+/// A byte range of a tensor's storage, as bound to one descriptor.
 #[derive(Debug, Clone)]
 pub struct TensorRange {
-    pub(crate) buffer: Arc<Buffer>,
-    /// Byte offset into the buffer.
+    pub(crate) storage: Storage,
+    /// Byte offset into the storage.
     pub offset: u64,
     /// Byte length.
     pub size: u64,
@@ -57,15 +92,14 @@ pub struct TensorRange {
 }
 
 impl TensorRange {
-    /// Whether two ranges overlap in memory.
+    /// Whether two ranges overlap in memory (transients: within the same slot; the
+    /// graph compares planned addresses when it derives barriers).
     pub fn overlaps(&self, other: &TensorRange) -> bool {
-        self.buffer.id == other.buffer.id
-            && self.offset < other.offset + other.size
-            && other.offset < self.offset + self.size
+        self.storage.key() == other.storage.key() && self.offset < other.offset + other.size && other.offset < self.offset + self.size
     }
-    /// The buffer's unique id.
-    pub fn buffer_id(&self) -> u64 {
-        self.buffer.id
+    /// Whether this range lives in planned (transient) memory.
+    pub fn is_transient(&self) -> bool {
+        matches!(self.storage, Storage::Transient(_))
     }
 }
 
@@ -81,7 +115,7 @@ pub struct Bound {
 /// A shaped, typed, named view of GPU memory. Cheap to clone (shares the buffer).
 #[derive(Debug, Clone)]
 pub struct Tensor {
-    buffer: Arc<Buffer>,
+    storage: Storage,
     offset: u64,
     shape: Vec<usize>,
     dtype: DType,
@@ -96,30 +130,35 @@ impl Tensor {
 
     /// Allocates a tensor in host-visible memory (for asynchronous readback such as the
     /// loss shown by a progress bar).
-    pub fn new_readback(
-        device: &Device,
-        name: &str,
-        shape: &[usize],
-        dtype: DType,
-    ) -> Result<Tensor> {
+    pub fn new_readback(device: &Device, name: &str, shape: &[usize], dtype: DType) -> Result<Tensor> {
         Self::with_kind(device, name, shape, dtype, MemoryKind::Readback)
     }
 
-    fn with_kind(
-        device: &Device,
-        name: &str,
-        shape: &[usize],
-        dtype: DType,
-        kind: MemoryKind,
-    ) -> Result<Tensor> {
+    fn with_kind(device: &Device, name: &str, shape: &[usize], dtype: DType, kind: MemoryKind) -> Result<Tensor> {
         let bytes = shape.iter().product::<usize>() as u64 * dtype.size();
         let buffer = Buffer::new(device, name, bytes, kind)?;
-        Ok(Tensor {
-            buffer,
-            offset: 0,
-            shape: shape.to_vec(),
-            dtype,
-            name: name.into(),
+        Ok(Tensor { storage: Storage::Owned(buffer), offset: 0, shape: shape.to_vec(), dtype, name: name.into() })
+    }
+
+    /// A transient tensor (an activation): it has no memory until the graph using it is
+    /// built, when the planner places it in a shared arena by lifetime. Its contents are
+    /// only meaningful between its first and last use inside a replay; results the host
+    /// reads must be persistent tensors ([`Tensor::new`]). A transient belongs to one graph.
+    pub fn transient(device: &Device, name: &str, shape: &[usize], dtype: DType) -> Tensor {
+        let bytes = (shape.iter().product::<usize>() as u64 * dtype.size()).max(4);
+        let slot = Slot { id: device.next_id(), bytes, name: name.to_string(), resolved: OnceLock::new() };
+        Tensor { storage: Storage::Transient(Arc::new(slot)), offset: 0, shape: shape.to_vec(), dtype, name: name.into() }
+    }
+
+    /// Whether it lives in planned memory.
+    pub fn is_transient(&self) -> bool {
+        matches!(self.storage, Storage::Transient(_))
+    }
+
+    fn resolved(&self) -> Result<(Arc<Buffer>, u64)> {
+        self.storage.resolve().map(|(b, o)| (b, o + self.offset)).ok_or_else(|| EngineError::Tensor {
+            tensor: self.name.to_string(),
+            reason: "transient tensor has no memory until its graph is built".into(),
         })
     }
 
@@ -130,14 +169,11 @@ impl Tensor {
         if elem_offset + n > self.len() {
             return Err(EngineError::Tensor {
                 tensor: self.name.to_string(),
-                reason: format!(
-                    "view '{name}' of {shape:?} at element {elem_offset} exceeds its {} elements",
-                    self.len()
-                ),
+                reason: format!("view '{name}' of {shape:?} at element {elem_offset} exceeds its {} elements", self.len()),
             });
         }
         Ok(Tensor {
-            buffer: self.buffer.clone(),
+            storage: self.storage.clone(),
             offset: self.offset + elem_offset as u64 * self.dtype.size(),
             shape: shape.to_vec(),
             dtype: self.dtype,
@@ -182,39 +218,31 @@ impl Tensor {
     pub fn bytes(&self) -> u64 {
         self.len() as u64 * self.dtype.size()
     }
-    /// Byte offset into its buffer.
+    /// Byte offset into its storage.
     pub fn byte_offset(&self) -> u64 {
         self.offset
     }
-    /// The underlying buffer.
-    pub fn buffer(&self) -> &Arc<Buffer> {
-        &self.buffer
+    /// The underlying buffer and the tensor's byte offset in it (for transients only
+    /// after their graph is built).
+    pub fn buffer(&self) -> Result<(Arc<Buffer>, u64)> {
+        self.resolved()
     }
 
     /// The whole tensor as a range (at least 4 bytes so that empty tensors can be bound).
     pub fn range(&self) -> TensorRange {
-        TensorRange {
-            buffer: self.buffer.clone(),
-            offset: self.offset,
-            size: self.bytes().max(4),
-            name: self.name.to_string(),
-        }
+        TensorRange { storage: self.storage.clone(), offset: self.offset, size: self.bytes().max(4), name: self.name.to_string() }
     }
     /// Elements `[start, start+len)` as a range.
     pub fn elem_range(&self, start: usize, len: usize) -> Result<TensorRange> {
         if start + len > self.len() {
             return Err(EngineError::Tensor {
                 tensor: self.name.to_string(),
-                reason: format!(
-                    "range {start}..{} exceeds {} elements",
-                    start + len,
-                    self.len()
-                ),
+                reason: format!("range {start}..{} exceeds {} elements", start + len, self.len()),
             });
         }
         let es = self.dtype.size();
         Ok(TensorRange {
-            buffer: self.buffer.clone(),
+            storage: self.storage.clone(),
             offset: self.offset + start as u64 * es,
             size: (len as u64 * es).max(4),
             name: self.name.to_string(),
@@ -222,17 +250,11 @@ impl Tensor {
     }
     /// Bound for reading.
     pub fn read(&self) -> Bound {
-        Bound {
-            range: self.range(),
-            access: Access::Read,
-        }
+        Bound { range: self.range(), access: Access::Read }
     }
     /// Bound for writing.
     pub fn write(&self) -> Bound {
-        Bound {
-            range: self.range(),
-            access: Access::Write,
-        }
+        Bound { range: self.range(), access: Access::Write }
     }
 
     /// Splits the outer dimension into chunks whose bytes fit in `max_bytes` (normally
@@ -243,14 +265,13 @@ impl Tensor {
         if inner_bytes > max_bytes {
             return Err(EngineError::Tensor {
                 tensor: self.name.to_string(),
-                reason: format!("one slice along the outer dimension is {inner_bytes} bytes, more than the {max_bytes} one binding may cover"),
+                reason: format!(
+                    "one slice along the outer dimension is {inner_bytes} bytes, more than the {max_bytes} one binding may cover"
+                ),
             });
         }
         let per = (max_bytes / inner_bytes.max(1)).max(1) as usize;
-        Ok((0..outer)
-            .step_by(per)
-            .map(|s| (s, per.min(outer - s)))
-            .collect())
+        Ok((0..outer).step_by(per).map(|s| (s, per.min(outer - s))).collect())
     }
 
     /// Uploads raw bytes (exactly `self.bytes()` of them).
@@ -264,20 +285,12 @@ impl Tensor {
         if data.is_empty() {
             return Ok(());
         }
-        let staging = Buffer::new(
-            device,
-            &format!("{}.staging", self.name),
-            data.len() as u64,
-            MemoryKind::Upload,
-        )?;
+        let staging = Buffer::new(device, &format!("{}.staging", self.name), data.len() as u64, MemoryKind::Upload)?;
         staging.write_mapped(0, data)?;
-        let (dst, off, size) = (self.buffer.raw, self.offset, data.len() as u64);
+        let (buf, off) = self.resolved()?;
+        let (dst, size) = (buf.raw, data.len() as u64);
         one_shot(device, &format!("upload of '{}'", self.name), |cb| {
-            let region = [vk::BufferCopy {
-                src_offset: 0,
-                dst_offset: off,
-                size,
-            }];
+            let region = [vk::BufferCopy { src_offset: 0, dst_offset: off, size }];
             // SAFETY: both buffers are alive and large enough.
             unsafe { device.raw.cmd_copy_buffer(cb, staging.raw, dst, &region) };
         })
@@ -290,19 +303,11 @@ impl Tensor {
         if n == 0 {
             return Ok(out);
         }
-        let staging = Buffer::new(
-            device,
-            &format!("{}.readback", self.name),
-            n,
-            MemoryKind::Readback,
-        )?;
-        let (src, off) = (self.buffer.raw, self.offset);
+        let staging = Buffer::new(device, &format!("{}.readback", self.name), n, MemoryKind::Readback)?;
+        let (buf, off) = self.resolved()?;
+        let src = buf.raw;
         one_shot(device, &format!("download of '{}'", self.name), |cb| {
-            let region = [vk::BufferCopy {
-                src_offset: off,
-                dst_offset: 0,
-                size: n,
-            }];
+            let region = [vk::BufferCopy { src_offset: off, dst_offset: 0, size: n }];
             // SAFETY: both buffers are alive and large enough.
             unsafe { device.raw.cmd_copy_buffer(cb, src, staging.raw, &region) };
         })?;
@@ -319,10 +324,7 @@ impl Tensor {
                 let h: Vec<half::f16> = data.iter().map(|&x| half::f16::from_f32(x)).collect();
                 self.upload_bytes(device, bytemuck::cast_slice(&h))
             }
-            DType::U32 => Err(EngineError::Tensor {
-                tensor: self.name.to_string(),
-                reason: "f32 upload into a u32 tensor".into(),
-            }),
+            DType::U32 => Err(EngineError::Tensor { tensor: self.name.to_string(), reason: "f32 upload into a u32 tensor".into() }),
         }
     }
 
@@ -331,14 +333,8 @@ impl Tensor {
         let b = self.download_bytes(device)?;
         match self.dtype {
             DType::F32 => Ok(bytemuck::pod_collect_to_vec(&b)),
-            DType::F16 => Ok(bytemuck::pod_collect_to_vec::<u8, half::f16>(&b)
-                .iter()
-                .map(|h| h.to_f32())
-                .collect()),
-            DType::U32 => Err(EngineError::Tensor {
-                tensor: self.name.to_string(),
-                reason: "f32 download of a u32 tensor".into(),
-            }),
+            DType::F16 => Ok(bytemuck::pod_collect_to_vec::<u8, half::f16>(&b).iter().map(|h| h.to_f32()).collect()),
+            DType::U32 => Err(EngineError::Tensor { tensor: self.name.to_string(), reason: "f32 download of a u32 tensor".into() }),
         }
     }
 
@@ -346,10 +342,7 @@ impl Tensor {
     pub fn upload_u32(&self, device: &Device, data: &[u32]) -> Result<()> {
         self.check_len(data.len())?;
         if self.dtype != DType::U32 {
-            return Err(EngineError::Tensor {
-                tensor: self.name.to_string(),
-                reason: "u32 upload into a float tensor".into(),
-            });
+            return Err(EngineError::Tensor { tensor: self.name.to_string(), reason: "u32 upload into a float tensor".into() });
         }
         self.upload_bytes(device, bytemuck::cast_slice(data))
     }
@@ -362,7 +355,8 @@ impl Tensor {
     /// Reads a host-visible ([`Tensor::new_readback`]) tensor without a transfer.
     pub fn read_mapped_f32(&self) -> Result<Vec<f32>> {
         let mut b = vec![0u8; self.bytes() as usize];
-        self.buffer.read_mapped(self.offset, &mut b)?;
+        let (buf, off) = self.resolved()?;
+        buf.read_mapped(off, &mut b)?;
         Ok(bytemuck::pod_collect_to_vec(&b))
     }
 
@@ -370,11 +364,7 @@ impl Tensor {
         if n != self.len() {
             return Err(EngineError::Tensor {
                 tensor: self.name.to_string(),
-                reason: format!(
-                    "{n} values for {} elements (shape {:?})",
-                    self.len(),
-                    self.shape
-                ),
+                reason: format!("{n} values for {} elements (shape {:?})", self.len(), self.shape),
             });
         }
         Ok(())

@@ -12,23 +12,16 @@ fn main() {
         "arm" => "arm",
         other => other,
     };
-    let mut dirs = vec![
-        format!("/usr/lib/{debian_arch}-linux-gnu"),
-        "/usr/lib64".into(),
-        "/usr/lib".into(),
-    ];
+    let mut dirs = vec![format!("/usr/lib/{debian_arch}-linux-gnu"), "/usr/lib64".into(), "/usr/lib".into()];
     if let Ok(d) = std::env::var("SHADERC_LIB_DIR") {
         dirs.insert(0, d);
     }
-    let dir = dirs
-        .iter()
-        .find(|d| Path::new(d).join("libglslang.a").exists())
-        .unwrap_or_else(|| {
-            panic!(
-                "static glslang not found in {dirs:?}: install Debian's `glslang-dev`, \
+    let dir = dirs.iter().find(|d| Path::new(d).join("libglslang.a").exists()).unwrap_or_else(|| {
+        panic!(
+            "static glslang not found in {dirs:?}: install Debian's `glslang-dev`, \
                  `libshaderc-dev` and `spirv-tools` (scripts/setup.sh does this)"
-            )
-        });
+        )
+    });
     println!("cargo:rustc-link-search=native={dir}");
     // Order matters for static archives: users before providers.
     for lib in [

@@ -20,10 +20,7 @@ pub struct Shader {
 impl Shader {
     /// SPIR-V as words (copied: `include_bytes!` gives no alignment guarantee).
     pub fn words(&self) -> Vec<u32> {
-        self.spirv
-            .chunks_exact(4)
-            .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect()
+        self.spirv.chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
     }
 }
 
@@ -31,7 +28,5 @@ include!(concat!(env!("OUT_DIR"), "/shaders.rs"));
 
 /// Finds a shader by name and variant.
 pub fn find(name: &str, variant: &str) -> Option<&'static Shader> {
-    SHADERS
-        .iter()
-        .find(|s| s.name == name && s.variant == variant)
+    SHADERS.iter().find(|s| s.name == name && s.variant == variant)
 }

@@ -20,19 +20,12 @@ pub fn fill(g: &mut Graph, name: &str, out: &Tensor, value: f32) -> Result<()> {
     let max = max_binding_elems(&dev, out.dtype(), 1);
     for (ci, start) in (0..n.max(1)).step_by(max).enumerate() {
         let len = max.min(n - start.min(n));
-        let nm = if n > max {
-            format!("{name}.{ci}")
-        } else {
-            name.to_string()
-        };
+        let nm = if n > max { format!("{name}.{ci}") } else { name.to_string() };
         g.dispatch(
             &nm,
             &k,
             groups_1d((len as u64).div_ceil(WG)),
-            &FillPush {
-                n: len as u32,
-                value,
-            },
+            &FillPush { n: len as u32, value },
             &[("out_", bound_w(out, start, len)?)],
         )?;
     }
@@ -40,16 +33,10 @@ pub fn fill(g: &mut Graph, name: &str, out: &Tensor, value: f32) -> Result<()> {
 }
 
 fn bound_r(t: &Tensor, start: usize, len: usize) -> Result<dstyle_engine::Bound> {
-    Ok(dstyle_engine::Bound {
-        range: t.elem_range(start, len)?,
-        access: dstyle_engine::Access::Read,
-    })
+    Ok(dstyle_engine::Bound { range: t.elem_range(start, len)?, access: dstyle_engine::Access::Read })
 }
 fn bound_w(t: &Tensor, start: usize, len: usize) -> Result<dstyle_engine::Bound> {
-    Ok(dstyle_engine::Bound {
-        range: t.elem_range(start, len)?,
-        access: dstyle_engine::Access::Write,
-    })
+    Ok(dstyle_engine::Bound { range: t.elem_range(start, len)?, access: dstyle_engine::Access::Write })
 }
 
 /// `dst = src` (same dtype and element count): a transfer node.
@@ -58,12 +45,7 @@ pub fn copy(g: &mut Graph, name: &str, src: &Tensor, dst: &Tensor) -> Result<()>
     if src.len() != dst.len() {
         return Err(EngineError::Tensor {
             tensor: dst.name().into(),
-            reason: format!(
-                "copy of {} elements from '{}' into {}",
-                src.len(),
-                src.name(),
-                dst.len()
-            ),
+            reason: format!("copy of {} elements from '{}' into {}", src.len(), src.name(), dst.len()),
         });
     }
     g.copy(name, src.range(), dst.range())
@@ -87,25 +69,13 @@ pub struct Strided4 {
 impl Strided4 {
     /// Contiguous row-major strides of a shape.
     pub fn contiguous(shape: [usize; 4]) -> [usize; 4] {
-        [
-            shape[1] * shape[2] * shape[3],
-            shape[2] * shape[3],
-            shape[3],
-            1,
-        ]
+        [shape[1] * shape[2] * shape[3], shape[2] * shape[3], shape[3], 1]
     }
     fn extent(&self, stride: &[usize; 4], offset: usize) -> usize {
         if self.shape.contains(&0) {
             return 0;
         }
-        offset
-            + self
-                .shape
-                .iter()
-                .zip(stride)
-                .map(|(s, st)| (s - 1) * st)
-                .sum::<usize>()
-            + 1
+        offset + self.shape.iter().zip(stride).map(|(s, st)| (s - 1) * st).sum::<usize>() + 1
     }
 }
 
@@ -121,13 +91,7 @@ struct CopyPush {
 }
 
 /// Strided copy (layout conversions, slices): `dst[o_d + Σ i·sd] = src[o_s + Σ i·ss]`.
-pub fn copy_strided(
-    g: &mut Graph,
-    name: &str,
-    src: &Tensor,
-    dst: &Tensor,
-    s: &Strided4,
-) -> Result<()> {
+pub fn copy_strided(g: &mut Graph, name: &str, src: &Tensor, dst: &Tensor, s: &Strided4) -> Result<()> {
     same_dtype(&[src, dst])?;
     let dev = g.device().clone();
     if s.extent(&s.src_stride, s.src_offset) > src.len() {
@@ -153,13 +117,7 @@ pub fn copy_strided(
         dst_offset: s.dst_offset as u32,
         n: n as u32,
     };
-    g.dispatch(
-        name,
-        &k,
-        groups_1d((n as u64).div_ceil(WG)),
-        &push,
-        &[("in_", src.read()), ("out_", dst.write())],
-    )
+    g.dispatch(name, &k, groups_1d((n as u64).div_ceil(WG)), &push, &[("in_", src.read()), ("out_", dst.write())])
 }
 
 #[repr(C)]
@@ -171,14 +129,7 @@ struct UnaryPush {
 }
 
 /// `out = alpha * a + beta` (scale and shift).
-pub fn scale(
-    g: &mut Graph,
-    name: &str,
-    a: &Tensor,
-    out: &Tensor,
-    alpha: f32,
-    beta: f32,
-) -> Result<()> {
+pub fn scale(g: &mut Graph, name: &str, a: &Tensor, out: &Tensor, alpha: f32, beta: f32) -> Result<()> {
     same_dtype(&[a, out])?;
     same_len(a, out)?;
     let dev = g.device().clone();
@@ -187,24 +138,13 @@ pub fn scale(
     let max = max_binding_elems(&dev, a.dtype(), 1);
     for (ci, start) in (0..n.max(1)).step_by(max).enumerate() {
         let len = max.min(n - start.min(n));
-        let nm = if n > max {
-            format!("{name}.{ci}")
-        } else {
-            name.to_string()
-        };
+        let nm = if n > max { format!("{name}.{ci}") } else { name.to_string() };
         g.dispatch(
             &nm,
             &k,
             groups_1d((len as u64).div_ceil(WG)),
-            &UnaryPush {
-                n: len as u32,
-                alpha,
-                beta,
-            },
-            &[
-                ("a", bound_r(a, start, len)?),
-                ("out_", bound_w(out, start, len)?),
-            ],
+            &UnaryPush { n: len as u32, alpha, beta },
+            &[("a", bound_r(a, start, len)?), ("out_", bound_w(out, start, len)?)],
         )?;
     }
     Ok(())
@@ -263,10 +203,7 @@ pub fn binary(
 ) -> Result<()> {
     same_dtype(&[a, b, out])?;
     same_len(a, out)?;
-    let bc = bc.unwrap_or(Broadcast {
-        len: a.len(),
-        div: 1,
-    });
+    let bc = bc.unwrap_or(Broadcast { len: a.len(), div: 1 });
     if bc.len != b.len() || bc.len == 0 && a.len() > 0 || bc.div == 0 {
         return Err(EngineError::Tensor {
             tensor: b.name().into(),
@@ -285,39 +222,20 @@ pub fn binary(
         BinaryOp::AddScaled => 0,
         BinaryOp::Mul => 1,
     };
-    let k = dev.kernel(
-        "core/binary",
-        variant_for(&dev, a)?,
-        &[("OP", Spec::U32(opc))],
-    )?;
+    let k = dev.kernel("core/binary", variant_for(&dev, a)?, &[("OP", Spec::U32(opc))])?;
     let n = a.len();
     let period = if broadcast { bc.len * bc.div } else { 1 };
     let max = max_binding_elems(&dev, a.dtype(), period);
     if max == 0 {
-        return Err(EngineError::Tensor {
-            tensor: b.name().into(),
-            reason: "broadcast period exceeds one binding's range".into(),
-        });
+        return Err(EngineError::Tensor { tensor: b.name().into(), reason: "broadcast period exceeds one binding's range".into() });
     }
     for (ci, start) in (0..n.max(1)).step_by(max).enumerate() {
         let len = max.min(n - start.min(n));
-        let nm = if n > max {
-            format!("{name}.{ci}")
-        } else {
-            name.to_string()
-        };
-        let bb = if broadcast {
-            b.read()
-        } else {
-            bound_r(b, start, len)?
-        };
+        let nm = if n > max { format!("{name}.{ci}") } else { name.to_string() };
+        let bb = if broadcast { b.read() } else { bound_r(b, start, len)? };
         let push = BinaryPush {
             n: len as u32,
-            b_len: if broadcast {
-                bc.len as u32
-            } else {
-                len.max(1) as u32
-            },
+            b_len: if broadcast { bc.len as u32 } else { len.max(1) as u32 },
             b_div: bc.div as u32,
             alpha,
             beta,
@@ -327,11 +245,7 @@ pub fn binary(
             &k,
             groups_1d((len as u64).div_ceil(WG)),
             &push,
-            &[
-                ("a", bound_r(a, start, len)?),
-                ("b", bb),
-                ("out_", bound_w(out, start, len)?),
-            ],
+            &[("a", bound_r(a, start, len)?), ("b", bb), ("out_", bound_w(out, start, len)?)],
         )?;
     }
     Ok(())

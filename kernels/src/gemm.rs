@@ -74,15 +74,7 @@ impl Gemm {
     pub fn flops(&self) -> f64 {
         2.0 * self.m as f64 * self.n as f64 * self.k as f64 * self.batch as f64
     }
-    fn check(
-        &self,
-        t: &Tensor,
-        rows: usize,
-        cols: usize,
-        ld: usize,
-        stride: usize,
-        what: &str,
-    ) -> Result<()> {
+    fn check(&self, t: &Tensor, rows: usize, cols: usize, ld: usize, stride: usize, what: &str) -> Result<()> {
         if rows == 0 || cols == 0 || self.batch == 0 {
             return Ok(());
         }
@@ -96,10 +88,7 @@ impl Gemm {
         if need > t.len() {
             return Err(EngineError::Tensor {
                 tensor: t.name().into(),
-                reason: format!(
-                    "{what} of {self:?} needs {need} elements, the tensor has {}",
-                    t.len()
-                ),
+                reason: format!("{what} of {self:?} needs {need} elements, the tensor has {}", t.len()),
             });
         }
         Ok(())
@@ -129,9 +118,7 @@ impl GemmPath {
             17..=32 => 2,
             _ => 1,
         };
-        let nsub = (128 / sg)
-            .clamp(1, 16)
-            .min(device.info().max_workgroup_invocations / sg);
+        let nsub = (128 / sg).clamp(1, 16).min(device.info().max_workgroup_invocations / sg);
         let nsub = if sg <= 8 { 8 } else { nsub };
         GemmPath { sg, nsub, tn }
     }
@@ -155,39 +142,16 @@ struct GemmPush {
 
 impl Gemm {
     /// Adds the GEMM to the graph.
-    pub fn record(
-        &self,
-        g: &mut Graph,
-        name: &str,
-        a: &Tensor,
-        b: &Tensor,
-        c: &Tensor,
-    ) -> Result<()> {
+    pub fn record(&self, g: &mut Graph, name: &str, a: &Tensor, b: &Tensor, c: &Tensor) -> Result<()> {
         let path = GemmPath::for_device(g.device());
         self.record_with(g, name, a, b, c, path)
     }
 
     /// Adds the GEMM with an explicit path (benchmarks and variant tests).
-    pub fn record_with(
-        &self,
-        g: &mut Graph,
-        name: &str,
-        a: &Tensor,
-        b: &Tensor,
-        c: &Tensor,
-        path: GemmPath,
-    ) -> Result<()> {
+    pub fn record_with(&self, g: &mut Graph, name: &str, a: &Tensor, b: &Tensor, c: &Tensor, path: GemmPath) -> Result<()> {
         same_dtype(&[a, b, c])?;
-        let (ar, ac) = if self.trans_a {
-            (self.k, self.m)
-        } else {
-            (self.m, self.k)
-        };
-        let (br, bcn) = if self.trans_b {
-            (self.n, self.k)
-        } else {
-            (self.k, self.n)
-        };
+        let (ar, ac) = if self.trans_a { (self.k, self.m) } else { (self.m, self.k) };
+        let (br, bcn) = if self.trans_b { (self.n, self.k) } else { (self.k, self.n) };
         self.check(a, ar, ac, self.lda, self.stride_a, "A")?;
         self.check(b, br, bcn, self.ldb, self.stride_b, "B")?;
         self.check(c, self.m, self.n, self.ldc, self.stride_c, "C")?;
@@ -195,10 +159,7 @@ impl Gemm {
         if self.batch > dev.info().max_workgroup_count[2] as usize {
             return Err(EngineError::Tensor {
                 tensor: c.name().into(),
-                reason: format!(
-                    "batch {} exceeds the device's z workgroup limit",
-                    self.batch
-                ),
+                reason: format!("batch {} exceeds the device's z workgroup limit", self.batch),
             });
         }
         let spec = [
@@ -225,12 +186,6 @@ impl Gemm {
         };
         let gx = self.n.div_ceil((path.sg * path.tn) as usize) as u32;
         let gy = self.m.div_ceil((path.sg * path.nsub) as usize) as u32;
-        g.dispatch(
-            name,
-            &k,
-            [gx, gy, self.batch as u32],
-            &push,
-            &[("a", a.read()), ("b", b.read()), ("c", c.write())],
-        )
+        g.dispatch(name, &k, [gx, gy, self.batch as u32], &push, &[("a", a.read()), ("b", b.read()), ("c", c.write())])
     }
 }

@@ -23,10 +23,7 @@ pub fn device() -> &'static Device {
 /// Fails the test if the validation layer reported any error so far in this binary.
 pub fn assert_no_validation_errors() {
     let d = device();
-    assert!(
-        d.validation_enabled(),
-        "the validation layer must be on in tests"
-    );
+    assert!(d.validation_enabled(), "the validation layer must be on in tests");
     let n = d.validation().error_count();
     assert_eq!(n, 0, "validation errors: {:#?}", d.validation().messages());
 }
@@ -71,11 +68,7 @@ pub fn nmse(got: &[f32], want: &[f64]) -> f64 {
     if let Some(i) = got.iter().position(|v| v.is_nan()) {
         panic!("NaN at element {i} of {}", got.len());
     }
-    let num: f64 = got
-        .iter()
-        .zip(want)
-        .map(|(&g, &w)| (g as f64 - w).powi(2))
-        .sum();
+    let num: f64 = got.iter().zip(want).map(|(&g, &w)| (g as f64 - w).powi(2)).sum();
     let den: f64 = want.iter().map(|w| w * w).sum();
     num / den.max(1e-30)
 }
@@ -112,18 +105,11 @@ impl Guarded {
         let d = device();
         let n: usize = shape.iter().product();
         let guard = GUARD * 4 / dtype.size() as usize;
-        let whole =
-            Tensor::new(d, &format!("{name}.guarded"), &[guard + n + guard], dtype).unwrap();
+        let whole = Tensor::new(d, &format!("{name}.guarded"), &[guard + n + guard], dtype).unwrap();
         let t = whole.view(name, guard, shape).unwrap();
         let poison: Vec<u8> = match dtype {
-            DType::F16 => std::iter::repeat([0x5Au8, 0x7E])
-                .take(whole.len())
-                .flatten()
-                .collect(),
-            _ => std::iter::repeat([0xA5u8, 0xA5, 0xA5, 0x7F])
-                .take(whole.len())
-                .flatten()
-                .collect(),
+            DType::F16 => std::iter::repeat([0x5Au8, 0x7E]).take(whole.len()).flatten().collect(),
+            _ => std::iter::repeat([0xA5u8, 0xA5, 0xA5, 0x7F]).take(whole.len()).flatten().collect(),
         };
         whole.upload_bytes(d, &poison).unwrap();
         Guarded { whole, t, poison }
@@ -135,18 +121,8 @@ impl Guarded {
         let es = self.whole.dtype().size() as usize;
         let g = (self.whole.len() - self.t.len()) / 2 * es;
         let end = b.len() - g;
-        assert_eq!(
-            &b[..g],
-            &self.poison[..g],
-            "'{}': guard before the tensor was overwritten",
-            self.t.name()
-        );
-        assert_eq!(
-            &b[end..],
-            &self.poison[end..],
-            "'{}': guard after the tensor was overwritten",
-            self.t.name()
-        );
+        assert_eq!(&b[..g], &self.poison[..g], "'{}': guard before the tensor was overwritten", self.t.name());
+        assert_eq!(&b[end..], &self.poison[end..], "'{}': guard after the tensor was overwritten", self.t.name());
     }
 
     /// Downloads the tensor as f32.

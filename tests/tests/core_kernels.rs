@@ -33,7 +33,9 @@ fn tol(dtype: DType) -> f64 {
 fn fill_odd_sizes_and_more_than_65535_workgroups() {
     let d = device();
     // 65,535 × 256 + 17 elements need a 2-D grid of workgroups.
-    for &(n, dtype) in &[(1usize, DType::F32), (7, DType::F16), (1000, DType::F32), (65_535 * 256 + 17, DType::F32), (65_535 * 256 + 3, DType::F16)] {
+    for &(n, dtype) in
+        &[(1usize, DType::F32), (7, DType::F16), (1000, DType::F32), (65_535 * 256 + 17, DType::F32), (65_535 * 256 + 3, DType::F16)]
+    {
         let out = Guarded::new("fill.out", &[n], dtype);
         let mut g = Graph::new(d, "fill");
         core::fill(&mut g, "fill", &out.t, -2.5).unwrap();
@@ -66,7 +68,13 @@ fn strided_copy_transposes() {
     let src = Tensor::new(d, "copy.small", &[4], DType::F32).unwrap();
     let dst = Tensor::new(d, "copy.dst2", &[4], DType::F32).unwrap();
     let mut g = Graph::new(d, "copy.bad");
-    let s = Strided4 { shape: [1, 1, 2, 3], src_stride: Strided4::contiguous([1, 1, 2, 3]), dst_stride: [0, 0, 0, 0], src_offset: 0, dst_offset: 0 };
+    let s = Strided4 {
+        shape: [1, 1, 2, 3],
+        src_stride: Strided4::contiguous([1, 1, 2, 3]),
+        dst_stride: [0, 0, 0, 0],
+        src_offset: 0,
+        dst_offset: 0,
+    };
     let e = core::copy_strided(&mut g, "copy.bad", &src, &dst, &s).unwrap_err().to_string();
     assert!(e.contains("copy.small") && e.contains("exceeds"), "{e}");
     assert_no_validation_errors();
@@ -120,7 +128,9 @@ fn broadcast_bias_per_channel() {
     let want: Vec<f64> = (0..x.len()).map(|i| x[i] as f64 + bias[(i / hw) % c] as f64).collect();
     assert_nmse("bias", &out.get(), &want, 1e-12);
     let mut g = Graph::new(d, "broadcast.bad");
-    let e = core::binary(&mut g, "bc.bad", BinaryOp::AddScaled, &tx, &tb, &out.t, 1.0, 1.0, Some(Broadcast { len: 4, div: hw })).unwrap_err().to_string();
+    let e = core::binary(&mut g, "bc.bad", BinaryOp::AddScaled, &tx, &tb, &out.t, 1.0, 1.0, Some(Broadcast { len: 4, div: hw }))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("bc.bias"), "{e}");
     assert_no_validation_errors();
 }

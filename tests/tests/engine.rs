@@ -1,8 +1,6 @@
 //! The engine: device, tensors, binding checks, the recorder's barriers, replays,
 //! timeline timeouts, profiling, large tensors and the embedding path.
-use dstyle_engine::{
-    vk, DType, Device, DeviceOptions, EngineError, ExternalDevice, Features, Graph, Spec, Tensor,
-};
+use dstyle_engine::{vk, DType, Device, DeviceOptions, EngineError, ExternalDevice, Features, Graph, Spec, Tensor};
 use dstyle_kernels::core::{fill, scale};
 use dstyle_tests::{assert_no_validation_errors, device, Guarded};
 use std::time::Duration;
@@ -11,16 +9,10 @@ use std::time::Duration;
 fn device_reports_limits_that_kernels_rely_on() {
     let d = device();
     let i = d.info();
-    assert!(
-        i.subgroup_size >= 1 && i.subgroup_size.is_power_of_two(),
-        "{i:?}"
-    );
+    assert!(i.subgroup_size >= 1 && i.subgroup_size.is_power_of_two(), "{i:?}");
     assert!(i.max_storage_buffer_range >= 1 << 27, "{i:?}");
     assert!(i.max_workgroup_invocations >= 256);
-    assert!(
-        d.features().storage_f16,
-        "f16 storage expected on lavapipe/NVIDIA"
-    );
+    assert!(d.features().storage_f16, "f16 storage expected on lavapipe/NVIDIA");
     assert_no_validation_errors();
 }
 
@@ -33,11 +25,7 @@ fn upload_download_roundtrip_f32_f16_u32() {
     assert_eq!(t.download_f32(d).unwrap(), data);
     let h = Tensor::new(d, "rt.f16", &[1001], DType::F16).unwrap();
     h.upload_f32(d, &data).unwrap();
-    assert_eq!(
-        h.download_f32(d).unwrap(),
-        data,
-        "these values are exact in f16"
-    );
+    assert_eq!(h.download_f32(d).unwrap(), data, "these values are exact in f16");
     let u = Tensor::new(d, "rt.u32", &[3], DType::U32).unwrap();
     u.upload_u32(d, &[1, u32::MAX, 7]).unwrap();
     assert_eq!(u.download_u32(d).unwrap(), vec![1, u32::MAX, 7]);
@@ -86,9 +74,7 @@ fn independent_nodes_get_no_barriers() {
     exec.run().unwrap();
     let got = out.download_f32(d).unwrap();
     for i in 0..10 {
-        assert!(got[i * 64..(i + 1) * 64]
-            .iter()
-            .all(|&v| v == 2.0 * i as f32));
+        assert!(got[i * 64..(i + 1) * 64].iter().all(|&v| v == 2.0 * i as f32));
     }
     assert_no_validation_errors();
 }
@@ -124,9 +110,7 @@ fn graph_replayed_100_times_without_rerecording() {
 fn timeline_wait_that_times_out_is_reported() {
     let d = device();
     let never = d.last_submitted() + 1_000_000;
-    let err = d
-        .wait_value(never, Duration::from_millis(20), "a value nobody signals")
-        .unwrap_err();
+    let err = d.wait_value(never, Duration::from_millis(20), "a value nobody signals").unwrap_err();
     match &err {
         EngineError::Timeout { waited_ms, what } => {
             assert_eq!(*waited_ms, 20);
@@ -151,79 +135,21 @@ fn bindings_are_checked_by_name_access_and_push_size() {
         alpha: f32,
         beta: f32,
     }
-    let p = P {
-        n: 8,
-        alpha: 1.0,
-        beta: 0.0,
-    };
+    let p = P { n: 8, alpha: 1.0, beta: 0.0 };
     let mut g = Graph::new(d, "bind");
-    let e = g
-        .dispatch(
-            "node.x",
-            &k,
-            [1, 1, 1],
-            &p,
-            &[("a", a.read()), ("wrong", o.write())],
-        )
-        .unwrap_err()
-        .to_string();
-    assert!(
-        e.contains("node.x") && e.contains("core/unary") && e.contains("no binding 'wrong'"),
-        "{e}"
-    );
-    let e = g
-        .dispatch(
-            "node.y",
-            &k,
-            [1, 1, 1],
-            &p,
-            &[("a", a.read()), ("out_", o.read())],
-        )
-        .unwrap_err()
-        .to_string();
-    assert!(
-        e.contains("declared read-only but the shader may write"),
-        "{e}"
-    );
-    let e = g
-        .dispatch(
-            "node.z",
-            &k,
-            [1, 1, 1],
-            &p,
-            &[("a", a.write()), ("out_", o.write())],
-        )
-        .unwrap_err()
-        .to_string();
+    let e = g.dispatch("node.x", &k, [1, 1, 1], &p, &[("a", a.read()), ("wrong", o.write())]).unwrap_err().to_string();
+    assert!(e.contains("node.x") && e.contains("core/unary") && e.contains("no binding 'wrong'"), "{e}");
+    let e = g.dispatch("node.y", &k, [1, 1, 1], &p, &[("a", a.read()), ("out_", o.read())]).unwrap_err().to_string();
+    assert!(e.contains("declared read-only but the shader may write"), "{e}");
+    let e = g.dispatch("node.z", &k, [1, 1, 1], &p, &[("a", a.write()), ("out_", o.write())]).unwrap_err().to_string();
     assert!(e.contains("shader declares it readonly"), "{e}");
-    let e = g
-        .dispatch(
-            "node.w",
-            &k,
-            [1, 1, 1],
-            &[1u32, 2],
-            &[("a", a.read()), ("out_", o.write())],
-        )
-        .unwrap_err()
-        .to_string();
-    assert!(
-        e.contains("push constants are 8 bytes, the shader's block is 12"),
-        "{e}"
-    );
-    let e = g
-        .dispatch("node.v", &k, [1, 1, 1], &p, &[("a", a.read())])
-        .unwrap_err()
-        .to_string();
+    let e = g.dispatch("node.w", &k, [1, 1, 1], &[1u32, 2], &[("a", a.read()), ("out_", o.write())]).unwrap_err().to_string();
+    assert!(e.contains("push constants are 8 bytes, the shader's block is 12"), "{e}");
+    let e = g.dispatch("node.v", &k, [1, 1, 1], &p, &[("a", a.read())]).unwrap_err().to_string();
     assert!(e.contains("binding 'out_' is not given"), "{e}");
-    let e = d
-        .kernel("core/reduce", "", &[("NOPE", Spec::U32(1))])
-        .unwrap_err()
-        .to_string();
+    let e = d.kernel("core/reduce", "", &[("NOPE", Spec::U32(1))]).unwrap_err().to_string();
     assert!(e.contains("no specialization constant 'NOPE'"), "{e}");
-    let e = d
-        .kernel("core/nonexistent", "", &[])
-        .unwrap_err()
-        .to_string();
+    let e = d.kernel("core/nonexistent", "", &[]).unwrap_err().to_string();
     assert!(e.contains("not embedded"), "{e}");
     assert!(g.is_empty());
     assert_no_validation_errors();
@@ -241,20 +167,8 @@ fn tensor_larger_than_one_binding_range() {
     fill(&mut g, "big.fill", &t, 3.0).unwrap();
     assert!(g.len() >= 2, "the fill must be split");
     let k = d.kernel("core/fill", "", &[]).unwrap();
-    let e = g
-        .dispatch(
-            "big.whole",
-            &k,
-            [1, 1, 1],
-            &[n as u32, 0u32],
-            &[("out_", t.write())],
-        )
-        .unwrap_err()
-        .to_string();
-    assert!(
-        e.contains("'big'") && e.contains("maxStorageBufferRange"),
-        "{e}"
-    );
+    let e = g.dispatch("big.whole", &k, [1, 1, 1], &[n as u32, 0u32], &[("out_", t.write())]).unwrap_err().to_string();
+    assert!(e.contains("'big'") && e.contains("maxStorageBufferRange"), "{e}");
     g.build().unwrap().run().unwrap();
     let got = t.download_f32(d).unwrap();
     assert!(got.iter().all(|&v| v == 3.0));
@@ -263,17 +177,10 @@ fn tensor_larger_than_one_binding_range() {
 
 #[test]
 fn device_selector_errors_list_the_devices() {
-    let e = Device::new(&DeviceOptions {
-        selector: Some("no-such-gpu-xyz".into()),
-        validation: Some(false),
-        ..Default::default()
-    })
-    .unwrap_err()
-    .to_string();
-    assert!(
-        e.contains("no-such-gpu-xyz") && e.contains("available: 0:"),
-        "{e}"
-    );
+    let e = Device::new(&DeviceOptions { selector: Some("no-such-gpu-xyz".into()), validation: Some(false), ..Default::default() })
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("no-such-gpu-xyz") && e.contains("available: 0:"), "{e}");
 }
 
 #[test]
@@ -293,31 +200,19 @@ fn engine_on_a_host_owned_device() {
     unsafe {
         let entry = ash::Entry::load().unwrap();
         let app = vk::ApplicationInfo::default().api_version(vk::API_VERSION_1_3);
-        let instance = entry
-            .create_instance(
-                &vk::InstanceCreateInfo::default().application_info(&app),
-                None,
-            )
-            .unwrap();
+        let instance = entry.create_instance(&vk::InstanceCreateInfo::default().application_info(&app), None).unwrap();
         let pd = instance.enumerate_physical_devices().unwrap()[0];
         let family = instance
             .get_physical_device_queue_family_properties(pd)
             .iter()
             .position(|q| q.queue_flags.contains(vk::QueueFlags::COMPUTE))
             .unwrap() as u32;
-        let mut f11 =
-            vk::PhysicalDeviceVulkan11Features::default().storage_buffer16_bit_access(true);
+        let mut f11 = vk::PhysicalDeviceVulkan11Features::default().storage_buffer16_bit_access(true);
         let mut f12 = vk::PhysicalDeviceVulkan12Features::default().timeline_semaphore(true);
         let mut f13 = vk::PhysicalDeviceVulkan13Features::default().synchronization2(true);
         let prio = [1.0];
-        let qci = [vk::DeviceQueueCreateInfo::default()
-            .queue_family_index(family)
-            .queue_priorities(&prio)];
-        let dci = vk::DeviceCreateInfo::default()
-            .queue_create_infos(&qci)
-            .push_next(&mut f11)
-            .push_next(&mut f12)
-            .push_next(&mut f13);
+        let qci = [vk::DeviceQueueCreateInfo::default().queue_family_index(family).queue_priorities(&prio)];
+        let dci = vk::DeviceCreateInfo::default().queue_create_infos(&qci).push_next(&mut f11).push_next(&mut f12).push_next(&mut f13);
         let raw = instance.create_device(pd, &dci, None).unwrap();
         let queue = raw.get_device_queue(family, 0);
         {
@@ -328,16 +223,10 @@ fn engine_on_a_host_owned_device() {
                 device: raw.clone(),
                 queue_family_index: family,
                 queue,
-                features: Features {
-                    storage_f16: true,
-                    ..Default::default()
-                },
+                features: Features { storage_f16: true, ..Default::default() },
             };
             let d = Device::from_external(ext, &DeviceOptions::default()).unwrap();
-            assert!(
-                d.features().storage_f16 && !d.features().atomic_float_add,
-                "only what the host enabled"
-            );
+            assert!(d.features().storage_f16 && !d.features().atomic_float_add, "only what the host enabled");
             let t = Tensor::new(&d, "host.t", &[33], DType::F16).unwrap();
             let mut g = Graph::new(&d, "host");
             fill(&mut g, "host.fill", &t, 1.5).unwrap();
@@ -367,25 +256,49 @@ fn guarded_tensors_catch_out_of_bounds_writes() {
 /// The validation layer really reports errors into the log the tests check.
 #[test]
 fn validation_layer_catches_an_invalid_call() {
-    let d = Device::new(&DeviceOptions {
-        validation: Some(true),
-        ..Default::default()
-    })
-    .unwrap();
+    let d = Device::new(&DeviceOptions { validation: Some(true), ..Default::default() }).unwrap();
     assert_eq!(d.validation().error_count(), 0);
     // A zero-sized buffer violates VUID-VkBufferCreateInfo-size-00912.
-    let ci = vk::BufferCreateInfo::default()
-        .size(0)
-        .usage(vk::BufferUsageFlags::STORAGE_BUFFER);
+    let ci = vk::BufferCreateInfo::default().size(0).usage(vk::BufferUsageFlags::STORAGE_BUFFER);
     // SAFETY: deliberately invalid for the layer to catch; the result is destroyed if made.
     unsafe {
         if let Ok(b) = d.raw().create_buffer(&ci, None) {
             d.raw().destroy_buffer(b, None);
         }
     }
-    assert!(
-        d.validation().error_count() > 0,
-        "the layer must report the zero-sized buffer"
-    );
+    assert!(d.validation().error_count() > 0, "the layer must report the zero-sized buffer");
     assert!(d.validation().messages().iter().any(|m| m.contains("size")));
+}
+
+/// Transients with disjoint lifetimes share memory; the answer is unchanged and the
+/// reuse is synchronised (the planner's aliasing shows up as hazards).
+#[test]
+fn planner_shares_memory_between_disjoint_lifetimes() {
+    let d = device();
+    let n = 1000;
+    let ts: Vec<Tensor> = (0..10).map(|i| Tensor::transient(d, &format!("plan.t{i}"), &[n], DType::F32)).collect();
+    let e = ts[0].download_f32(d).unwrap_err().to_string();
+    assert!(e.contains("plan.t0") && e.contains("no memory until its graph is built"), "{e}");
+    let out = Tensor::new(d, "plan.out", &[n], DType::F32).unwrap();
+    let mut g = Graph::new(d, "plan");
+    fill(&mut g, "plan.fill", &ts[0], 1.0).unwrap();
+    for i in 0..9 {
+        scale(&mut g, &format!("plan.step.{i}"), &ts[i], &ts[i + 1], 2.0, 0.0).unwrap();
+    }
+    scale(&mut g, "plan.final", &ts[9], &out, 1.0, 1.0).unwrap();
+    let exec = g.build().unwrap();
+    let m = exec.memory();
+    assert_eq!(m.transient_count, 10);
+    assert_eq!(m.transient_bytes, 10 * 4000);
+    // At most two are alive at once (t_i and t_{i+1}): two 256-byte-aligned slots.
+    assert_eq!(m.arena_bytes, 2 * 4096, "{m}");
+    assert!(m.persistent_bytes >= 4000 && m.peak_bytes() == m.persistent_bytes + m.arena_bytes);
+    exec.run().unwrap();
+    assert!(out.download_f32(d).unwrap().iter().all(|&v| v == 513.0));
+    // A transient belongs to one graph.
+    let mut g2 = Graph::new(d, "plan.again");
+    scale(&mut g2, "plan.again", &ts[0], &out, 1.0, 0.0).unwrap();
+    let e = g2.build().unwrap_err().to_string();
+    assert!(e.contains("plan.t0") && e.contains("another graph"), "{e}");
+    assert_no_validation_errors();
 }

@@ -30,20 +30,11 @@ pub fn info(_g: &Global, _a: &InfoArgs) -> anyhow::Result<()> {
             vk::api_version_minor(i.api_version),
             vk::api_version_patch(i.api_version)
         );
-        println!(
-            "  subgroup size          {} (range {}..{})",
-            i.subgroup_size, i.subgroup_size_range.0, i.subgroup_size_range.1
-        );
-        println!(
-            "  max storage range      {}",
-            mib(i.max_storage_buffer_range)
-        );
+        println!("  subgroup size          {} (range {}..{})", i.subgroup_size, i.subgroup_size_range.0, i.subgroup_size_range.1);
+        println!("  max storage range      {}", mib(i.max_storage_buffer_range));
         println!("  max allocation         {}", mib(i.max_allocation_size));
         println!("  device-local heap      {}", mib(i.device_local_heap));
-        println!(
-            "  shared memory          {} KiB",
-            i.max_shared_memory / 1024
-        );
+        println!("  shared memory          {} KiB", i.max_shared_memory / 1024);
         println!("  workgroup invocations  {}", i.max_workgroup_invocations);
         println!("  workgroup count        {:?}", i.max_workgroup_count);
         println!("  push constants         {} bytes", i.max_push_constants);
@@ -69,12 +60,7 @@ pub fn selfcheck(g: &Global, _a: &SelfcheckArgs) -> anyhow::Result<()> {
     let report = dstyle_vk::selfcheck::run(&dev)?;
     let mut failed = 0;
     for r in &report {
-        println!(
-            "  {:<40} {:<4} {}",
-            r.name,
-            if r.ok { "ok" } else { "FAIL" },
-            r.detail
-        );
+        println!("  {:<40} {:<4} {}", r.name, if r.ok { "ok" } else { "FAIL" }, r.detail);
         failed += usize::from(!r.ok);
     }
     if failed > 0 {
