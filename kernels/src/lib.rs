@@ -5,6 +5,7 @@
 //! splits work that exceeds one binding's range (`maxStorageBufferRange`) into several
 //! dispatches. Push constants are `#[repr(C)]` structs whose size the engine checks
 //! against the shader's reflected block.
+pub mod attention;
 pub mod core;
 pub mod gemm;
 pub mod reduce;

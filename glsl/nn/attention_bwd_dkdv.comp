@@ -1,0 +1,85 @@
+#version 450
+// Flash attention backward, key side (FlashAttention-2): for each key j, recompute
+// P_ij = exp(S_ij − lse_i) over query tiles from Q, K and the saved logsumexp, and
+//   dV_j = Σ_i P_ij dO_i,   dS_ij = P_ij (dO_i·V_j − D_i),   dK_j = scale · Σ_i dS_ij Q_i.
+// One key per lane (resolved once through attention_kv.glsl, which also takes the finished
+// gradient: a plain store here, a bilinear atomic scatter in the GGA variant); queries
+// come in subgroup tiles, lane c holding query c, read by broadcast. Queries with
+// lse = −∞ (every key masked) contribute nothing.
+// @variant f16: STORAGE_F16
+#extension GL_KHR_shader_subgroup_basic : require
+#extension GL_KHR_shader_subgroup_ballot : require
+#include "common.glsl"
+
+layout(constant_id = 0) const uint SG = 8;
+layout(constant_id = 1) const uint NSUB = 4;
+layout(constant_id = 2) const uint HEAD_DIM = 40;
+layout(constant_id = 3) const bool HAS_BIAS = false;
+layout(constant_id = 4) const bool CAUSAL = false;
+layout(local_size_x_id = 5) in;
+
+#define ATTN_PUSH_FIELDS uint heads; uint nq; float scale;
+#define ATTN_KV_GRAD
+#include "attention_kv.glsl"
+
+layout(binding = 0) readonly buffer Q { STORE_T v[]; } q;
+layout(binding = 1) readonly buffer DOut { STORE_T v[]; } dout;
+layout(binding = 2) readonly buffer Lse { float v[]; } lse;
+layout(binding = 3) readonly buffer Delta { float v[]; } delta;
+
+void main() {
+    uint lane = gl_SubgroupInvocationID;
+    uint bh = gl_WorkGroupID.y;
+    uint b = bh / p.heads, h = bh % p.heads;
+    uint k_first = (gl_WorkGroupID.x * NSUB + gl_SubgroupID) * SG;
+    uint kj = k_first + lane;
+
+    AttnKey key = attn_key(b, h, p.heads, kj);
+    float kbias = key.masked ? ATTN_NEG : key.bias;
+    float kr[HEAD_DIM];
+    float vr[HEAD_DIM];
+    float dk_acc[HEAD_DIM];
+    float dv_acc[HEAD_DIM];
+    for (uint d = 0u; d < HEAD_DIM; ++d) {
+        kr[d] = attn_k(key, d) * p.scale;
+        vr[d] = attn_v(key, d);
+        dk_acc[d] = 0.0;
+        dv_acc[d] = 0.0;
+    }
+
+    // Causal: query i sees key j iff j ≤ i, so this subgroup's keys need queries ≥ k_first.
+    uint qstart = CAUSAL ? (k_first / SG) * SG : 0u;
+    for (uint q0 = qstart; q0 < p.nq; q0 += SG) {
+        uint qi = q0 + lane;
+        bool q_ok = qi < p.nq;
+        uint qrow = (bh * p.nq + (q_ok ? qi : 0u)) * HEAD_DIM;
+        float qt[HEAD_DIM];
+        float dot_[HEAD_DIM];
+        for (uint d = 0u; d < HEAD_DIM; ++d) {
+            qt[d] = q_ok ? float(q.v[qrow + d]) : 0.0;
+            dot_[d] = q_ok ? float(dout.v[qrow + d]) : 0.0;
+        }
+        float lse_c = q_ok ? lse.v[bh * p.nq + qi] : ATTN_NEG;
+        float delta_c = q_ok ? delta.v[bh * p.nq + qi] : 0.0;
+        for (uint c = 0u; c < SG; ++c) {
+            float s = 0.0, dp = 0.0;
+            for (uint d = 0u; d < HEAD_DIM; ++d) {
+                s = fma(kr[d], subgroupBroadcast(qt[d], c), s);
+                dp = fma(vr[d], subgroupBroadcast(dot_[d], c), dp);
+            }
+            float lc = subgroupBroadcast(lse_c, c);
+            float dc = subgroupBroadcast(delta_c, c);
+            bool dead = !(lc > ATTN_NEG_HALF) || kbias <= ATTN_NEG_HALF || (CAUSAL && kj > q0 + c);
+            float pc = dead ? 0.0 : exp(s + kbias - lc);
+            float ds = pc * (dp - dc);
+            for (uint d = 0u; d < HEAD_DIM; ++d) {
+                dv_acc[d] = fma(pc, subgroupBroadcast(dot_[d], c), dv_acc[d]);
+                dk_acc[d] = fma(ds, subgroupBroadcast(qt[d], c), dk_acc[d]);
+            }
+        }
+    }
+    for (uint d = 0u; d < HEAD_DIM; ++d) {
+        attn_store_dk(key, d, dk_acc[d] * p.scale);
+        attn_store_dv(key, d, dv_acc[d]);
+    }
+}

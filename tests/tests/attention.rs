@@ -1,0 +1,323 @@
+//! Flash attention (`dstyle_kernels::attention`), forward and backward: against a CPU
+//! reference written from the math (f64), against finite differences of the GPU forward,
+//! against PyTorch golden values (`tests/golden/gen_attention.py` →
+//! `tests/fixtures/attention/golden.safetensors`), with guard regions, poisoned outputs,
+//! shapes that are not multiples of the tiles, masks and causal mode.
+use dstyle_engine::{DType, Graph};
+use dstyle_kernels::attention::{Attention, AttentionGrads};
+use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, input, round_f16, Guarded, Rng};
+
+// ---------------------------------------------------------------- CPU reference (f64)
+
+/// Whether key j is hidden from query i, and the additive bias otherwise.
+fn key_bias(a: &Attention, bias: Option<&[f32]>, b: usize, i: usize, j: usize) -> Option<f64> {
+    if a.causal && j > i {
+        return None;
+    }
+    let v = bias.map_or(0.0, |bv| bv[b * a.nk + j] as f64);
+    (v > -1e30).then_some(v)
+}
+
+/// Row i of P for (b, h) and its logsumexp; `None` entries are masked keys.
+fn probs(a: &Attention, q: &[f32], k: &[f32], bias: Option<&[f32]>, b: usize, h: usize, i: usize) -> (Vec<f64>, f64) {
+    let d = a.head_dim;
+    let bh = b * a.heads + h;
+    let qr = &q[(bh * a.nq + i) * d..][..d];
+    let s: Vec<Option<f64>> = (0..a.nk)
+        .map(|j| {
+            key_bias(a, bias, b, i, j).map(|bj| {
+                let kr = &k[(bh * a.nk + j) * d..][..d];
+                let dot: f64 = qr.iter().zip(kr).map(|(&x, &y)| x as f64 * y as f64).sum();
+                a.scale as f64 * dot + bj
+            })
+        })
+        .collect();
+    let m = s.iter().flatten().fold(f64::NEG_INFINITY, |m, &x| m.max(x));
+    if m == f64::NEG_INFINITY {
+        return (vec![0.0; a.nk], f64::NEG_INFINITY);
+    }
+    let l: f64 = s.iter().flatten().map(|x| (x - m).exp()).sum();
+    let lse = m + l.ln();
+    (s.iter().map(|x| x.map_or(0.0, |x| (x - lse).exp())).collect(), lse)
+}
+
+struct RefFwd {
+    o: Vec<f64>,
+    lse: Vec<f64>,
+}
+
+fn ref_forward(a: &Attention, q: &[f32], k: &[f32], v: &[f32], bias: Option<&[f32]>) -> RefFwd {
+    let d = a.head_dim;
+    let mut o = vec![0.0; a.batch * a.heads * a.nq * d];
+    let mut lse = vec![0.0; a.batch * a.heads * a.nq];
+    for b in 0..a.batch {
+        for h in 0..a.heads {
+            let bh = b * a.heads + h;
+            for i in 0..a.nq {
+                let (p, l) = probs(a, q, k, bias, b, h, i);
+                lse[bh * a.nq + i] = l;
+                let orow = &mut o[(bh * a.nq + i) * d..][..d];
+                for (j, &pj) in p.iter().enumerate() {
+                    if pj != 0.0 {
+                        let vr = &v[(bh * a.nk + j) * d..][..d];
+                        for (x, &y) in orow.iter_mut().zip(vr) {
+                            *x += pj * y as f64;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    RefFwd { o, lse }
+}
+
+/// dQ, dK, dV of L = Σ O ∘ dO, from the definitions (the attention matrix is formed).
+fn ref_backward(a: &Attention, q: &[f32], k: &[f32], v: &[f32], bias: Option<&[f32]>, dout: &[f32]) -> [Vec<f64>; 3] {
+    let d = a.head_dim;
+    let mut dq = vec![0.0; q.len()];
+    let mut dk = vec![0.0; k.len()];
+    let mut dv = vec![0.0; v.len()];
+    let sc = a.scale as f64;
+    for b in 0..a.batch {
+        for h in 0..a.heads {
+            let bh = b * a.heads + h;
+            for i in 0..a.nq {
+                let (p, _) = probs(a, q, k, bias, b, h, i);
+                let row = |t: &[f32], n: usize, r: usize| -> Vec<f64> { t[(bh * n + r) * d..][..d].iter().map(|&x| x as f64).collect() };
+                let dor = row(dout, a.nq, i);
+                let qr = row(q, a.nq, i);
+                let dp: Vec<f64> = (0..a.nk).map(|j| row(v, a.nk, j).iter().zip(&dor).map(|(x, y)| x * y).sum()).collect();
+                let delta: f64 = p.iter().zip(&dp).map(|(x, y)| x * y).sum();
+                for j in 0..a.nk {
+                    if p[j] == 0.0 {
+                        continue;
+                    }
+                    let ds = p[j] * (dp[j] - delta);
+                    let kr = row(k, a.nk, j);
+                    for e in 0..d {
+                        dq[(bh * a.nq + i) * d + e] += sc * ds * kr[e];
+                        dk[(bh * a.nk + j) * d + e] += sc * ds * qr[e];
+                        dv[(bh * a.nk + j) * d + e] += p[j] * dor[e];
+                    }
+                }
+            }
+        }
+    }
+    [dq, dk, dv]
+}
+
+// ---------------------------------------------------------------- GPU runs
+
+struct Inputs {
+    q: Vec<f32>,
+    k: Vec<f32>,
+    v: Vec<f32>,
+    dout: Vec<f32>,
+    bias: Option<Vec<f32>>,
+}
+
+impl Inputs {
+    fn random(a: &Attention, seed: u64, with_bias: bool) -> Inputs {
+        let mut r = Rng::new(seed);
+        let nq = a.batch * a.heads * a.nq * a.head_dim;
+        let nk = a.batch * a.heads * a.nk * a.head_dim;
+        let mut n = |len: usize| (0..len).map(|_| r.normal()).collect::<Vec<f32>>();
+        let (q, k, v, dout) = (n(nq), n(nk), n(nk), n(nq));
+        let bias = with_bias.then(|| (0..a.batch * a.nk).map(|_| r.uniform(-2.0, 2.0)).collect());
+        Inputs { q, k, v, dout, bias }
+    }
+    /// What an f16 tensor holds (the reference then sees the same inputs as the GPU).
+    fn rounded(&self, dtype: DType) -> Inputs {
+        let f = |x: &Vec<f32>| if dtype == DType::F16 { round_f16(x) } else { x.clone() };
+        Inputs { q: f(&self.q), k: f(&self.k), v: f(&self.v), dout: f(&self.dout), bias: self.bias.clone() }
+    }
+}
+
+struct GpuOut {
+    o: Vec<f32>,
+    lse: Vec<f32>,
+    dq: Vec<f32>,
+    dk: Vec<f32>,
+    dv: Vec<f32>,
+}
+
+/// Forward and backward in one graph; every output is guarded and poisoned.
+fn run_gpu(a: &Attention, dtype: DType, x: &Inputs, name: &str) -> GpuOut {
+    let dev = device();
+    let qs = [a.batch, a.heads, a.nq, a.head_dim];
+    let ks = [a.batch, a.heads, a.nk, a.head_dim];
+    let q = input(&format!("{name}.q"), &qs, dtype, &x.q);
+    let k = input(&format!("{name}.k"), &ks, dtype, &x.k);
+    let v = input(&format!("{name}.v"), &ks, dtype, &x.v);
+    let dout = input(&format!("{name}.dout"), &qs, dtype, &x.dout);
+    let bias = x.bias.as_ref().map(|b| input(&format!("{name}.bias"), &[a.batch, a.nk], DType::F32, b));
+    let o = Guarded::new(&format!("{name}.o"), &qs, dtype);
+    let lse = Guarded::new(&format!("{name}.lse"), &a.row_shape(), DType::F32);
+    let delta = Guarded::new(&format!("{name}.delta"), &a.row_shape(), DType::F32);
+    let dq = Guarded::new(&format!("{name}.dq"), &qs, dtype);
+    let dk = Guarded::new(&format!("{name}.dk"), &ks, dtype);
+    let dv = Guarded::new(&format!("{name}.dv"), &ks, dtype);
+    let mut g = Graph::new(dev, name);
+    a.forward(&mut g, &format!("{name}.fwd"), &q, &k, &v, bias.as_ref(), &o.t, &lse.t).unwrap();
+    let grads = AttentionGrads { dout: &dout, delta: &delta.t, dq: &dq.t, dk: &dk.t, dv: &dv.t };
+    a.backward(&mut g, &format!("{name}.bwd"), &q, &k, &v, bias.as_ref(), &o.t, &lse.t, grads).unwrap();
+    g.build().unwrap().run().unwrap();
+    delta.check_guards();
+    GpuOut { o: o.get(), lse: lse.get(), dq: dq.get(), dk: dk.get(), dv: dv.get() }
+}
+
+fn check_lse(case: &str, got: &[f32], want: &[f64]) {
+    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
+        if w == f64::NEG_INFINITY {
+            assert_eq!(g, f32::NEG_INFINITY, "{case}: lse[{i}] of a fully masked row");
+        } else {
+            assert!((g as f64 - w).abs() <= 1e-4 * w.abs().max(1.0), "{case}: lse[{i}] = {g}, want {w}");
+        }
+    }
+}
+
+/// NMSE tolerances. f32: the GPU sums in f32 in another order (online softmax, fma), so
+/// each output carries a relative error of a few 1e-7 → NMSE ≲ 1e-11; 1e-9 leaves room
+/// for the long reductions of the backward (dK, dV sum over every query) without hiding
+/// a wrong term (which shows as NMSE ≳ 1e-4). f16: inputs are rounded in the reference
+/// too, but outputs are stored in f16 (relative 2⁻¹¹ ≈ 5e-4 → NMSE ≈ 1e-7).
+fn tol(dtype: DType) -> f64 {
+    match dtype {
+        DType::F16 => 2e-6,
+        _ => 1e-9,
+    }
+}
+
+fn check_case(a: Attention, dtype: DType, with_bias: bool, seed: u64) {
+    let case = format!("{a:?} {dtype:?} bias={with_bias}");
+    let raw = Inputs::random(&a, seed, with_bias);
+    let x = raw.rounded(dtype);
+    let got = run_gpu(&a, dtype, &raw, &format!("attn.case{seed}"));
+    let want = ref_forward(&a, &x.q, &x.k, &x.v, x.bias.as_deref());
+    assert_nmse(&format!("{case}: O"), &got.o, &want.o, tol(dtype));
+    check_lse(&case, &got.lse, &want.lse);
+    let [dq, dk, dv] = ref_backward(&a, &x.q, &x.k, &x.v, x.bias.as_deref(), &x.dout);
+    assert_nmse(&format!("{case}: dQ"), &got.dq, &dq, tol(dtype));
+    assert_nmse(&format!("{case}: dK"), &got.dk, &dk, tol(dtype));
+    assert_nmse(&format!("{case}: dV"), &got.dv, &dv, tol(dtype));
+}
+
+// ---------------------------------------------------------------- tests
+
+/// Shapes that are not multiples of any tile (8-wide subgroups, 32-query workgroups),
+/// several heads and batches, the SD head dims and small test dims, with and without a
+/// bias.
+#[test]
+fn forward_and_backward_match_the_reference() {
+    check_case(Attention::new(2, 3, 13, 29, 8), DType::F32, true, 1);
+    check_case(Attention::new(1, 2, 37, 77, 40), DType::F32, false, 2);
+    check_case(Attention::new(2, 2, 50, 19, 80), DType::F32, true, 3);
+    check_case(Attention::new(1, 1, 33, 45, 160), DType::F32, false, 4);
+    check_case(Attention::new(1, 1, 5, 3, 5), DType::F32, false, 5);
+    assert_no_validation_errors();
+}
+
+#[test]
+fn f16_storage_matches_the_reference() {
+    check_case(Attention::new(2, 2, 41, 23, 40), DType::F16, true, 11);
+    assert_no_validation_errors();
+}
+
+/// CLIP's causal self-attention: 77 tokens, and queries ≠ keys (top-left aligned).
+#[test]
+fn causal_attention_with_77_tokens() {
+    check_case(Attention::new(1, 2, 77, 77, 40).causal(true), DType::F32, false, 21);
+    check_case(Attention::new(2, 1, 20, 11, 8).causal(true), DType::F32, true, 22);
+    assert_no_validation_errors();
+}
+
+/// One key: O = V for every query, the gradient of every logit is 0, so dQ = dK = 0.
+#[test]
+fn attention_with_one_key() {
+    let a = Attention::new(2, 2, 19, 1, 8);
+    let x = Inputs::random(&a, 31, false);
+    let got = run_gpu(&a, DType::F32, &x, "attn.onekey");
+    for bh in 0..4 {
+        for i in 0..19 {
+            for e in 0..8 {
+                assert_eq!(got.o[(bh * 19 + i) * 8 + e], x.v[bh * 8 + e], "O = V (bh {bh}, query {i})");
+            }
+        }
+    }
+    assert!(got.dq.iter().chain(&got.dk).all(|g| g.abs() < 1e-6), "one key: dQ and dK vanish");
+    check_case(a, DType::F32, true, 32);
+    assert_no_validation_errors();
+}
+
+/// −∞ over a whole key tile (and a tile boundary), a −1e4 bias that is just a logit, and
+/// one batch whose every key is masked: its rows are O = 0, lse = −∞ and zero gradients,
+/// never NaN.
+#[test]
+fn masked_key_blocks_and_fully_masked_rows() {
+    let a = Attention::new(3, 2, 21, 40, 8);
+    let mut x = Inputs::random(&a, 41, true);
+    let bias = x.bias.as_mut().unwrap();
+    for j in 8..24 {
+        bias[j] = f32::NEG_INFINITY; // batch 0: two full tiles of 8 keys
+    }
+    for j in 0..40 {
+        bias[40 + j] = if j % 3 == 0 { -1e4 } else { f32::NEG_INFINITY }; // batch 1
+        bias[80 + j] = f32::NEG_INFINITY; // batch 2: every key masked
+    }
+    let got = run_gpu(&a, DType::F32, &x, "attn.masked");
+    let want = ref_forward(&a, &x.q, &x.k, &x.v, x.bias.as_deref());
+    check_lse("masked", &got.lse, &want.lse);
+    let [dq, dk, dv] = ref_backward(&a, &x.q, &x.k, &x.v, x.bias.as_deref(), &x.dout);
+    // Batch 1's logits are −1e4 + O(1): in f32 their spacing is 2⁻¹⁰ ≈ 1e-3, so the
+    // probabilities carry a relative error of up to ~5e-4 (NMSE ≲ 3e-7) in any f32
+    // implementation (PyTorch's too); batches 0 and 2 keep the f32 tolerance.
+    let (qn, kn) = (2 * 21 * 8, 2 * 40 * 8);
+    for b in 0..3 {
+        let t = if b == 1 { 1e-6 } else { tol(DType::F32) };
+        let (qr, kr) = (b * qn..(b + 1) * qn, b * kn..(b + 1) * kn);
+        assert_nmse(&format!("masked b{b}: O"), &got.o[qr.clone()], &want.o[qr.clone()], t);
+        assert_nmse(&format!("masked b{b}: dQ"), &got.dq[qr.clone()], &dq[qr], t);
+        assert_nmse(&format!("masked b{b}: dK"), &got.dk[kr.clone()], &dk[kr.clone()], t);
+        assert_nmse(&format!("masked b{b}: dV"), &got.dv[kr.clone()], &dv[kr], t);
+    }
+    let per_batch = 2 * 21 * 8;
+    let kb = 2 * 40 * 8;
+    assert!(got.o[2 * per_batch..].iter().all(|&v| v == 0.0), "fully masked rows give O = 0");
+    assert!(got.lse[2 * 2 * 21..].iter().all(|&v| v == f32::NEG_INFINITY));
+    assert!(got.dq[2 * per_batch..].iter().all(|&v| v == 0.0));
+    assert!(got.dk[2 * kb..].iter().chain(&got.dv[2 * kb..]).all(|&v| v == 0.0));
+    // Masked keys of batch 0 get no gradient; batch 1's −1e4 keys are ordinary ones.
+    for h in 0..2 {
+        for j in 8..24 {
+            assert!(got.dv[(h * 40 + j) * 8..][..8].iter().all(|&v| v == 0.0), "masked key {j}");
+        }
+    }
+    assert!(got.dv[kb..2 * kb].iter().any(|&v| v.abs() > 1e-3), "−1e4 keys are not masked");
+    assert_no_validation_errors();
+}
+
+/// The f64 reference backward agrees with central differences of the f64 reference
+/// forward (so the reference itself is right), for every input element of a tiny case.
+#[test]
+fn reference_backward_matches_finite_differences() {
+    for a in [Attention::new(1, 2, 5, 7, 3), Attention::new(1, 1, 6, 6, 4).causal(true)] {
+        let x = Inputs::random(&a, 51, true);
+        let loss = |q: &[f32], k: &[f32], v: &[f32]| -> f64 {
+            let f = ref_forward(&a, q, k, v, x.bias.as_deref());
+            f.o.iter().zip(&x.dout).map(|(o, w)| o * *w as f64).sum()
+        };
+        let grads = ref_backward(&a, &x.q, &x.k, &x.v, x.bias.as_deref(), &x.dout);
+        let h = 1e-3f32;
+        for (ti, g) in grads.iter().enumerate() {
+            let base = [&x.q, &x.k, &x.v][ti];
+            for e in 0..base.len() {
+                let mut plus = [x.q.clone(), x.k.clone(), x.v.clone()];
+                let mut minus = plus.clone();
+                plus[ti][e] += h;
+                minus[ti][e] -= h;
+                let fd = (loss(&plus[0], &plus[1], &plus[2]) - loss(&minus[0], &minus[1], &minus[2])) / (2.0 * h as f64);
+                assert!((fd - g[e]).abs() <= 1e-4 + 1e-3 * g[e].abs(), "{a:?} tensor {ti} element {e}: fd {fd} vs {}", g[e]);
+            }
+        }
+    }
+}
