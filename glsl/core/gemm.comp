@@ -48,22 +48,48 @@ void main() {
     for (uint r = 0u; r < SG; ++r)
         for (uint t = 0u; t < TN; ++t) acc[r][t] = 0.0;
 
-    uint my_row = m0 + lane;
-    bool row_ok = my_row < p.M;
-    uint a_idx = base_a + (TRANS_A ? my_row : my_row * p.lda);
-    uint a_step = TRANS_A ? p.lda : 1u;
-
-    for (uint k = 0u; k < p.K; ++k) {
-        float av = row_ok ? float(a.v[a_idx]) : 0.0;
-        a_idx += a_step;
-        float bv[TN];
-        for (uint t = 0u; t < TN; ++t) {
-            uint n = n0 + lane + SG * t;
-            bv[t] = (n < p.N) ? float(b.v[base_b + (TRANS_B ? n * p.ldb + k : k * p.ldb + n)]) : 0.0;
+    if (TRANS_A) {
+        // A stored K x M: lane i reads A[k, m0 + i], contiguous across the subgroup.
+        uint my_row = m0 + lane;
+        bool row_ok = my_row < p.M;
+        uint a_idx = base_a + my_row;
+        for (uint k = 0u; k < p.K; ++k) {
+            float av = row_ok ? float(a.v[a_idx]) : 0.0;
+            a_idx += p.lda;
+            float bv[TN];
+            for (uint t = 0u; t < TN; ++t) {
+                uint n = n0 + lane + SG * t;
+                bv[t] = (n < p.N) ? float(b.v[base_b + (TRANS_B ? n * p.ldb + k : k * p.ldb + n)]) : 0.0;
+            }
+            for (uint r = 0u; r < SG; ++r) {
+                float ar = subgroupBroadcast(av, r);
+                for (uint t = 0u; t < TN; ++t) acc[r][t] = fma(ar, bv[t], acc[r][t]);
+            }
         }
-        for (uint r = 0u; r < SG; ++r) {
-            float ar = subgroupBroadcast(av, r);
-            for (uint t = 0u; t < TN; ++t) acc[r][t] = fma(ar, bv[t], acc[r][t]);
+    } else {
+        // A stored M x K: per block of SG k's, lane i reads A[m0 + r, k0 + i] for every
+        // row r (contiguous loads, not a gather); A[m0 + r, k0 + kk] is then broadcast
+        // from lane kk of row r's register.
+        for (uint k0 = 0u; k0 < p.K; k0 += SG) {
+            float arow[SG];
+            uint kl = k0 + lane;
+            for (uint r = 0u; r < SG; ++r) {
+                uint m = m0 + r;
+                arow[r] = (m < p.M && kl < p.K) ? float(a.v[base_a + m * p.lda + kl]) : 0.0;
+            }
+            uint kend = min(SG, p.K - k0);
+            for (uint kk = 0u; kk < kend; ++kk) {
+                uint k = k0 + kk;
+                float bv[TN];
+                for (uint t = 0u; t < TN; ++t) {
+                    uint n = n0 + lane + SG * t;
+                    bv[t] = (n < p.N) ? float(b.v[base_b + (TRANS_B ? n * p.ldb + k : k * p.ldb + n)]) : 0.0;
+                }
+                for (uint r = 0u; r < SG; ++r) {
+                    float ar = subgroupBroadcast(arow[r], kk);
+                    for (uint t = 0u; t < TN; ++t) acc[r][t] = fma(ar, bv[t], acc[r][t]);
+                }
+            }
         }
     }
 
