@@ -23,4 +23,4 @@ pub use graph::{groups_1d, Exec, Graph, NodeTime, Profile};
 pub use kernel::{Kernel, Spec};
 pub use memory::{Buffer, MemoryKind};
 pub use planner::MemoryReport;
-pub use tensor::{Access, Bound, DType, Tensor, TensorRange};
+pub use tensor::{Access, Bound, DType, Tensor, TensorKey, TensorRange};

@@ -112,6 +112,15 @@ pub struct Bound {
     pub access: Access,
 }
 
+/// See [`Tensor::key`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct TensorKey {
+    transient: bool,
+    storage: u64,
+    offset: u64,
+    bytes: u64,
+}
+
 /// A shaped, typed, named view of GPU memory. Cheap to clone (shares the buffer).
 #[derive(Debug, Clone)]
 pub struct Tensor {
@@ -148,6 +157,13 @@ impl Tensor {
         let bytes = (shape.iter().product::<usize>() as u64 * dtype.size()).max(4);
         let slot = Slot { id: device.next_id(), bytes, name: name.to_string(), resolved: OnceLock::new() };
         Tensor { storage: Storage::Transient(Arc::new(slot)), offset: 0, shape: shape.to_vec(), dtype, name: name.into() }
+    }
+
+    /// Identity of the memory this tensor denotes (storage, byte offset, bytes): two
+    /// handles with the same key are the same tensor for gradient bookkeeping.
+    pub fn key(&self) -> TensorKey {
+        let (transient, id) = self.storage.key();
+        TensorKey { transient, storage: id, offset: self.offset, bytes: self.bytes() }
     }
 
     /// Whether it lives in planned memory.

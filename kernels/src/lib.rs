@@ -9,6 +9,7 @@ pub mod attention;
 pub mod core;
 pub mod gemm;
 pub mod reduce;
+pub mod tape;
 
 pub use dstyle_engine as engine;
 use dstyle_engine::{DType, Device, EngineError, Result, Tensor};
