@@ -8,8 +8,10 @@
 pub mod attention;
 pub mod core;
 pub mod gemm;
+pub mod gga;
 pub mod reduce;
 pub mod tape;
+pub mod sort;
 
 pub use dstyle_engine as engine;
 use dstyle_engine::{DType, Device, EngineError, Result, Tensor};

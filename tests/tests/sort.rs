@@ -1,0 +1,173 @@
+//! Prefix sums and the radix sort against CPU references: `sort_unstable` on
+//! (key, original index) pairs, which is what a stable sort of (key, index) must equal.
+use dstyle_engine::{DType, Graph, Tensor};
+use dstyle_kernels::sort::{scan_u32, sort_pairs, RadixSort};
+use dstyle_tests::{assert_no_validation_errors, device, Rng};
+
+/// Uploads 64-bit keys as lo/hi tensors (poisoned slack after `n` when `extra` > 0).
+fn upload_keys(name: &str, keys: &[u64], extra: usize) -> (Tensor, Tensor, Tensor) {
+    let d = device();
+    let n = keys.len() + extra;
+    let mk = |what: &str, v: Vec<u32>| {
+        let t = Tensor::new(d, &format!("{name}.{what}"), &[n.max(1)], DType::U32).unwrap();
+        let mut v = v;
+        v.resize(n.max(1), 0xDEAD_BEEF);
+        t.upload_u32(d, &v).unwrap();
+        t
+    };
+    (
+        mk("lo", keys.iter().map(|&k| k as u32).collect()),
+        mk("hi", keys.iter().map(|&k| (k >> 32) as u32).collect()),
+        mk("vals", (0..keys.len() as u32).collect()),
+    )
+}
+
+fn check_sorted(case: &str, keys: &[u64], key_bits: u32) {
+    let d = device();
+    let n = keys.len();
+    let (lo, hi, vals) = upload_keys(case, keys, 0);
+    let (lo, hi, vals) = if n == 0 {
+        (lo.view("lo0", 0, &[0]).unwrap(), hi.view("hi0", 0, &[0]).unwrap(), vals.view("v0", 0, &[0]).unwrap())
+    } else {
+        (lo, hi, vals)
+    };
+    let mut g = Graph::new(d, case);
+    sort_pairs(&mut g, case, &lo, &hi, &vals, key_bits).unwrap();
+    g.build().unwrap().run().unwrap();
+    let mut want: Vec<(u64, u32)> = keys.iter().copied().zip(0u32..).collect();
+    want.sort_unstable();
+    let glo = lo.download_u32(d).unwrap();
+    let ghi = hi.download_u32(d).unwrap();
+    let gv = vals.download_u32(d).unwrap();
+    for (i, &(k, v)) in want.iter().enumerate() {
+        let got = ((ghi[i] as u64) << 32) | glo[i] as u64;
+        assert!(got == k && gv[i] == v, "{case}: element {i} of {n}: got ({got:#x}, {}), want ({k:#x}, {v})", gv[i]);
+    }
+}
+
+fn key_sets(n: usize, seed: u64) -> Vec<(&'static str, Vec<u64>)> {
+    let mut rng = Rng::new(seed);
+    let random: Vec<u64> = (0..n).map(|_| rng.next_u64()).collect();
+    let mut sorted = random.clone();
+    sorted.sort_unstable();
+    let reverse: Vec<u64> = sorted.iter().rev().copied().collect();
+    vec![
+        ("random", random),
+        ("all_equal", vec![0x0123_4567_89AB_CDEF; n]),
+        ("sorted", sorted),
+        ("reverse", reverse),
+        ("max_value", vec![u64::MAX; n]),
+    ]
+}
+
+#[test]
+fn sort_equals_sort_unstable_small_and_odd_sizes() {
+    for n in [0usize, 1, 7, (1 << 16) + 3] {
+        for (what, keys) in key_sets(n, n as u64) {
+            check_sorted(&format!("sort.{what}.{n}"), &keys, 64);
+        }
+    }
+    assert_no_validation_errors();
+}
+
+/// 3·10^6 keys: 1,465 blocks per pass, a three-level histogram scan.
+#[test]
+fn sort_equals_sort_unstable_3_million() {
+    let n = 3_000_000;
+    for (what, keys) in key_sets(n, 3) {
+        check_sorted(&format!("sort.{what}.{n}"), &keys, 64);
+    }
+    assert_no_validation_errors();
+}
+
+/// Splatting keys: tile id in the high word, only `key_bits` bits sorted (an odd number
+/// of digit passes, so one identity pass is added).
+#[test]
+fn sort_of_partial_key_bits_tile_depth_keys() {
+    let mut rng = Rng::new(9);
+    let keys: Vec<u64> = (0..100_003).map(|_| ((rng.next_u64() % 700) << 32) | rng.uniform(0.2, 100.0).to_bits() as u64).collect();
+    // 32 depth bits + 10 tile bits = 42 bits → 11 passes (odd).
+    check_sorted("sort.tile_depth", &keys, 42);
+    assert_no_validation_errors();
+}
+
+/// The count is read on the device: pairs past it stay untouched, and a count beyond the
+/// capacity is clamped to it.
+#[test]
+fn sort_reads_the_count_from_the_device_and_leaves_the_rest() {
+    let d = device();
+    let mut rng = Rng::new(5);
+    let keys: Vec<u64> = (0..5000).map(|_| rng.next_u64() >> 20).collect();
+    let (lo, hi, vals) = upload_keys("sort.count", &keys, 0);
+    let sort = RadixSort::new(d, "sort.count", 5000).unwrap();
+    let count = Tensor::new(d, "sort.count.n", &[1], DType::U32).unwrap();
+    count.upload_u32(d, &[3001]).unwrap();
+    let mut g = Graph::new(d, "sort.count");
+    sort.record(&mut g, "sort.count", &lo, &hi, &vals, &count, 44).unwrap();
+    let exec = g.build().unwrap();
+    exec.run().unwrap();
+    let glo = lo.download_u32(d).unwrap();
+    let ghi = hi.download_u32(d).unwrap();
+    let got: Vec<u64> = glo.iter().zip(&ghi).map(|(&l, &h)| ((h as u64) << 32) | l as u64).collect();
+    let mut want = keys[..3001].to_vec();
+    want.sort_unstable();
+    assert!(got[..3001] == want[..], "the first 3001 pairs are not sorted");
+    assert!(got[3001..] == keys[3001..], "pairs past the count must stay");
+    // Replay with a count over the capacity: clamped, the whole array is sorted.
+    count.upload_u32(d, &[u32::MAX]).unwrap();
+    exec.run().unwrap();
+    let glo = lo.download_u32(d).unwrap();
+    let ghi = hi.download_u32(d).unwrap();
+    let got: Vec<u64> = glo.iter().zip(&ghi).map(|(&l, &h)| ((h as u64) << 32) | l as u64).collect();
+    let mut all = keys.clone();
+    all.sort_unstable();
+    assert!(got == all, "count over the capacity: not sorted");
+    assert_no_validation_errors();
+}
+
+fn check_scan(n: usize, inclusive: bool, seed: u64) {
+    let d = device();
+    let mut rng = Rng::new(seed);
+    // Large values so the u32 sum wraps: the reference wraps too.
+    let x: Vec<u32> = (0..n).map(|_| ((rng.next_u64() % 5000) as u32).wrapping_mul(if seed % 2 == 0 { 1 } else { 1_000_000 })).collect();
+    let xt = Tensor::new(d, "scan.x", &[n.max(1)], DType::U32).unwrap();
+    let mut xv = x.clone();
+    xv.resize(n.max(1), 7);
+    xt.upload_u32(d, &xv).unwrap();
+    let xt = xt.view("scan.x", 0, &[n]).unwrap();
+    // Output with a poisoned guard after it.
+    let out = Tensor::new(d, "scan.out", &[n + 64], DType::U32).unwrap();
+    out.upload_u32(d, &vec![0xA5A5_A5A5; n + 64]).unwrap();
+    let o = out.view("scan.out", 0, &[n]).unwrap();
+    let mut g = Graph::new(d, "scan");
+    scan_u32(&mut g, "scan", &xt, &o, inclusive).unwrap();
+    g.build().unwrap().run().unwrap();
+    let got = out.download_u32(d).unwrap();
+    let mut acc = 0u32;
+    for i in 0..n {
+        if inclusive {
+            acc = acc.wrapping_add(x[i]);
+        }
+        assert_eq!(got[i], acc, "scan n={n} inclusive={inclusive}: element {i}");
+        if !inclusive {
+            acc = acc.wrapping_add(x[i]);
+        }
+    }
+    assert!(got[n..].iter().all(|&v| v == 0xA5A5_A5A5), "guard after the output overwritten (n={n})");
+}
+
+#[test]
+fn scan_inclusive_and_exclusive_odd_sizes() {
+    for (i, n) in [0usize, 1, 7, 255, 256, 257, 65_539, 1_000_001].into_iter().enumerate() {
+        check_scan(n, true, i as u64);
+        check_scan(n, false, i as u64 + 1);
+    }
+    assert_no_validation_errors();
+}
+
+/// More than 65,535 workgroups of 256: the grid spills into y (groups_1d).
+#[test]
+fn scan_past_the_workgroup_count_limit() {
+    check_scan(65_535 * 256 + 1000, true, 11);
+    assert_no_validation_errors();
+}
