@@ -11,7 +11,9 @@ pub mod gemm;
 pub mod gga;
 pub mod reduce;
 pub mod tape;
+pub mod optim;
 pub mod sort;
+pub mod splat;
 
 pub use dstyle_engine as engine;
 use dstyle_engine::{DType, Device, EngineError, Result, Tensor};

@@ -2,7 +2,9 @@
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
+mod demo_scene;
 mod info;
+mod render;
 
 /// Global options shared by every subcommand.
 #[derive(Debug, clap::Args, Clone)]
@@ -46,6 +48,10 @@ enum Cmd {
     Info(info::InfoArgs),
     /// Run every kernel family on the device against CPU references and report.
     Selfcheck(info::SelfcheckArgs),
+    /// Render a scene's cameras: colour PNGs, depth EXRs, a contact sheet.
+    Render(render::RenderArgs),
+    /// Write the procedural demo scene (PLY + cameras.json).
+    DemoScene(demo_scene::DemoSceneArgs),
 }
 
 /// Exit codes: 0 success, 1 runtime failure, 2 bad usage or input (clap uses 2 too),
@@ -55,6 +61,8 @@ pub fn main() -> ExitCode {
     let res = match &cli.cmd {
         Cmd::Info(a) => info::info(&cli.global, a),
         Cmd::Selfcheck(a) => info::selfcheck(&cli.global, a),
+        Cmd::Render(a) => render::render(&cli.global, a),
+        Cmd::DemoScene(a) => demo_scene::demo_scene_cmd(&cli.global, a),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,114 @@
+#version 450
+// Splatting, step 1, per Gaussian and view slot (SPEC.md §2): cull view z <= 0.2;
+// Σ = R diag(exp(s))² Rᵀ from the normalised quaternion; EWA 2D covariance with the
+// Jacobian at the mean clamped to ±1.3·tan(fov/2), +0.3 on the diagonal (optionally
+// the Mip-Splatting opacity compensation); conic; radius ceil(3·sqrt(λmax)); the tile
+// rectangle; colour = max(SH(dir) + 0.5, 0) with per-channel clamp flags (bits 0..2).
+// Culled Gaussians get radius 0 and touch no tiles.
+#include "common.glsl"
+#include "splat_common.glsl"
+layout(local_size_x = 256) in;
+layout(binding = 0) readonly buffer Means { float v[]; } means;
+layout(binding = 1) readonly buffer Opacity { float v[]; } opacity;
+layout(binding = 2) readonly buffer Scales { float v[]; } scales;
+layout(binding = 3) readonly buffer Rots { float v[]; } rots;
+layout(binding = 4) readonly buffer Sh { float v[]; } sh;
+layout(binding = 5) readonly buffer Cameras { float v[]; } cameras;
+layout(binding = 6) readonly buffer Views { uint v[]; } views;
+layout(binding = 7) writeonly buffer Xy { vec2 v[]; } xy;
+layout(binding = 8) writeonly buffer ConicOpacity { vec4 v[]; } conic_opacity;
+layout(binding = 9) writeonly buffer Rgb { float v[]; } rgb;
+layout(binding = 10) writeonly buffer Depth { float v[]; } depth;
+layout(binding = 11) writeonly buffer Radii { uint v[]; } radii;
+layout(binding = 12) writeonly buffer Tiles { uint v[]; } tiles;
+layout(binding = 13) writeonly buffer Clamped { uint v[]; } clamped;
+layout(push_constant) uniform Push {
+    uint n; uint coeffs; uint degree; uint width; uint height;
+    uint tiles_x; uint tiles_y; uint slot; uint antialias; uint num_cameras;
+} p;
+
+void main() {
+    uint i = linear_group() * 256u + gl_LocalInvocationID.x;
+    if (i >= p.n) return;
+    uint o = p.slot * p.n + i;  // per-view state index
+    radii.v[o] = 0u;
+    tiles.v[i] = 0u;  // only the current slot's scan reads it: not per view
+    clamped.v[o] = 0u;
+    xy.v[o] = vec2(0.0);
+    conic_opacity.v[o] = vec4(0.0);
+    depth.v[o] = 0.0;
+    for (uint c = 0u; c < 3u; ++c) rgb.v[o * 3u + c] = 0.0;
+    uint cam = min(views.v[p.slot], p.num_cameras - 1u) * CAM_STRIDE;
+    mat3 W = mat3(cameras.v[cam + 0u], cameras.v[cam + 4u], cameras.v[cam + 8u],
+                  cameras.v[cam + 1u], cameras.v[cam + 5u], cameras.v[cam + 9u],
+                  cameras.v[cam + 2u], cameras.v[cam + 6u], cameras.v[cam + 10u]);  // columns
+    vec3 tw = vec3(cameras.v[cam + 3u], cameras.v[cam + 7u], cameras.v[cam + 11u]);
+    vec3 campos = vec3(cameras.v[cam + 12u], cameras.v[cam + 13u], cameras.v[cam + 14u]);
+    float fx = cameras.v[cam + 16u], fy = cameras.v[cam + 17u];
+    float tanx = cameras.v[cam + 18u], tany = cameras.v[cam + 19u];
+
+    vec3 m = vec3(means.v[3u * i], means.v[3u * i + 1u], means.v[3u * i + 2u]);
+    vec3 t = W * m + tw;
+    if (t.z <= 0.2) return;
+
+    vec4 q = vec4(rots.v[4u * i], rots.v[4u * i + 1u], rots.v[4u * i + 2u], rots.v[4u * i + 3u]);
+    q /= length(q);
+    float r = q.x, x = q.y, y = q.z, z = q.w;
+    // Standard rotation matrix of the quaternion (w, x, y, z), given by columns.
+    mat3 R = mat3(1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + r * z), 2.0 * (x * z - r * y),
+                  2.0 * (x * y - r * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z + r * x),
+                  2.0 * (x * z + r * y), 2.0 * (y * z - r * x), 1.0 - 2.0 * (x * x + y * y));
+    vec3 s = exp(vec3(scales.v[3u * i], scales.v[3u * i + 1u], scales.v[3u * i + 2u]));
+    mat3 M = R * mat3(s.x, 0.0, 0.0, 0.0, s.y, 0.0, 0.0, 0.0, s.z);
+    mat3 Sigma = M * transpose(M);
+
+    float limx = 1.3 * tanx, limy = 1.3 * tany;
+    float tx = clamp(t.x / t.z, -limx, limx) * t.z;
+    float ty = clamp(t.y / t.z, -limy, limy) * t.z;
+    // J (rows): [fx/z, 0, -fx tx/z²], [0, fy/z, -fy ty/z²]; as a 3x3 with a zero row.
+    mat3 J = mat3(fx / t.z, 0.0, 0.0,
+                  0.0, fy / t.z, 0.0,
+                  -fx * tx / (t.z * t.z), -fy * ty / (t.z * t.z), 0.0);
+    mat3 T = J * W;
+    mat3 cov = T * Sigma * transpose(T);
+    float a = cov[0][0], b = cov[0][1], c = cov[1][1];
+    float det0 = a * c - b * b;
+    a += 0.3;
+    c += 0.3;
+    float det = a * c - b * b;
+    if (det == 0.0) return;
+    float h_scale = p.antialias != 0u ? sqrt(max(0.000025, det0 / det)) : 1.0;
+    float det_inv = 1.0 / det;
+    vec3 conic = vec3(c * det_inv, -b * det_inv, a * det_inv);
+    float mid = 0.5 * (a + c);
+    float l1 = mid + sqrt(max(0.1, mid * mid - det));
+    float l2 = mid - sqrt(max(0.1, mid * mid - det));
+    float radius = ceil(3.0 * sqrt(max(l1, l2)));
+    vec2 pix = vec2(fx * t.x / t.z + 0.5 * (float(p.width) - 1.0),
+                    fy * t.y / t.z + 0.5 * (float(p.height) - 1.0));
+    int x0 = min(int(p.tiles_x), max(0, int((pix.x - radius) / float(TILE))));
+    int y0 = min(int(p.tiles_y), max(0, int((pix.y - radius) / float(TILE))));
+    int x1 = min(int(p.tiles_x), max(0, int((pix.x + radius + float(TILE) - 1.0) / float(TILE))));
+    int y1 = min(int(p.tiles_y), max(0, int((pix.y + radius + float(TILE) - 1.0) / float(TILE))));
+    uint touched = uint((x1 - x0) * (y1 - y0));
+    if (touched == 0u) return;
+
+    vec3 dir = normalize(m - campos);
+    float basis[16];
+    sh_basis(p.degree, dir, basis);
+    uint flags = 0u;
+    for (uint ch = 0u; ch < 3u; ++ch) {
+        float col = 0.0;
+        for (uint k = 0u; k < p.coeffs; ++k) col += basis[k] * sh.v[(i * p.coeffs + k) * 3u + ch];
+        col += 0.5;
+        if (col < 0.0) flags |= 1u << ch;
+        rgb.v[o * 3u + ch] = max(col, 0.0);
+    }
+    float op = 1.0 / (1.0 + exp(-opacity.v[i]));
+    clamped.v[o] = flags;
+    depth.v[o] = t.z;
+    radii.v[o] = uint(radius);
+    xy.v[o] = pix;
+    conic_opacity.v[o] = vec4(conic, op * h_scale);
+    tiles.v[i] = touched;
+}

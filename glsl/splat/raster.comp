@@ -1,0 +1,90 @@
+#version 450
+// Splatting, step 6: one 16×16 workgroup per tile, front to back over the tile's sorted
+// Gaussians, loaded 256 at a time into shared memory (SPEC.md §2, Inria's renderCUDA):
+// power = −½(a dx² + c dy²) − b dx dy (skip > 0), α = min(0.99, o·e^power), skip
+// α < 1/255, stop before T(1−α) < 1e-4, C += c α T. Outputs per pixel: colour +
+// background·T (planar [views, 3, H, W]), final T, last contributor, and expected
+// z-depth Σ zαT / (1−T), NaN where 1−T < 0.5 (invalid).
+#include "common.glsl"
+layout(local_size_x = 16, local_size_y = 16) in;
+layout(binding = 0) readonly buffer Ranges { uvec2 v[]; } ranges;
+layout(binding = 1) readonly buffer Vals { uint v[]; } vals;
+layout(binding = 2) readonly buffer Xy { vec2 v[]; } xy;
+layout(binding = 3) readonly buffer ConicOpacity { vec4 v[]; } conic_opacity;
+layout(binding = 4) readonly buffer Rgb { float v[]; } rgb;
+layout(binding = 5) readonly buffer Depth { float v[]; } depth;
+layout(binding = 6) writeonly buffer Image { float v[]; } image;
+layout(binding = 7) writeonly buffer FinalT { float v[]; } final_t;
+layout(binding = 8) writeonly buffer NContrib { uint v[]; } n_contrib;
+layout(binding = 9) writeonly buffer DepthOut { float v[]; } depth_out;
+layout(push_constant) uniform Push {
+    uint n; uint width; uint height; uint tiles_x; uint slot; float bg_r; float bg_g; float bg_b;
+} p;
+
+shared uint s_id[256];
+shared vec2 s_xy[256];
+shared vec4 s_co[256];
+shared uint s_done;
+
+void main() {
+    uint tile = gl_WorkGroupID.y * p.tiles_x + gl_WorkGroupID.x;
+    uint tiles = p.tiles_x * gl_NumWorkGroups.y;
+    uvec2 px = gl_WorkGroupID.xy * 16u + gl_LocalInvocationID.xy;
+    bool inside = px.x < p.width && px.y < p.height;
+    vec2 pixf = vec2(px);
+    uvec2 range = ranges.v[p.slot * tiles + tile];
+    uint rank = gl_LocalInvocationIndex;
+    uint base = p.slot * p.n;
+    bool done = !inside;
+    float T = 1.0;
+    vec3 C = vec3(0.0);
+    float D = 0.0;
+    uint contributor = 0u, last = 0u;
+    for (uint start = range.x; start < range.y; start += 256u) {
+        if (rank == 0u) s_done = 0u;
+        barrier();
+        if (done) atomicAdd(s_done, 1u);
+        uint j = start + rank;
+        if (j < range.y) {
+            uint id = vals.v[j];
+            s_id[rank] = id;
+            s_xy[rank] = xy.v[base + id];
+            s_co[rank] = conic_opacity.v[base + id];
+        }
+        barrier();
+        if (s_done == 256u) break;  // every pixel of the tile is saturated
+        uint cnt = min(256u, range.y - start);
+        for (uint k = 0u; !done && k < cnt; ++k) {
+            contributor++;
+            vec2 d = s_xy[k] - pixf;
+            vec4 co = s_co[k];
+            float power = -0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) - co.y * d.x * d.y;
+            if (power > 0.0) continue;
+            float alpha = min(0.99, co.w * exp(power));
+            if (alpha < 1.0 / 255.0) continue;
+            float test_t = T * (1.0 - alpha);
+            if (test_t < 0.0001) {
+                done = true;
+                continue;
+            }
+            uint g = base + s_id[k];
+            float w = alpha * T;
+            C += w * vec3(rgb.v[3u * g], rgb.v[3u * g + 1u], rgb.v[3u * g + 2u]);
+            D += w * depth.v[g];
+            T = test_t;
+            last = contributor;
+        }
+        barrier();
+    }
+    if (!inside) return;
+    uint hw = p.width * p.height;
+    uint pix = px.y * p.width + px.x;
+    uint img = p.slot * 3u * hw + pix;
+    image.v[img] = C.r + T * p.bg_r;
+    image.v[img + hw] = C.g + T * p.bg_g;
+    image.v[img + 2u * hw] = C.b + T * p.bg_b;
+    uint o = p.slot * hw + pix;
+    final_t.v[o] = T;
+    n_contrib.v[o] = last;
+    depth_out.v[o] = (1.0 - T) >= 0.5 ? D / (1.0 - T) : uintBitsToFloat(0x7fc00000u);
+}

@@ -1,0 +1,97 @@
+#version 450
+// Backward of raster.comp with respect to the Gaussians' colours only (SPEC.md §2):
+// per pixel, back to front from its last contributor, T recovered by division,
+// dL/dc_i += α_i T_i dL/dC. Batches are loaded from the end of the tile's range, as in
+// Inria's renderCUDA backward. Accumulation over pixels is an atomic float add
+// (ATOMIC_FLOAT variant) or, portably, a compare-and-swap loop on the bits.
+// @variant atomic_float: ATOMIC_FLOAT
+#include "common.glsl"
+#ifdef ATOMIC_FLOAT
+#extension GL_EXT_shader_atomic_float : require
+#endif
+layout(local_size_x = 16, local_size_y = 16) in;
+layout(binding = 0) readonly buffer Ranges { uvec2 v[]; } ranges;
+layout(binding = 1) readonly buffer Vals { uint v[]; } vals;
+layout(binding = 2) readonly buffer Xy { vec2 v[]; } xy;
+layout(binding = 3) readonly buffer ConicOpacity { vec4 v[]; } conic_opacity;
+layout(binding = 4) readonly buffer FinalT { float v[]; } final_t;
+layout(binding = 5) readonly buffer NContrib { uint v[]; } n_contrib;
+layout(binding = 6) readonly buffer DImage { float v[]; } d_image;
+#ifdef ATOMIC_FLOAT
+layout(binding = 7) buffer DRgb { float v[]; } d_rgb;
+#else
+layout(binding = 7) buffer DRgb { uint v[]; } d_rgb;
+#endif
+layout(push_constant) uniform Push { uint n; uint width; uint height; uint tiles_x; uint slot; } p;
+
+shared uint s_id[256];
+shared vec2 s_xy[256];
+shared vec4 s_co[256];
+
+void add(uint idx, float x) {
+    if (x == 0.0) return;
+#ifdef ATOMIC_FLOAT
+    atomicAdd(d_rgb.v[idx], x);
+#else
+    uint old = d_rgb.v[idx];
+    for (;;) {
+        uint prev = atomicCompSwap(d_rgb.v[idx], old, floatBitsToUint(uintBitsToFloat(old) + x));
+        if (prev == old) break;
+        old = prev;
+    }
+#endif
+}
+
+void main() {
+    uint tile = gl_WorkGroupID.y * p.tiles_x + gl_WorkGroupID.x;
+    uint tiles = p.tiles_x * gl_NumWorkGroups.y;
+    uvec2 px = gl_WorkGroupID.xy * 16u + gl_LocalInvocationID.xy;
+    bool inside = px.x < p.width && px.y < p.height;
+    vec2 pixf = vec2(px);
+    uvec2 range = ranges.v[p.slot * tiles + tile];
+    uint rank = gl_LocalInvocationIndex;
+    uint base = p.slot * p.n;
+    uint hw = p.width * p.height;
+    uint pix = px.y * p.width + px.x;
+    float T = 0.0;
+    uint last = 0u;
+    vec3 dpix = vec3(0.0);
+    if (inside) {
+        T = final_t.v[p.slot * hw + pix];
+        last = n_contrib.v[p.slot * hw + pix];
+        uint img = p.slot * 3u * hw + pix;
+        dpix = vec3(d_image.v[img], d_image.v[img + hw], d_image.v[img + 2u * hw]);
+    }
+    bool done = !inside;
+    uint todo = range.y - range.x;
+    uint contributor = todo;
+    for (uint done_n = 0u; done_n < todo; done_n += 256u) {
+        barrier();
+        uint j = done_n + rank;
+        if (j < todo) {
+            uint id = vals.v[range.y - j - 1u];
+            s_id[rank] = id;
+            s_xy[rank] = xy.v[base + id];
+            s_co[rank] = conic_opacity.v[base + id];
+        }
+        barrier();
+        uint cnt = min(256u, todo - done_n);
+        for (uint k = 0u; !done && k < cnt; ++k) {
+            contributor--;
+            if (contributor >= last) continue;
+            vec2 d = s_xy[k] - pixf;
+            vec4 co = s_co[k];
+            float power = -0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) - co.y * d.x * d.y;
+            if (power > 0.0) continue;
+            float alpha = min(0.99, co.w * exp(power));
+            if (alpha < 1.0 / 255.0) continue;
+            T = T / (1.0 - alpha);
+            float w = alpha * T;
+            uint g = (base + s_id[k]) * 3u;
+            add(g, w * dpix.r);
+            add(g + 1u, w * dpix.g);
+            add(g + 2u, w * dpix.b);
+            if (contributor == 0u) done = true;
+        }
+    }
+}

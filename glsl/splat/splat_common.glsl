@@ -1,0 +1,45 @@
+// Shared definitions of the splatting kernels (SPEC.md §2, Inria-compatible).
+#ifndef DSTYLE_SPLAT_COMMON
+#define DSTYLE_SPLAT_COMMON
+
+// Camera table row (32 floats): world-to-view rotation rows with the translation as the
+// 4th column (0..11), camera centre (12..14), fx, fy at the render size (16, 17),
+// tan(fov/2) x, y (18, 19).
+const uint CAM_STRIDE = 32u;
+const uint TILE = 16u;
+
+const float SH_C0 = 0.28209479177387814;
+const float SH_C1 = 0.4886025119029199;
+const float SH_C2[5] = float[5](1.0925484305920792, -1.0925484305920792, 0.31539156525252005,
+                                -1.0925484305920792, 0.5462742152960396);
+const float SH_C3[7] = float[7](-0.5900435899266435, 2.890611442640554, -0.4570457994644658,
+                                0.3731763325901154, -0.4570457994644658, 1.445305721320277,
+                                -0.5900435899266435);
+
+// Real SH basis of degree `deg` at unit direction d; entries past (deg+1)^2 are 0.
+void sh_basis(uint deg, vec3 d, out float b[16]) {
+    for (uint i = 0u; i < 16u; ++i) b[i] = 0.0;
+    b[0] = SH_C0;
+    if (deg < 1u) return;
+    float x = d.x, y = d.y, z = d.z;
+    b[1] = -SH_C1 * y;
+    b[2] = SH_C1 * z;
+    b[3] = -SH_C1 * x;
+    if (deg < 2u) return;
+    float xx = x * x, yy = y * y, zz = z * z, xy = x * y, yz = y * z, xz = x * z;
+    b[4] = SH_C2[0] * xy;
+    b[5] = SH_C2[1] * yz;
+    b[6] = SH_C2[2] * (2.0 * zz - xx - yy);
+    b[7] = SH_C2[3] * xz;
+    b[8] = SH_C2[4] * (xx - yy);
+    if (deg < 3u) return;
+    b[9] = SH_C3[0] * y * (3.0 * xx - yy);
+    b[10] = SH_C3[1] * xy * z;
+    b[11] = SH_C3[2] * y * (4.0 * zz - xx - yy);
+    b[12] = SH_C3[3] * z * (2.0 * zz - 3.0 * xx - 3.0 * yy);
+    b[13] = SH_C3[4] * x * (4.0 * zz - xx - yy);
+    b[14] = SH_C3[5] * z * (xx - yy);
+    b[15] = SH_C3[6] * x * (xx - 3.0 * yy);
+}
+
+#endif

@@ -1,0 +1,506 @@
+//! Differentiable Gaussian splatting (SPEC.md §2), Inria-compatible, as graph nodes.
+//!
+//! Per view slot: preprocess → inclusive scan of tiles touched → key duplication →
+//! radix sort by (tile << 32 | depth bits), only the bits needed → tile ranges →
+//! rasterisation per 16×16 tile. Backward: raster backward to dL/dcolour per view, then
+//! one pass to every SH coefficient summed over the views.
+//!
+//! Static graph: kernels read camera parameters from a camera table tensor
+//! (`[cameras, 32]`, see [`camera_row`]) through a per-slot view index tensor
+//! (`views`, u32 `[slots]`), so a replayed graph renders whatever cameras the host (or
+//! an earlier node) writes there, without re-recording. The duplicated-key buffers have a
+//! capacity fixed at build time; the number each view needed is written to `needed`, and
+//! [`Splat::check_overflow`] turns a shortfall into an error naming the view, instead of
+//! handing back a silently incomplete image.
+//!
+//! All views share one render size. Per-view state is laid out `[slots, n, ...]` and
+//! indexed by the slot in the shaders, so that bindings never sit at unaligned offsets.
+use crate::sort::{RadixSort, ScanPlan};
+use bytemuck::{Pod, Zeroable};
+use dstyle_engine::{groups_1d, DType, Device, EngineError, Graph, Result, Tensor};
+
+/// Floats per camera-table row.
+pub const CAMERA_STRIDE: usize = 32;
+/// Tile edge in pixels.
+pub const TILE: usize = 16;
+/// Slots of `count` per view (one u32 used; padded so views stay offset-aligned).
+const COUNT_PAD: usize = 64;
+
+/// A camera-table row: world-to-view rotation `r` (rows) and translation `t`
+/// (x_view = r x + t), camera centre, focal lengths in pixels at the render size, and
+/// tan(fov/2) (= W / 2fx, H / 2fy).
+pub fn camera_row(r: [[f32; 3]; 3], t: [f32; 3], centre: [f32; 3], fx: f32, fy: f32, width: u32, height: u32) -> [f32; CAMERA_STRIDE] {
+    let mut row = [0.0; CAMERA_STRIDE];
+    for i in 0..3 {
+        row[4 * i..4 * i + 3].copy_from_slice(&r[i]);
+        row[4 * i + 3] = t[i];
+    }
+    row[12..15].copy_from_slice(&centre);
+    row[16] = fx;
+    row[17] = fy;
+    row[18] = width as f32 / (2.0 * fx);
+    row[19] = height as f32 / (2.0 * fy);
+    row
+}
+
+/// Build-time settings of a [`Splat`].
+#[derive(Debug, Clone)]
+pub struct SplatConfig {
+    /// Render width in pixels (every view).
+    pub width: u32,
+    /// Render height in pixels.
+    pub height: u32,
+    /// View slots rendered by one replay.
+    pub slots: usize,
+    /// Duplicated keys per view; `None`: `max(16·n, 2^20)`, capped at what one binding
+    /// holds.
+    pub capacity: Option<usize>,
+    /// Background colour.
+    pub background: [f32; 3],
+    /// Mip-Splatting opacity compensation (Inria's 2024 `antialiasing` flag).
+    pub antialias: bool,
+    /// Use the compare-and-swap gradient accumulation even where float atomics exist.
+    pub portable_atomics: bool,
+}
+
+impl SplatConfig {
+    /// `width`×`height`, one slot, black background.
+    pub fn new(width: u32, height: u32) -> SplatConfig {
+        SplatConfig { width, height, slots: 1, capacity: None, background: [0.0; 3], antialias: false, portable_atomics: false }
+    }
+}
+
+/// The scene's parameters on the device (pre-activation, as stored in the PLY).
+#[derive(Debug, Clone)]
+pub struct SplatScene {
+    /// Means `[n, 3]`.
+    pub means: Tensor,
+    /// Opacity logits `[n]`.
+    pub opacity: Tensor,
+    /// Log scales `[n, 3]`.
+    pub scales: Tensor,
+    /// Quaternions w, x, y, z `[n, 4]`.
+    pub rotations: Tensor,
+    /// SH coefficients `[n, (D+1)², 3]` (the optimised parameter).
+    pub sh: Tensor,
+    /// SH degree D.
+    pub degree: u32,
+}
+
+impl SplatScene {
+    /// Uploads host arrays (lengths: 3n, n, 3n, 4n, n·(D+1)²·3).
+    pub fn upload(
+        dev: &Device,
+        name: &str,
+        degree: u32,
+        means: &[f32],
+        opacity: &[f32],
+        scales: &[f32],
+        rotations: &[f32],
+        sh: &[f32],
+    ) -> Result<SplatScene> {
+        let n = opacity.len();
+        let k = ((degree + 1) * (degree + 1)) as usize;
+        let up = |what: &str, shape: &[usize], data: &[f32]| -> Result<Tensor> {
+            let t = Tensor::new(dev, &format!("{name}.{what}"), shape, DType::F32)?;
+            t.upload_f32(dev, data)?;
+            Ok(t)
+        };
+        Ok(SplatScene {
+            means: up("means", &[n, 3], means)?,
+            opacity: up("opacity", &[n], opacity)?,
+            scales: up("scales", &[n, 3], scales)?,
+            rotations: up("rotations", &[n, 4], rotations)?,
+            sh: up("sh", &[n, k, 3], sh)?,
+            degree,
+        })
+    }
+    /// Number of Gaussians.
+    pub fn len(&self) -> usize {
+        self.opacity.len()
+    }
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.opacity.is_empty()
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct PreprocessPush {
+    n: u32,
+    coeffs: u32,
+    degree: u32,
+    width: u32,
+    height: u32,
+    tiles_x: u32,
+    tiles_y: u32,
+    slot: u32,
+    antialias: u32,
+    num_cameras: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct DuplicatePush {
+    n: u32,
+    capacity: u32,
+    tiles_x: u32,
+    tiles_y: u32,
+    slot: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct RangesPush {
+    capacity: u32,
+    tiles: u32,
+    slot: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct RasterPush {
+    n: u32,
+    width: u32,
+    height: u32,
+    tiles_x: u32,
+    slot: u32,
+    bg: [f32; 3],
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct RasterBackwardPush {
+    n: u32,
+    width: u32,
+    height: u32,
+    tiles_x: u32,
+    slot: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct ShBackwardPush {
+    n: u32,
+    coeffs: u32,
+    degree: u32,
+    slots: u32,
+    num_cameras: u32,
+}
+
+/// The renderer's device state for one scene, size and slot count.
+#[derive(Debug)]
+pub struct Splat {
+    name: String,
+    cfg: SplatConfig,
+    scene: SplatScene,
+    n: usize,
+    coeffs: usize,
+    tiles_x: usize,
+    tiles_y: usize,
+    capacity: usize,
+    /// Camera table `[cameras, 32]` (write rows with [`camera_row`]).
+    pub cameras: Tensor,
+    /// Camera index per slot, u32 `[slots]`.
+    pub views: Tensor,
+    xy: Tensor,
+    conic: Tensor,
+    rgb: Tensor,
+    depth: Tensor,
+    radii: Tensor,
+    tiles: Tensor,
+    clamped: Tensor,
+    offsets: Tensor,
+    keys_lo: Tensor,
+    keys_hi: Tensor,
+    vals: Tensor,
+    count: Tensor,
+    /// Keys each slot needed in the last replay, u32 `[slots]`.
+    pub needed: Tensor,
+    ranges: Tensor,
+    scan: ScanPlan,
+    sort: RadixSort,
+    /// Colour `[slots, 3, H, W]` (background included).
+    pub image: Tensor,
+    /// Final transmittance `[slots, H, W]`.
+    pub final_t: Tensor,
+    /// Last contributor per pixel, u32 `[slots, H, W]`.
+    pub n_contrib: Tensor,
+    /// Expected z-depth `[slots, H, W]`, NaN where 1 − T < 0.5.
+    pub depth_map: Tensor,
+    /// dL/dcolour per slot and Gaussian `[slots, n, 3]` (filled by the backward).
+    pub d_rgb: Tensor,
+}
+
+impl Splat {
+    /// Allocates the state for `scene` rendered at `cfg`'s size into `cfg.slots` slots,
+    /// from a camera table of `num_cameras` rows.
+    pub fn new(dev: &Device, name: &str, scene: &SplatScene, num_cameras: usize, cfg: SplatConfig) -> Result<Splat> {
+        let n = scene.len();
+        let bad = |t: &Tensor, r: String| EngineError::Tensor { tensor: t.name().into(), reason: r };
+        if n == 0 {
+            return Err(bad(&scene.opacity, "a scene without Gaussians".into()));
+        }
+        if scene.degree > 3 {
+            return Err(bad(&scene.sh, format!("SH degree {} > 3", scene.degree)));
+        }
+        let coeffs = ((scene.degree + 1) * (scene.degree + 1)) as usize;
+        for (t, len) in [(&scene.means, 3 * n), (&scene.scales, 3 * n), (&scene.rotations, 4 * n), (&scene.sh, 3 * coeffs * n)] {
+            if t.len() != len || t.dtype() != DType::F32 {
+                return Err(bad(t, format!("must be f32 with {len} elements for {n} Gaussians of degree {}", scene.degree)));
+            }
+        }
+        if cfg.width == 0 || cfg.height == 0 || cfg.slots == 0 || num_cameras == 0 {
+            return Err(bad(
+                &scene.means,
+                format!("render size {}×{}, {} slots, {num_cameras} cameras: all must be positive", cfg.width, cfg.height, cfg.slots),
+            ));
+        }
+        let (tiles_x, tiles_y) = ((cfg.width as usize).div_ceil(TILE), (cfg.height as usize).div_ceil(TILE));
+        let max_keys = (dev.info().max_storage_buffer_range / 4) as usize / cfg.slots;
+        let capacity = cfg.capacity.unwrap_or((16 * n).max(1 << 20)).min(max_keys).next_multiple_of(64).max(64);
+        let s = cfg.slots;
+        let (w, h) = (cfg.width as usize, cfg.height as usize);
+        let mk = |what: &str, shape: &[usize], dt: DType| Tensor::new(dev, &format!("{name}.{what}"), shape, dt);
+        Ok(Splat {
+            name: name.into(),
+            n,
+            coeffs,
+            tiles_x,
+            tiles_y,
+            capacity,
+            cameras: mk("cameras", &[num_cameras, CAMERA_STRIDE], DType::F32)?,
+            views: mk("views", &[s], DType::U32)?,
+            xy: mk("xy", &[s, n, 2], DType::F32)?,
+            conic: mk("conic_opacity", &[s, n, 4], DType::F32)?,
+            rgb: mk("rgb", &[s, n, 3], DType::F32)?,
+            depth: mk("depth", &[s, n], DType::F32)?,
+            radii: mk("radii", &[s, n], DType::U32)?,
+            tiles: mk("tiles_touched", &[n], DType::U32)?,
+            clamped: mk("clamped", &[s, n], DType::U32)?,
+            offsets: mk("tile_offsets", &[n], DType::U32)?,
+            keys_lo: mk("keys_lo", &[s, capacity], DType::U32)?,
+            keys_hi: mk("keys_hi", &[s, capacity], DType::U32)?,
+            vals: mk("vals", &[s, capacity], DType::U32)?,
+            count: mk("count", &[s, COUNT_PAD], DType::U32)?,
+            needed: mk("needed", &[s], DType::U32)?,
+            ranges: mk("ranges", &[s, tiles_x * tiles_y, 2], DType::U32)?,
+            scan: ScanPlan::new(dev, &format!("{name}.scan"), n)?,
+            sort: RadixSort::new(dev, &format!("{name}.sort"), capacity)?,
+            image: mk("image", &[s, 3, h, w], DType::F32)?,
+            final_t: mk("final_t", &[s, h, w], DType::F32)?,
+            n_contrib: mk("n_contrib", &[s, h, w], DType::U32)?,
+            depth_map: mk("depth_map", &[s, h, w], DType::F32)?,
+            d_rgb: mk("d_rgb", &[s, n, 3], DType::F32)?,
+            scene: scene.clone(),
+            cfg,
+        })
+    }
+
+    /// Keys per view the duplication buffers hold.
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+    /// The configuration.
+    pub fn config(&self) -> &SplatConfig {
+        &self.cfg
+    }
+    /// Tiles along x and y.
+    pub fn tiles(&self) -> (usize, usize) {
+        (self.tiles_x, self.tiles_y)
+    }
+
+    fn slot_view(&self, t: &Tensor, slot: usize, len: usize) -> Result<Tensor> {
+        t.view(&format!("{}.{slot}", t.name()), slot * len, &[len])
+    }
+
+    /// Records the forward pass of every slot.
+    pub fn record_forward(&self, g: &mut Graph) -> Result<()> {
+        let dev = g.device().clone();
+        let pre = dev.kernel("splat/preprocess", "", &[])?;
+        let dup = dev.kernel("splat/duplicate", "", &[])?;
+        let rng = dev.kernel("splat/ranges", "", &[])?;
+        let ras = dev.kernel("splat/raster", "", &[])?;
+        let n = self.n as u32;
+        let tiles = self.tiles_x * self.tiles_y;
+        let tile_bits = 32 - (tiles.max(2) as u32 - 1).leading_zeros();
+        let sc = &self.scene;
+        for slot in 0..self.cfg.slots {
+            let nm = format!("{}.view.{slot}", self.name);
+            let push = PreprocessPush {
+                n,
+                coeffs: self.coeffs as u32,
+                degree: sc.degree,
+                width: self.cfg.width,
+                height: self.cfg.height,
+                tiles_x: self.tiles_x as u32,
+                tiles_y: self.tiles_y as u32,
+                slot: slot as u32,
+                antialias: u32::from(self.cfg.antialias),
+                num_cameras: self.cameras.shape()[0] as u32,
+            };
+            g.dispatch(
+                &format!("{nm}.preprocess"),
+                &pre,
+                groups_1d(self.n.div_ceil(256) as u64),
+                &push,
+                &[
+                    ("means", sc.means.read()),
+                    ("opacity", sc.opacity.read()),
+                    ("scales", sc.scales.read()),
+                    ("rots", sc.rotations.read()),
+                    ("sh", sc.sh.read()),
+                    ("cameras", self.cameras.read()),
+                    ("views", self.views.read()),
+                    ("xy", self.xy.write()),
+                    ("conic_opacity", self.conic.write()),
+                    ("rgb", self.rgb.write()),
+                    ("depth", self.depth.write()),
+                    ("radii", self.radii.write()),
+                    ("tiles", self.tiles.write()),
+                    ("clamped", self.clamped.write()),
+                ],
+            )?;
+            self.scan.record(g, &format!("{nm}.scan"), &self.tiles, &self.offsets, true)?;
+            let lo = self.slot_view(&self.keys_lo, slot, self.capacity)?;
+            let hi = self.slot_view(&self.keys_hi, slot, self.capacity)?;
+            let vals = self.slot_view(&self.vals, slot, self.capacity)?;
+            let count = self.slot_view(&self.count, slot, COUNT_PAD)?;
+            g.dispatch(
+                &format!("{nm}.duplicate"),
+                &dup,
+                groups_1d(self.n.div_ceil(256) as u64),
+                &DuplicatePush {
+                    n,
+                    capacity: self.capacity as u32,
+                    tiles_x: self.tiles_x as u32,
+                    tiles_y: self.tiles_y as u32,
+                    slot: slot as u32,
+                },
+                &[
+                    ("xy", self.xy.read()),
+                    ("radii", self.radii.read()),
+                    ("depth", self.depth.read()),
+                    ("offsets", self.offsets.read()),
+                    ("keys_lo", lo.write()),
+                    ("keys_hi", hi.write()),
+                    ("vals", vals.write()),
+                    ("count", count.write()),
+                    ("needed", self.needed.write()),
+                ],
+            )?;
+            self.sort.record(g, &format!("{nm}.sort"), &lo, &hi, &vals, &count, 32 + tile_bits)?;
+            let ranges = self.slot_view(&self.ranges, slot, tiles * 2)?;
+            g.fill(&format!("{nm}.ranges.clear"), ranges.range(), 0)?;
+            g.dispatch(
+                &format!("{nm}.ranges"),
+                &rng,
+                groups_1d(self.capacity.div_ceil(256) as u64),
+                &RangesPush { capacity: self.capacity as u32, tiles: tiles as u32, slot: slot as u32 },
+                &[("keys_hi", hi.read()), ("count", count.read()), ("ranges", self.ranges.write())],
+            )?;
+            let bg = self.cfg.background;
+            g.dispatch(
+                &format!("{nm}.raster"),
+                &ras,
+                [self.tiles_x as u32, self.tiles_y as u32, 1],
+                &RasterPush { n, width: self.cfg.width, height: self.cfg.height, tiles_x: self.tiles_x as u32, slot: slot as u32, bg },
+                &[
+                    ("ranges", self.ranges.read()),
+                    ("vals", vals.read()),
+                    ("xy", self.xy.read()),
+                    ("conic_opacity", self.conic.read()),
+                    ("rgb", self.rgb.read()),
+                    ("depth", self.depth.read()),
+                    ("image", self.image.write()),
+                    ("final_t", self.final_t.write()),
+                    ("n_contrib", self.n_contrib.write()),
+                    ("depth_out", self.depth_map.write()),
+                ],
+            )?;
+        }
+        Ok(())
+    }
+
+    /// Records the backward pass: from `d_image` (`[slots, 3, H, W]`, dL/d colour) to
+    /// `d_sh` (`[n, (D+1)², 3]`, overwritten; summed over the slots). Reads the state of
+    /// the forward recorded earlier in the same graph (or a previous replay).
+    pub fn record_backward(&self, g: &mut Graph, d_image: &Tensor, d_sh: &Tensor) -> Result<()> {
+        if d_image.len() != self.image.len() || d_image.dtype() != DType::F32 {
+            return Err(EngineError::Tensor {
+                tensor: d_image.name().into(),
+                reason: format!("must be f32 shaped like the image {:?}", self.image.shape()),
+            });
+        }
+        if d_sh.len() != self.scene.sh.len() || d_sh.dtype() != DType::F32 {
+            return Err(EngineError::Tensor {
+                tensor: d_sh.name().into(),
+                reason: format!("must be f32 shaped like the SH {:?}", self.scene.sh.shape()),
+            });
+        }
+        let dev = g.device().clone();
+        let variant = if dev.features().atomic_float_add && !self.cfg.portable_atomics { "atomic_float" } else { "" };
+        let rb = dev.kernel("splat/raster_backward", variant, &[])?;
+        let shb = dev.kernel("splat/sh_backward", "", &[])?;
+        let n = self.n as u32;
+        g.fill(&format!("{}.backward.d_rgb.clear", self.name), self.d_rgb.range(), 0)?;
+        for slot in 0..self.cfg.slots {
+            let vals = self.slot_view(&self.vals, slot, self.capacity)?;
+            g.dispatch(
+                &format!("{}.view.{slot}.raster_backward", self.name),
+                &rb,
+                [self.tiles_x as u32, self.tiles_y as u32, 1],
+                &RasterBackwardPush { n, width: self.cfg.width, height: self.cfg.height, tiles_x: self.tiles_x as u32, slot: slot as u32 },
+                &[
+                    ("ranges", self.ranges.read()),
+                    ("vals", vals.read()),
+                    ("xy", self.xy.read()),
+                    ("conic_opacity", self.conic.read()),
+                    ("final_t", self.final_t.read()),
+                    ("n_contrib", self.n_contrib.read()),
+                    ("d_image", d_image.read()),
+                    ("d_rgb", self.d_rgb.write()),
+                ],
+            )?;
+        }
+        g.dispatch(
+            &format!("{}.sh_backward", self.name),
+            &shb,
+            groups_1d(self.n.div_ceil(256) as u64),
+            &ShBackwardPush {
+                n,
+                coeffs: self.coeffs as u32,
+                degree: self.scene.degree,
+                slots: self.cfg.slots as u32,
+                num_cameras: self.cameras.shape()[0] as u32,
+            },
+            &[
+                ("means", self.scene.means.read()),
+                ("cameras", self.cameras.read()),
+                ("views", self.views.read()),
+                ("clamped", self.clamped.read()),
+                ("d_rgb", self.d_rgb.read()),
+                ("d_sh", d_sh.write()),
+            ],
+        )
+    }
+
+    /// After a replay: an error naming the first slot whose keys exceeded the capacity
+    /// (its image is incomplete and must not be used).
+    pub fn check_overflow(&self, dev: &Device) -> Result<()> {
+        let needed = self.needed.download_u32(dev)?;
+        for (slot, &k) in needed.iter().enumerate() {
+            if k as usize > self.capacity {
+                return Err(EngineError::Tensor {
+                    tensor: self.needed.name().into(),
+                    reason: format!(
+                        "view slot {slot} needed {k} tile keys but the buffers hold {}; its render is incomplete (raise the key capacity)",
+                        self.capacity
+                    ),
+                });
+            }
+        }
+        Ok(())
+    }
+}
