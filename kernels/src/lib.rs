@@ -9,6 +9,7 @@ pub mod attention;
 pub mod core;
 pub mod gemm;
 pub mod gga;
+pub mod loss;
 pub mod reduce;
 pub mod tape;
 pub mod optim;
