@@ -4,6 +4,7 @@
 pub mod render;
 pub mod scene;
 pub mod selfcheck;
+pub mod weights;
 
 pub use dstyle_engine as engine;
 pub use dstyle_kernels as kernels;

@@ -10,6 +10,7 @@ pub mod core;
 pub mod gemm;
 pub mod gga;
 pub mod loss;
+pub mod nn;
 pub mod reduce;
 pub mod tape;
 pub mod optim;

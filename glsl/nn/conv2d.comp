@@ -1,0 +1,112 @@
+#version 450
+// 2-D convolution forward as an implicit GEMM (NCHW, no im2col buffer):
+//   y[n, co, oy, ox] = bias[co] + (ACC ? y : 0)
+//                    + sum_{ci, ky, kx} w[co, ci, ky, kx] * x[n, ci, oy*S - pad_top + ky, ox*S - pad_left + kx]
+// (taps outside the image read 0, so padding may be asymmetric: the VAE's (0,1,0,1)).
+// GEMM view per image: M = output channels, N = output pixels, K = Cin*KH*KW.
+//
+// Same register tiling as core/gemm: a subgroup owns SG output channels x SG*TN pixels;
+// each lane loads one weight (its channel) and TN input taps (its pixels) per k, and
+// the weights are shared through subgroupBroadcast (on llvmpipe a subgroup is one SIMD
+// register, so this stays in registers; shared-memory tiles would be scalarised).
+// The taps loop runs outermost so that bounds checks are hoisted out of the channel loop.
+//
+// Bindings cover one chunk (the op splits work over images and channels to respect
+// maxStorageBufferRange): x holds `cin` channels starting at global channel ci_base,
+// y holds `cout` channels starting at co_base; w and bias are whole.
+// @variant f16: STORAGE_F16
+#extension GL_KHR_shader_subgroup_basic : require
+#extension GL_KHR_shader_subgroup_ballot : require
+#include "common.glsl"
+
+layout(constant_id = 0) const uint SG = 8;
+layout(constant_id = 1) const uint NSUB = 8;
+layout(constant_id = 2) const uint TN = 4;
+layout(constant_id = 3) const uint KH = 3;
+layout(constant_id = 4) const uint KW = 3;
+layout(constant_id = 5) const uint S = 1;
+layout(local_size_x_id = 6) in;                  // = SG * NSUB (spec name local_size_x)
+
+layout(binding = 0) readonly buffer X { STORE_T v[]; } x;
+layout(binding = 1) readonly buffer Wt { STORE_T v[]; } w;
+layout(binding = 2) readonly buffer Bias { STORE_T v[]; } bias;
+layout(binding = 3) buffer Y { STORE_T v[]; } y;
+
+layout(push_constant) uniform Push {
+    uint cin; uint h; uint w_; uint cout; uint ho; uint wo;
+    int pad_top; int pad_left;
+    uint cin_total; uint ci_base; uint co_base;
+    uint x_img_stride; uint y_img_stride;
+    uint has_bias; uint accumulate;
+} p;
+
+void main() {
+    uint lane = gl_SubgroupInvocationID;
+    uint sub = gl_SubgroupID;
+    uint img = gl_WorkGroupID.z;
+    uint m0 = (gl_WorkGroupID.y * NSUB + sub) * SG;
+    uint n0 = gl_WorkGroupID.x * (SG * TN);
+    uint npix = p.ho * p.wo;
+    uint hw = p.h * p.w_;
+    uint xb = img * p.x_img_stride;
+
+    float acc[SG][TN];
+    for (uint r = 0u; r < SG; ++r)
+        for (uint t = 0u; t < TN; ++t) acc[r][t] = 0.0;
+
+    int iy0[TN]; int ix0[TN]; bool pix_ok[TN];
+    for (uint t = 0u; t < TN; ++t) {
+        uint q = n0 + lane + SG * t;
+        pix_ok[t] = q < npix;
+        uint oy = pix_ok[t] ? q / p.wo : 0u;
+        uint ox = pix_ok[t] ? q % p.wo : 0u;
+        iy0[t] = int(oy * S) - p.pad_top;
+        ix0[t] = int(ox * S) - p.pad_left;
+    }
+
+    uint co = m0 + lane;
+    bool row_ok = co < p.cout;
+    uint ktaps = KH * KW;
+    // weight index of (co_base + co, ci_base + ci, tap)
+    uint w_row = row_ok ? ((p.co_base + co) * p.cin_total + p.ci_base) * ktaps : 0u;
+
+    for (uint ky = 0u; ky < KH; ++ky) {
+        for (uint kx = 0u; kx < KW; ++kx) {
+            bool ok[TN]; uint off[TN];
+            for (uint t = 0u; t < TN; ++t) {
+                int iy = iy0[t] + int(ky);
+                int ix = ix0[t] + int(kx);
+                ok[t] = pix_ok[t] && iy >= 0 && iy < int(p.h) && ix >= 0 && ix < int(p.w_);
+                off[t] = ok[t] ? xb + uint(iy) * p.w_ + uint(ix) : 0u;
+            }
+            uint wi = w_row + ky * KW + kx;
+            for (uint ci = 0u; ci < p.cin; ++ci) {
+                float av = row_ok ? float(w.v[wi]) : 0.0;
+                wi += ktaps;
+                float bv[TN];
+                for (uint t = 0u; t < TN; ++t) bv[t] = ok[t] ? float(x.v[off[t]]) : 0.0;
+                for (uint t = 0u; t < TN; ++t) off[t] += hw;
+                for (uint r = 0u; r < SG; ++r) {
+                    float ar = subgroupBroadcast(av, r);
+                    for (uint t = 0u; t < TN; ++t) acc[r][t] = fma(ar, bv[t], acc[r][t]);
+                }
+            }
+        }
+    }
+
+    uint yb = img * p.y_img_stride;
+    for (uint r = 0u; r < SG; ++r) {
+        uint m = m0 + r;
+        if (m >= p.cout) break;
+        float bsv = p.has_bias != 0u ? float(bias.v[p.co_base + m]) : 0.0;
+        for (uint t = 0u; t < TN; ++t) {
+            uint q = n0 + lane + SG * t;
+            if (q < npix) {
+                uint yi = yb + m * npix + q;
+                float v = acc[r][t] + bsv;
+                if (p.accumulate != 0u) v += float(y.v[yi]);
+                y.v[yi] = TO_STORE(v);
+            }
+        }
+    }
+}

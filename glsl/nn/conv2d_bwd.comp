@@ -1,0 +1,105 @@
+#version 450
+// 2-D convolution, gradient with respect to the input (weights are frozen: no weight
+// gradient exists). The transposed convolution as an implicit GEMM per image:
+//   dx[n, ci, iy, ix] = (ACC ? dx : 0) + sum_{co, ky, kx} w[co, ci, ky, kx] * dy[n, co, oy, ox]
+//   where oy*S = iy + pad_top - ky and ox*S = ix + pad_left - kx (integral, in range).
+// M = input channels, N = input pixels, K = Cout*KH*KW; register tiling as in conv2d.comp.
+// For stride 2, 3 of 4 taps are not integral for a given pixel parity: those lanes load 0
+// (correct, not yet the fastest; a parity-split variant can follow).
+//
+// Bindings cover one chunk: dy holds `cout` channels starting at co_base, dx holds `cin`
+// channels starting at ci_base.
+// @variant f16: STORAGE_F16
+#extension GL_KHR_shader_subgroup_basic : require
+#extension GL_KHR_shader_subgroup_ballot : require
+#include "common.glsl"
+
+layout(constant_id = 0) const uint SG = 8;
+layout(constant_id = 1) const uint NSUB = 8;
+layout(constant_id = 2) const uint TN = 4;
+layout(constant_id = 3) const uint KH = 3;
+layout(constant_id = 4) const uint KW = 3;
+layout(constant_id = 5) const uint S = 1;
+layout(local_size_x_id = 6) in;
+
+layout(binding = 0) readonly buffer DY { STORE_T v[]; } dy;
+layout(binding = 1) readonly buffer Wt { STORE_T v[]; } w;
+layout(binding = 2) buffer DX { STORE_T v[]; } dx;
+
+layout(push_constant) uniform Push {
+    uint cin; uint h; uint w_; uint cout; uint ho; uint wo;
+    int pad_top; int pad_left;
+    uint cin_total; uint ci_base; uint co_base;
+    uint dy_img_stride; uint dx_img_stride;
+    uint accumulate;
+} p;
+
+void main() {
+    uint lane = gl_SubgroupInvocationID;
+    uint sub = gl_SubgroupID;
+    uint img = gl_WorkGroupID.z;
+    uint m0 = (gl_WorkGroupID.y * NSUB + sub) * SG;
+    uint n0 = gl_WorkGroupID.x * (SG * TN);
+    uint npix = p.h * p.w_;
+    uint onpix = p.ho * p.wo;
+    uint yb = img * p.dy_img_stride;
+
+    float acc[SG][TN];
+    for (uint r = 0u; r < SG; ++r)
+        for (uint t = 0u; t < TN; ++t) acc[r][t] = 0.0;
+
+    int iy[TN]; int ix[TN]; bool pix_ok[TN];
+    for (uint t = 0u; t < TN; ++t) {
+        uint q = n0 + lane + SG * t;
+        pix_ok[t] = q < npix;
+        iy[t] = pix_ok[t] ? int(q / p.w_) : 0;
+        ix[t] = pix_ok[t] ? int(q % p.w_) : 0;
+    }
+
+    uint ci = m0 + lane;
+    bool row_ok = ci < p.cin;
+    uint ktaps = KH * KW;
+    uint co_step = p.cin_total * ktaps;
+
+    for (uint ky = 0u; ky < KH; ++ky) {
+        for (uint kx = 0u; kx < KW; ++kx) {
+            bool ok[TN]; uint off[TN];
+            for (uint t = 0u; t < TN; ++t) {
+                int ny = iy[t] + p.pad_top - int(ky);
+                int nx = ix[t] + p.pad_left - int(kx);
+                int oy = ny / int(S);
+                int ox = nx / int(S);
+                ok[t] = pix_ok[t] && ny >= 0 && nx >= 0 && oy * int(S) == ny && ox * int(S) == nx
+                        && oy < int(p.ho) && ox < int(p.wo);
+                off[t] = ok[t] ? yb + uint(oy) * p.wo + uint(ox) : 0u;
+            }
+            uint wi = (p.co_base * p.cin_total + p.ci_base + (row_ok ? ci : 0u)) * ktaps + ky * KW + kx;
+            for (uint co = 0u; co < p.cout; ++co) {
+                float av = row_ok ? float(w.v[wi]) : 0.0;
+                wi += co_step;
+                float bv[TN];
+                for (uint t = 0u; t < TN; ++t) bv[t] = ok[t] ? float(dy.v[off[t]]) : 0.0;
+                for (uint t = 0u; t < TN; ++t) off[t] += onpix;
+                for (uint r = 0u; r < SG; ++r) {
+                    float ar = subgroupBroadcast(av, r);
+                    for (uint t = 0u; t < TN; ++t) acc[r][t] = fma(ar, bv[t], acc[r][t]);
+                }
+            }
+        }
+    }
+
+    uint xb = img * p.dx_img_stride;
+    for (uint r = 0u; r < SG; ++r) {
+        uint m = m0 + r;
+        if (m >= p.cin) break;
+        for (uint t = 0u; t < TN; ++t) {
+            uint q = n0 + lane + SG * t;
+            if (q < npix) {
+                uint xi = xb + m * npix + q;
+                float v = acc[r][t];
+                if (p.accumulate != 0u) v += float(dx.v[xi]);
+                dx.v[xi] = TO_STORE(v);
+            }
+        }
+    }
+}

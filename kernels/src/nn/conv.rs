@@ -1,0 +1,247 @@
+//! 2-D convolution (`glsl/nn/conv2d{,_bwd}.comp`): forward with bias and the gradient
+//! with respect to the input, both implicit GEMMs in the register-tiled style of
+//! `core/gemm` (no im2col buffer, which at 512² would be 9× the activation).
+use super::{bound, chunks, dims4, expect_shape, max_elems};
+use crate::gemm::GemmPath;
+use crate::{same_dtype, variant_for};
+use bytemuck::{Pod, Zeroable};
+use dstyle_engine::{Access, EngineError, Graph, Result, Spec, Tensor};
+
+/// A convolution's fixed shape facts (weights `[cout, cin, kh, kw]`, NCHW activations).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Conv2d {
+    /// Input channels.
+    pub cin: usize,
+    /// Output channels.
+    pub cout: usize,
+    /// Kernel height and width.
+    pub k: [usize; 2],
+    /// Stride (both directions).
+    pub stride: usize,
+    /// Zero padding `[top, bottom, left, right]`.
+    pub pad: [usize; 4],
+}
+
+impl Conv2d {
+    /// A `k`×`k` convolution with symmetric padding `pad`.
+    pub fn new(cin: usize, cout: usize, k: usize, stride: usize, pad: usize) -> Conv2d {
+        Conv2d { cin, cout, k: [k, k], stride, pad: [pad; 4] }
+    }
+    /// 3×3, stride 1, padding 1 (most SD convolutions).
+    pub fn k3(cin: usize, cout: usize) -> Conv2d {
+        Conv2d::new(cin, cout, 3, 1, 1)
+    }
+    /// 1×1 (shortcuts, attention projections in/out).
+    pub fn k1(cin: usize, cout: usize) -> Conv2d {
+        Conv2d::new(cin, cout, 1, 1, 0)
+    }
+    /// The VAE encoder's downsampler: 3×3 stride 2 after padding (left 0, right 1,
+    /// top 0, bottom 1), as diffusers' `Downsample2D(padding=0)` applies `F.pad(x, (0,1,0,1))`.
+    pub fn vae_down(c: usize) -> Conv2d {
+        Conv2d { cin: c, cout: c, k: [3, 3], stride: 2, pad: [0, 1, 0, 1] }
+    }
+    /// Output height and width for an input of `h`×`w`.
+    pub fn out_hw(&self, h: usize, w: usize) -> (usize, usize) {
+        let [pt, pb, pl, pr] = self.pad;
+        let ho = (h + pt + pb).saturating_sub(self.k[0]) / self.stride + 1;
+        let wo = (w + pl + pr).saturating_sub(self.k[1]) / self.stride + 1;
+        (ho, wo)
+    }
+    /// Multiply-adds ×2 of the forward (and of the data backward) for `n` images of `h`×`w`.
+    pub fn flops(&self, n: usize, h: usize, w: usize) -> f64 {
+        let (ho, wo) = self.out_hw(h, w);
+        2.0 * (n * self.cout * ho * wo) as f64 * (self.cin * self.k[0] * self.k[1]) as f64
+    }
+    fn weight_shape(&self) -> [usize; 4] {
+        [self.cout, self.cin, self.k[0], self.k[1]]
+    }
+    fn check(&self, x_shape: [usize; 4], x: &Tensor, wt: &Tensor) -> Result<(usize, usize)> {
+        expect_shape(wt, &self.weight_shape(), "conv2d weight")?;
+        if x_shape[1] != self.cin {
+            return Err(EngineError::Tensor {
+                tensor: x.name().into(),
+                reason: format!("conv2d expects {} input channels, shape is {x_shape:?}", self.cin),
+            });
+        }
+        let [_, _, h, w] = x_shape;
+        let [pt, pb, pl, pr] = self.pad;
+        if self.stride == 0 || h + pt + pb < self.k[0] || w + pl + pr < self.k[1] {
+            return Err(EngineError::Tensor {
+                tensor: x.name().into(),
+                reason: format!("conv2d {self:?} does not fit an input of {h}x{w}"),
+            });
+        }
+        Ok(self.out_hw(h, w))
+    }
+    fn spec(&self, path: GemmPath) -> [(&'static str, Spec); 7] {
+        [
+            ("SG", Spec::U32(path.sg)),
+            ("NSUB", Spec::U32(path.nsub)),
+            ("TN", Spec::U32(path.tn)),
+            ("KH", Spec::U32(self.k[0] as u32)),
+            ("KW", Spec::U32(self.k[1] as u32)),
+            ("S", Spec::U32(self.stride as u32)),
+            ("local_size_x", Spec::U32(path.sg * path.nsub)),
+        ]
+    }
+
+    /// `y = conv(x, w) + bias` (+ the previous `y` when `accumulate`, which fuses a
+    /// residual add). `x: [n, cin, h, w]`, `y: [n, cout, ho, wo]`, `bias: [cout]`.
+    pub fn forward(
+        &self,
+        g: &mut Graph,
+        name: &str,
+        x: &Tensor,
+        w: &Tensor,
+        bias: Option<&Tensor>,
+        y: &Tensor,
+        accumulate: bool,
+    ) -> Result<()> {
+        let xs = dims4(x, "conv2d input")?;
+        let (ho, wo) = self.check(xs, x, w)?;
+        let [n, _, h, wd] = xs;
+        expect_shape(y, &[n, self.cout, ho, wo], "conv2d output")?;
+        same_dtype(&[x, w, y])?;
+        if let Some(b) = bias {
+            expect_shape(b, &[self.cout], "conv2d bias")?;
+            same_dtype(&[x, b])?;
+        }
+        let dev = g.device().clone();
+        let path = GemmPath::for_device(&dev);
+        let k = dev.kernel_with("nn/conv2d", variant_for(&dev, x)?, &self.spec(path), Some(path.sg))?;
+        let max = max_elems(&dev, x);
+        let parts = chunks(n, self.cin, h * wd, self.cout, ho * wo, max, x.name())?;
+        for (i, c) in parts.iter().enumerate() {
+            let first_in = c.i0 == 0;
+            let push = ConvPush {
+                cin: c.ic as u32,
+                h: h as u32,
+                w: wd as u32,
+                cout: c.oc as u32,
+                ho: ho as u32,
+                wo: wo as u32,
+                pad_top: self.pad[0] as i32,
+                pad_left: self.pad[2] as i32,
+                cin_total: self.cin as u32,
+                ci_base: c.i0 as u32,
+                co_base: c.o0 as u32,
+                x_img_stride: (self.cin * h * wd) as u32,
+                y_img_stride: (self.cout * ho * wo) as u32,
+                has_bias: u32::from(bias.is_some() && first_in),
+                accumulate: u32::from(accumulate || !first_in),
+            };
+            let xr = bound_chunk(x, c.n0, c.nb, self.cin, c.i0, c.ic, h * wd, Access::Read)?;
+            let yr = bound_chunk(y, c.n0, c.nb, self.cout, c.o0, c.oc, ho * wo, Access::Write)?;
+            let groups = [
+                ((ho * wo).div_ceil((path.sg * path.tn) as usize)) as u32,
+                c.oc.div_ceil((path.sg * path.nsub) as usize) as u32,
+                c.nb as u32,
+            ];
+            let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
+            g.dispatch(&nm, &k, groups, &push, &[("x", xr), ("w", w.read()), ("bias", bias.unwrap_or(w).read()), ("y", yr)])?;
+        }
+        Ok(())
+    }
+
+    /// `dx = conv_transpose(dy, w)`: the gradient of [`Conv2d::forward`] with respect to
+    /// its input (`dx += ...` when `accumulate`). `dy: [n, cout, ho, wo]`, `dx` the shape of x.
+    pub fn backward_input(&self, g: &mut Graph, name: &str, dy: &Tensor, w: &Tensor, dx: &Tensor, accumulate: bool) -> Result<()> {
+        let xs = dims4(dx, "conv2d input gradient")?;
+        let (ho, wo) = self.check(xs, dx, w)?;
+        let [n, _, h, wd] = xs;
+        expect_shape(dy, &[n, self.cout, ho, wo], "conv2d output gradient")?;
+        same_dtype(&[dy, w, dx])?;
+        let dev = g.device().clone();
+        let path = GemmPath::for_device(&dev);
+        let k = dev.kernel_with("nn/conv2d_bwd", variant_for(&dev, dy)?, &self.spec(path), Some(path.sg))?;
+        let max = max_elems(&dev, dy);
+        // Here the reduction runs over output channels and dx is written.
+        let parts = chunks(n, self.cout, ho * wo, self.cin, h * wd, max, dy.name())?;
+        for (i, c) in parts.iter().enumerate() {
+            let push = ConvBwdPush {
+                cin: c.oc as u32,
+                h: h as u32,
+                w: wd as u32,
+                cout: c.ic as u32,
+                ho: ho as u32,
+                wo: wo as u32,
+                pad_top: self.pad[0] as i32,
+                pad_left: self.pad[2] as i32,
+                cin_total: self.cin as u32,
+                ci_base: c.o0 as u32,
+                co_base: c.i0 as u32,
+                dy_img_stride: (self.cout * ho * wo) as u32,
+                dx_img_stride: (self.cin * h * wd) as u32,
+                accumulate: u32::from(accumulate || c.i0 != 0),
+            };
+            let dyr = bound_chunk(dy, c.n0, c.nb, self.cout, c.i0, c.ic, ho * wo, Access::Read)?;
+            let dxr = bound_chunk(dx, c.n0, c.nb, self.cin, c.o0, c.oc, h * wd, Access::Write)?;
+            let groups = [
+                ((h * wd).div_ceil((path.sg * path.tn) as usize)) as u32,
+                c.oc.div_ceil((path.sg * path.nsub) as usize) as u32,
+                c.nb as u32,
+            ];
+            let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
+            g.dispatch(&nm, &k, groups, &push, &[("dy", dyr), ("w", w.read()), ("dx", dxr)])?;
+        }
+        Ok(())
+    }
+}
+
+/// Binds images `n0..n0+nb` when they are whole (`cc == c`), else channels `c0..c0+cc`
+/// of the single image `n0`.
+fn bound_chunk(
+    t: &Tensor,
+    n0: usize,
+    nb: usize,
+    c: usize,
+    c0: usize,
+    cc: usize,
+    plane: usize,
+    access: Access,
+) -> Result<dstyle_engine::Bound> {
+    if cc == c {
+        bound(t, n0 * c * plane, nb * c * plane, access)
+    } else {
+        bound(t, (n0 * c + c0) * plane, cc * plane, access)
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct ConvPush {
+    cin: u32,
+    h: u32,
+    w: u32,
+    cout: u32,
+    ho: u32,
+    wo: u32,
+    pad_top: i32,
+    pad_left: i32,
+    cin_total: u32,
+    ci_base: u32,
+    co_base: u32,
+    x_img_stride: u32,
+    y_img_stride: u32,
+    has_bias: u32,
+    accumulate: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct ConvBwdPush {
+    cin: u32,
+    h: u32,
+    w: u32,
+    cout: u32,
+    ho: u32,
+    wo: u32,
+    pad_top: i32,
+    pad_left: i32,
+    cin_total: u32,
+    ci_base: u32,
+    co_base: u32,
+    dy_img_stride: u32,
+    dx_img_stride: u32,
+    accumulate: u32,
+}

@@ -1,0 +1,274 @@
+//! GroupNorm (optionally fused with SiLU) and LayerNorm, forward and input gradient
+//! (`glsl/nn/{group,layer}_norm{,_bwd}.comp`). The forward saves per-group (or per-row)
+//! `(mean, rstd)` in an f32 stats tensor that the backward reads; gamma and beta are
+//! frozen, so only the input gradient is computed.
+use super::{bound, dims4, expect_shape, max_elems};
+use crate::{same_dtype, variant_for};
+use bytemuck::{Pod, Zeroable};
+use dstyle_engine::{groups_1d, Access, DType, Device, EngineError, Graph, Result, Spec, Tensor};
+
+/// GroupNorm over NCHW activations (`torch.nn.GroupNorm` with affine weights).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GroupNorm {
+    /// Number of groups (32 in SD1.5).
+    pub groups: usize,
+    /// Channels.
+    pub channels: usize,
+    /// Variance epsilon (1e-5 in the UNet's resnets, 1e-6 in the VAE and transformer norms).
+    pub eps: f32,
+    /// Apply SiLU to the output (the resnets' `norm → silu` pairs, fused).
+    pub silu: bool,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct GnPush {
+    ngroups: u32,
+    cpg: u32,
+    hw: u32,
+    groups: u32,
+    g_base: u32,
+    eps_or_acc: u32,
+}
+
+impl GroupNorm {
+    /// The f32 stats tensor `[n, groups, 2]` the forward writes and the backward reads.
+    pub fn stats(&self, device: &Device, name: &str, n: usize) -> Result<Tensor> {
+        Tensor::new(device, name, &[n, self.groups, 2], DType::F32)
+    }
+
+    fn check(&self, x: &Tensor, gamma: &Tensor, beta: &Tensor, stats: &Tensor) -> Result<[usize; 4]> {
+        let s = dims4(x, "group norm input")?;
+        if s[1] != self.channels || self.groups == 0 || self.channels % self.groups != 0 {
+            return Err(EngineError::Tensor { tensor: x.name().into(), reason: format!("group norm {self:?} does not fit shape {s:?}") });
+        }
+        expect_shape(gamma, &[self.channels], "group norm weight")?;
+        expect_shape(beta, &[self.channels], "group norm bias")?;
+        expect_shape(stats, &[s[0], self.groups, 2], "group norm stats")?;
+        if stats.dtype() != DType::F32 {
+            return Err(EngineError::Tensor { tensor: stats.name().into(), reason: "stats must be f32".into() });
+        }
+        same_dtype(&[x, gamma, beta])?;
+        Ok(s)
+    }
+
+    fn spec(&self) -> [(&'static str, Spec); 1] {
+        [("ACT", Spec::U32(if self.silu { 0 } else { 3 }))]
+    }
+
+    /// Whole groups per dispatch so that each binding fits one descriptor range.
+    fn group_chunks(&self, dev: &Device, x: &Tensor, s: [usize; 4]) -> Result<Vec<(usize, usize)>> {
+        let total = s[0] * self.groups;
+        let per = (s[1] / self.groups) * s[2] * s[3];
+        let max = max_elems(dev, x) / per.max(1);
+        if max == 0 {
+            return Err(EngineError::Tensor {
+                tensor: x.name().into(),
+                reason: format!("one group of {per} elements exceeds one binding's range"),
+            });
+        }
+        Ok((0..total.max(1)).step_by(max).map(|g0| (g0, max.min(total - g0.min(total)))).collect())
+    }
+
+    /// `y = [silu](groupnorm(x) · gamma + beta)`; writes `stats`.
+    pub fn forward(&self, g: &mut Graph, name: &str, x: &Tensor, gamma: &Tensor, beta: &Tensor, y: &Tensor, stats: &Tensor) -> Result<()> {
+        let s = self.check(x, gamma, beta, stats)?;
+        expect_shape(y, &s, "group norm output")?;
+        same_dtype(&[x, y])?;
+        let dev = g.device().clone();
+        let k = dev.kernel("nn/group_norm", variant_for(&dev, x)?, &self.spec())?;
+        let per = (s[1] / self.groups) * s[2] * s[3];
+        let parts = self.group_chunks(&dev, x, s)?;
+        for (i, &(g0, ng)) in parts.iter().enumerate() {
+            let push = GnPush {
+                ngroups: ng as u32,
+                cpg: (s[1] / self.groups) as u32,
+                hw: (s[2] * s[3]) as u32,
+                groups: self.groups as u32,
+                g_base: g0 as u32,
+                eps_or_acc: self.eps.to_bits(),
+            };
+            let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
+            g.dispatch(
+                &nm,
+                &k,
+                groups_1d(ng as u64),
+                &push,
+                &[
+                    ("x", bound(x, g0 * per, ng * per, Access::Read)?),
+                    ("gamma", gamma.read()),
+                    ("beta", beta.read()),
+                    ("y", bound(y, g0 * per, ng * per, Access::Write)?),
+                    ("stats", stats.write()),
+                ],
+            )?;
+        }
+        Ok(())
+    }
+
+    /// `dx (+)= ∂L/∂x` given `dy = ∂L/∂y`, the forward's input `x` and its `stats`.
+    pub fn backward_input(
+        &self,
+        g: &mut Graph,
+        name: &str,
+        x: &Tensor,
+        dy: &Tensor,
+        gamma: &Tensor,
+        beta: &Tensor,
+        stats: &Tensor,
+        dx: &Tensor,
+        accumulate: bool,
+    ) -> Result<()> {
+        let s = self.check(x, gamma, beta, stats)?;
+        expect_shape(dy, &s, "group norm output gradient")?;
+        expect_shape(dx, &s, "group norm input gradient")?;
+        same_dtype(&[x, dy, dx])?;
+        let dev = g.device().clone();
+        let k = dev.kernel("nn/group_norm_bwd", variant_for(&dev, x)?, &self.spec())?;
+        let per = (s[1] / self.groups) * s[2] * s[3];
+        let parts = self.group_chunks(&dev, x, s)?;
+        for (i, &(g0, ng)) in parts.iter().enumerate() {
+            let push = GnPush {
+                ngroups: ng as u32,
+                cpg: (s[1] / self.groups) as u32,
+                hw: (s[2] * s[3]) as u32,
+                groups: self.groups as u32,
+                g_base: g0 as u32,
+                eps_or_acc: u32::from(accumulate),
+            };
+            let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
+            g.dispatch(
+                &nm,
+                &k,
+                groups_1d(ng as u64),
+                &push,
+                &[
+                    ("x", bound(x, g0 * per, ng * per, Access::Read)?),
+                    ("dy", bound(dy, g0 * per, ng * per, Access::Read)?),
+                    ("gamma", gamma.read()),
+                    ("beta", beta.read()),
+                    ("stats", stats.read()),
+                    ("dx", bound(dx, g0 * per, ng * per, Access::Write)?),
+                ],
+            )?;
+        }
+        Ok(())
+    }
+}
+
+/// LayerNorm over the last dimension (`torch.nn.LayerNorm` with affine weights).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LayerNorm {
+    /// Width of the normalised (last) dimension.
+    pub channels: usize,
+    /// Variance epsilon (1e-5 in SD1.5's transformers and CLIP).
+    pub eps: f32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct LnPush {
+    rows: u32,
+    c: u32,
+    row_base: u32,
+    eps_or_acc: u32,
+}
+
+impl LayerNorm {
+    /// The f32 stats tensor `[rows, 2]` for an input of `rows` rows.
+    pub fn stats(&self, device: &Device, name: &str, rows: usize) -> Result<Tensor> {
+        Tensor::new(device, name, &[rows, 2], DType::F32)
+    }
+
+    fn check(&self, x: &Tensor, gamma: &Tensor, stats: &Tensor) -> Result<usize> {
+        if x.shape().last() != Some(&self.channels) || self.channels == 0 {
+            return Err(EngineError::Tensor {
+                tensor: x.name().into(),
+                reason: format!("layer norm over {} channels, shape {:?}", self.channels, x.shape()),
+            });
+        }
+        let rows = x.len() / self.channels;
+        expect_shape(gamma, &[self.channels], "layer norm weight")?;
+        expect_shape(stats, &[rows, 2], "layer norm stats")?;
+        if stats.dtype() != DType::F32 {
+            return Err(EngineError::Tensor { tensor: stats.name().into(), reason: "stats must be f32".into() });
+        }
+        same_dtype(&[x, gamma])?;
+        Ok(rows)
+    }
+
+    fn row_chunks(&self, dev: &Device, x: &Tensor, rows: usize) -> Vec<(usize, usize)> {
+        let max = (max_elems(dev, x) / self.channels).max(1);
+        (0..rows.max(1)).step_by(max).map(|r0| (r0, max.min(rows - r0.min(rows)))).collect()
+    }
+
+    /// `y = layernorm(x) · gamma + beta`; writes `stats`.
+    pub fn forward(&self, g: &mut Graph, name: &str, x: &Tensor, gamma: &Tensor, beta: &Tensor, y: &Tensor, stats: &Tensor) -> Result<()> {
+        let rows = self.check(x, gamma, stats)?;
+        expect_shape(beta, &[self.channels], "layer norm bias")?;
+        expect_shape(y, x.shape(), "layer norm output")?;
+        same_dtype(&[x, beta, y])?;
+        let dev = g.device().clone();
+        let k = dev.kernel("nn/layer_norm", variant_for(&dev, x)?, &[])?;
+        let c = self.channels;
+        let parts = self.row_chunks(&dev, x, rows);
+        for (i, &(r0, nr)) in parts.iter().enumerate() {
+            let push = LnPush { rows: nr as u32, c: c as u32, row_base: r0 as u32, eps_or_acc: self.eps.to_bits() };
+            let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
+            g.dispatch(
+                &nm,
+                &k,
+                groups_1d(nr as u64),
+                &push,
+                &[
+                    ("x", bound(x, r0 * c, nr * c, Access::Read)?),
+                    ("gamma", gamma.read()),
+                    ("beta", beta.read()),
+                    ("y", bound(y, r0 * c, nr * c, Access::Write)?),
+                    ("stats", stats.write()),
+                ],
+            )?;
+        }
+        Ok(())
+    }
+
+    /// `dx (+)= ∂L/∂x` given `dy`, the forward's input and its stats.
+    pub fn backward_input(
+        &self,
+        g: &mut Graph,
+        name: &str,
+        x: &Tensor,
+        dy: &Tensor,
+        gamma: &Tensor,
+        stats: &Tensor,
+        dx: &Tensor,
+        accumulate: bool,
+    ) -> Result<()> {
+        let rows = self.check(x, gamma, stats)?;
+        expect_shape(dy, x.shape(), "layer norm output gradient")?;
+        expect_shape(dx, x.shape(), "layer norm input gradient")?;
+        same_dtype(&[x, dy, dx])?;
+        let dev = g.device().clone();
+        let k = dev.kernel("nn/layer_norm_bwd", variant_for(&dev, x)?, &[])?;
+        let c = self.channels;
+        let parts = self.row_chunks(&dev, x, rows);
+        for (i, &(r0, nr)) in parts.iter().enumerate() {
+            let push = LnPush { rows: nr as u32, c: c as u32, row_base: r0 as u32, eps_or_acc: u32::from(accumulate) };
+            let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
+            g.dispatch(
+                &nm,
+                &k,
+                groups_1d(nr as u64),
+                &push,
+                &[
+                    ("x", bound(x, r0 * c, nr * c, Access::Read)?),
+                    ("dy", bound(dy, r0 * c, nr * c, Access::Read)?),
+                    ("gamma", gamma.read()),
+                    ("stats", stats.read()),
+                    ("dx", bound(dx, r0 * c, nr * c, Access::Write)?),
+                ],
+            )?;
+        }
+        Ok(())
+    }
+}

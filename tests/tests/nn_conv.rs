@@ -1,0 +1,187 @@
+//! conv2d forward and input gradient against a CPU reference written from the
+//! definition, finite differences of that reference, guard regions, poisoned outputs,
+//! odd shapes (not multiples of the 64×32 register tile) and the f16 storage variant.
+mod nn_common;
+use dstyle_engine::DType;
+use dstyle_kernels::nn::Conv2d;
+use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, round_f16, Rng};
+use nn_common::{f64s, fd_grad_at, inp, out, run, spread};
+
+/// y[n,co,oy,ox] = b[co] + Σ w[co,ci,ky,kx] x[n,ci,oy·s−pt+ky, ox·s−pl+kx] (zero outside).
+fn conv_ref(c: &Conv2d, n: usize, h: usize, w: usize, x: &[f64], wt: &[f64], b: Option<&[f64]>) -> Vec<f64> {
+    let (ho, wo) = c.out_hw(h, w);
+    let [kh, kw] = c.k;
+    let mut y = vec![0.0; n * c.cout * ho * wo];
+    for ni in 0..n {
+        for co in 0..c.cout {
+            for oy in 0..ho {
+                for ox in 0..wo {
+                    let mut s = b.map_or(0.0, |b| b[co]);
+                    for ci in 0..c.cin {
+                        for ky in 0..kh {
+                            let iy = (oy * c.stride + ky) as isize - c.pad[0] as isize;
+                            if iy < 0 || iy >= h as isize {
+                                continue;
+                            }
+                            for kx in 0..kw {
+                                let ix = (ox * c.stride + kx) as isize - c.pad[2] as isize;
+                                if ix < 0 || ix >= w as isize {
+                                    continue;
+                                }
+                                s += wt[((co * c.cin + ci) * kh + ky) * kw + kx]
+                                    * x[((ni * c.cin + ci) * h + iy as usize) * w + ix as usize];
+                            }
+                        }
+                    }
+                    y[((ni * c.cout + co) * ho + oy) * wo + ox] = s;
+                }
+            }
+        }
+    }
+    y
+}
+
+struct Case {
+    label: &'static str,
+    conv: Conv2d,
+    n: usize,
+    h: usize,
+    w: usize,
+    bias: bool,
+}
+
+fn cases() -> Vec<Case> {
+    vec![
+        // 70 output channels and 9x11 pixels: neither fills the 64-row x 32-pixel tile.
+        Case { label: "3x3 s1 p1", conv: Conv2d::k3(5, 70), n: 2, h: 9, w: 11, bias: true },
+        Case { label: "3x3 s2 p1", conv: Conv2d::new(6, 9, 3, 2, 1), n: 2, h: 9, w: 10, bias: true },
+        Case { label: "3x3 s2 vae pad (0,1,0,1)", conv: Conv2d::vae_down(7), n: 1, h: 10, w: 9, bias: true },
+        Case { label: "1x1", conv: Conv2d::k1(13, 11), n: 3, h: 5, w: 7, bias: false },
+    ]
+}
+
+fn run_forward(c: &Case, dtype: DType, accumulate: bool, seed: u64) -> (Vec<f32>, Vec<f64>) {
+    let cv = c.conv;
+    let (ho, wo) = cv.out_hw(c.h, c.w);
+    let mut rng = Rng::new(seed);
+    let round = |v: Vec<f32>| if dtype == DType::F16 { round_f16(&v) } else { v };
+    let xv = round(rng.vec(c.n * cv.cin * c.h * c.w, -1.0, 1.0));
+    let wv = round(rng.vec(cv.cout * cv.cin * cv.k[0] * cv.k[1], -0.5, 0.5));
+    let bv = round(rng.vec(cv.cout, -1.0, 1.0));
+    let y0 = round(rng.vec(c.n * cv.cout * ho * wo, -1.0, 1.0));
+    let x = inp("conv.x", &[c.n, cv.cin, c.h, c.w], dtype, &xv);
+    let w = inp("conv.w", &[cv.cout, cv.cin, cv.k[0], cv.k[1]], dtype, &wv);
+    let b = inp("conv.b", &[cv.cout], dtype, &bv);
+    let y = out("conv.y", &[c.n, cv.cout, ho, wo], dtype);
+    if accumulate {
+        y.t.upload_f32(device(), &y0).unwrap();
+    }
+    run("conv.fwd", |g| cv.forward(g, "unet.conv_in", &x, &w, c.bias.then_some(&b), &y.t, accumulate).unwrap());
+    let mut want = conv_ref(&cv, c.n, c.h, c.w, &f64s(&xv), &f64s(&wv), c.bias.then(|| f64s(&bv)).as_deref());
+    if accumulate {
+        want.iter_mut().zip(&y0).for_each(|(a, b)| *a += *b as f64);
+    }
+    (y.get(), want)
+}
+
+#[test]
+fn conv2d_forward_matches_reference_f32() {
+    for c in cases() {
+        let (got, want) = run_forward(&c, DType::F32, false, 1);
+        // f32 accumulation over ≤ 63 terms of magnitude ≤ 0.5: error ~1e-7 relative.
+        assert_nmse(&format!("conv2d fwd {} f32", c.label), &got, &want, 1e-10);
+        let (got, want) = run_forward(&c, DType::F32, true, 2);
+        assert_nmse(&format!("conv2d fwd {} f32 accumulate", c.label), &got, &want, 1e-10);
+    }
+    assert_no_validation_errors();
+}
+
+#[test]
+fn conv2d_forward_matches_reference_f16_storage() {
+    for c in cases() {
+        let (got, want) = run_forward(&c, DType::F16, false, 3);
+        // Inputs are exact f16 values and the sum is f32; only the output's rounding to
+        // f16 (relative 2^-11, NMSE ~1e-7) remains.
+        assert_nmse(&format!("conv2d fwd {} f16", c.label), &got, &want, 1e-6);
+    }
+    assert_no_validation_errors();
+}
+
+fn run_backward(c: &Case, dtype: DType, seed: u64) -> (Vec<f32>, Vec<f64>) {
+    let cv = c.conv;
+    let (ho, wo) = cv.out_hw(c.h, c.w);
+    let mut rng = Rng::new(seed);
+    let round = |v: Vec<f32>| if dtype == DType::F16 { round_f16(&v) } else { v };
+    let nx = c.n * cv.cin * c.h * c.w;
+    let xv = rng.vec(nx, -1.0, 1.0);
+    let wv = round(rng.vec(cv.cout * cv.cin * cv.k[0] * cv.k[1], -0.5, 0.5));
+    let gv = round(rng.vec(c.n * cv.cout * ho * wo, -1.0, 1.0));
+    let w = inp("conv.w", &[cv.cout, cv.cin, cv.k[0], cv.k[1]], dtype, &wv);
+    let dy = inp("conv.dy", &[c.n, cv.cout, ho, wo], dtype, &gv);
+    let dx = out("conv.dx", &[c.n, cv.cin, c.h, c.w], dtype);
+    run("conv.bwd", |g| cv.backward_input(g, "unet.conv_in.bwd", &dy, &w, &dx.t, false).unwrap());
+    let got = dx.get();
+    // Reference: the scatter form of the transposed convolution (every forward tap adds
+    // w·dy to the input it read), independent of the kernel's gather form.
+    let (kh, kw) = (cv.k[0], cv.k[1]);
+    let mut want = vec![0.0f64; nx];
+    for ni in 0..c.n {
+        for co in 0..cv.cout {
+            for oy in 0..ho {
+                for ox in 0..wo {
+                    let g = gv[((ni * cv.cout + co) * ho + oy) * wo + ox] as f64;
+                    for ci in 0..cv.cin {
+                        for ky in 0..kh {
+                            for kx in 0..kw {
+                                let iy = (oy * cv.stride + ky) as isize - cv.pad[0] as isize;
+                                let ix = (ox * cv.stride + kx) as isize - cv.pad[2] as isize;
+                                if iy >= 0 && ix >= 0 && (iy as usize) < c.h && (ix as usize) < c.w {
+                                    want[((ni * cv.cin + ci) * c.h + iy as usize) * c.w + ix as usize] +=
+                                        g * wv[((co * cv.cin + ci) * kh + ky) * kw + kx] as f64;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    // And finite differences of the forward reference at ~40 coordinates (exact up to
+    // rounding: the convolution is linear in x).
+    let wd = f64s(&wv);
+    let f = |xx: &[f64]| conv_ref(&cv, c.n, c.h, c.w, xx, &wd, None);
+    let (g_at, fd) = fd_grad_at(&f, &f64s(&xv), &f64s(&gv), 0.5, &spread(nx, 40), &got);
+    let tol = if dtype == DType::F16 { 1e-6 } else { 1e-10 };
+    assert_nmse(&format!("conv2d bwd {} {dtype:?} vs finite differences", c.label), &g_at, &fd, tol);
+    (got, want)
+}
+
+#[test]
+fn conv2d_input_gradient_matches_finite_differences() {
+    for c in cases() {
+        let (got, want) = run_backward(&c, DType::F32, 4);
+        assert_nmse(&format!("conv2d bwd {} f32", c.label), &got, &want, 1e-10);
+        let (got, want) = run_backward(&c, DType::F16, 5);
+        assert_nmse(&format!("conv2d bwd {} f16", c.label), &got, &want, 1e-6);
+    }
+    assert_no_validation_errors();
+}
+
+#[test]
+fn conv2d_bad_shapes_are_errors_naming_the_tensor() {
+    let d = device();
+    let cv = Conv2d::k3(4, 8);
+    let x = dstyle_engine::Tensor::new(d, "down.0.x", &[1, 3, 8, 8], DType::F32).unwrap();
+    let w = dstyle_engine::Tensor::new(d, "down.0.conv.weight", &[8, 4, 3, 3], DType::F32).unwrap();
+    let y = dstyle_engine::Tensor::new(d, "down.0.y", &[1, 8, 8, 8], DType::F32).unwrap();
+    let mut g = dstyle_engine::Graph::new(d, "bad");
+    let e = cv.forward(&mut g, "n", &x, &w, None, &y, false).unwrap_err().to_string();
+    assert!(e.contains("down.0.x") && e.contains("4 input channels"), "{e}");
+    let x = dstyle_engine::Tensor::new(d, "down.0.x", &[1, 4, 8, 8], DType::F32).unwrap();
+    let wb = dstyle_engine::Tensor::new(d, "down.0.conv.weight", &[8, 4, 1, 1], DType::F32).unwrap();
+    let e = cv.forward(&mut g, "n", &x, &wb, None, &y, false).unwrap_err().to_string();
+    assert!(e.contains("down.0.conv.weight") && e.contains("[8, 4, 3, 3]"), "{e}");
+    let yb = dstyle_engine::Tensor::new(d, "down.0.y", &[1, 8, 4, 4], DType::F32).unwrap();
+    let e = cv.forward(&mut g, "n", &x, &w, None, &yb, false).unwrap_err().to_string();
+    assert!(e.contains("down.0.y") && e.contains("[1, 8, 8, 8]"), "{e}");
+}

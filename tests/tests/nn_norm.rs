@@ -1,0 +1,166 @@
+//! GroupNorm (plain and fused with SiLU) and LayerNorm: forward against a CPU reference
+//! from the definition, input gradient against finite differences of that reference,
+//! guard regions, poisoned outputs, odd sizes, f16 storage.
+mod nn_common;
+use dstyle_engine::DType;
+use dstyle_kernels::nn::{GroupNorm, LayerNorm};
+use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, round_f16, Rng};
+use nn_common::{f64s, fd_grad, inp, out, run};
+
+fn silu(z: f64) -> f64 {
+    z / (1.0 + (-z).exp())
+}
+
+/// GroupNorm over `[n, c, hw]`: per (image, group) mean and biased variance.
+fn gn_ref(x: &[f64], n: usize, c: usize, hw: usize, groups: usize, eps: f64, gamma: &[f64], beta: &[f64], act: bool) -> Vec<f64> {
+    let cpg = c / groups;
+    let per = cpg * hw;
+    let mut y = vec![0.0; x.len()];
+    for gi in 0..n * groups {
+        let xs = &x[gi * per..(gi + 1) * per];
+        let mean = xs.iter().sum::<f64>() / per as f64;
+        let var = xs.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / per as f64;
+        let rstd = 1.0 / (var + eps).sqrt();
+        for (i, v) in xs.iter().enumerate() {
+            let ch = (gi % groups) * cpg + i / hw;
+            let z = (v - mean) * rstd * gamma[ch] + beta[ch];
+            y[gi * per + i] = if act { silu(z) } else { z };
+        }
+    }
+    y
+}
+
+fn gn_case(n: usize, c: usize, h: usize, w: usize, groups: usize, silu_on: bool, dtype: DType, seed: u64) {
+    let mut rng = Rng::new(seed);
+    let round = |v: Vec<f32>| if dtype == DType::F16 { round_f16(&v) } else { v };
+    let len = n * c * h * w;
+    // A large common offset (3) checks that the variance is not computed as E[x²]−E[x]².
+    let xv = round(rng.vec(len, -1.0, 1.0).iter().map(|v| v * 2.0 + 3.0).collect());
+    let gv = round(rng.vec(c, 0.5, 1.5));
+    let bv = round(rng.vec(c, -0.5, 0.5));
+    let dyv = round(rng.vec(len, -1.0, 1.0));
+    let gn = GroupNorm { groups, channels: c, eps: 1e-5, silu: silu_on };
+    let x = inp("gn.x", &[n, c, h, w], dtype, &xv);
+    let gamma = inp("gn.weight", &[c], dtype, &gv);
+    let beta = inp("gn.bias", &[c], dtype, &bv);
+    let dy = inp("gn.dy", &[n, c, h, w], dtype, &dyv);
+    let y = out("gn.y", &[n, c, h, w], dtype);
+    let dx = out("gn.dx", &[n, c, h, w], dtype);
+    let stats = gn.stats(device(), "gn.stats", n).unwrap();
+    run("gn", |g| {
+        gn.forward(g, "unet.down.0.resnets.0.norm1", &x, &gamma, &beta, &y.t, &stats).unwrap();
+        gn.backward_input(g, "unet.down.0.resnets.0.norm1.bwd", &x, &dy, &gamma, &beta, &stats, &dx.t, false).unwrap();
+    });
+    let (gd, bd) = (f64s(&gv), f64s(&bv));
+    let f = |xx: &[f64]| gn_ref(xx, n, c, h * w, groups, 1e-5, &gd, &bd, silu_on);
+    let label = format!("groupnorm n{n} c{c} {h}x{w} g{groups} silu={silu_on} {dtype:?}");
+    // f32: two-pass statistics, error ~1e-7 relative; f16: output rounding (2^-11 relative).
+    let tol = if dtype == DType::F16 { 2e-6 } else { 1e-10 };
+    assert_nmse(&format!("{label} fwd"), &y.get(), &f(&f64s(&xv)), tol);
+    let want = fd_grad(&f, &f64s(&xv), &f64s(&dyv), 1e-4);
+    // The gradient subtracts two group means from dy·gamma: cancellation costs a few bits
+    // more than the forward; FD truncation with h = 1e-4 is ~1e-8 relative.
+    let tol = if dtype == DType::F16 { 1e-5 } else { 1e-8 };
+    assert_nmse(&format!("{label} bwd"), &dx.get(), &want, tol);
+}
+
+#[test]
+fn groupnorm_forward_and_input_gradient() {
+    // 64 channels in 32 groups (2 per group), odd spatial sizes; and 4 groups of 3 channels.
+    gn_case(2, 64, 3, 5, 32, false, DType::F32, 1);
+    gn_case(2, 64, 3, 5, 32, true, DType::F32, 2);
+    gn_case(1, 12, 7, 9, 4, true, DType::F32, 3);
+    gn_case(2, 64, 3, 5, 32, true, DType::F16, 4);
+    assert_no_validation_errors();
+}
+
+#[test]
+fn groupnorm_accumulates_into_an_existing_gradient() {
+    let (n, c, h, w) = (1, 8, 4, 3);
+    let mut rng = Rng::new(9);
+    let xv = rng.vec(n * c * h * w, -1.0, 1.0);
+    let dyv = rng.vec(n * c * h * w, -1.0, 1.0);
+    let prev = rng.vec(n * c * h * w, -1.0, 1.0);
+    let ones = vec![1.0; c];
+    let zeros = vec![0.0; c];
+    let gn = GroupNorm { groups: 2, channels: c, eps: 1e-6, silu: false };
+    let x = inp("x", &[n, c, h, w], DType::F32, &xv);
+    let dy = inp("dy", &[n, c, h, w], DType::F32, &dyv);
+    let gamma = inp("gamma", &[c], DType::F32, &ones);
+    let beta = inp("beta", &[c], DType::F32, &zeros);
+    let y = out("y", &[n, c, h, w], DType::F32);
+    let dx = out("dx", &[n, c, h, w], DType::F32);
+    dx.t.upload_f32(device(), &prev).unwrap();
+    let stats = gn.stats(device(), "stats", n).unwrap();
+    run("gn.acc", |g| {
+        gn.forward(g, "gn", &x, &gamma, &beta, &y.t, &stats).unwrap();
+        gn.backward_input(g, "gn.bwd", &x, &dy, &gamma, &beta, &stats, &dx.t, true).unwrap();
+    });
+    let f = |xx: &[f64]| gn_ref(xx, n, c, h * w, 2, 1e-6, &f64s(&ones), &f64s(&zeros), false);
+    let mut want = fd_grad(&f, &f64s(&xv), &f64s(&dyv), 1e-4);
+    want.iter_mut().zip(&prev).for_each(|(a, b)| *a += *b as f64);
+    assert_nmse("groupnorm bwd accumulate", &dx.get(), &want, 1e-8);
+    assert_no_validation_errors();
+}
+
+fn ln_ref(x: &[f64], c: usize, eps: f64, gamma: &[f64], beta: &[f64]) -> Vec<f64> {
+    let mut y = vec![0.0; x.len()];
+    for (r, row) in x.chunks(c).enumerate() {
+        let mean = row.iter().sum::<f64>() / c as f64;
+        let var = row.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / c as f64;
+        let rstd = 1.0 / (var + eps).sqrt();
+        for i in 0..c {
+            y[r * c + i] = (row[i] - mean) * rstd * gamma[i] + beta[i];
+        }
+    }
+    y
+}
+
+fn ln_case(rows: usize, c: usize, dtype: DType, seed: u64) {
+    let mut rng = Rng::new(seed);
+    let round = |v: Vec<f32>| if dtype == DType::F16 { round_f16(&v) } else { v };
+    let xv = round(rng.vec(rows * c, -2.0, 2.0).iter().map(|v| v + 1.0).collect());
+    let gv = round(rng.vec(c, 0.5, 1.5));
+    let bv = round(rng.vec(c, -0.5, 0.5));
+    let dyv = round(rng.vec(rows * c, -1.0, 1.0));
+    let ln = LayerNorm { channels: c, eps: 1e-5 };
+    let x = inp("ln.x", &[rows, c], dtype, &xv);
+    let gamma = inp("ln.weight", &[c], dtype, &gv);
+    let beta = inp("ln.bias", &[c], dtype, &bv);
+    let dy = inp("ln.dy", &[rows, c], dtype, &dyv);
+    let y = out("ln.y", &[rows, c], dtype);
+    let dx = out("ln.dx", &[rows, c], dtype);
+    let stats = ln.stats(device(), "ln.stats", rows).unwrap();
+    run("ln", |g| {
+        ln.forward(g, "unet.mid.attentions.0.transformer_blocks.0.norm1", &x, &gamma, &beta, &y.t, &stats).unwrap();
+        ln.backward_input(g, "unet.mid.attentions.0.transformer_blocks.0.norm1.bwd", &x, &dy, &gamma, &stats, &dx.t, false).unwrap();
+    });
+    let (gd, bd) = (f64s(&gv), f64s(&bv));
+    let f = |xx: &[f64]| ln_ref(xx, c, 1e-5, &gd, &bd);
+    let tol = if dtype == DType::F16 { 2e-6 } else { 1e-10 };
+    assert_nmse(&format!("layernorm {rows}x{c} {dtype:?} fwd"), &y.get(), &f(&f64s(&xv)), tol);
+    let want = fd_grad(&f, &f64s(&xv), &f64s(&dyv), 1e-4);
+    let tol = if dtype == DType::F16 { 1e-5 } else { 1e-8 };
+    assert_nmse(&format!("layernorm {rows}x{c} {dtype:?} bwd"), &dx.get(), &want, tol);
+}
+
+#[test]
+fn layernorm_forward_and_input_gradient() {
+    // 77 rows like CLIP's sequence; widths below, at and above the 64-wide workgroup.
+    ln_case(77, 40, DType::F32, 1);
+    ln_case(5, 200, DType::F32, 2);
+    ln_case(9, 64, DType::F16, 3);
+    assert_no_validation_errors();
+}
+
+#[test]
+fn norm_shape_errors_name_the_tensor() {
+    let d = device();
+    let gn = GroupNorm { groups: 32, channels: 64, eps: 1e-5, silu: false };
+    let x = dstyle_engine::Tensor::new(d, "vae.mid.norm.x", &[1, 60, 4, 4], DType::F32).unwrap();
+    let g1 = dstyle_engine::Tensor::new(d, "vae.mid.norm.weight", &[64], DType::F32).unwrap();
+    let st = gn.stats(d, "s", 1).unwrap();
+    let mut g = dstyle_engine::Graph::new(d, "bad");
+    let e = gn.forward(&mut g, "n", &x, &g1, &g1, &x, &st).unwrap_err().to_string();
+    assert!(e.contains("vae.mid.norm.x") && e.contains("[1, 60, 4, 4]"), "{e}");
+}
