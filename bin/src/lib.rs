@@ -3,6 +3,7 @@
 //! thin layer over this.
 pub mod render;
 pub mod scene;
+pub mod sd;
 pub mod selfcheck;
 pub mod weights;
 

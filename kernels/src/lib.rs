@@ -7,6 +7,7 @@
 //! against the shader's reflected block.
 pub mod attention;
 pub mod core;
+pub mod embed;
 pub mod gemm;
 pub mod gga;
 pub mod loss;
