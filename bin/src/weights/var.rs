@@ -65,16 +65,20 @@ impl<'a> VarBuilder<'a> {
         Ok((full, file, meta))
     }
 
-    /// Names sharing the longest module prefix with `full`, to help with typos and
-    /// legacy layouts.
+    /// Names under the longest module prefix of `full` that has any, to help with typos
+    /// and legacy layouts.
     fn hint(&self, full: &str) -> String {
-        let parent = full.rsplit_once('.').map_or("", |(p, _)| p);
-        let near: Vec<&str> = self.files.names().into_iter().filter(|n| !parent.is_empty() && n.starts_with(parent)).take(4).collect();
-        if near.is_empty() {
-            String::new()
-        } else {
-            format!(" (present under '{parent}': {})", near.join(", "))
+        let names = self.files.names();
+        let mut parent = full;
+        while let Some((p, _)) = parent.rsplit_once('.') {
+            parent = p;
+            let dotted = format!("{p}.");
+            let near: Vec<&str> = names.iter().copied().filter(|n| n.starts_with(&dotted)).take(4).collect();
+            if !near.is_empty() {
+                return format!(" (present under '{parent}': {})", near.join(", "));
+            }
         }
+        String::new()
     }
 
     /// The tensor `name` as f32 values on the host, shape-checked.
