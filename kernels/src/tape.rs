@@ -74,18 +74,20 @@ impl Grads {
     pub fn has(&self, t: &Tensor) -> bool {
         self.map.contains_key(&t.key())
     }
-    /// Adds `grad` to the gradient of `t`: the first contribution is taken as is (no
-    /// copy), later ones are summed into it with an axpy node named `name`.
+    /// Adds `grad` to the gradient of `t`. The first contribution is taken as is (no
+    /// copy); later ones are summed out of place into a new transient named `name`, so
+    /// a gradient tensor handed to several inputs (the two operands of an add) is never
+    /// modified behind another input's back.
     pub fn accumulate(&mut self, g: &mut Graph, name: &str, t: &Tensor, grad: Tensor) -> Result<()> {
-        match self.map.get(&t.key()) {
-            None => {
-                self.map.insert(t.key(), grad);
-                Ok(())
-            }
+        let sum = match self.map.get(&t.key()) {
+            None => grad,
             Some(existing) => {
-                let existing = existing.clone();
-                core::axpy(g, name, 1.0, &grad, &existing)
+                let sum = Tensor::transient(g.device(), name, existing.shape(), existing.dtype());
+                core::add(g, name, existing, &grad, &sum)?;
+                sum
             }
-        }
+        };
+        self.map.insert(t.key(), sum);
+        Ok(())
     }
 }

@@ -195,6 +195,13 @@ for i in range(16):
 loss = sum(ls + CONTENT_WEIGHT * lc for ls, lc in zip(loss_style, loss_content))
 loss.backward()
 
+# The VAE encoder alone: gradient of sum(w * latent_mean_scaled) for a fixed w, to test
+# the encoder's backward without the UNet.
+vae_in = render.clone().requires_grad_(True)
+vae_lat = encode(vae_in, clamp=False)
+vae_w = torch.randn(vae_lat.shape, generator=torch.Generator().manual_seed(77))
+(vae_lat * vae_w).sum().backward()
+
 os.makedirs(OUT, exist_ok=True)
 # Weights: text encoder in fp16, VAE in fp32, UNet in bf16, so that every dtype the
 # loader accepts is exercised; the golden values above were computed from exactly
@@ -217,6 +224,9 @@ golden = {
     "loss_style": torch.stack(loss_style).detach(),
     "loss_content": torch.stack(loss_content).detach(),
     "grad_image": render_in.grad[0].contiguous(),
+    "vae.latent": vae_lat.detach()[0].contiguous(),
+    "vae.weight": vae_w[0].contiguous(),
+    "vae.grad_image": vae_in.grad[0].contiguous(),
 }
 for i in range(16):
     golden[f"tap.{i}"] = taps[i].detach().contiguous()

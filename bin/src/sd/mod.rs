@@ -4,6 +4,8 @@
 pub mod clip;
 pub mod config;
 pub mod heads;
+pub mod layers;
+pub mod vae;
 
 use crate::weights::WeightError;
 use dstyle_engine::EngineError;

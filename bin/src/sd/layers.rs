@@ -1,0 +1,341 @@
+//! Differentiable building blocks of the SD models: each adds its forward nodes and, when
+//! the branch is being differentiated, pushes the builder of its input gradient on the
+//! tape (weights are frozen: no weight gradients). Activations are transient tensors
+//! named after their place in the model.
+use super::Result;
+use crate::weights::VarBuilder;
+use dstyle_engine::{DType, Graph, Tensor};
+use dstyle_kernels::attention::{Attention, AttentionGrads};
+use dstyle_kernels::core::{self, copy_strided, Strided4};
+use dstyle_kernels::nn::act::{activation, activation_backward, Activation};
+use dstyle_kernels::nn::conv::Conv2d;
+use dstyle_kernels::nn::linear::Linear;
+use dstyle_kernels::nn::norm::{GroupNorm, LayerNorm};
+use dstyle_kernels::tape::Tape;
+
+/// A convolution with its weights.
+#[derive(Debug, Clone)]
+pub struct ConvW {
+    /// Shape.
+    pub conv: Conv2d,
+    /// `[cout, cin, kh, kw]`.
+    pub w: Tensor,
+    /// `[cout]`.
+    pub b: Option<Tensor>,
+}
+
+impl ConvW {
+    /// Loads `weight` and `bias` below `vb`.
+    pub fn load(vb: &VarBuilder<'_>, conv: Conv2d) -> Result<ConvW> {
+        let w = vb.get("weight", &[conv.cout, conv.cin, conv.k[0], conv.k[1]])?;
+        Ok(ConvW { conv, w, b: Some(vb.get("bias", &[conv.cout])?) })
+    }
+}
+
+/// A GroupNorm (optionally with a fused SiLU) with its affine weights.
+#[derive(Debug, Clone)]
+pub struct GroupNormW {
+    /// Shape and epsilon.
+    pub gn: GroupNorm,
+    /// γ.
+    pub w: Tensor,
+    /// β.
+    pub b: Tensor,
+}
+
+impl GroupNormW {
+    /// Loads `weight` and `bias` below `vb`.
+    pub fn load(vb: &VarBuilder<'_>, groups: usize, channels: usize, eps: f32, silu: bool) -> Result<GroupNormW> {
+        Ok(GroupNormW { gn: GroupNorm { groups, channels, eps, silu }, w: vb.get("weight", &[channels])?, b: vb.get("bias", &[channels])? })
+    }
+}
+
+/// A linear layer with its weights.
+#[derive(Debug, Clone)]
+pub struct LinearW {
+    /// Shape.
+    pub lin: Linear,
+    /// `[out, in]`.
+    pub w: Tensor,
+    /// `[out]`.
+    pub b: Option<Tensor>,
+}
+
+impl LinearW {
+    /// Loads `weight` and, when `bias`, `bias` below `vb`.
+    pub fn load(vb: &VarBuilder<'_>, inp: usize, out: usize, bias: bool) -> Result<LinearW> {
+        let b = if bias { Some(vb.get("bias", &[out])?) } else { None };
+        Ok(LinearW { lin: Linear::new(inp, out), w: vb.get("weight", &[out, inp])?, b })
+    }
+}
+
+/// A LayerNorm with its affine weights.
+#[derive(Debug, Clone)]
+pub struct LayerNormW {
+    /// Width and epsilon.
+    pub ln: LayerNorm,
+    /// γ.
+    pub w: Tensor,
+    /// β.
+    pub b: Tensor,
+}
+
+impl LayerNormW {
+    /// Loads `weight` and `bias` below `vb`.
+    pub fn load(vb: &VarBuilder<'_>, c: usize, eps: f32) -> Result<LayerNormW> {
+        Ok(LayerNormW { ln: LayerNorm { channels: c, eps }, w: vb.get("weight", &[c])?, b: vb.get("bias", &[c])? })
+    }
+}
+
+/// The graph being built, the tape, and whether this branch is differentiated.
+pub struct Net<'a> {
+    /// The graph.
+    pub g: &'a mut Graph,
+    /// Backward builders of the differentiated branch.
+    pub tape: &'a mut Tape,
+    /// Activation dtype.
+    pub dtype: DType,
+    /// Push backward builders (false for the style and content branches, whose outputs
+    /// are detached targets).
+    pub differentiate: bool,
+}
+
+impl Net<'_> {
+    /// A transient activation.
+    pub fn tensor(&self, name: &str, shape: &[usize]) -> Tensor {
+        Tensor::transient(self.g.device(), name, shape, self.dtype)
+    }
+
+    /// A transient f32 tensor.
+    pub fn tensor_f32(&self, name: &str, shape: &[usize]) -> Tensor {
+        Tensor::transient(self.g.device(), name, shape, DType::F32)
+    }
+
+    /// `y = conv(x)`; `x: [n, cin, h, w]`.
+    pub fn conv(&mut self, name: &str, c: &ConvW, x: &Tensor) -> Result<Tensor> {
+        let s = x.shape().to_vec();
+        let (ho, wo) = c.conv.out_hw(s[2], s[3]);
+        let y = self.tensor(name, &[s[0], c.conv.cout, ho, wo]);
+        c.conv.forward(self.g, name, x, &c.w, c.b.as_ref(), &y, false)?;
+        if self.differentiate {
+            let (c, x, y2, n) = (c.clone(), x.clone(), y.clone(), name.to_string());
+            self.tape.push(name, move |g, grads| {
+                let Some(dy) = grads.get(&y2) else { return Ok(()) };
+                let dx = Tensor::transient(g.device(), &format!("{n}.dx"), x.shape(), dy.dtype());
+                c.conv.backward_input(g, &format!("{n}.backward"), &dy, &c.w, &dx, false)?;
+                grads.accumulate(g, &format!("{n}.dx.sum"), &x, dx)
+            });
+        }
+        Ok(y)
+    }
+
+    /// `y = [silu](groupnorm(x))`.
+    pub fn group_norm(&mut self, name: &str, n: &GroupNormW, x: &Tensor) -> Result<Tensor> {
+        let y = self.tensor(name, x.shape());
+        let stats = self.tensor_f32(&format!("{name}.stats"), &[x.shape()[0], n.gn.groups, 2]);
+        n.gn.forward(self.g, name, x, &n.w, &n.b, &y, &stats)?;
+        if self.differentiate {
+            let (n, x, y2, nm) = (n.clone(), x.clone(), y.clone(), name.to_string());
+            self.tape.push(name, move |g, grads| {
+                let Some(dy) = grads.get(&y2) else { return Ok(()) };
+                let dx = Tensor::transient(g.device(), &format!("{nm}.dx"), x.shape(), dy.dtype());
+                n.gn.backward_input(g, &format!("{nm}.backward"), &x, &dy, &n.w, &n.b, &stats, &dx, false)?;
+                grads.accumulate(g, &format!("{nm}.dx.sum"), &x, dx)
+            });
+        }
+        Ok(y)
+    }
+
+    /// `y = layernorm(x)` over the last dimension.
+    pub fn layer_norm(&mut self, name: &str, n: &LayerNormW, x: &Tensor) -> Result<Tensor> {
+        let y = self.tensor(name, x.shape());
+        let rows = x.len() / n.ln.channels;
+        let stats = self.tensor_f32(&format!("{name}.stats"), &[rows, 2]);
+        n.ln.forward(self.g, name, x, &n.w, &n.b, &y, &stats)?;
+        if self.differentiate {
+            let (n, x, y2, nm) = (n.clone(), x.clone(), y.clone(), name.to_string());
+            self.tape.push(name, move |g, grads| {
+                let Some(dy) = grads.get(&y2) else { return Ok(()) };
+                let dx = Tensor::transient(g.device(), &format!("{nm}.dx"), x.shape(), dy.dtype());
+                n.ln.backward_input(g, &format!("{nm}.backward"), &x, &dy, &n.w, &stats, &dx, false)?;
+                grads.accumulate(g, &format!("{nm}.dx.sum"), &x, dx)
+            });
+        }
+        Ok(y)
+    }
+
+    /// `y = x Wᵀ + b` on `[rows, in]` (any leading shape).
+    pub fn linear(&mut self, name: &str, l: &LinearW, x: &Tensor) -> Result<Tensor> {
+        let mut shape = x.shape().to_vec();
+        *shape.last_mut().unwrap() = l.lin.out;
+        let y = self.tensor(name, &shape);
+        l.lin.forward(self.g, name, x, &l.w, l.b.as_ref(), &y, false)?;
+        if self.differentiate {
+            let (l, x, y2, nm) = (l.clone(), x.clone(), y.clone(), name.to_string());
+            self.tape.push(name, move |g, grads| {
+                let Some(dy) = grads.get(&y2) else { return Ok(()) };
+                let dx = Tensor::transient(g.device(), &format!("{nm}.dx"), x.shape(), dy.dtype());
+                l.lin.backward_input(g, &format!("{nm}.backward"), &dy, &l.w, &dx, false)?;
+                grads.accumulate(g, &format!("{nm}.dx.sum"), &x, dx)
+            });
+        }
+        Ok(y)
+    }
+
+    /// `y = act(x)`.
+    pub fn act(&mut self, name: &str, act: Activation, x: &Tensor) -> Result<Tensor> {
+        let y = self.tensor(name, x.shape());
+        activation(self.g, name, act, x, &y)?;
+        if self.differentiate {
+            let (x, y2, nm) = (x.clone(), y.clone(), name.to_string());
+            self.tape.push(name, move |g, grads| {
+                let Some(dy) = grads.get(&y2) else { return Ok(()) };
+                let dx = Tensor::transient(g.device(), &format!("{nm}.dx"), x.shape(), dy.dtype());
+                activation_backward(g, &format!("{nm}.backward"), act, &x, &dy, &dx)?;
+                grads.accumulate(g, &format!("{nm}.dx.sum"), &x, dx)
+            });
+        }
+        Ok(y)
+    }
+
+    /// `y = a + b` (same shapes).
+    pub fn add(&mut self, name: &str, a: &Tensor, b: &Tensor) -> Result<Tensor> {
+        let y = self.tensor(name, a.shape());
+        core::add(self.g, name, a, b, &y)?;
+        if self.differentiate {
+            let (a, b, y2, nm) = (a.clone(), b.clone(), y.clone(), name.to_string());
+            self.tape.push(name, move |g, grads| {
+                let Some(dy) = grads.get(&y2) else { return Ok(()) };
+                grads.accumulate(g, &format!("{nm}.da.sum"), &a, dy.clone())?;
+                grads.accumulate(g, &format!("{nm}.db.sum"), &b, dy)
+            });
+        }
+        Ok(y)
+    }
+
+    /// `y = alpha·x + beta`.
+    pub fn affine(&mut self, name: &str, x: &Tensor, alpha: f32, beta: f32) -> Result<Tensor> {
+        let y = self.tensor(name, x.shape());
+        core::scale(self.g, name, x, &y, alpha, beta)?;
+        if self.differentiate {
+            let (x, y2, nm) = (x.clone(), y.clone(), name.to_string());
+            self.tape.push(name, move |g, grads| {
+                let Some(dy) = grads.get(&y2) else { return Ok(()) };
+                let dx = Tensor::transient(g.device(), &format!("{nm}.dx"), x.shape(), dy.dtype());
+                core::scale(g, &format!("{nm}.backward"), &dy, &dx, alpha, 0.0)?;
+                grads.accumulate(g, &format!("{nm}.dx.sum"), &x, dx)
+            });
+        }
+        Ok(y)
+    }
+
+    /// A differentiable strided copy `out = permute(x)` described by `s` (its backward is
+    /// the inverse copy). `out_shape` must hold every element.
+    pub fn permute(&mut self, name: &str, x: &Tensor, out_shape: &[usize], s: Strided4) -> Result<Tensor> {
+        let y = self.tensor(name, out_shape);
+        copy_strided(self.g, name, x, &y, &s)?;
+        if self.differentiate {
+            let (x, y2, nm) = (x.clone(), y.clone(), name.to_string());
+            self.tape.push(name, move |g, grads| {
+                let Some(dy) = grads.get(&y2) else { return Ok(()) };
+                let dx = Tensor::transient(g.device(), &format!("{nm}.dx"), x.shape(), dy.dtype());
+                if y2.len() < x.len() {
+                    // A selection (e.g. the latent mean out of the moments): the rest of
+                    // x gets no gradient.
+                    core::fill(g, &format!("{nm}.backward.zero"), &dx, 0.0)?;
+                }
+                let inv = Strided4 {
+                    shape: s.shape,
+                    src_stride: s.dst_stride,
+                    dst_stride: s.src_stride,
+                    src_offset: s.dst_offset,
+                    dst_offset: s.src_offset,
+                };
+                copy_strided(g, &format!("{nm}.backward"), &dy, &dx, &inv)?;
+                grads.accumulate(g, &format!("{nm}.dx.sum"), &x, dx)
+            });
+        }
+        Ok(y)
+    }
+
+    /// `[B, C, H, W]` → `[B, H·W, C]` (tokens-major).
+    pub fn to_tokens(&mut self, name: &str, x: &Tensor) -> Result<Tensor> {
+        let [b, c, h, w] = [x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]];
+        let s = Strided4 {
+            shape: [1, b, c, h * w],
+            src_stride: [0, c * h * w, h * w, 1],
+            dst_stride: [0, h * w * c, 1, c],
+            src_offset: 0,
+            dst_offset: 0,
+        };
+        self.permute(name, x, &[b, h * w, c], s)
+    }
+
+    /// `[B, H·W, C]` → `[B, C, H, W]`.
+    pub fn to_nchw(&mut self, name: &str, x: &Tensor, h: usize, w: usize) -> Result<Tensor> {
+        let [b, _, c] = [x.shape()[0], x.shape()[1], x.shape()[2]];
+        let s = Strided4 {
+            shape: [1, b, c, h * w],
+            src_stride: [0, h * w * c, 1, c],
+            dst_stride: [0, c * h * w, h * w, 1],
+            src_offset: 0,
+            dst_offset: 0,
+        };
+        self.permute(name, x, &[b, c, h, w], s)
+    }
+
+    /// `[B, T, H·D]` → `[B, H, T, D]`.
+    pub fn split_heads(&mut self, name: &str, x: &Tensor, heads: usize) -> Result<Tensor> {
+        let [b, t, hd] = [x.shape()[0], x.shape()[1], x.shape()[2]];
+        let d = hd / heads;
+        let s = Strided4 {
+            shape: [b, heads, t, d],
+            src_stride: [t * hd, d, hd, 1],
+            dst_stride: Strided4::contiguous([b, heads, t, d]),
+            src_offset: 0,
+            dst_offset: 0,
+        };
+        self.permute(name, x, &[b, heads, t, d], s)
+    }
+
+    /// `[B, H, T, D]` → `[B, T, H·D]`.
+    pub fn merge_heads(&mut self, name: &str, x: &Tensor) -> Result<Tensor> {
+        let [b, h, t, d] = [x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]];
+        let s = Strided4 {
+            shape: [b, h, t, d],
+            src_stride: Strided4::contiguous([b, h, t, d]),
+            dst_stride: [t * h * d, d, h * d, 1],
+            src_offset: 0,
+            dst_offset: 0,
+        };
+        self.permute(name, x, &[b, t, h * d], s)
+    }
+
+    /// Softmax attention `o = softmax(q kᵀ/√d) v` on `[B, H, T, D]` tensors (flash
+    /// kernels; the backward recomputes probabilities from the saved logsumexp).
+    pub fn attention(&mut self, name: &str, q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
+        let [b, h, nq, d] = [q.shape()[0], q.shape()[1], q.shape()[2], q.shape()[3]];
+        let att = Attention::new(b, h, nq, k.shape()[2], d);
+        let o = self.tensor(name, q.shape());
+        let lse = self.tensor_f32(&format!("{name}.lse"), &att.row_shape());
+        att.forward(self.g, name, q, k, v, None, &o, &lse)?;
+        if self.differentiate {
+            let (q, k, v, o2, nm) = (q.clone(), k.clone(), v.clone(), o.clone(), name.to_string());
+            self.tape.push(name, move |g, grads| {
+                let Some(dout) = grads.get(&o2) else { return Ok(()) };
+                let dev = g.device().clone();
+                let dt = dout.dtype();
+                let delta = Tensor::transient(&dev, &format!("{nm}.delta"), &att.row_shape(), DType::F32);
+                let dq = Tensor::transient(&dev, &format!("{nm}.dq"), q.shape(), dt);
+                let dk = Tensor::transient(&dev, &format!("{nm}.dk"), k.shape(), dt);
+                let dv = Tensor::transient(&dev, &format!("{nm}.dv"), v.shape(), dt);
+                let gr = AttentionGrads { dout: &dout, delta: &delta, dq: &dq, dk: &dk, dv: &dv };
+                att.backward(g, &format!("{nm}.backward"), &q, &k, &v, None, &o2, &lse, gr)?;
+                grads.accumulate(g, &format!("{nm}.dq.sum"), &q, dq)?;
+                grads.accumulate(g, &format!("{nm}.dk.sum"), &k, dk)?;
+                grads.accumulate(g, &format!("{nm}.dv.sum"), &v, dv)
+            });
+        }
+        Ok(o)
+    }
+}

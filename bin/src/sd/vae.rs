@@ -1,0 +1,176 @@
+//! The VAE encoder (diffusers' `AutoencoderKL.encoder` + `quant_conv`), forward and
+//! input backward: image in [0, 1] → `latent_dist.mean · scaling_factor`.
+//!
+//! Module tree: `encoder.conv_in`, `encoder.down_blocks.<i>.resnets.<j>`,
+//! `encoder.down_blocks.<i>.downsamplers.0.conv` (3×3 stride 2 after (0,1,0,1) padding),
+//! `encoder.mid_block.{resnets.0, attentions.0, resnets.1}`, `encoder.conv_norm_out`,
+//! `encoder.conv_out`, `quant_conv`.
+use super::config::VaeConfig;
+use super::layers::{ConvW, GroupNormW, LinearW, Net};
+use super::Result;
+use crate::weights::VarBuilder;
+use dstyle_engine::Tensor;
+use dstyle_kernels::core::Strided4;
+use dstyle_kernels::nn::conv::Conv2d;
+
+/// diffusers' `ResnetBlock2D` without a time embedding (the VAE's).
+#[derive(Debug, Clone)]
+pub struct Resnet {
+    norm1: GroupNormW,
+    conv1: ConvW,
+    norm2: GroupNormW,
+    conv2: ConvW,
+    shortcut: Option<ConvW>,
+}
+
+impl Resnet {
+    fn load(vb: &VarBuilder<'_>, cin: usize, cout: usize, groups: usize, eps: f32) -> Result<Resnet> {
+        Ok(Resnet {
+            norm1: GroupNormW::load(&vb.pp("norm1"), groups, cin, eps, true)?,
+            conv1: ConvW::load(&vb.pp("conv1"), Conv2d::k3(cin, cout))?,
+            norm2: GroupNormW::load(&vb.pp("norm2"), groups, cout, eps, true)?,
+            conv2: ConvW::load(&vb.pp("conv2"), Conv2d::k3(cout, cout))?,
+            shortcut: if cin != cout { Some(ConvW::load(&vb.pp("conv_shortcut"), Conv2d::k1(cin, cout))?) } else { None },
+        })
+    }
+
+    fn forward(&self, net: &mut Net<'_>, name: &str, x: &Tensor) -> Result<Tensor> {
+        let h = net.group_norm(&format!("{name}.norm1"), &self.norm1, x)?;
+        let h = net.conv(&format!("{name}.conv1"), &self.conv1, &h)?;
+        let h = net.group_norm(&format!("{name}.norm2"), &self.norm2, &h)?;
+        let h = net.conv(&format!("{name}.conv2"), &self.conv2, &h)?;
+        let s = match &self.shortcut {
+            Some(c) => net.conv(&format!("{name}.conv_shortcut"), c, x)?,
+            None => x.clone(),
+        };
+        net.add(&format!("{name}.residual"), &s, &h)
+    }
+}
+
+/// The VAE's single-head spatial self-attention with a residual connection.
+#[derive(Debug, Clone)]
+struct VaeAttention {
+    norm: GroupNormW,
+    q: LinearW,
+    k: LinearW,
+    v: LinearW,
+    out: LinearW,
+}
+
+impl VaeAttention {
+    fn load(vb: &VarBuilder<'_>, c: usize, groups: usize, eps: f32) -> Result<VaeAttention> {
+        Ok(VaeAttention {
+            norm: GroupNormW::load(&vb.pp("group_norm"), groups, c, eps, false)?,
+            q: LinearW::load(&vb.pp("to_q"), c, c, true)?,
+            k: LinearW::load(&vb.pp("to_k"), c, c, true)?,
+            v: LinearW::load(&vb.pp("to_v"), c, c, true)?,
+            out: LinearW::load(&vb.pp("to_out").pp(0), c, c, true)?,
+        })
+    }
+
+    fn forward(&self, net: &mut Net<'_>, name: &str, x: &Tensor) -> Result<Tensor> {
+        let (h, w) = (x.shape()[2], x.shape()[3]);
+        let n = net.group_norm(&format!("{name}.group_norm"), &self.norm, x)?;
+        let t = net.to_tokens(&format!("{name}.tokens"), &n)?;
+        let q = net.linear(&format!("{name}.to_q"), &self.q, &t)?;
+        let k = net.linear(&format!("{name}.to_k"), &self.k, &t)?;
+        let v = net.linear(&format!("{name}.to_v"), &self.v, &t)?;
+        let (q, k, v) = (
+            net.split_heads(&format!("{name}.q.heads"), &q, 1)?,
+            net.split_heads(&format!("{name}.k.heads"), &k, 1)?,
+            net.split_heads(&format!("{name}.v.heads"), &v, 1)?,
+        );
+        let o = net.attention(&format!("{name}.attention"), &q, &k, &v)?;
+        let o = net.merge_heads(&format!("{name}.merge"), &o)?;
+        let o = net.linear(&format!("{name}.to_out.0"), &self.out, &o)?;
+        let o = net.to_nchw(&format!("{name}.nchw"), &o, h, w)?;
+        net.add(&format!("{name}.residual"), &o, x)
+    }
+}
+
+/// A loaded VAE encoder.
+#[derive(Debug)]
+pub struct VaeEncoder {
+    /// Configuration.
+    pub config: VaeConfig,
+    conv_in: ConvW,
+    blocks: Vec<(Vec<Resnet>, Option<ConvW>)>,
+    mid: (Resnet, Option<VaeAttention>, Resnet),
+    norm_out: GroupNormW,
+    conv_out: ConvW,
+    quant_conv: Option<ConvW>,
+}
+
+impl VaeEncoder {
+    /// Loads the encoder half of an `AutoencoderKL` (names from the file root).
+    pub fn load(vb: &VarBuilder<'_>, config: VaeConfig) -> Result<VaeEncoder> {
+        let c = &config;
+        let e = vb.pp("encoder");
+        let (g, eps) = (c.norm_num_groups, 1e-6);
+        let ch = &c.block_out_channels;
+        let mut blocks = vec![];
+        let mut cin = ch[0];
+        for (i, &cout) in ch.iter().enumerate() {
+            let b = e.pp("down_blocks").pp(i);
+            let resnets = (0..c.layers_per_block)
+                .map(|j| Resnet::load(&b.pp("resnets").pp(j), if j == 0 { cin } else { cout }, cout, g, eps))
+                .collect::<Result<Vec<_>>>()?;
+            let down =
+                if i + 1 < ch.len() { Some(ConvW::load(&b.pp("downsamplers").pp(0).pp("conv"), Conv2d::vae_down(cout))?) } else { None };
+            blocks.push((resnets, down));
+            cin = cout;
+        }
+        let last = *ch.last().unwrap();
+        let m = e.pp("mid_block");
+        let attn = if c.mid_block_add_attention { Some(VaeAttention::load(&m.pp("attentions").pp(0), last, g, eps)?) } else { None };
+        let mid =
+            (Resnet::load(&m.pp("resnets").pp(0), last, last, g, eps)?, attn, Resnet::load(&m.pp("resnets").pp(1), last, last, g, eps)?);
+        let lc2 = 2 * c.latent_channels;
+        Ok(VaeEncoder {
+            conv_in: ConvW::load(&e.pp("conv_in"), Conv2d::k3(c.in_channels, ch[0]))?,
+            blocks,
+            mid,
+            norm_out: GroupNormW::load(&e.pp("conv_norm_out"), g, last, eps, true)?,
+            conv_out: ConvW::load(&e.pp("conv_out"), Conv2d::k3(last, lc2))?,
+            quant_conv: if c.use_quant_conv { Some(ConvW::load(&vb.pp("quant_conv"), Conv2d::k1(lc2, lc2))?) } else { None },
+            config,
+        })
+    }
+
+    /// `image: [N, 3, S, S]` in [0, 1] → `latent_dist.mean · scaling_factor`,
+    /// `[N, latent_channels, S/8, S/8]` (before any clamp).
+    pub fn forward(&self, net: &mut Net<'_>, name: &str, image: &Tensor) -> Result<Tensor> {
+        let x = net.affine(&format!("{name}.preprocess"), image, 2.0, -1.0)?;
+        let mut x = net.conv(&format!("{name}.encoder.conv_in"), &self.conv_in, &x)?;
+        for (i, (resnets, down)) in self.blocks.iter().enumerate() {
+            for (j, r) in resnets.iter().enumerate() {
+                x = r.forward(net, &format!("{name}.encoder.down_blocks.{i}.resnets.{j}"), &x)?;
+            }
+            if let Some(d) = down {
+                x = net.conv(&format!("{name}.encoder.down_blocks.{i}.downsamplers.0.conv"), d, &x)?;
+            }
+        }
+        x = self.mid.0.forward(net, &format!("{name}.encoder.mid_block.resnets.0"), &x)?;
+        if let Some(a) = &self.mid.1 {
+            x = a.forward(net, &format!("{name}.encoder.mid_block.attentions.0"), &x)?;
+        }
+        x = self.mid.2.forward(net, &format!("{name}.encoder.mid_block.resnets.1"), &x)?;
+        let x = net.group_norm(&format!("{name}.encoder.conv_norm_out"), &self.norm_out, &x)?;
+        let mut moments = net.conv(&format!("{name}.encoder.conv_out"), &self.conv_out, &x)?;
+        if let Some(q) = &self.quant_conv {
+            moments = net.conv(&format!("{name}.quant_conv"), q, &moments)?;
+        }
+        // latent_dist.mean: the first latent_channels of the moments, then the scale.
+        let s = moments.shape().to_vec();
+        let (n, lc, hw) = (s[0], self.config.latent_channels, s[2] * s[3]);
+        let pick = Strided4 {
+            shape: [1, n, lc, hw],
+            src_stride: [0, 2 * lc * hw, hw, 1],
+            dst_stride: [0, lc * hw, hw, 1],
+            src_offset: 0,
+            dst_offset: 0,
+        };
+        let mean = net.permute(&format!("{name}.latent_mean"), &moments, &[n, lc, s[2], s[3]], pick)?;
+        net.affine(&format!("{name}.scale"), &mean, self.config.scaling_factor, 0.0)
+    }
+}
