@@ -1,4 +1,5 @@
-//! Token + position embedding lookup (`glsl/sd/embedding.comp`).
+//! Small SD helpers: token + position embedding lookup (`glsl/sd/embedding.comp`) and
+//! clamping with its gradient (`glsl/sd/clamp*.comp`).
 use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{groups_1d, DType, EngineError, Graph, Result, Tensor};
@@ -48,4 +49,45 @@ pub fn embedding(g: &mut Graph, name: &str, ids: &Tensor, table: &Tensor, pos: &
         &push,
         &[("ids", ids.read()), ("table", table.read()), ("pos", posv.read()), ("out_", out.write())],
     )
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct ClampPush {
+    n: u32,
+    lo: f32,
+    hi: f32,
+}
+
+/// `y = clamp(x, lo, hi)`.
+pub fn clamp(g: &mut Graph, name: &str, x: &Tensor, y: &Tensor, lo: f32, hi: f32) -> Result<()> {
+    clamp_like(g, name, "sd/clamp", &[("x", x.read()), ("y", y.write())], x, y, lo, hi)
+}
+
+/// `dx = dy · [lo ≤ x ≤ hi]`.
+pub fn clamp_backward(g: &mut Graph, name: &str, x: &Tensor, dy: &Tensor, dx: &Tensor, lo: f32, hi: f32) -> Result<()> {
+    same_dtype(&[x, dy])?;
+    clamp_like(g, name, "sd/clamp_bwd", &[("x", x.read()), ("dy", dy.read()), ("dx", dx.write())], x, dx, lo, hi)
+}
+
+fn clamp_like(
+    g: &mut Graph,
+    name: &str,
+    shader: &str,
+    b: &[(&str, dstyle_engine::Bound)],
+    x: &Tensor,
+    out: &Tensor,
+    lo: f32,
+    hi: f32,
+) -> Result<()> {
+    same_dtype(&[x, out])?;
+    if x.len() != out.len() {
+        return Err(EngineError::Tensor {
+            tensor: out.name().into(),
+            reason: format!("{} elements, '{}' has {}", out.len(), x.name(), x.len()),
+        });
+    }
+    let dev = g.device().clone();
+    let k = dev.kernel(shader, variant_for(&dev, x)?, &[])?;
+    g.dispatch(name, &k, groups_1d((x.len() as u64).div_ceil(256)), &ClampPush { n: x.len() as u32, lo, hi }, b)
 }

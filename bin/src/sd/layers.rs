@@ -7,7 +7,9 @@ use crate::weights::VarBuilder;
 use dstyle_engine::{DType, Graph, Tensor};
 use dstyle_kernels::attention::{Attention, AttentionGrads};
 use dstyle_kernels::core::{self, copy_strided, Strided4};
-use dstyle_kernels::nn::act::{activation, activation_backward, Activation};
+use dstyle_kernels::core::{binary, BinaryOp, Broadcast};
+use dstyle_kernels::embed::{clamp, clamp_backward};
+use dstyle_kernels::nn::act::{activation, activation_backward, geglu, geglu_backward, upsample2x, upsample2x_backward, Activation};
 use dstyle_kernels::nn::conv::Conv2d;
 use dstyle_kernels::nn::linear::Linear;
 use dstyle_kernels::nn::norm::{GroupNorm, LayerNorm};
@@ -337,5 +339,109 @@ impl Net<'_> {
             });
         }
         Ok(o)
+    }
+
+    /// `y = clamp(x, lo, hi)` (zero gradient where clamped).
+    pub fn clamp(&mut self, name: &str, x: &Tensor, lo: f32, hi: f32) -> Result<Tensor> {
+        let y = self.tensor(name, x.shape());
+        clamp(self.g, name, x, &y, lo, hi)?;
+        if self.differentiate {
+            let (x, y2, nm) = (x.clone(), y.clone(), name.to_string());
+            self.tape.push(name, move |g, grads| {
+                let Some(dy) = grads.get(&y2) else { return Ok(()) };
+                let dx = Tensor::transient(g.device(), &format!("{nm}.dx"), x.shape(), dy.dtype());
+                clamp_backward(g, &format!("{nm}.backward"), &x, &dy, &dx, lo, hi)?;
+                grads.accumulate(g, &format!("{nm}.dx.sum"), &x, dx)
+            });
+        }
+        Ok(y)
+    }
+
+    /// GEGLU: `[rows, 2F]` → `[rows, F]`, value · gelu_erf(gate).
+    pub fn geglu(&mut self, name: &str, h: &Tensor) -> Result<Tensor> {
+        let mut shape = h.shape().to_vec();
+        *shape.last_mut().unwrap() /= 2;
+        let y = self.tensor(name, &shape);
+        geglu(self.g, name, h, &y)?;
+        if self.differentiate {
+            let (h, y2, nm) = (h.clone(), y.clone(), name.to_string());
+            self.tape.push(name, move |g, grads| {
+                let Some(dy) = grads.get(&y2) else { return Ok(()) };
+                let dh = Tensor::transient(g.device(), &format!("{nm}.dh"), h.shape(), dy.dtype());
+                geglu_backward(g, &format!("{nm}.backward"), &h, &dy, &dh)?;
+                grads.accumulate(g, &format!("{nm}.dh.sum"), &h, dh)
+            });
+        }
+        Ok(y)
+    }
+
+    /// Nearest 2× upsampling of `[n, c, h, w]`.
+    pub fn upsample2x(&mut self, name: &str, x: &Tensor) -> Result<Tensor> {
+        let s = x.shape();
+        let y = self.tensor(name, &[s[0], s[1], 2 * s[2], 2 * s[3]]);
+        upsample2x(self.g, name, x, &y)?;
+        if self.differentiate {
+            let (x, y2, nm) = (x.clone(), y.clone(), name.to_string());
+            self.tape.push(name, move |g, grads| {
+                let Some(dy) = grads.get(&y2) else { return Ok(()) };
+                let dx = Tensor::transient(g.device(), &format!("{nm}.dx"), x.shape(), dy.dtype());
+                upsample2x_backward(g, &format!("{nm}.backward"), &dy, &dx)?;
+                grads.accumulate(g, &format!("{nm}.dx.sum"), &x, dx)
+            });
+        }
+        Ok(y)
+    }
+
+    /// `y = x + bias[c]` broadcast over `[n, c, h, w]`; `bias` is a constant (no gradient).
+    pub fn add_channel_bias(&mut self, name: &str, x: &Tensor, bias: &Tensor) -> Result<Tensor> {
+        let s = x.shape();
+        let y = self.tensor(name, s);
+        binary(self.g, name, BinaryOp::AddScaled, x, bias, &y, 1.0, 1.0, Some(Broadcast { len: s[1], div: s[2] * s[3] }))?;
+        if self.differentiate {
+            let (x, y2, nm) = (x.clone(), y.clone(), name.to_string());
+            self.tape.push(name, move |g, grads| {
+                let Some(dy) = grads.get(&y2) else { return Ok(()) };
+                grads.accumulate(g, &format!("{nm}.dx.sum"), &x, dy)
+            });
+        }
+        Ok(y)
+    }
+
+    /// Channel concatenation `[n, ca, h, w] ‖ [n, cb, h, w]` → `[n, ca+cb, h, w]` (two
+    /// explicit strided copies; the backward slices the gradient back).
+    pub fn concat_channels(&mut self, name: &str, a: &Tensor, b: &Tensor) -> Result<Tensor> {
+        let (sa, sb) = (a.shape().to_vec(), b.shape().to_vec());
+        let (n, ca, cb, hw) = (sa[0], sa[1], sb[1], sa[2] * sa[3]);
+        let c = ca + cb;
+        let y = self.tensor(name, &[n, c, sa[2], sa[3]]);
+        let part = |ch: usize, off: usize| Strided4 {
+            shape: [1, n, ch, hw],
+            src_stride: [0, ch * hw, hw, 1],
+            dst_stride: [0, c * hw, hw, 1],
+            src_offset: 0,
+            dst_offset: off,
+        };
+        copy_strided(self.g, &format!("{name}.a"), a, &y, &part(ca, 0))?;
+        copy_strided(self.g, &format!("{name}.b"), b, &y, &part(cb, ca * hw))?;
+        if self.differentiate {
+            let (a, b, y2, nm) = (a.clone(), b.clone(), y.clone(), name.to_string());
+            self.tape.push(name, move |g, grads| {
+                let Some(dy) = grads.get(&y2) else { return Ok(()) };
+                for (t, ch, off, which) in [(&a, ca, 0, "a"), (&b, cb, ca * hw, "b")] {
+                    let dx = Tensor::transient(g.device(), &format!("{nm}.d{which}"), t.shape(), dy.dtype());
+                    let s = Strided4 {
+                        shape: [1, n, ch, hw],
+                        src_stride: [0, c * hw, hw, 1],
+                        dst_stride: [0, ch * hw, hw, 1],
+                        src_offset: off,
+                        dst_offset: 0,
+                    };
+                    copy_strided(g, &format!("{nm}.backward.{which}"), &dy, &dx, &s)?;
+                    grads.accumulate(g, &format!("{nm}.d{which}.sum"), t, dx)?;
+                }
+                Ok(())
+            });
+        }
+        Ok(y)
     }
 }

@@ -5,6 +5,8 @@ pub mod clip;
 pub mod config;
 pub mod heads;
 pub mod layers;
+pub mod probe;
+pub mod unet;
 pub mod vae;
 
 use crate::weights::WeightError;
