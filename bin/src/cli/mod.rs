@@ -4,6 +4,7 @@ use std::process::ExitCode;
 
 mod demo_scene;
 mod info;
+mod probe;
 mod render;
 
 /// Global options shared by every subcommand.
@@ -52,6 +53,8 @@ enum Cmd {
     Render(render::RenderArgs),
     /// Write the procedural demo scene (PLY + cameras.json).
     DemoScene(demo_scene::DemoSceneArgs),
+    /// Single-view Attention-Aware Loss of an image and its gradient (no geometry guidance).
+    Probe(probe::ProbeArgs),
 }
 
 /// Exit codes: 0 success, 1 runtime failure, 2 bad usage or input (clap uses 2 too),
@@ -63,22 +66,28 @@ pub fn main() -> ExitCode {
         Cmd::Selfcheck(a) => info::selfcheck(&cli.global, a),
         Cmd::Render(a) => render::render(&cli.global, a),
         Cmd::DemoScene(a) => demo_scene::demo_scene_cmd(&cli.global, a),
+        Cmd::Probe(a) => probe::probe(&cli.global, a),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
-            let no_device = e
-                .downcast_ref::<dstyle_vk::engine::EngineError>()
-                .is_some_and(|e| {
-                    matches!(
-                        e,
-                        dstyle_vk::engine::EngineError::NoLoader(_)
-                            | dstyle_vk::engine::EngineError::NoDevice(_)
-                            | dstyle_vk::engine::EngineError::DeviceNotFound { .. }
-                    )
-                });
-            ExitCode::from(if no_device { 3 } else { 1 })
+            let no_device = e.downcast_ref::<dstyle_vk::engine::EngineError>().is_some_and(|e| {
+                matches!(
+                    e,
+                    dstyle_vk::engine::EngineError::NoLoader(_)
+                        | dstyle_vk::engine::EngineError::NoDevice(_)
+                        | dstyle_vk::engine::EngineError::DeviceNotFound { .. }
+                )
+            });
+            let bad_input = e.downcast_ref::<dstyle_vk::sd::SdError>().is_some_and(|e| !matches!(e, dstyle_vk::sd::SdError::Engine(_)));
+            ExitCode::from(if no_device {
+                3
+            } else if bad_input {
+                2
+            } else {
+                1
+            })
         }
     }
 }

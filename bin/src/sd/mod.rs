@@ -4,6 +4,7 @@
 pub mod clip;
 pub mod config;
 pub mod heads;
+pub mod images;
 pub mod layers;
 pub mod probe;
 pub mod unet;

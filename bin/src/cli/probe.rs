@@ -1,0 +1,125 @@
+//! `dstyle-vk probe`: the single-view Attention-Aware Loss of an image against a style
+//! and a content image, with its gradient (SPEC.md §3–§4, no geometry guidance).
+use super::Global;
+use anyhow::{bail, Context};
+use dstyle_vk::engine::{DType, Graph, Tensor};
+use dstyle_vk::kernels::nn::sample::{resize, Resize};
+use dstyle_vk::sd::images::{load_rgb, write_safetensors};
+use dstyle_vk::sd::probe::{build_probe, Sd15};
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// Options of `probe`.
+#[derive(Debug, clap::Args)]
+pub struct ProbeArgs {
+    /// Stable Diffusion 1.5 weights: a diffusers folder (unet/, vae/, text_encoder/).
+    #[arg(long)]
+    model: PathBuf,
+    /// The rendered image whose loss is probed.
+    #[arg(long)]
+    image: PathBuf,
+    /// The content image.
+    #[arg(long)]
+    content: PathBuf,
+    /// The style image.
+    #[arg(long)]
+    style: PathBuf,
+    /// Working size (a multiple of 64): images are resized to size×size.
+    #[arg(long, default_value_t = 512)]
+    size: usize,
+    /// Self-attention layers used, as a range `a..b` or a list `0,3,5`.
+    #[arg(long, default_value = "0..16")]
+    layers: String,
+    /// λ, the weight of the content term.
+    #[arg(long, default_value_t = 0.1)]
+    content_weight: f32,
+    /// Output safetensors file.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// Parses `a..b` or `i,j,k`.
+pub fn parse_layers(s: &str) -> anyhow::Result<Vec<usize>> {
+    let s = s.trim();
+    if let Some((a, b)) = s.split_once("..") {
+        let (a, b): (usize, usize) = (a.trim().parse().context("--layers start")?, b.trim().parse().context("--layers end")?);
+        if a >= b {
+            bail!("--layers {s}: empty range");
+        }
+        return Ok((a..b).collect());
+    }
+    let v = s
+        .split(',')
+        .map(|x| x.trim().parse::<usize>().with_context(|| format!("--layers: '{x}' is not a layer index")))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    if v.is_empty() {
+        bail!("--layers is empty");
+    }
+    Ok(v)
+}
+
+pub fn probe(g: &Global, a: &ProbeArgs) -> anyhow::Result<()> {
+    if a.size == 0 || a.size % 64 != 0 {
+        bail!("--size {} must be a positive multiple of 64", a.size);
+    }
+    let layers = parse_layers(&a.layers)?;
+    if a.model.is_file() {
+        bail!(
+            "{}: single-file LDM checkpoints are not supported by probe yet; pass a diffusers folder (unet/, vae/, text_encoder/)",
+            a.model.display()
+        );
+    }
+    let imgs = [("render", &a.image, Resize::Bilinear), ("content", &a.content, Resize::Bilinear), ("style", &a.style, Resize::Bicubic)];
+    let loaded = imgs.iter().map(|(_, p, _)| load_rgb(p)).collect::<Result<Vec<_>, _>>()?;
+    let dev = g.open_device()?;
+    let t0 = Instant::now();
+    let sd = Sd15::load_diffusers(&dev, &a.model, DType::F32)?;
+    let t_load = t0.elapsed();
+    let s = a.size;
+    let mut graph = Graph::new(&dev, "probe");
+    let mut resized = vec![];
+    for ((name, _, mode), img) in imgs.iter().zip(&loaded) {
+        let src = Tensor::new(&dev, &format!("{name}.file"), &[1, 3, img.height, img.width], DType::F32)?;
+        src.upload_f32(&dev, &img.data)?;
+        let dst = Tensor::new(&dev, &format!("{name}.resized"), &[1, 3, s, s], DType::F32)?;
+        resize(&mut graph, &format!("{name}.resize"), *mode, &src, &dst)?;
+        resized.push(dst.reshape(&[3, s, s])?);
+    }
+    let out = build_probe(&mut graph, &sd, &resized[0], &resized[1], &resized[2], &layers, a.content_weight)?;
+    let t1 = Instant::now();
+    let exec = graph.build()?;
+    exec.run()?;
+    let t_run = t1.elapsed();
+    let loss = out.loss.total.download_f32(&dev)?[0];
+    let mut tensors = vec![
+        ("loss".to_string(), vec![1], vec![loss]),
+        ("loss_style".into(), vec![layers.len()], out.loss.loss_style.download_f32(&dev)?),
+        ("loss_content".into(), vec![layers.len()], out.loss.loss_content.download_f32(&dev)?),
+        ("latent".into(), out.latent.shape().to_vec(), out.latent.download_f32(&dev)?),
+        ("grad_image".into(), vec![3, s, s], out.grad_image.download_f32(&dev)?),
+    ];
+    for (i, t) in &out.taps {
+        tensors.push((format!("tap.{i}"), t.shape().to_vec(), t.download_f32(&dev)?));
+    }
+    write_safetensors(&a.out, &tensors)?;
+    let p = exec.profile()?;
+    let stage =
+        |prefix: &str| p.nodes.iter().filter(|n| n.name.starts_with(prefix) && !n.name.contains(".backward")).map(|n| n.ms).sum::<f64>();
+    let backward: f64 = p.nodes.iter().filter(|n| n.name.contains(".backward")).map(|n| n.ms).sum();
+    println!("loss {loss:.6}  (layers {:?}, content weight {})", layers, a.content_weight);
+    println!("weights loaded in {:.2} s; graph built and run in {:.2} s; {}", t_load.as_secs_f64(), t_run.as_secs_f64(), exec.memory());
+    println!("stage                    ms");
+    for (label, prefix) in [
+        ("text encoder", "text_encoder"),
+        ("style VAE+UNet", "style."),
+        ("content VAE+UNet", "content."),
+        ("render VAE", "render.vae"),
+        ("render UNet", "render.unet"),
+        ("loss", "loss."),
+    ] {
+        println!("{label:<22} {:>8.1}", stage(prefix));
+    }
+    println!("{:<22} {:>8.1}", "backward", backward);
+    println!("wrote {}", a.out.display());
+    Ok(())
+}
