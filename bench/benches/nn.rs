@@ -1,0 +1,91 @@
+//! nn kernels on the current device next to PyTorch on the CPU (same shapes, same run):
+//! 3×3 convolution 320→320 at 64×64 (forward and input gradient, f32 and f16 storage)
+//! in GFLOPS, and GroupNorm(32) over [4, 320, 64, 64] as effective bandwidth (one read of
+//! x and one write of y for the forward; reads of x, dy and one write of dx for the backward).
+//!
+//! `cargo bench -p dstyle-bench --bench nn` (set DSTYLE_PYTHON to a Python with torch).
+use dstyle_bench::{device, peer, peer_value, time_exec};
+use dstyle_engine::{DType, Graph, Tensor};
+use dstyle_kernels::core::fill;
+use dstyle_kernels::nn::{Conv2d, GroupNorm};
+
+fn main() {
+    let dev = device();
+    println!("device: {} ({})", dev.info().name, dev.info().driver);
+    let (n, c, h, w) = (1usize, 320usize, 64usize, 64usize);
+    let p = peer("nn.py", &[n, c, h, w].map(|v| v.to_string()));
+    let conv = Conv2d::k3(c, c);
+    let flops = conv.flops(n, h, w);
+    let f = |v: Option<f64>| v.map(|x| format!("{x:.1}")).unwrap_or_else(|| "-".into());
+    println!("{:<34} {:>6} {:>9} {:>9} {:>13} {:>8}", "conv 3x3 320->320 64x64 (n=1)", "dtype", "ms", "GFLOPS", "torch GFLOPS", "ratio");
+    for dtype in [DType::F32, DType::F16] {
+        let x = Tensor::new(&dev, "x", &[n, c, h, w], dtype).unwrap();
+        let wt = Tensor::new(&dev, "w", &[c, c, 3, 3], dtype).unwrap();
+        let b = Tensor::new(&dev, "b", &[c], dtype).unwrap();
+        let y = Tensor::new(&dev, "y", &[n, c, h, w], dtype).unwrap();
+        let dx = Tensor::new(&dev, "dx", &[n, c, h, w], dtype).unwrap();
+        let mut g = Graph::new(&dev, "bench.conv");
+        fill(&mut g, "fill.x", &x, 0.5).unwrap();
+        fill(&mut g, "fill.w", &wt, 0.01).unwrap();
+        fill(&mut g, "fill.b", &b, 0.1).unwrap();
+        conv.forward(&mut g, "conv.fwd", &x, &wt, Some(&b), &y, false).unwrap();
+        conv.backward_input(&mut g, "conv.bwd", &y, &wt, &dx, false).unwrap();
+        let exec = g.build().unwrap();
+        time_exec(&exec, 1, 3);
+        let prof = exec.profile().unwrap();
+        for (key, node, peer_key) in [("forward", "conv.fwd", "conv_fwd_ms"), ("input gradient", "conv.bwd", "conv_bwd_ms")] {
+            let ms = prof.sum_prefix(node);
+            let gf = flops / (ms * 1e-3) / 1e9;
+            let th = peer_value(&p, peer_key).map(|v| flops / (v * 1e-3) / 1e9);
+            let ratio = th.map(|t| format!("{:.2}x", gf / t)).unwrap_or_else(|| "-".into());
+            println!("{:<34} {:>6} {:>9.2} {:>9.1} {:>13} {:>8}", key, format!("{dtype:?}"), ms, gf, f(th), ratio);
+        }
+    }
+
+    let gn_n = 4;
+    let pg = peer("nn.py", &[gn_n, c, h, w].map(|v| v.to_string()));
+    let gn = GroupNorm { groups: 32, channels: c, eps: 1e-5, silu: false };
+    let x = Tensor::new(&dev, "x", &[gn_n, c, h, w], DType::F32).unwrap();
+    let y = Tensor::new(&dev, "y", &[gn_n, c, h, w], DType::F32).unwrap();
+    let dx = Tensor::new(&dev, "dx", &[gn_n, c, h, w], DType::F32).unwrap();
+    let gamma = Tensor::new(&dev, "gamma", &[c], DType::F32).unwrap();
+    let beta = Tensor::new(&dev, "beta", &[c], DType::F32).unwrap();
+    let stats = gn.stats(&dev, "stats", gn_n).unwrap();
+    let mut g = Graph::new(&dev, "bench.gn");
+    fill(&mut g, "fill.x", &x, 0.5).unwrap();
+    fill(&mut g, "fill.g", &gamma, 1.0).unwrap();
+    fill(&mut g, "fill.b", &beta, 0.0).unwrap();
+    gn.forward(&mut g, "gn.fwd", &x, &gamma, &beta, &y, &stats).unwrap();
+    gn.backward_input(&mut g, "gn.bwd", &x, &y, &gamma, &beta, &stats, &dx, false).unwrap();
+    let exec = g.build().unwrap();
+    time_exec(&exec, 1, 5);
+    let prof = exec.profile().unwrap();
+    let bytes = x.bytes() as f64;
+    let fwd = prof.sum_prefix("gn.fwd");
+    let bwd = prof.sum_prefix("gn.bwd");
+    let gbs = |b: f64, ms: f64| b / (ms * 1e-3) / 1e9;
+    println!("{:<34} {:>9} {:>9} {:>13} {:>8}", "groupnorm(32) [4,320,64,64] f32", "ms", "GB/s", "torch GB/s", "ratio");
+    let tf = peer_value(&pg, "gn_fwd_ms");
+    let ours = gbs(2.0 * bytes, fwd);
+    let th = tf.map(|v| gbs(2.0 * bytes, v));
+    println!(
+        "{:<34} {:>9.2} {:>9.2} {:>13} {:>8}",
+        "forward",
+        fwd,
+        ours,
+        f(th),
+        th.map(|t| format!("{:.2}x", ours / t)).unwrap_or("-".into())
+    );
+    // torch's backward timing includes its recomputed forward; compare fwd+bwd with fwd+bwd.
+    let tfb = peer_value(&pg, "gn_fwdbwd_ms");
+    let ours_fb = gbs(5.0 * bytes, fwd + bwd);
+    let th_fb = tfb.map(|v| gbs(5.0 * bytes, v));
+    println!(
+        "{:<34} {:>9.2} {:>9.2} {:>13} {:>8}",
+        "forward + input gradient",
+        fwd + bwd,
+        ours_fb,
+        f(th_fb),
+        th_fb.map(|t| format!("{:.2}x", ours_fb / t)).unwrap_or("-".into())
+    );
+}
