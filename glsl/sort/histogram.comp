@@ -23,6 +23,8 @@ void main() {
     barrier();
     uint n = min(count.v[0], p.capacity);
     uint base = b * 256u * CHUNKS;
+    // (Counting in a per-thread array first was slower on lavapipe: dynamically indexed
+    // per-lane arrays go through memory.)
     for (uint c = 0u; c < CHUNKS; ++c) {
         uint i = base + c * 256u + lid;
         if (i < n) {

@@ -146,6 +146,27 @@ pub fn scan_u32(g: &mut Graph, name: &str, x: &Tensor, out: &Tensor, inclusive: 
     plan.record(g, name, x, out, inclusive)
 }
 
+/// How the scatter pass ranks keys within a block.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ScatterVariant {
+    /// Subgroup prefix sums over chunks of 256 keys (`sort/scatter`): for GPUs.
+    Subgroup,
+    /// One contiguous segment per thread, counted serially (`sort/scatter_serial`): for
+    /// CPU Vulkan (lavapipe), where barriers and subgroup scans are costly.
+    Serial,
+}
+
+impl ScatterVariant {
+    /// The variant for a device: serial on CPU devices, subgroup scans elsewhere.
+    pub fn for_device(dev: &Device) -> ScatterVariant {
+        if dev.info().device_type == dstyle_engine::vk::PhysicalDeviceType::CPU {
+            ScatterVariant::Serial
+        } else {
+            ScatterVariant::Subgroup
+        }
+    }
+}
+
 /// A radix sort of up to `capacity` key/value pairs, with its scratch (ping-pong arrays,
 /// histograms, scan partials) allocated once. Recording it several times into one graph
 /// reuses the scratch; the recorder orders the uses.
@@ -159,6 +180,7 @@ pub struct RadixSort {
     hist: Tensor,
     hist_scan: Tensor,
     scan: ScanPlan,
+    variant: ScatterVariant,
 }
 
 impl RadixSort {
@@ -177,7 +199,14 @@ impl RadixSort {
             hist: mk("hist", blocks * DIGITS)?,
             hist_scan: mk("hist_scan", blocks * DIGITS)?,
             scan: ScanPlan::new(dev, &format!("{name}.hist_scan"), blocks * DIGITS)?,
+            variant: ScatterVariant::for_device(dev),
         })
+    }
+
+    /// Overrides the scatter variant (both are tested against each other).
+    pub fn with_variant(mut self, variant: ScatterVariant) -> RadixSort {
+        self.variant = variant;
+        self
     }
 
     /// Capacity in pairs.
@@ -202,7 +231,11 @@ impl RadixSort {
         let dev = g.device().clone();
         let spec = [("CHUNKS", Spec::U32(SORT_CHUNKS))];
         let khist = dev.kernel("sort/histogram", "", &spec)?;
-        let kscatter = dev.kernel("sort/scatter", "", &spec)?;
+        let scatter_name = match self.variant {
+            ScatterVariant::Subgroup => "sort/scatter",
+            ScatterVariant::Serial => "sort/scatter_serial",
+        };
+        let kscatter = dev.kernel(scatter_name, "", &spec)?;
         let cap = self.capacity;
         let view = |t: &Tensor| t.view(t.name(), 0, &[cap.max(1)]);
         let user = [view(lo)?, view(hi)?, view(vals)?];

@@ -1,7 +1,7 @@
 //! Prefix sums and the radix sort against CPU references: `sort_unstable` on
 //! (key, original index) pairs, which is what a stable sort of (key, index) must equal.
 use dstyle_engine::{DType, Graph, Tensor};
-use dstyle_kernels::sort::{scan_u32, sort_pairs, RadixSort};
+use dstyle_kernels::sort::{scan_u32, sort_pairs, RadixSort, ScatterVariant};
 use dstyle_tests::{assert_no_validation_errors, device, Rng};
 
 /// Uploads 64-bit keys as lo/hi tensors (poisoned slack after `n` when `extra` > 0).
@@ -23,6 +23,10 @@ fn upload_keys(name: &str, keys: &[u64], extra: usize) -> (Tensor, Tensor, Tenso
 }
 
 fn check_sorted(case: &str, keys: &[u64], key_bits: u32) {
+    check_sorted_with(case, keys, key_bits, None)
+}
+
+fn check_sorted_with(case: &str, keys: &[u64], key_bits: u32, variant: Option<ScatterVariant>) {
     let d = device();
     let n = keys.len();
     let (lo, hi, vals) = upload_keys(case, keys, 0);
@@ -32,7 +36,15 @@ fn check_sorted(case: &str, keys: &[u64], key_bits: u32) {
         (lo, hi, vals)
     };
     let mut g = Graph::new(d, case);
-    sort_pairs(&mut g, case, &lo, &hi, &vals, key_bits).unwrap();
+    match variant {
+        None => sort_pairs(&mut g, case, &lo, &hi, &vals, key_bits).unwrap(),
+        Some(v) => {
+            let count = Tensor::new(d, "count", &[1], DType::U32).unwrap();
+            count.upload_u32(d, &[n as u32]).unwrap();
+            let sort = RadixSort::new(d, case, n).unwrap().with_variant(v);
+            sort.record(&mut g, case, &lo, &hi, &vals, &count, key_bits).unwrap();
+        }
+    }
     g.build().unwrap().run().unwrap();
     let mut want: Vec<(u64, u32)> = keys.iter().copied().zip(0u32..).collect();
     want.sort_unstable();
@@ -67,6 +79,34 @@ fn sort_equals_sort_unstable_small_and_odd_sizes() {
             check_sorted(&format!("sort.{what}.{n}"), &keys, 64);
         }
     }
+    assert_no_validation_errors();
+}
+
+/// Both scatter variants (the device picks one; the other is checked here too).
+#[test]
+fn both_scatter_variants_sort_alike() {
+    for v in [ScatterVariant::Subgroup, ScatterVariant::Serial] {
+        for n in [1usize, 7, (1 << 16) + 3, 1_000_001] {
+            for (what, keys) in key_sets(n, 40 + n as u64) {
+                check_sorted_with(&format!("sort.{v:?}.{what}.{n}"), &keys, 64, Some(v));
+            }
+        }
+        let mut rng = Rng::new(4);
+        let keys: Vec<u64> = (0..77_777).map(|_| rng.next_u64() >> 20).collect();
+        check_sorted_with(&format!("sort.{v:?}.44bits"), &keys, 44, Some(v));
+    }
+    assert_no_validation_errors();
+}
+
+/// More than 65,535 × 256 keys: 8,200 sort blocks and a histogram scan of 131 k entries
+/// over 513 workgroups. Heavy on lavapipe: `cargo test -p dstyle-tests --test sort -- --ignored`.
+#[test]
+#[ignore]
+fn sort_past_65535_workgroups_of_256() {
+    let n = 65_535 * 256 + 4099;
+    let mut rng = Rng::new(17);
+    let keys: Vec<u64> = (0..n).map(|_| rng.next_u64()).collect();
+    check_sorted("sort.huge", &keys, 64);
     assert_no_validation_errors();
 }
 
