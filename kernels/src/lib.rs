@@ -13,6 +13,7 @@ pub mod gga;
 pub mod loss;
 pub mod nn;
 pub mod reduce;
+pub mod softmax;
 pub mod tape;
 pub mod optim;
 pub mod sort;
