@@ -185,3 +185,75 @@ fn conv2d_bad_shapes_are_errors_naming_the_tensor() {
     let e = cv.forward(&mut g, "n", &x, &w, None, &yb, false).unwrap_err().to_string();
     assert!(e.contains("down.0.y") && e.contains("[1, 8, 8, 8]"), "{e}");
 }
+
+/// An input of 130 channels at 512² (136 MB of f32) exceeds one binding's range on
+/// lavapipe (128 MiB): the forward splits the input channels (accumulating the second
+/// range into the output) and the input gradient splits the channels it writes. Checked
+/// at ~300 output positions spread over the image against the definition.
+#[test]
+fn conv2d_splits_work_beyond_max_storage_buffer_range() {
+    let d = device();
+    let (cin, cout, h, w) = (130usize, 8usize, 512usize, 512usize);
+    let max = d.info().max_storage_buffer_range as usize;
+    assert!(cin * h * w * 4 > max, "the test needs an input beyond one binding ({max} bytes)");
+    let cv = Conv2d::k3(cin, cout);
+    let mut rng = Rng::new(42);
+    let xv = rng.vec(cin * h * w, -1.0, 1.0);
+    let wv = rng.vec(cout * cin * 9, -0.1, 0.1);
+    let bv = rng.vec(cout, -1.0, 1.0);
+    let x = inp("vae.down.0.x", &[1, cin, h, w], DType::F32, &xv);
+    let wt = inp("vae.down.0.conv.weight", &[cout, cin, 3, 3], DType::F32, &wv);
+    let b = inp("vae.down.0.conv.bias", &[cout], DType::F32, &bv);
+    let y = out("vae.down.0.y", &[1, cout, h, w], DType::F32);
+    let dyv = rng.vec(cout * h * w, -1.0, 1.0);
+    let dy = inp("vae.down.0.dy", &[1, cout, h, w], DType::F32, &dyv);
+    let dx = dstyle_engine::Tensor::new(d, "vae.down.0.dx", &[1, cin, h, w], DType::F32).unwrap();
+    let mut g = dstyle_engine::Graph::new(d, "big");
+    cv.forward(&mut g, "vae.down.0.conv", &x, &wt, Some(&b), &y.t, false).unwrap();
+    cv.backward_input(&mut g, "vae.down.0.conv.bwd", &dy, &wt, &dx, false).unwrap();
+    let exec = g.build().unwrap();
+    exec.run().unwrap();
+    let got = y.get();
+    let gdx = dx.download_f32(d).unwrap();
+    let px = |c: usize, yy: isize, xx: isize, plane: &[f32]| -> f64 {
+        if yy < 0 || xx < 0 || yy >= h as isize || xx >= w as isize {
+            0.0
+        } else {
+            plane[(c * h + yy as usize) * w + xx as usize] as f64
+        }
+    };
+    let (mut gy, mut wy, mut gx, mut wx) = (vec![], vec![], vec![], vec![]);
+    for s in spread(h * w, 300) {
+        let (oy, ox) = ((s / w) as isize, (s % w) as isize);
+        for co in [0, cout - 1] {
+            let mut acc = bv[co] as f64;
+            for ci in 0..cin {
+                for ky in 0..3isize {
+                    for kx in 0..3isize {
+                        let wgt = wv[(co * cin + ci) * 9 + (ky * 3 + kx) as usize] as f64;
+                        acc += wgt * px(ci, oy + ky - 1, ox + kx - 1, &xv);
+                    }
+                }
+            }
+            gy.push(got[co * h * w + s]);
+            wy.push(acc);
+        }
+        // dx[ci, iy, ix] = Σ_co Σ_taps w[co, ci, ky, kx] dy[co, iy + 1 - ky, ix + 1 - kx]
+        for ci in [0, 127, 128, cin - 1] {
+            let mut acc = 0.0;
+            for co in 0..cout {
+                for ky in 0..3isize {
+                    for kx in 0..3isize {
+                        let wgt = wv[(co * cin + ci) * 9 + (ky * 3 + kx) as usize] as f64;
+                        acc += wgt * px(co, oy + 1 - ky, ox + 1 - kx, &dyv);
+                    }
+                }
+            }
+            gx.push(gdx[ci * h * w + s]);
+            wx.push(acc);
+        }
+    }
+    assert_nmse("conv2d fwd over split input channels", &gy, &wy, 1e-10);
+    assert_nmse("conv2d bwd over split output channels", &gx, &wx, 1e-10);
+    assert_no_validation_errors();
+}
