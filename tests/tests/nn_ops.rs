@@ -4,7 +4,7 @@
 mod nn_common;
 use dstyle_engine::DType;
 use dstyle_kernels::nn::act::{activation, activation_backward, geglu, geglu_backward, upsample2x, upsample2x_backward};
-use dstyle_kernels::nn::sample::{grid_sample, grid_sample_backward, resize, resize_bilinear_backward};
+use dstyle_kernels::nn::sample::{grid_sample, grid_sample_backward_with, resize, resize_bilinear_backward};
 use dstyle_kernels::nn::{Activation, Linear, Resize, TimestepEmbedding};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, round_f16, Rng};
 use nn_common::{f64s, fd_grad, inp, out, run};
@@ -240,11 +240,7 @@ fn grid_sample_forward_and_gradient() {
     let grid = inp("kv.grid", &[n, ho, wo, 2], DType::F32, &gv);
     let dy = inp("kv.dy", &[n, c, ho, wo], DType::F32, &dyv);
     let y = out("kv.sampled", &[n, c, ho, wo], DType::F32);
-    let dx = out("kv.dx", &[n, c, h, w], DType::F32);
-    run("grid", |g| {
-        grid_sample(g, "gga.sample", &x, &grid, &y.t).unwrap();
-        grid_sample_backward(g, "gga.sample.bwd", &dy, &grid, &dx.t, false).unwrap();
-    });
+    run("grid", |g| grid_sample(g, "gga.sample", &x, &grid, &y.t).unwrap());
     let f = |xx: &[f64]| {
         let mut o = vec![0.0; n * c * ho * wo];
         for b in 0..n {
@@ -263,9 +259,18 @@ fn grid_sample_forward_and_gradient() {
     assert_nmse("grid sample fwd", &y.get(), &f(&f64s(&xv)), 1e-11);
     // Linear in x, so finite differences are exact up to rounding. The scatter order is
     // nondeterministic: f32 sums of ≤ 4·(ho·wo) terms.
-    assert_nmse("grid sample bwd", &dx.get(), &fd_grad(&f, &f64s(&xv), &f64s(&dyv), 0.5), 1e-11);
-    let feat = device().features().atomic_float_add;
-    eprintln!("grid sample backward used the {} path", if feat { "atomic float" } else { "CAS" });
+    let want = fd_grad(&f, &f64s(&xv), &f64s(&dyv), 0.5);
+    // Both accumulation paths: the portable CAS loop, and native float atomics where the
+    // device has them. The scatter order is nondeterministic: f32 sums of few terms.
+    let mut paths = vec![false];
+    if device().features().atomic_float_add {
+        paths.push(true);
+    }
+    for native in paths {
+        let dx = out("kv.dx", &[n, c, h, w], DType::F32);
+        run("grid.bwd", |g| grid_sample_backward_with(g, "gga.sample.bwd", &dy, &grid, &dx.t, false, native).unwrap());
+        assert_nmse(&format!("grid sample bwd (native atomics: {native})"), &dx.get(), &want, 1e-11);
+    }
     assert_no_validation_errors();
 }
 
@@ -351,6 +356,48 @@ fn bicubic_resize_forward() {
         run("bicubic", |g| resize(g, "style.resize", Resize::Bicubic, &x, &y.t).unwrap());
         let want = resize_ref(&f64s(&xv), planes, h, w, ho, wo, true);
         assert_nmse(&format!("bicubic {h}x{w} -> {ho}x{wo}"), &y.get(), &want, 1e-11);
+    }
+    assert_no_validation_errors();
+}
+
+#[test]
+fn channel_concat_is_views_for_one_image_and_copies_for_several() {
+    use dstyle_kernels::core::fill;
+    use dstyle_kernels::nn::ChannelConcat;
+    for n in [1usize, 3] {
+        let (c1, c2, h, w) = (3, 5, 4, 3);
+        let cat = ChannelConcat::new(device(), "up.0.cat", n, &[c1, c2], h, w, DType::F32).unwrap();
+        assert_eq!(cat.is_view(), n == 1);
+        let mut g = dstyle_engine::Graph::new(device(), "cat");
+        fill(&mut g, "h", cat.part(0), 1.0).unwrap();
+        fill(&mut g, "skip", cat.part(1), 2.0).unwrap();
+        let before = g.len();
+        cat.record(&mut g, "up.0.cat").unwrap();
+        assert_eq!(g.len() - before, if n == 1 { 0 } else { 2 }, "views need no node");
+        g.build().unwrap().run().unwrap();
+        let got = cat.out.download_f32(device()).unwrap();
+        let mut want = vec![];
+        for _ in 0..n {
+            want.extend(std::iter::repeat(1.0).take(c1 * h * w));
+            want.extend(std::iter::repeat(2.0).take(c2 * h * w));
+        }
+        assert_eq!(got, want, "n = {n}");
+        // Gradient split: the parts' gradients are the matching channel ranges.
+        let mut rng = Rng::new(n as u64);
+        let dv = rng.vec(n * (c1 + c2) * h * w, -1.0, 1.0);
+        let dout = inp("dcat", &[n, c1 + c2, h, w], DType::F32, &dv);
+        let mut g = dstyle_engine::Graph::new(device(), "cat.bwd");
+        let grads = cat.split_grad(&mut g, "up.0.cat.bwd", &dout).unwrap();
+        g.build().unwrap().run().unwrap();
+        for (i, (c0, c)) in [(0, c1), (c1, c2)].into_iter().enumerate() {
+            let got = grads[i].download_f32(device()).unwrap();
+            let mut want = vec![];
+            for b in 0..n {
+                let s = (b * (c1 + c2) + c0) * h * w;
+                want.extend_from_slice(&dv[s..s + c * h * w]);
+            }
+            assert_eq!(got, want, "n = {n}, part {i}");
+        }
     }
     assert_no_validation_errors();
 }

@@ -11,6 +11,7 @@
 //! has 16-bit storage. Work whose tensors exceed `maxStorageBufferRange` is split over
 //! images and channels ([`chunks`]).
 pub mod act;
+pub mod concat;
 pub mod conv;
 pub mod linear;
 pub mod norm;
@@ -18,6 +19,7 @@ pub mod sample;
 pub mod timestep;
 
 pub use act::Activation;
+pub use concat::ChannelConcat;
 pub use conv::Conv2d;
 pub use linear::Linear;
 pub use norm::{GroupNorm, LayerNorm};

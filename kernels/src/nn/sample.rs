@@ -67,6 +67,22 @@ pub fn grid_sample(g: &mut Graph, name: &str, x: &Tensor, grid: &Tensor, out: &T
 /// `dx` is f32 (it is accumulated with atomics); it is zeroed first unless `accumulate`.
 /// Uses native float atomics where the device has them, else a compare-and-swap loop.
 pub fn grid_sample_backward(g: &mut Graph, name: &str, dout: &Tensor, grid: &Tensor, dx: &Tensor, accumulate: bool) -> Result<()> {
+    let native = g.device().features().atomic_float_add;
+    grid_sample_backward_with(g, name, dout, grid, dx, accumulate, native)
+}
+
+/// [`grid_sample_backward`] with the accumulation path chosen by the caller: native float
+/// atomics (`native_atomics`, needs the device feature) or the portable compare-and-swap
+/// loop (tests run both against each other).
+pub fn grid_sample_backward_with(
+    g: &mut Graph,
+    name: &str,
+    dout: &Tensor,
+    grid: &Tensor,
+    dx: &Tensor,
+    accumulate: bool,
+    native_atomics: bool,
+) -> Result<()> {
     let ([n, c, h, w], ho, wo) = grid_dims(dx, grid, dout)?;
     for t in [dout, dx] {
         if t.dtype() != DType::F32 {
@@ -77,7 +93,13 @@ pub fn grid_sample_backward(g: &mut Graph, name: &str, dout: &Tensor, grid: &Ten
         }
     }
     let dev = g.device().clone();
-    let variant = if dev.features().atomic_float_add { "atomic_float" } else { "" };
+    if native_atomics && !dev.features().atomic_float_add {
+        return Err(EngineError::MissingFeature {
+            device: dev.info().name.clone(),
+            what: "shaderBufferFloat32AtomicAdd (native float atomics for grid sample backward)".into(),
+        });
+    }
+    let variant = if native_atomics { "atomic_float" } else { "" };
     let k = dev.kernel("nn/grid_sample_bwd", variant, &[])?;
     let parts = chunks(n, c, ho * wo, c, h * w, max_elems(&dev, dx), dx.name())?;
     for (i, p) in parts.iter().enumerate() {
