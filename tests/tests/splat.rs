@@ -148,8 +148,12 @@ struct CpuRender {
 /// Front-to-back compositing per pixel over the Gaussians whose tile rectangle covers
 /// the pixel's tile, ordered by depth (ties by index, as the stable GPU sort does).
 fn cpu_render(s: &GaussianScene, cam: &Camera, bg: [f64; 3]) -> CpuRender {
+    cpu_render_aa(s, cam, bg, false)
+}
+
+fn cpu_render_aa(s: &GaussianScene, cam: &Camera, bg: [f64; 3], antialias: bool) -> CpuRender {
     let (w, h) = (cam.width as usize, cam.height as usize);
-    let proj: Vec<(usize, Projected)> = (0..s.len()).filter_map(|i| project(s, i, cam, false).map(|p| (i, p))).collect();
+    let proj: Vec<(usize, Projected)> = (0..s.len()).filter_map(|i| project(s, i, cam, antialias).map(|p| (i, p))).collect();
     let mut order: Vec<usize> = (0..proj.len()).collect();
     order.sort_by(|&a, &b| proj[a].1.depth.partial_cmp(&proj[b].1.depth).unwrap().then(proj[a].0.cmp(&proj[b].0)));
     let mut out = CpuRender { image: vec![0.0; 3 * w * h], final_t: vec![0.0; w * h], depth: vec![0.0; w * h] };
@@ -235,7 +239,11 @@ fn gpu_render(s: &GaussianScene, cams: &[Camera], views: &[u32], cfg: SplatConfi
 }
 
 fn compare(case: &str, s: &GaussianScene, cam: &Camera, img: &[f32], t: &[f32], depth: &[f32], bg: [f64; 3]) {
-    let want = cpu_render(s, cam, bg);
+    compare_aa(case, s, cam, img, t, depth, bg, false)
+}
+
+fn compare_aa(case: &str, s: &GaussianScene, cam: &Camera, img: &[f32], t: &[f32], depth: &[f32], bg: [f64; 3], antialias: bool) {
+    let want = cpu_render_aa(s, cam, bg, antialias);
     // f32 against f64: ~1e-7 relative per step; the rare pixel where a threshold
     // (α < 1/255, T < 1e-4) falls differently moves by at most a few percent locally.
     assert_nmse(&format!("{case}: colour"), img, &want.image, 1e-5);
@@ -281,6 +289,54 @@ fn render_matches_cpu_reference_every_degree() {
             );
         }
     }
+    assert_no_validation_errors();
+}
+
+/// The Mip-Splatting opacity compensation (Inria's 2024 `antialiasing` flag).
+#[test]
+fn antialiased_mode_matches_cpu_reference() {
+    let s = random_scene(300, 1, 21);
+    let cams = demo_cameras(3, 50, 40);
+    let cfg = SplatConfig { antialias: true, ..SplatConfig::new(50, 40) };
+    let (img, t, dep) = gpu_render(&s, &cams, &[2], cfg);
+    compare_aa("antialiased", &s, &cams[2], &img, &t, &dep, [0.0; 3], true);
+    // And it differs from the plain mode (tiny Gaussians lose opacity).
+    let (plain, _, _) = gpu_render(&s, &cams, &[2], SplatConfig::new(50, 40));
+    assert!(dstyle_tests::nmse(&plain, &img.iter().map(|&v| v as f64).collect::<Vec<_>>()) > 1e-4, "antialias changed nothing");
+    assert_no_validation_errors();
+}
+
+/// `render_all` over cameras of two sizes in batches; PNG and EXR written and read back
+/// (depth NaN where invalid survives), the contact sheet holds every view.
+#[test]
+fn render_outputs_png_exr_and_contact_sheet() {
+    use dstyle_vk::render::{contact_sheet, render_all, to_rgb8, write_depth_exr, write_png};
+    let d = device();
+    let s = dstyle_vk::scene::demo::demo_scene(4000);
+    let mut cams = demo_cameras(5, 48, 32);
+    cams[3] = cams[3].resized(40, 40);
+    let cfg = SplatConfig { slots: 2, ..SplatConfig::new(1, 1) };
+    let mut progress = vec![];
+    let views = render_all(d, &s, &cams, &cfg, |n| progress.push(n)).unwrap();
+    assert_eq!(progress.last(), Some(&5));
+    assert_eq!((views[3].width, views[3].height, views[0].width), (40, 40, 48));
+    let want = cpu_render(&s, &cams[3], [0.0; 3]);
+    assert_nmse("render_all camera 3", &views[3].colour, &want.image, 1e-5);
+    let dir = std::env::temp_dir().join(format!("dstyle-render-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let v = &views[1];
+    write_png(&dir.join("v.png"), v.width, v.height, &to_rgb8(v)).unwrap();
+    let png = image::open(dir.join("v.png")).unwrap().to_rgb8();
+    assert_eq!(png.as_raw(), &to_rgb8(v));
+    write_depth_exr(&dir.join("v.exr"), v.width, v.height, &v.depth).unwrap();
+    let exr = exr::prelude::read_first_flat_layer_from_file(dir.join("v.exr")).unwrap();
+    let z: Vec<f32> = exr.layer_data.channel_data.list[0].sample_data.values_as_f32().collect();
+    assert_eq!(z.len(), v.depth.len());
+    assert!(z.iter().zip(&v.depth).all(|(a, b)| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())), "EXR depth differs");
+    assert!(z.iter().any(|x| x.is_nan()) && z.iter().any(|x| x.is_finite()), "expected both valid and invalid depth");
+    let (w, h, sheet) = contact_sheet(&views, 64);
+    assert_eq!((w, h, sheet.len()), (3 * 64, 2 * 64, (3 * 64 * 2 * 64 * 3) as usize));
+    assert!(sheet.iter().any(|&b| b > 0));
     assert_no_validation_errors();
 }
 
@@ -403,8 +459,12 @@ fn check_sh_gradient(degree: u32, portable: bool) {
             })
             .sum()
     };
-    let mut want = vec![0.0; s.sh.len()];
-    for (j, wv) in want.iter_mut().enumerate() {
+    // Every coefficient of the first 8 Gaussians (5 is the clamped one), and every 5th
+    // parameter of the rest: the CPU differences dominate the test's time.
+    let checked: Vec<usize> = (0..s.sh.len()).filter(|&j| j < 8 * k * 3 || j % 5 == 0).collect();
+    let got: Vec<f32> = checked.iter().map(|&j| got[j]).collect();
+    let mut want = vec![0.0; checked.len()];
+    for (&j, wv) in checked.iter().zip(want.iter_mut()) {
         let eps = 1e-3;
         let mut sp = s.clone();
         sp.sh[j] += eps;
