@@ -52,6 +52,18 @@ impl Sd15 {
     }
 }
 
+impl Sd15 {
+    /// The given architectures with generated weights ([`VarBuilder::random`]): the
+    /// full-size SD1.5 layout with `Default` configs, or small models of its layout.
+    pub fn random(device: &Device, dtype: DType, seed: u64, clip: ClipConfig, vae: VaeConfig, unet: UNetConfig) -> Result<Sd15> {
+        Ok(Sd15 {
+            clip: ClipTextEncoder::load(&VarBuilder::random(device, DType::F32, seed), clip)?,
+            vae: VaeEncoder::load(&VarBuilder::random(device, dtype, seed.wrapping_add(1)), vae)?,
+            unet: UNet::load(&VarBuilder::random(device, dtype, seed.wrapping_add(2)), unet)?,
+        })
+    }
+}
+
 /// What the probe writes: persistent tensors the host reads after a replay.
 #[derive(Debug)]
 pub struct ProbeOutputs {

@@ -9,6 +9,8 @@ use std::sync::Arc;
 #[derive(Debug, Clone)]
 pub struct VarBuilder<'a> {
     files: &'a WeightFiles,
+    /// `Some(seed)`: every tensor is generated (see [`VarBuilder::random`]).
+    random: Option<u64>,
     device: Device,
     dtype: DType,
     prefix: Arc<str>,
@@ -17,7 +19,46 @@ pub struct VarBuilder<'a> {
 impl<'a> VarBuilder<'a> {
     /// The root of `files`, uploading as `dtype` (F32, or F16 storage).
     pub fn new(files: &'a WeightFiles, device: &Device, dtype: DType) -> VarBuilder<'a> {
-        VarBuilder { files, device: device.clone(), dtype, prefix: "".into() }
+        VarBuilder { files, random: None, device: device.clone(), dtype, prefix: "".into() }
+    }
+
+    /// A builder that generates every tensor it is asked for, deterministically from
+    /// `seed` and the tensor's full name: the SD1.5 architectures with random weights
+    /// (tests, benchmarks, the demo without downloaded weights). Weights of rank ≥ 2 are
+    /// uniform with variance 1/fan_in, norm scales 1 ± 0.1, biases and embeddings ±0.02.
+    /// `contains` answers false, so optional tensors (a `to_q.bias`) are absent, as in SD1.5.
+    pub fn random(device: &Device, dtype: DType, seed: u64) -> VarBuilder<'static> {
+        static EMPTY: std::sync::OnceLock<WeightFiles> = std::sync::OnceLock::new();
+        let files = EMPTY.get_or_init(|| WeightFiles::open(&[]).expect("an empty weight set"));
+        VarBuilder { files, random: Some(seed), device: device.clone(), dtype, prefix: "".into() }
+    }
+
+    fn generate(&self, full: &str, shape: &[usize], seed: u64) -> Vec<f32> {
+        // FNV-1a of the name, mixed with the seed, drives a SplitMix64 stream.
+        let mut h = 0xcbf2_9ce4_8422_2325u64 ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        for b in full.bytes() {
+            h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
+        }
+        let mut state = h;
+        let mut next = move || {
+            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = state;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+        };
+        let n: usize = shape.iter().product();
+        let leaf = full.rsplit('.').next().unwrap_or("");
+        let is_norm = full.contains("norm");
+        if leaf == "bias" || full.contains("embedding") {
+            (0..n).map(|_| 0.02 * next()).collect()
+        } else if shape.len() == 1 && is_norm {
+            (0..n).map(|_| 1.0 + 0.1 * next()).collect()
+        } else {
+            let fan_in: usize = shape.iter().skip(1).product::<usize>().max(1);
+            let a = (3.0 / fan_in as f32).sqrt();
+            (0..n).map(|_| a * next()).collect()
+        }
     }
 
     /// The child `name` (a module name or a list index).
@@ -43,7 +84,7 @@ impl<'a> VarBuilder<'a> {
     /// Whether `name` exists below this position (for legacy names handled at the leaf,
     /// e.g. `to_q` vs `query`).
     pub fn contains(&self, name: &str) -> bool {
-        self.files.contains(&self.path(name))
+        self.random.is_none() && self.files.contains(&self.path(name))
     }
 
     fn lookup(&self, name: &str, shape: &[usize]) -> Result<(String, &'a super::SafeFile, &'a TensorMeta), WeightError> {
@@ -83,6 +124,9 @@ impl<'a> VarBuilder<'a> {
 
     /// The tensor `name` as f32 values on the host, shape-checked.
     pub fn get_host(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>, WeightError> {
+        if let Some(seed) = self.random {
+            return Ok(self.generate(&self.path(name), shape, seed));
+        }
         let (_, file, meta) = self.lookup(name, shape)?;
         Ok(to_f32(meta.dtype, file.bytes(meta)))
     }
@@ -90,6 +134,13 @@ impl<'a> VarBuilder<'a> {
     /// The tensor `name`, shape-checked, uploaded to the device in this builder's dtype
     /// and named by its full path.
     pub fn get(&self, name: &str, shape: &[usize]) -> Result<Tensor, WeightError> {
+        if let Some(seed) = self.random {
+            let full = self.path(name);
+            let derr = |source| WeightError::Device { tensor: full.clone(), file: "(generated)".into(), source };
+            let t = Tensor::new(&self.device, &full, shape, self.dtype).map_err(derr)?;
+            t.upload_f32(&self.device, &self.generate(&full, shape, seed)).map_err(derr)?;
+            return Ok(t);
+        }
         let (full, file, meta) = self.lookup(name, shape)?;
         let derr = |source| WeightError::Device { tensor: full.clone(), file: file.path().to_path_buf(), source };
         let t = Tensor::new(&self.device, &full, shape, self.dtype).map_err(derr)?;
