@@ -76,6 +76,6 @@ pub enum WeightError {
         /// The file it is in.
         file: PathBuf,
         /// The engine's error.
-        source: dstyle_engine::EngineError,
+        source: Box<dstyle_engine::EngineError>,
     },
 }

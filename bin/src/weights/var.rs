@@ -136,13 +136,13 @@ impl<'a> VarBuilder<'a> {
     pub fn get(&self, name: &str, shape: &[usize]) -> Result<Tensor, WeightError> {
         if let Some(seed) = self.random {
             let full = self.path(name);
-            let derr = |source| WeightError::Device { tensor: full.clone(), file: "(generated)".into(), source };
+            let derr = |source| WeightError::Device { tensor: full.clone(), file: "(generated)".into(), source: Box::new(source) };
             let t = Tensor::new(&self.device, &full, shape, self.dtype).map_err(derr)?;
             t.upload_f32(&self.device, &self.generate(&full, shape, seed)).map_err(derr)?;
             return Ok(t);
         }
         let (full, file, meta) = self.lookup(name, shape)?;
-        let derr = |source| WeightError::Device { tensor: full.clone(), file: file.path().to_path_buf(), source };
+        let derr = |source| WeightError::Device { tensor: full.clone(), file: file.path().to_path_buf(), source: Box::new(source) };
         let t = Tensor::new(&self.device, &full, shape, self.dtype).map_err(derr)?;
         let raw = file.bytes(meta);
         match (meta.dtype, self.dtype) {
