@@ -10,6 +10,7 @@ struct EmbedPush {
     tokens: u32,
     channels: u32,
     vocab: u32,
+    split: u32,
 }
 
 /// `out[t] = table[ids[t]] + pos[t]` for `ids: [T] u32`, `table: [vocab, C]`,
@@ -41,13 +42,24 @@ pub fn embedding(g: &mut Graph, name: &str, ids: &Tensor, table: &Tensor, pos: &
     let dev = g.device().clone();
     let k = dev.kernel("sd/embedding", variant_for(&dev, table)?, &[])?;
     let posv = pos.view(pos.name(), 0, &[t, c])?;
-    let push = EmbedPush { tokens: t as u32, channels: c as u32, vocab: vocab as u32 };
+    // Rows per binding, rounded to keep the second range's offset aligned.
+    let max_rows = crate::max_binding_elems(&dev, table.dtype(), c) / c.max(1);
+    let split = vocab.min(max_rows);
+    if vocab - split > max_rows {
+        return Err(EngineError::Tensor {
+            tensor: table.name().into(),
+            reason: format!("embedding table of {vocab} rows exceeds two binding ranges"),
+        });
+    }
+    let lo = table.view(table.name(), 0, &[split, c])?;
+    let hi = if split < vocab { table.view(table.name(), split * c, &[vocab - split, c])? } else { lo.clone() };
+    let push = EmbedPush { tokens: t as u32, channels: c as u32, vocab: vocab as u32, split: split as u32 };
     g.dispatch(
         name,
         &k,
         groups_1d(((t * c) as u64).div_ceil(64)),
         &push,
-        &[("ids", ids.read()), ("table", table.read()), ("pos", posv.read()), ("out_", out.write())],
+        &[("ids", ids.read()), ("table_lo", lo.read()), ("table_hi", hi.read()), ("pos", posv.read()), ("out_", out.write())],
     )
 }
 
