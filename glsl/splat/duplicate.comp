@@ -26,7 +26,7 @@ void main() {
         count.v[0] = min(total, p.capacity);
         needed.v[p.slot] = total;
     }
-    uint o = p.slot * p.n + i;
+    uint o = i;  // per-view state is bound per slot
     uint rad = radii.v[o];
     if (rad == 0u) return;
     float radius = float(rad);

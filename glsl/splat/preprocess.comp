@@ -5,6 +5,8 @@
 // the Mip-Splatting opacity compensation); conic; radius ceil(3·sqrt(λmax)); the tile
 // rectangle; colour = max(SH(dir) + 0.5, 0) with per-channel clamp flags (bits 0..2).
 // Culled Gaussians get radius 0 and touch no tiles.
+// Per-view state is bound per slot (index i); `sh` is bound for Gaussians
+// [first, first + n) only, so that scenes whose SH exceed one binding run in chunks.
 #include "common.glsl"
 #include "splat_common.glsl"
 layout(local_size_x = 256) in;
@@ -23,14 +25,15 @@ layout(binding = 11) writeonly buffer Radii { uint v[]; } radii;
 layout(binding = 12) writeonly buffer Tiles { uint v[]; } tiles;
 layout(binding = 13) writeonly buffer Clamped { uint v[]; } clamped;
 layout(push_constant) uniform Push {
-    uint n; uint coeffs; uint degree; uint width; uint height;
+    uint n; uint first; uint coeffs; uint degree; uint width; uint height;
     uint tiles_x; uint tiles_y; uint slot; uint antialias; uint num_cameras;
 } p;
 
 void main() {
-    uint i = linear_group() * 256u + gl_LocalInvocationID.x;
-    if (i >= p.n) return;
-    uint o = p.slot * p.n + i;  // per-view state index
+    uint il = linear_group() * 256u + gl_LocalInvocationID.x;
+    if (il >= p.n) return;
+    uint i = p.first + il;
+    uint o = i;  // per-view state (bound per slot)
     radii.v[o] = 0u;
     tiles.v[i] = 0u;  // only the current slot's scan reads it: not per view
     clamped.v[o] = 0u;
@@ -99,7 +102,7 @@ void main() {
     uint flags = 0u;
     for (uint ch = 0u; ch < 3u; ++ch) {
         float col = 0.0;
-        for (uint k = 0u; k < p.coeffs; ++k) col += basis[k] * sh.v[(i * p.coeffs + k) * 3u + ch];
+        for (uint k = 0u; k < p.coeffs; ++k) col += basis[k] * sh.v[(il * p.coeffs + k) * 3u + ch];
         col += 0.5;
         if (col < 0.0) flags |= 1u << ch;
         rgb.v[o * 3u + ch] = max(col, 0.0);

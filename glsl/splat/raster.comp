@@ -34,7 +34,7 @@ void main() {
     vec2 pixf = vec2(px);
     uvec2 range = ranges.v[p.slot * tiles + tile];
     uint rank = gl_LocalInvocationIndex;
-    uint base = p.slot * p.n;
+    uint base = 0u;  // per-view state is bound per slot
     bool done = !inside;
     float T = 1.0;
     vec3 C = vec3(0.0);

@@ -50,7 +50,7 @@ void main() {
     vec2 pixf = vec2(px);
     uvec2 range = ranges.v[p.slot * tiles + tile];
     uint rank = gl_LocalInvocationIndex;
-    uint base = p.slot * p.n;
+    uint base = 0u;  // per-view state and d_rgb are bound per slot
     uint hw = p.width * p.height;
     uint pix = px.y * p.width + px.x;
     float T = 0.0;

@@ -271,7 +271,10 @@ fn render_matches_cpu_reference_every_degree() {
         // Odd size: partial tiles on the right and bottom.
         let cams = demo_cameras(5, 61, 47);
         let bg = [0.2, 0.5, 0.9];
-        let cfg = SplatConfig { background: bg.map(|v| v as f32), ..SplatConfig::new(61, 47) };
+        // Degrees 1 and 3 bind the SH in chunks of 64 Gaussians (the path scenes beyond
+        // one binding take).
+        let sh_chunk = (degree % 2 == 1).then_some(64);
+        let cfg = SplatConfig { background: bg.map(|v| v as f32), sh_chunk, ..SplatConfig::new(61, 47) };
         let views = [3u32, 0, 4];
         let (img, t, dep) = gpu_render(&s, &cams, &views, cfg);
         let hw = 61 * 47;
@@ -423,7 +426,8 @@ fn key_overflow_is_reported_not_silently_rendered() {
 /// CPU reference (colour is smooth in SH away from the clamp, which the reference shares).
 fn check_sh_gradient(degree: u32, portable: bool) {
     let d = device();
-    let mut s = random_scene(40, degree, 100 + degree as u64);
+    // 100 Gaussians: two SH chunks of 64 for degree 1.
+    let mut s = random_scene(100, degree, 100 + degree as u64);
     let k = s.sh_coeffs();
     // Gaussian 5: DC far below zero: every channel clamped in every view.
     for c in 0..3 {
@@ -436,7 +440,12 @@ fn check_sh_gradient(degree: u32, portable: bool) {
     let hw = (w * h) as usize;
     let weights: Vec<f32> = rng.vec(views.len() * 3 * hw, -1.0, 1.0);
     let sc = upload_scene(d, "grad.scene", &s).unwrap();
-    let cfg = SplatConfig { slots: 2, portable_atomics: portable, ..SplatConfig::new(w, h) };
+    let cfg = SplatConfig {
+        slots: 2,
+        portable_atomics: portable,
+        sh_chunk: Some(if degree == 1 { 1 } else { 1 << 20 }),
+        ..SplatConfig::new(w, h)
+    };
     let splat = Splat::new(d, "grad", &sc, cams.len(), cfg).unwrap();
     let table: Vec<f32> = cams.iter().flat_map(|c| camera_table_row(c, w, h)).collect();
     splat.cameras.upload_f32(d, &table).unwrap();
@@ -459,9 +468,9 @@ fn check_sh_gradient(degree: u32, portable: bool) {
             })
             .sum()
     };
-    // Every coefficient of the first 8 Gaussians (5 is the clamped one), and every 5th
+    // Every coefficient of the first 8 Gaussians (5 is the clamped one), and every 13th
     // parameter of the rest: the CPU differences dominate the test's time.
-    let checked: Vec<usize> = (0..s.sh.len()).filter(|&j| j < 8 * k * 3 || j % 5 == 0).collect();
+    let checked: Vec<usize> = (0..s.sh.len()).filter(|&j| j < 8 * k * 3 || j % 13 == 0).collect();
     let got: Vec<f32> = checked.iter().map(|&j| got[j]).collect();
     let mut want = vec![0.0; checked.len()];
     for (&j, wv) in checked.iter().zip(want.iter_mut()) {

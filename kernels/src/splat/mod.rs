@@ -13,8 +13,11 @@
 //! [`Splat::check_overflow`] turns a shortfall into an error naming the view, instead of
 //! handing back a silently incomplete image.
 //!
-//! All views share one render size. Per-view state is laid out `[slots, n, ...]` and
-//! indexed by the slot in the shaders, so that bindings never sit at unaligned offsets.
+//! All views share one render size. Per-view state is laid out `[slots, n_pad, ...]`
+//! (n rounded up to 64, so every slot starts at an aligned offset) and bound per slot.
+//! The SH (n·(D+1)²·12 bytes: 192 MB for 10^6 degree-3 Gaussians) may exceed
+//! `maxStorageBufferRange`; the kernels that touch them run in chunks of Gaussians, each
+//! binding its own range of the SH.
 use crate::sort::{RadixSort, ScanPlan};
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{groups_1d, DType, Device, EngineError, Graph, Result, Tensor};
@@ -61,12 +64,24 @@ pub struct SplatConfig {
     pub antialias: bool,
     /// Use the compare-and-swap gradient accumulation even where float atomics exist.
     pub portable_atomics: bool,
+    /// Gaussians per SH binding (rounded up to a multiple of 64); `None`: as many as one
+    /// binding holds. Small values exercise the chunked path in tests.
+    pub sh_chunk: Option<usize>,
 }
 
 impl SplatConfig {
     /// `width`×`height`, one slot, black background.
     pub fn new(width: u32, height: u32) -> SplatConfig {
-        SplatConfig { width, height, slots: 1, capacity: None, background: [0.0; 3], antialias: false, portable_atomics: false }
+        SplatConfig {
+            width,
+            height,
+            slots: 1,
+            capacity: None,
+            background: [0.0; 3],
+            antialias: false,
+            portable_atomics: false,
+            sh_chunk: None,
+        }
     }
 }
 
@@ -129,6 +144,7 @@ impl SplatScene {
 #[derive(Clone, Copy, Pod, Zeroable)]
 struct PreprocessPush {
     n: u32,
+    first: u32,
     coeffs: u32,
     degree: u32,
     width: u32,
@@ -183,9 +199,11 @@ struct RasterBackwardPush {
 #[derive(Clone, Copy, Pod, Zeroable)]
 struct ShBackwardPush {
     n: u32,
+    first: u32,
     coeffs: u32,
     degree: u32,
-    slots: u32,
+    slot: u32,
+    accumulate: u32,
     num_cameras: u32,
 }
 
@@ -196,6 +214,9 @@ pub struct Splat {
     cfg: SplatConfig,
     scene: SplatScene,
     n: usize,
+    n_pad: usize,
+    /// Gaussians per SH binding (a multiple of 64).
+    sh_chunk: usize,
     coeffs: usize,
     tiles_x: usize,
     tiles_y: usize,
@@ -261,24 +282,35 @@ impl Splat {
         let max_keys = (dev.info().max_storage_buffer_range / 4) as usize / cfg.slots;
         let capacity = cfg.capacity.unwrap_or((16 * n).max(1 << 20)).min(max_keys).next_multiple_of(64).max(64);
         let s = cfg.slots;
+        let np = n.next_multiple_of(64);
+        let max_bytes = dev.info().max_storage_buffer_range as usize;
+        let sh_chunk = cfg.sh_chunk.map_or(usize::MAX, |c| c.max(1).next_multiple_of(64)).min((max_bytes / (coeffs * 12)) / 64 * 64);
+        if np * 16 > max_bytes {
+            return Err(bad(
+                &scene.means,
+                format!("{n} Gaussians: per-view state of 16 bytes each exceeds one binding ({max_bytes} bytes)"),
+            ));
+        }
         let (w, h) = (cfg.width as usize, cfg.height as usize);
         let mk = |what: &str, shape: &[usize], dt: DType| Tensor::new(dev, &format!("{name}.{what}"), shape, dt);
         Ok(Splat {
             name: name.into(),
             n,
+            n_pad: np,
+            sh_chunk,
             coeffs,
             tiles_x,
             tiles_y,
             capacity,
             cameras: mk("cameras", &[num_cameras, CAMERA_STRIDE], DType::F32)?,
             views: mk("views", &[s], DType::U32)?,
-            xy: mk("xy", &[s, n, 2], DType::F32)?,
-            conic: mk("conic_opacity", &[s, n, 4], DType::F32)?,
-            rgb: mk("rgb", &[s, n, 3], DType::F32)?,
-            depth: mk("depth", &[s, n], DType::F32)?,
-            radii: mk("radii", &[s, n], DType::U32)?,
+            xy: mk("xy", &[s, np, 2], DType::F32)?,
+            conic: mk("conic_opacity", &[s, np, 4], DType::F32)?,
+            rgb: mk("rgb", &[s, np, 3], DType::F32)?,
+            depth: mk("depth", &[s, np], DType::F32)?,
+            radii: mk("radii", &[s, np], DType::U32)?,
             tiles: mk("tiles_touched", &[n], DType::U32)?,
-            clamped: mk("clamped", &[s, n], DType::U32)?,
+            clamped: mk("clamped", &[s, np], DType::U32)?,
             offsets: mk("tile_offsets", &[n], DType::U32)?,
             keys_lo: mk("keys_lo", &[s, capacity], DType::U32)?,
             keys_hi: mk("keys_hi", &[s, capacity], DType::U32)?,
@@ -292,7 +324,7 @@ impl Splat {
             final_t: mk("final_t", &[s, h, w], DType::F32)?,
             n_contrib: mk("n_contrib", &[s, h, w], DType::U32)?,
             depth_map: mk("depth_map", &[s, h, w], DType::F32)?,
-            d_rgb: mk("d_rgb", &[s, n, 3], DType::F32)?,
+            d_rgb: mk("d_rgb", &[s, np, 3], DType::F32)?,
             scene: scene.clone(),
             cfg,
         })
@@ -315,6 +347,17 @@ impl Splat {
         t.view(&format!("{}.{slot}", t.name()), slot * len, &[len])
     }
 
+    /// A per-view state tensor's slot (`[n_pad, c]`).
+    fn state(&self, t: &Tensor, slot: usize) -> Result<Tensor> {
+        let c = t.len() / (self.cfg.slots * self.n_pad);
+        self.slot_view(t, slot, self.n_pad * c)
+    }
+
+    /// Gaussian chunks `(first, count)` whose SH fit one binding.
+    fn sh_chunks(&self) -> Vec<(usize, usize)> {
+        (0..self.n).step_by(self.sh_chunk).map(|f| (f, self.sh_chunk.min(self.n - f))).collect()
+    }
+
     /// Records the forward pass of every slot.
     pub fn record_forward(&self, g: &mut Graph) -> Result<()> {
         let dev = g.device().clone();
@@ -328,40 +371,50 @@ impl Splat {
         let sc = &self.scene;
         for slot in 0..self.cfg.slots {
             let nm = format!("{}.view.{slot}", self.name);
-            let push = PreprocessPush {
-                n,
-                coeffs: self.coeffs as u32,
-                degree: sc.degree,
-                width: self.cfg.width,
-                height: self.cfg.height,
-                tiles_x: self.tiles_x as u32,
-                tiles_y: self.tiles_y as u32,
-                slot: slot as u32,
-                antialias: u32::from(self.cfg.antialias),
-                num_cameras: self.cameras.shape()[0] as u32,
-            };
-            g.dispatch(
-                &format!("{nm}.preprocess"),
-                &pre,
-                groups_1d(self.n.div_ceil(256) as u64),
-                &push,
-                &[
-                    ("means", sc.means.read()),
-                    ("opacity", sc.opacity.read()),
-                    ("scales", sc.scales.read()),
-                    ("rots", sc.rotations.read()),
-                    ("sh", sc.sh.read()),
-                    ("cameras", self.cameras.read()),
-                    ("views", self.views.read()),
-                    ("xy", self.xy.write()),
-                    ("conic_opacity", self.conic.write()),
-                    ("rgb", self.rgb.write()),
-                    ("depth", self.depth.write()),
-                    ("radii", self.radii.write()),
-                    ("tiles", self.tiles.write()),
-                    ("clamped", self.clamped.write()),
-                ],
-            )?;
+            let st = |t: &Tensor| self.state(t, slot);
+            let (xy, conic, rgb, depth, radii, clamped) =
+                (st(&self.xy)?, st(&self.conic)?, st(&self.rgb)?, st(&self.depth)?, st(&self.radii)?, st(&self.clamped)?);
+            let chunks = self.sh_chunks();
+            for (ci, &(first, count)) in chunks.iter().enumerate() {
+                let push = PreprocessPush {
+                    n: count as u32,
+                    first: first as u32,
+                    coeffs: self.coeffs as u32,
+                    degree: sc.degree,
+                    width: self.cfg.width,
+                    height: self.cfg.height,
+                    tiles_x: self.tiles_x as u32,
+                    tiles_y: self.tiles_y as u32,
+                    slot: slot as u32,
+                    antialias: u32::from(self.cfg.antialias),
+                    num_cameras: self.cameras.shape()[0] as u32,
+                };
+                let k3 = self.coeffs * 3;
+                let sh = dstyle_engine::Bound { range: sc.sh.elem_range(first * k3, count * k3)?, access: dstyle_engine::Access::Read };
+                let node = if chunks.len() > 1 { format!("{nm}.preprocess.{ci}") } else { format!("{nm}.preprocess") };
+                g.dispatch(
+                    &node,
+                    &pre,
+                    groups_1d(count.div_ceil(256) as u64),
+                    &push,
+                    &[
+                        ("means", sc.means.read()),
+                        ("opacity", sc.opacity.read()),
+                        ("scales", sc.scales.read()),
+                        ("rots", sc.rotations.read()),
+                        ("sh", sh),
+                        ("cameras", self.cameras.read()),
+                        ("views", self.views.read()),
+                        ("xy", xy.write()),
+                        ("conic_opacity", conic.write()),
+                        ("rgb", rgb.write()),
+                        ("depth", depth.write()),
+                        ("radii", radii.write()),
+                        ("tiles", self.tiles.write()),
+                        ("clamped", clamped.write()),
+                    ],
+                )?;
+            }
             self.scan.record(g, &format!("{nm}.scan"), &self.tiles, &self.offsets, true)?;
             let lo = self.slot_view(&self.keys_lo, slot, self.capacity)?;
             let hi = self.slot_view(&self.keys_hi, slot, self.capacity)?;
@@ -379,9 +432,9 @@ impl Splat {
                     slot: slot as u32,
                 },
                 &[
-                    ("xy", self.xy.read()),
-                    ("radii", self.radii.read()),
-                    ("depth", self.depth.read()),
+                    ("xy", xy.read()),
+                    ("radii", radii.read()),
+                    ("depth", depth.read()),
                     ("offsets", self.offsets.read()),
                     ("keys_lo", lo.write()),
                     ("keys_hi", hi.write()),
@@ -409,10 +462,10 @@ impl Splat {
                 &[
                     ("ranges", self.ranges.read()),
                     ("vals", vals.read()),
-                    ("xy", self.xy.read()),
-                    ("conic_opacity", self.conic.read()),
-                    ("rgb", self.rgb.read()),
-                    ("depth", self.depth.read()),
+                    ("xy", xy.read()),
+                    ("conic_opacity", conic.read()),
+                    ("rgb", rgb.read()),
+                    ("depth", depth.read()),
                     ("image", self.image.write()),
                     ("final_t", self.final_t.write()),
                     ("n_contrib", self.n_contrib.write()),
@@ -455,35 +508,52 @@ impl Splat {
                 &[
                     ("ranges", self.ranges.read()),
                     ("vals", vals.read()),
-                    ("xy", self.xy.read()),
-                    ("conic_opacity", self.conic.read()),
+                    ("xy", self.state(&self.xy, slot)?.read()),
+                    ("conic_opacity", self.state(&self.conic, slot)?.read()),
                     ("final_t", self.final_t.read()),
                     ("n_contrib", self.n_contrib.read()),
                     ("d_image", d_image.read()),
-                    ("d_rgb", self.d_rgb.write()),
+                    ("d_rgb", self.state(&self.d_rgb, slot)?.write()),
                 ],
             )?;
         }
-        g.dispatch(
-            &format!("{}.sh_backward", self.name),
-            &shb,
-            groups_1d(self.n.div_ceil(256) as u64),
-            &ShBackwardPush {
-                n,
-                coeffs: self.coeffs as u32,
-                degree: self.scene.degree,
-                slots: self.cfg.slots as u32,
-                num_cameras: self.cameras.shape()[0] as u32,
-            },
-            &[
-                ("means", self.scene.means.read()),
-                ("cameras", self.cameras.read()),
-                ("views", self.views.read()),
-                ("clamped", self.clamped.read()),
-                ("d_rgb", self.d_rgb.read()),
-                ("d_sh", d_sh.write()),
-            ],
-        )
+        let chunks = self.sh_chunks();
+        for slot in 0..self.cfg.slots {
+            let (clamped, d_rgb) = (self.state(&self.clamped, slot)?, self.state(&self.d_rgb, slot)?);
+            for (ci, &(first, count)) in chunks.iter().enumerate() {
+                let k3 = self.coeffs * 3;
+                let out = dstyle_engine::Bound { range: d_sh.elem_range(first * k3, count * k3)?, access: dstyle_engine::Access::Write };
+                let push = ShBackwardPush {
+                    n: count as u32,
+                    first: first as u32,
+                    coeffs: self.coeffs as u32,
+                    degree: self.scene.degree,
+                    slot: slot as u32,
+                    accumulate: u32::from(slot > 0),
+                    num_cameras: self.cameras.shape()[0] as u32,
+                };
+                let node = if chunks.len() > 1 {
+                    format!("{}.view.{slot}.sh_backward.{ci}", self.name)
+                } else {
+                    format!("{}.view.{slot}.sh_backward", self.name)
+                };
+                g.dispatch(
+                    &node,
+                    &shb,
+                    groups_1d(count.div_ceil(256) as u64),
+                    &push,
+                    &[
+                        ("means", self.scene.means.read()),
+                        ("cameras", self.cameras.read()),
+                        ("views", self.views.read()),
+                        ("clamped", clamped.read()),
+                        ("d_rgb", d_rgb.read()),
+                        ("d_sh", out),
+                    ],
+                )?;
+            }
+        }
+        Ok(())
     }
 
     /// After a replay: an error naming the first slot whose keys exceeded the capacity
