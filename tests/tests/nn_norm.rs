@@ -164,3 +164,61 @@ fn norm_shape_errors_name_the_tensor() {
     let e = gn.forward(&mut g, "n", &x, &g1, &g1, &x, &st).unwrap_err().to_string();
     assert!(e.contains("vae.mid.norm.x") && e.contains("[1, 60, 4, 4]"), "{e}");
 }
+
+/// 3 images of 64 channels at 512² (201 MB of f32) exceed one binding's range (128 MiB
+/// on lavapipe): GroupNorm splits the work into chunks of whole groups. The groups on
+/// both sides of the chunk boundary (and the first and last) are checked against the
+/// definition, forward and input gradient (with dy = x, so no fourth buffer is needed).
+#[test]
+fn groupnorm_splits_work_beyond_max_storage_buffer_range() {
+    let d = device();
+    let (n, c, h, w, groups) = (3usize, 64usize, 512usize, 512usize, 32usize);
+    let len = n * c * h * w;
+    assert!(len * 4 > d.info().max_storage_buffer_range as usize);
+    let mut rng = Rng::new(17);
+    let xv: Vec<f32> = rng.vec(len, -1.0, 1.0).iter().map(|v| v + 0.5).collect();
+    let gv = rng.vec(c, 0.5, 1.5);
+    let bv = rng.vec(c, -0.5, 0.5);
+    let gn = GroupNorm { groups, channels: c, eps: 1e-6, silu: true };
+    let x = inp("vae.down.0.norm.x", &[n, c, h, w], DType::F32, &xv);
+    let gamma = inp("vae.down.0.norm.weight", &[c], DType::F32, &gv);
+    let beta = inp("vae.down.0.norm.bias", &[c], DType::F32, &bv);
+    let y = dstyle_engine::Tensor::new(d, "vae.down.0.norm.y", &[n, c, h, w], DType::F32).unwrap();
+    let dx = dstyle_engine::Tensor::new(d, "vae.down.0.norm.dx", &[n, c, h, w], DType::F32).unwrap();
+    let stats = gn.stats(d, "vae.down.0.norm.stats", n).unwrap();
+    run("gn.big", |g| {
+        gn.forward(g, "vae.down.0.norm", &x, &gamma, &beta, &y, &stats).unwrap();
+        gn.backward_input(g, "vae.down.0.norm.bwd", &x, &x, &gamma, &beta, &stats, &dx, false).unwrap();
+    });
+    let (gy, gdx) = (y.download_f32(d).unwrap(), dx.download_f32(d).unwrap());
+    let per = (c / groups) * h * w;
+    let chunk = d.info().max_storage_buffer_range as usize / 4 / per;
+    assert!(chunk < n * groups, "the test must cross a chunk boundary");
+    for gi in [0, chunk - 1, chunk, n * groups - 1] {
+        // One group as its own 1-image, 1-group problem with that group's channels.
+        let c0 = (gi % groups) * (c / groups);
+        let (gg, bb) = (f64s(&gv[c0..c0 + c / groups]), f64s(&bv[c0..c0 + c / groups]));
+        let xs = f64s(&xv[gi * per..(gi + 1) * per]);
+        let want = gn_ref(&xs, 1, c / groups, h * w, 1, 1e-6, &gg, &bb, true);
+        assert_nmse(&format!("big groupnorm fwd, group {gi}"), &gy[gi * per..(gi + 1) * per], &want, 1e-9);
+        // Input gradient from the closed form (dy = x), checked against the kernel.
+        let mean = xs.iter().sum::<f64>() / per as f64;
+        let var = xs.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / per as f64;
+        let rstd = 1.0 / (var + 1e-6).sqrt();
+        let hw = h * w;
+        let gd: Vec<f64> = (0..per)
+            .map(|i| {
+                let xh = (xs[i] - mean) * rstd;
+                let z = xh * gg[i / hw] + bb[i / hw];
+                let s = 1.0 / (1.0 + (-z).exp());
+                xs[i] * s * (1.0 + z * (1.0 - s)) * gg[i / hw]
+            })
+            .collect();
+        let m1 = gd.iter().sum::<f64>() / per as f64;
+        let m2 = gd.iter().zip(&xs).map(|(g, x)| g * (x - mean) * rstd).sum::<f64>() / per as f64;
+        let want: Vec<f64> = (0..per).map(|i| rstd * (gd[i] - m1 - (xs[i] - mean) * rstd * m2)).collect();
+        // f32 sums over half a million elements: ~1e-6 relative.
+        assert_nmse(&format!("big groupnorm bwd, group {gi}"), &gdx[gi * per..(gi + 1) * per], &want, 1e-8);
+    }
+    assert_no_validation_errors();
+}
