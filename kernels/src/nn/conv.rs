@@ -97,6 +97,22 @@ impl Conv2d {
         y: &Tensor,
         accumulate: bool,
     ) -> Result<()> {
+        let path = GemmPath::for_device(g.device());
+        self.forward_with(g, name, x, w, bias, y, accumulate, path)
+    }
+
+    /// [`Conv2d::forward`] with an explicit register tiling (benchmarks and variant tests).
+    pub fn forward_with(
+        &self,
+        g: &mut Graph,
+        name: &str,
+        x: &Tensor,
+        w: &Tensor,
+        bias: Option<&Tensor>,
+        y: &Tensor,
+        accumulate: bool,
+        path: GemmPath,
+    ) -> Result<()> {
         let xs = dims4(x, "conv2d input")?;
         let (ho, wo) = self.check(xs, x, w)?;
         let [n, _, h, wd] = xs;
@@ -107,7 +123,6 @@ impl Conv2d {
             same_dtype(&[x, b])?;
         }
         let dev = g.device().clone();
-        let path = GemmPath::for_device(&dev);
         let k = dev.kernel_with("nn/conv2d", variant_for(&dev, x)?, &self.spec(path), Some(path.sg))?;
         let max = max_elems(&dev, x);
         let parts = chunks(n, self.cin, h * wd, self.cout, ho * wo, max, x.name())?;
