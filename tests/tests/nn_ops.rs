@@ -378,8 +378,8 @@ fn channel_concat_is_views_for_one_image_and_copies_for_several() {
         let got = cat.out.download_f32(device()).unwrap();
         let mut want = vec![];
         for _ in 0..n {
-            want.extend(std::iter::repeat(1.0).take(c1 * h * w));
-            want.extend(std::iter::repeat(2.0).take(c2 * h * w));
+            want.extend(vec![1.0; c1 * h * w]);
+            want.extend(vec![2.0; c2 * h * w]);
         }
         assert_eq!(got, want, "n = {n}");
         // Gradient split: the parts' gradients are the matching channel ranges.

@@ -6,7 +6,7 @@ use dstyle_tests::{assert_no_validation_errors, device};
 use dstyle_vk::weights::{VarBuilder, WeightError, WeightFiles};
 use safetensors::tensor::TensorView;
 use safetensors::Dtype;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 fn dir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("dstyle-weights-{}-{name}", std::process::id()));
@@ -15,7 +15,7 @@ fn dir(name: &str) -> PathBuf {
     d
 }
 
-fn write(path: &PathBuf, tensors: &[(&str, Dtype, Vec<usize>, Vec<u8>)]) {
+fn write(path: &Path, tensors: &[(&str, Dtype, Vec<usize>, Vec<u8>)]) {
     let views: Vec<(String, TensorView)> =
         tensors.iter().map(|(n, dt, s, b)| (n.to_string(), TensorView::new(*dt, s.clone(), b).unwrap())).collect();
     std::fs::write(path, safetensors::serialize(views, None).unwrap()).unwrap();
@@ -31,7 +31,7 @@ fn values(n: usize) -> Vec<f32> {
 }
 
 /// A two-file diffusers-like layout: conv_in in one file, a resnet in the other.
-fn model(d: &PathBuf) {
+fn model(d: &Path) {
     let v = values(4 * 3 * 3 * 3);
     let f16: Vec<u8> = values(4).iter().flat_map(|x| half::f16::from_f32(*x).to_le_bytes()).collect();
     let bf16: Vec<u8> = values(6).iter().flat_map(|x| half::bf16::from_f32(*x).to_le_bytes()).collect();
@@ -108,7 +108,7 @@ fn truncated_corrupt_duplicate_and_empty_inputs_are_errors() {
 
     let cut = d.join("cut.safetensors");
     std::fs::write(&cut, &bytes[..bytes.len() - 5]).unwrap();
-    let e = WeightFiles::open(&[cut.clone()]).unwrap_err();
+    let e = WeightFiles::open(std::slice::from_ref(&cut)).unwrap_err();
     assert!(matches!(e, WeightError::Invalid { .. }), "{e}");
     let m = e.to_string();
     assert!(m.contains("cut.safetensors") && m.contains("truncated"), "{m}");

@@ -108,7 +108,7 @@ struct GegluPush {
 
 fn geglu_dims(h: &Tensor, y: &Tensor) -> Result<(usize, usize)> {
     let d2 = *h.shape().last().unwrap_or(&0);
-    if d2 % 2 != 0 || d2 == 0 {
+    if d2 == 0 || d2 % 2 == 1 {
         return Err(EngineError::Tensor {
             tensor: h.name().into(),
             reason: format!("GEGLU input's last dimension must be even, shape {:?}", h.shape()),

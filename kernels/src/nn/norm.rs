@@ -39,7 +39,7 @@ impl GroupNorm {
 
     fn check(&self, x: &Tensor, gamma: &Tensor, beta: &Tensor, stats: &Tensor) -> Result<[usize; 4]> {
         let s = dims4(x, "group norm input")?;
-        if s[1] != self.channels || self.groups == 0 || self.channels % self.groups != 0 {
+        if s[1] != self.channels || self.groups == 0 || self.channels / self.groups * self.groups != self.channels {
             return Err(EngineError::Tensor { tensor: x.name().into(), reason: format!("group norm {self:?} does not fit shape {s:?}") });
         }
         expect_shape(gamma, &[self.channels], "group norm weight")?;
