@@ -4,8 +4,9 @@
 //   dx[n, ci, iy, ix] = (ACC ? dx : 0) + sum_{co, ky, kx} w[co, ci, ky, kx] * dy[n, co, oy, ox]
 //   where oy*S = iy + pad_top - ky and ox*S = ix + pad_left - kx (integral, in range).
 // M = input channels, N = input pixels, K = Cout*KH*KW; register tiling as in conv2d.comp.
-// For stride 2, 3 of 4 taps are not integral for a given pixel parity: those lanes load 0
-// (correct, not yet the fastest; a parity-split variant can follow).
+// For stride S > 1 the op dispatches once per pixel phase (iy mod S, ix mod S): within a
+// phase only the taps with ky ≡ iy + pad_top (mod S) contribute, so the tap loops step
+// by S and no lane multiplies zeros (a 4x saving for stride 2).
 //
 // Bindings cover one chunk: dy holds `cout` channels starting at co_base, dx holds `cin`
 // channels starting at ci_base.
@@ -32,6 +33,7 @@ layout(push_constant) uniform Push {
     uint cin_total; uint ci_base; uint co_base;
     uint dy_img_stride; uint dx_img_stride;
     uint accumulate;
+    uint py; uint px; uint hc; uint wc;   // this dispatch's phase and its pixel grid
 } p;
 
 void main() {
@@ -41,6 +43,7 @@ void main() {
     uint m0 = (gl_WorkGroupID.y * NSUB + sub) * SG;
     uint n0 = gl_WorkGroupID.x * (SG * TN);
     uint npix = p.h * p.w_;
+    uint cpix = p.hc * p.wc;
     uint onpix = p.ho * p.wo;
     uint yb = img * p.dy_img_stride;
 
@@ -51,9 +54,9 @@ void main() {
     int iy[TN]; int ix[TN]; bool pix_ok[TN];
     for (uint t = 0u; t < TN; ++t) {
         uint q = n0 + lane + SG * t;
-        pix_ok[t] = q < npix;
-        iy[t] = pix_ok[t] ? int(q / p.w_) : 0;
-        ix[t] = pix_ok[t] ? int(q % p.w_) : 0;
+        pix_ok[t] = q < cpix;
+        iy[t] = pix_ok[t] ? int((q / p.wc) * S + p.py) : 0;
+        ix[t] = pix_ok[t] ? int((q % p.wc) * S + p.px) : 0;
     }
 
     uint ci = m0 + lane;
@@ -61,8 +64,10 @@ void main() {
     uint ktaps = KH * KW;
     uint co_step = p.cin_total * ktaps;
 
-    for (uint ky = 0u; ky < KH; ++ky) {
-        for (uint kx = 0u; kx < KW; ++kx) {
+    uint ky0 = (p.py + uint(p.pad_top)) % S;
+    uint kx0 = (p.px + uint(p.pad_left)) % S;
+    for (uint ky = ky0; ky < KH; ky += S) {
+        for (uint kx = kx0; kx < KW; kx += S) {
             bool ok[TN]; uint off[TN];
             for (uint t = 0u; t < TN; ++t) {
                 int ny = iy[t] + p.pad_top - int(ky);
@@ -94,8 +99,8 @@ void main() {
         if (m >= p.cin) break;
         for (uint t = 0u; t < TN; ++t) {
             uint q = n0 + lane + SG * t;
-            if (q < npix) {
-                uint xi = xb + m * npix + q;
+            if (q < cpix) {
+                uint xi = xb + m * npix + uint(iy[t]) * p.w_ + uint(ix[t]);
                 float v = acc[r][t];
                 if (p.accumulate != 0u) v += float(dx.v[xi]);
                 dx.v[xi] = TO_STORE(v);

@@ -188,16 +188,32 @@ impl Conv2d {
                 dy_img_stride: (self.cout * ho * wo) as u32,
                 dx_img_stride: (self.cin * h * wd) as u32,
                 accumulate: u32::from(accumulate || c.i0 != 0),
+                py: 0,
+                px: 0,
+                hc: 0,
+                wc: 0,
             };
-            let dyr = bound_chunk(dy, c.n0, c.nb, self.cout, c.i0, c.ic, ho * wo, Access::Read)?;
-            let dxr = bound_chunk(dx, c.n0, c.nb, self.cin, c.o0, c.oc, h * wd, Access::Write)?;
-            let groups = [
-                ((h * wd).div_ceil((path.sg * path.tn) as usize)) as u32,
-                c.oc.div_ceil((path.sg * path.nsub) as usize) as u32,
-                c.nb as u32,
-            ];
-            let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
-            g.dispatch(&nm, &k, groups, &push, &[("dy", dyr), ("w", w.read()), ("dx", dxr)])?;
+            // One dispatch per pixel phase (see conv2d_bwd.comp): each writes its own
+            // pixels, so the phases never overlap.
+            let st = self.stride;
+            for py in 0..st.min(h) {
+                for px in 0..st.min(wd) {
+                    let (hc, wc) = ((h - py).div_ceil(st), (wd - px).div_ceil(st));
+                    let push = ConvBwdPush { py: py as u32, px: px as u32, hc: hc as u32, wc: wc as u32, ..push };
+                    let dyr = bound_chunk(dy, c.n0, c.nb, self.cout, c.i0, c.ic, ho * wo, Access::Read)?;
+                    let dxr = bound_chunk(dx, c.n0, c.nb, self.cin, c.o0, c.oc, h * wd, Access::Write)?;
+                    let groups = [
+                        ((hc * wc).div_ceil((path.sg * path.tn) as usize)) as u32,
+                        c.oc.div_ceil((path.sg * path.nsub) as usize) as u32,
+                        c.nb as u32,
+                    ];
+                    let mut nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
+                    if st > 1 {
+                        nm = format!("{nm}.phase{py}{px}");
+                    }
+                    g.dispatch(&nm, &k, groups, &push, &[("dy", dyr), ("w", w.read()), ("dx", dxr)])?;
+                }
+            }
         }
         Ok(())
     }
@@ -259,4 +275,8 @@ struct ConvBwdPush {
     dy_img_stride: u32,
     dx_img_stride: u32,
     accumulate: u32,
+    py: u32,
+    px: u32,
+    hc: u32,
+    wc: u32,
 }
