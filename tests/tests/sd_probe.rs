@@ -76,7 +76,14 @@ fn full_size_sd15_runs_forward_and_backward_at_64() {
     let mut g = Graph::new(d, "probe.full");
     let out = build_probe(&mut g, &sd, &r, &c, &st, &(0..16).collect::<Vec<_>>(), 0.1).unwrap();
     let exec = g.build().unwrap();
-    exec.run().unwrap();
+    // Far longer than the default host-wait timeout on a CPU device.
+    let v = exec.submit().unwrap();
+    exec.wait(v, std::time::Duration::from_secs(3 * 3600)).unwrap();
+    let mut prof = exec.profile().unwrap().nodes;
+    prof.sort_by(|a, b| b.ms.partial_cmp(&a.ms).unwrap());
+    for n in prof.iter().take(8) {
+        println!("  {:>10.1} ms  {}", n.ms, n.name);
+    }
     let loss = out.loss.total.download_f32(d).unwrap()[0];
     let grad = out.grad_image.download_f32(d).unwrap();
     assert!(loss.is_finite() && loss > 0.0, "loss {loss}");
