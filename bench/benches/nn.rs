@@ -1,6 +1,6 @@
 //! nn kernels on the current device next to PyTorch on the CPU (same shapes, same run):
 //! 3×3 convolution 320→320 at 64×64 (forward and input gradient, f32 and f16 storage)
-//! in GFLOPS, and GroupNorm(32) over [4, 320, 64, 64] as effective bandwidth (one read of
+//! in GFLOPS (and the stride-2 input gradient, counting useful flops), and GroupNorm(32) over [4, 320, 64, 64] as effective bandwidth (one read of
 //! x and one write of y for the forward; reads of x, dy and one write of dx for the backward).
 //!
 //! `cargo bench -p dstyle-bench --bench nn` (set DSTYLE_PYTHON to a Python with torch).
@@ -30,10 +30,20 @@ fn main() {
         fill(&mut g, "fill.b", &b, 0.1).unwrap();
         conv.forward(&mut g, "conv.fwd", &x, &wt, Some(&b), &y, false).unwrap();
         conv.backward_input(&mut g, "conv.bwd", &y, &wt, &dx, false).unwrap();
+        let down = Conv2d::new(c, c, 3, 2, 1);
+        let (ho2, wo2) = down.out_hw(h, w);
+        let dy2 = Tensor::new(&dev, "dy2", &[n, c, ho2, wo2], dtype).unwrap();
+        fill(&mut g, "fill.dy2", &dy2, 0.5).unwrap();
+        down.backward_input(&mut g, "conv_s2.bwd", &dy2, &wt, &dx, false).unwrap();
         let exec = g.build().unwrap();
         time_exec(&exec, 1, 3);
         let prof = exec.profile().unwrap();
-        for (key, node, peer_key) in [("forward", "conv.fwd", "conv_fwd_ms"), ("input gradient", "conv.bwd", "conv_bwd_ms")] {
+        let rows = [
+            ("forward", "conv.fwd", "conv_fwd_ms", flops),
+            ("input gradient", "conv.bwd", "conv_bwd_ms", flops),
+            ("stride-2 input gradient (useful)", "conv_s2.bwd", "conv_s2_bwd_ms", down.flops(n, h, w)),
+        ];
+        for (key, node, peer_key, flops) in rows {
             let ms = prof.sum_prefix(node);
             let gf = flops / (ms * 1e-3) / 1e9;
             let th = peer_value(&p, peer_key).map(|v| flops / (v * 1e-3) / 1e9);

@@ -2,6 +2,7 @@
 
 Prints `key milliseconds` lines (median of 5 after a warm-up):
   conv_fwd_ms, conv_bwd_ms   3x3 conv, stride 1, pad 1: forward and input gradient
+  conv_s2_bwd_ms             3x3 conv, stride 2, pad 1: input gradient
   gn_fwd_ms, gn_bwd_ms       GroupNorm(32) forward and input gradient
 Usage: python3 nn.py N C H W
 """
@@ -34,6 +35,8 @@ b = torch.rand(c)
 dy = torch.rand(n, c, h, w)
 print("conv_fwd_ms", median_ms(lambda: F.conv2d(x, wt, b, padding=1)))
 print("conv_bwd_ms", median_ms(lambda: torch.nn.grad.conv2d_input(x.shape, wt, dy, padding=1)))
+dy2 = torch.rand(n, c, (h + 1) // 2, (w + 1) // 2)
+print("conv_s2_bwd_ms", median_ms(lambda: torch.nn.grad.conv2d_input(x.shape, wt, dy2, stride=2, padding=1)))
 gamma = torch.rand(c)
 beta = torch.rand(c)
 print("gn_fwd_ms", median_ms(lambda: F.group_norm(x, 32, gamma, beta, 1e-5)))
