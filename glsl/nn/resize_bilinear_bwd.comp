@@ -20,7 +20,8 @@ float tap_w(uint o, uint i, float s, uint len) {
     return (a == i ? 1.0 - l : 0.0) + (b == i ? l : 0.0);
 }
 void range_of(uint i, float s, uint olen, out uint lo, out uint hi) {
-    if (s <= 0.0) { lo = 0u; hi = 0u; return; }
+    // Scale 0 (an input or output of size 1): every output reads input 0.
+    if (s <= 0.0) { lo = 0u; hi = olen - 1u; return; }
     float a = (float(i) - 1.0) / s, b = (float(i) + 1.0) / s;
     lo = uint(max(floor(a) - 1.0, 0.0));
     hi = uint(min(ceil(b) + 1.0, float(olen - 1u)));

@@ -324,7 +324,8 @@ fn resize_ref(x: &[f64], planes: usize, h: usize, w: usize, ho: usize, wo: usize
 #[test]
 fn bilinear_resize_forward_and_gradient_up_and_down() {
     // Downscaling ~2.3x (renders to the working size), upscaling, 1-pixel outputs.
-    for (h, w, ho, wo) in [(23, 19, 10, 8), (5, 6, 17, 13), (7, 9, 1, 4)] {
+    // Also a 1-row input (scale 0: every output row reads row 0).
+    for (h, w, ho, wo) in [(23, 19, 10, 8), (5, 6, 17, 13), (7, 9, 1, 4), (1, 5, 4, 9)] {
         let planes = 3;
         let mut rng = Rng::new((h * 100 + ho) as u64);
         let xv = rng.vec(planes * h * w, -1.0, 1.0);

@@ -165,7 +165,8 @@ fn resize_dispatch(
     dst: (&str, &Tensor, Access),
     per_src: bool,
 ) -> Result<()> {
-    // src/dst here are the forward's input and output planes.
+    // `src` is read and `dst` written; `per_src` (the backward) runs one invocation per
+    // pixel of the forward's input, which is then `dst`.
     let (xin, yout) = if per_src { (dst.1, src.1) } else { (src.1, dst.1) };
     let [n, c, h, w] = dims4(xin, "resize input")?;
     let [on, oc, ho, wo] = dims4(yout, "resize output")?;
