@@ -402,3 +402,51 @@ fn channel_concat_is_views_for_one_image_and_copies_for_several() {
     }
     assert_no_validation_errors();
 }
+
+/// `accumulate = true` adds to what the output holds (residual adds and gradient sums
+/// fused into the op): linear forward and input gradient, conv input gradient, LayerNorm
+/// input gradient, each equal to the previous contents plus the plain result.
+#[test]
+fn accumulate_flags_add_to_existing_outputs() {
+    use dstyle_kernels::nn::{Conv2d, LayerNorm};
+    let d = device();
+    let mut rng = Rng::new(99);
+    let (rows, fin, fout) = (9, 12, 20);
+    let lin = Linear::new(fin, fout);
+    let x = inp("x", &[rows, fin], DType::F32, &rng.vec(rows * fin, -1.0, 1.0));
+    let w = inp("w", &[fout, fin], DType::F32, &rng.vec(fout * fin, -1.0, 1.0));
+    let b = inp("b", &[fout], DType::F32, &rng.vec(fout, -1.0, 1.0));
+    let dy = inp("dy", &[rows, fout], DType::F32, &rng.vec(rows * fout, -1.0, 1.0));
+    let cv = Conv2d::new(3, 4, 3, 2, 1);
+    let cw = inp("cw", &[4, 3, 3, 3], DType::F32, &rng.vec(108, -1.0, 1.0));
+    let cdy = inp("cdy", &[2, 4, 3, 4], DType::F32, &rng.vec(96, -1.0, 1.0));
+    let ln = LayerNorm { channels: fout, eps: 1e-5 };
+    let lx = inp("lx", &[rows, fout], DType::F32, &rng.vec(rows * fout, -1.0, 1.0));
+    let lg = inp("lg", &[fout], DType::F32, &rng.vec(fout, 0.5, 1.5));
+    let stats = ln.stats(d, "ls", rows).unwrap();
+    let shapes: [&[usize]; 4] = [&[rows, fout], &[rows, fin], &[2, 3, 5, 7], &[rows, fout]];
+    let plain: Vec<_> = shapes.iter().map(|s| dstyle_engine::Tensor::new(d, "plain", s, DType::F32).unwrap()).collect();
+    let acc: Vec<_> = shapes.iter().map(|s| out("acc", s, DType::F32)).collect();
+    let prev: Vec<Vec<f32>> = shapes.iter().map(|s| rng.vec(s.iter().product(), -1.0, 1.0)).collect();
+    for (a, p) in acc.iter().zip(&prev) {
+        a.t.upload_f32(d, p).unwrap();
+    }
+    let ly = dstyle_engine::Tensor::new(d, "ly", &[rows, fout], DType::F32).unwrap();
+    run("acc", |g| {
+        for (k, (t, accumulate)) in [(&plain, false), (&acc.iter().map(|a| a.t.clone()).collect::<Vec<_>>(), true)].into_iter().enumerate()
+        {
+            let n = |s: &str| format!("{s}.{k}");
+            lin.forward(g, &n("lin"), &x, &w, Some(&b), &t[0], accumulate).unwrap();
+            lin.backward_input(g, &n("lin.bwd"), &dy, &w, &t[1], accumulate).unwrap();
+            cv.backward_input(g, &n("conv.bwd"), &cdy, &cw, &t[2], accumulate).unwrap();
+            ln.forward(g, &n("ln"), &lx, &lg, &lg, &ly, &stats).unwrap();
+            ln.backward_input(g, &n("ln.bwd"), &lx, &dy, &lg, &stats, &t[3], accumulate).unwrap();
+        }
+    });
+    for (i, what) in ["linear fwd", "linear bwd", "conv bwd", "layernorm bwd"].into_iter().enumerate() {
+        let p = plain[i].download_f32(d).unwrap();
+        let want: Vec<f64> = p.iter().zip(&prev[i]).map(|(a, b)| (*a + *b) as f64).collect();
+        assert_nmse(&format!("{what} accumulate"), &acc[i].get(), &want, 1e-12);
+    }
+    assert_no_validation_errors();
+}
