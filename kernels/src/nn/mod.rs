@@ -10,6 +10,19 @@
 //! the fast path on lavapipe) and an f16-storage variant (f32 arithmetic) where the device
 //! has 16-bit storage. Work whose tensors exceed `maxStorageBufferRange` is split over
 //! images and channels ([`chunks`]).
+//!
+//! | op | forward | input gradient |
+//! |---|---|---|
+//! | [`Conv2d`] (3×3 s1/s2, VAE (0,1,0,1) pad, 1×1, bias) | `forward` (implicit GEMM) | `backward_input` (per pixel phase for stride 2) |
+//! | [`GroupNorm`] (+ fused SiLU), [`LayerNorm`] | `forward` (saves mean, rstd) | `backward_input` |
+//! | [`Linear`] (`[rows, in]`, PyTorch `[out, in]` weights) | `forward` (`core/gemm` + bias) | `backward_input` |
+//! | [`act`]: SiLU, exact GELU, quick GELU, GEGLU, nearest 2× upsample | `activation`, `geglu`, `upsample2x` | `*_backward` |
+//! | [`sample`]: grid sample, bilinear resize (align corners), bicubic resize | `grid_sample`, `resize` | `grid_sample_backward` (atomics), `resize_bilinear_backward` (gather) |
+//! | [`ChannelConcat`] | views (1 image) or strided copies | `split_grad` |
+//! | [`TimestepEmbedding`] | `record` | — (timesteps are not differentiated) |
+//!
+//! Most backward ops take `accumulate` so that gradients of a tensor used twice (residual
+//! branches) are summed in place rather than by extra add nodes.
 pub mod act;
 pub mod concat;
 pub mod conv;
