@@ -83,8 +83,10 @@ AttnKey attn_key(uint b, uint h, uint heads, uint j) {
     return key;
 }
 
-float attn_k(AttnKey key, uint d) { return key.in_range ? float(k.v[key.row + d]) : 0.0; }
-float attn_v(AttnKey key, uint d) { return key.in_range ? float(v.v[key.row + d]) : 0.0; }
+// Out-of-range keys read row 0 of their (batch, head): always a valid address, so the
+// loads need no branch; such keys are masked, so the values never count.
+float attn_k(AttnKey key, uint d) { return float(k.v[key.row + d]); }
+float attn_v(AttnKey key, uint d) { return float(v.v[key.row + d]); }
 
 #ifdef ATTN_KV_GRAD
 // The complete gradient of this key's element (each key is owned by one lane of the
@@ -100,11 +102,11 @@ void attn_store_dv(AttnKey key, uint d, float g) { if (key.in_range) dv.v[key.ro
 // kernels then read element (c, d) of the tile with subgroupBroadcast(kt[d], c).
 AttnKey attn_load_k_tile(uint b, uint h, uint heads, uint key0, uint lane, out float kt[HEAD_DIM]) {
     AttnKey key = attn_key(b, h, heads, key0 + lane);
-    for (uint d = 0u; d < HEAD_DIM; ++d) kt[d] = attn_k(key, d);
+    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) kt[d] = attn_k(key, d);
     return key;
 }
 void attn_load_v_tile(AttnKey key, out float vt[HEAD_DIM]) {
-    for (uint d = 0u; d < HEAD_DIM; ++d) vt[d] = attn_v(key, d);
+    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) vt[d] = attn_v(key, d);
 }
 
 #endif

@@ -3,6 +3,7 @@
 // f32 per (batch, head, query) row, read by both gradient kernels. Rows are contiguous
 // runs of HEAD_DIM elements in O and dO ((batch, heads, queries, head_dim)).
 // @variant f16: STORAGE_F16
+#extension GL_EXT_control_flow_attributes : require
 #include "common.glsl"
 
 layout(constant_id = 0) const uint HEAD_DIM = 40;
@@ -18,6 +19,6 @@ void main() {
     uint r = linear_group() * gl_WorkGroupSize.x + gl_LocalInvocationID.x;
     if (r >= p.rows) return;
     float s = 0.0;
-    for (uint d = 0u; d < HEAD_DIM; ++d) s = fma(float(dout.v[r * HEAD_DIM + d]), float(o.v[r * HEAD_DIM + d]), s);
+    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) s = fma(float(dout.v[r * HEAD_DIM + d]), float(o.v[r * HEAD_DIM + d]), s);
     delta.v[r] = s;
 }

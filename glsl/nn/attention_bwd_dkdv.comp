@@ -9,6 +9,7 @@
 // @variant f16: STORAGE_F16
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
+#extension GL_EXT_control_flow_attributes : require
 #include "common.glsl"
 
 layout(constant_id = 0) const uint SG = 8;
@@ -40,7 +41,7 @@ void main() {
     float vr[HEAD_DIM];
     float dk_acc[HEAD_DIM];
     float dv_acc[HEAD_DIM];
-    for (uint d = 0u; d < HEAD_DIM; ++d) {
+    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
         kr[d] = attn_k(key, d) * p.scale;
         vr[d] = attn_v(key, d);
         dk_acc[d] = 0.0;
@@ -55,15 +56,15 @@ void main() {
         uint qrow = (bh * p.nq + (q_ok ? qi : 0u)) * HEAD_DIM;
         float qt[HEAD_DIM];
         float dot_[HEAD_DIM];
-        for (uint d = 0u; d < HEAD_DIM; ++d) {
+        [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
             qt[d] = q_ok ? float(q.v[qrow + d]) : 0.0;
             dot_[d] = q_ok ? float(dout.v[qrow + d]) : 0.0;
         }
         float lse_c = q_ok ? lse.v[bh * p.nq + qi] : ATTN_NEG;
         float delta_c = q_ok ? delta.v[bh * p.nq + qi] : 0.0;
-        for (uint c = 0u; c < SG; ++c) {
+        [[unroll]] for (uint c = 0u; c < SG; ++c) {
             float s = 0.0, dp = 0.0;
-            for (uint d = 0u; d < HEAD_DIM; ++d) {
+            [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
                 s = fma(kr[d], subgroupBroadcast(qt[d], c), s);
                 dp = fma(vr[d], subgroupBroadcast(dot_[d], c), dp);
             }
@@ -72,13 +73,13 @@ void main() {
             bool dead = !(lc > ATTN_NEG_HALF) || kbias <= ATTN_NEG_HALF || (CAUSAL && kj > q0 + c);
             float pc = dead ? 0.0 : exp(s + kbias - lc);
             float ds = pc * (dp - dc);
-            for (uint d = 0u; d < HEAD_DIM; ++d) {
+            [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
                 dv_acc[d] = fma(pc, subgroupBroadcast(dot_[d], c), dv_acc[d]);
                 dk_acc[d] = fma(ds, subgroupBroadcast(qt[d], c), dk_acc[d]);
             }
         }
     }
-    for (uint d = 0u; d < HEAD_DIM; ++d) {
+    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
         attn_store_dk(key, d, dk_acc[d] * p.scale);
         attn_store_dv(key, d, dv_acc[d]);
     }

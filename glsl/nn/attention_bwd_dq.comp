@@ -8,6 +8,7 @@
 // @variant f16: STORAGE_F16
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
+#extension GL_EXT_control_flow_attributes : require
 #include "common.glsl"
 
 layout(constant_id = 0) const uint SG = 8;
@@ -38,7 +39,7 @@ void main() {
     float qr[HEAD_DIM];
     float dor[HEAD_DIM];
     float acc[HEAD_DIM];
-    for (uint d = 0u; d < HEAD_DIM; ++d) {
+    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
         qr[d] = q_ok ? float(q.v[qrow + d]) * p.scale : 0.0;
         dor[d] = q_ok ? float(dout.v[qrow + d]) : 0.0;
         acc[d] = 0.0;
@@ -54,9 +55,9 @@ void main() {
         AttnKey key = attn_load_k_tile(b, h, p.heads, key0, lane, kt);
         attn_load_v_tile(key, vt);
         float kbias = key.masked ? ATTN_NEG : key.bias;
-        for (uint c = 0u; c < SG; ++c) {
+        [[unroll]] for (uint c = 0u; c < SG; ++c) {
             float s = 0.0, dp = 0.0;
-            for (uint d = 0u; d < HEAD_DIM; ++d) {
+            [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
                 s = fma(qr[d], subgroupBroadcast(kt[d], c), s);
                 dp = fma(dor[d], subgroupBroadcast(vt[d], c), dp);
             }
@@ -64,9 +65,9 @@ void main() {
             bool dead = row_dead || bc <= ATTN_NEG_HALF || (CAUSAL && key0 + c > qi);
             float pc = dead ? 0.0 : exp(s + bc - lse_i);
             float ds = pc * (dp - delta_i);
-            for (uint d = 0u; d < HEAD_DIM; ++d) acc[d] = fma(ds, subgroupBroadcast(kt[d], c), acc[d]);
+            [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) acc[d] = fma(ds, subgroupBroadcast(kt[d], c), acc[d]);
         }
     }
     if (q_ok)
-        for (uint d = 0u; d < HEAD_DIM; ++d) dq.v[qrow + d] = TO_STORE(acc[d] * p.scale);
+        [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) dq.v[qrow + d] = TO_STORE(acc[d] * p.scale);
 }

@@ -16,6 +16,7 @@
 // @variant f16: STORAGE_F16
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
+#extension GL_EXT_control_flow_attributes : require
 #include "common.glsl"
 
 layout(constant_id = 0) const uint SG = 8;        // subgroup size = queries and keys per tile
@@ -44,7 +45,7 @@ void main() {
     // The scale is folded into the query once instead of into every logit.
     float qr[HEAD_DIM];
     float acc[HEAD_DIM];
-    for (uint d = 0u; d < HEAD_DIM; ++d) {
+    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
         qr[d] = q_ok ? float(q.v[qrow + d]) * p.scale : 0.0;
         acc[d] = 0.0;
     }
@@ -62,9 +63,9 @@ void main() {
 
         float s[SG];
         float mt = m;
-        for (uint c = 0u; c < SG; ++c) {
+        [[unroll]] for (uint c = 0u; c < SG; ++c) {
             float dot_qk = 0.0;
-            for (uint d = 0u; d < HEAD_DIM; ++d) dot_qk = fma(qr[d], subgroupBroadcast(kt[d], c), dot_qk);
+            [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) dot_qk = fma(qr[d], subgroupBroadcast(kt[d], c), dot_qk);
             float bc = subgroupBroadcast(kbias, c);
             bool dead = bc <= ATTN_NEG_HALF || (CAUSAL && key0 + c > qi);
             s[c] = dead ? ATTN_NEG : dot_qk + bc;
@@ -73,18 +74,18 @@ void main() {
         // m = ATTN_NEG and mt finite: alpha = exp(−1e30 − mt) = 0 (acc and l are 0 anyway).
         float alpha = exp(m - mt);
         l *= alpha;
-        for (uint d = 0u; d < HEAD_DIM; ++d) acc[d] *= alpha;
-        for (uint c = 0u; c < SG; ++c) {
+        [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) acc[d] *= alpha;
+        [[unroll]] for (uint c = 0u; c < SG; ++c) {
             float pc = s[c] <= ATTN_NEG_HALF ? 0.0 : exp(s[c] - mt);
             l += pc;
-            for (uint d = 0u; d < HEAD_DIM; ++d) acc[d] = fma(pc, subgroupBroadcast(vt[d], c), acc[d]);
+            [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) acc[d] = fma(pc, subgroupBroadcast(vt[d], c), acc[d]);
         }
         m = mt;
     }
 
     if (q_ok) {
         float inv = l > 0.0 ? 1.0 / l : 0.0;
-        for (uint d = 0u; d < HEAD_DIM; ++d) o.v[qrow + d] = TO_STORE(acc[d] * inv);
+        [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) o.v[qrow + d] = TO_STORE(acc[d] * inv);
         lse.v[bh * p.nq + qi] = l > 0.0 ? m + log(l) : uintBitsToFloat(0xff800000u);
     }
 }

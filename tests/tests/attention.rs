@@ -321,3 +321,181 @@ fn reference_backward_matches_finite_differences() {
         }
     }
 }
+
+/// Golden values from PyTorch's `scaled_dot_product_attention` (float64 math backend on
+/// the fixture's float32 inputs; `tests/golden/gen_attention.py`, pinned in
+/// `tests/golden/requirements-attention.txt`): O, LSE and the autograd gradients.
+#[test]
+fn matches_pytorch_golden_values() {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/fixtures/attention/golden.safetensors");
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{path}: {e} (regenerate with tests/golden/gen_attention.py)"));
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let cases = meta.metadata().as_ref().and_then(|m| m.get("cases").cloned()).expect("metadata 'cases'");
+    let get = |name: &str| -> (Vec<usize>, Vec<f32>) {
+        let t = st.tensor(name).unwrap_or_else(|e| panic!("{path}: tensor '{name}': {e}"));
+        assert_eq!(t.dtype(), safetensors::Dtype::F32, "{name}");
+        (t.shape().to_vec(), bytemuck::pod_collect_to_vec(t.data()))
+    };
+    let mut n = 0;
+    for case in cases.split(',') {
+        let (name, causal) = case.split_once(':').unwrap();
+        let (qs, q) = get(&format!("{name}.q"));
+        let (ks, k) = get(&format!("{name}.k"));
+        let a = Attention::new(qs[0], qs[1], qs[2], ks[2], qs[3]).causal(causal == "1");
+        let bias = st.tensor(&format!("{name}.bias")).is_ok().then(|| get(&format!("{name}.bias")).1);
+        let x = Inputs { q, k, v: get(&format!("{name}.v")).1, dout: get(&format!("{name}.dout")).1, bias };
+        let got = run_gpu(&a, DType::F32, &x, &format!("attn.golden.{name}"));
+        let want = |key: &str| get(&format!("{name}.{key}")).1.iter().map(|&v| v as f64).collect::<Vec<f64>>();
+        // The golden values are f64 results rounded to f32 (relative 6e-8): the f32
+        // tolerance applies, except for the case with −1e4 logits (see the masked test).
+        let t = if name == "bias" || name == "d80" { 1e-6 } else { tol(DType::F32) };
+        assert_nmse(&format!("golden {name}: O"), &got.o, &want("o"), t);
+        check_lse(&format!("golden {name}"), &got.lse, &want("lse"));
+        assert_nmse(&format!("golden {name}: dQ"), &got.dq, &want("dq"), t);
+        assert_nmse(&format!("golden {name}: dK"), &got.dk, &want("dk"), t);
+        assert_nmse(&format!("golden {name}: dV"), &got.dv, &want("dv"), t);
+        n += 1;
+    }
+    assert!(n >= 5, "the fixture lists {n} cases");
+    assert_no_validation_errors();
+}
+
+/// The GPU backward agrees with central differences of the GPU forward (L = Σ O ∘ dO)
+/// for sampled elements of Q, K and V, with a bias and in causal mode. h = 1e-2 on
+/// N(0, 1) inputs: the truncation error (h²/6 · L‴ ≈ 1e-4) and the f32 rounding of L
+/// (≈ 1e-6 / 2h ≈ 5e-5) both stay well under the 2e-3 + 1% tolerance, while a wrong
+/// factor such as a missing 1/√d is off by tens of percent.
+#[test]
+fn gpu_backward_matches_finite_differences_of_the_gpu_forward() {
+    let dev = device();
+    for (a, with_bias) in [(Attention::new(1, 2, 11, 13, 8), true), (Attention::new(1, 1, 10, 10, 4).causal(true), false)] {
+        let x = Inputs::random(&a, 61, with_bias);
+        let grads = run_gpu(&a, DType::F32, &x, "attn.fd.grads");
+        let qs = [a.batch, a.heads, a.nq, a.head_dim];
+        let ks = [a.batch, a.heads, a.nk, a.head_dim];
+        let q = input("attn.fd.q", &qs, DType::F32, &x.q);
+        let k = input("attn.fd.k", &ks, DType::F32, &x.k);
+        let v = input("attn.fd.v", &ks, DType::F32, &x.v);
+        let bias = x.bias.as_ref().map(|b| input("attn.fd.bias", &[a.batch, a.nk], DType::F32, b));
+        let o = Guarded::new("attn.fd.o", &qs, DType::F32);
+        let lse = Guarded::new("attn.fd.lse", &a.row_shape(), DType::F32);
+        let mut g = Graph::new(dev, "attn.fd");
+        a.forward(&mut g, "attn.fd.fwd", &q, &k, &v, bias.as_ref(), &o.t, &lse.t).unwrap();
+        let exec = g.build().unwrap();
+        let inputs = [(&q, &x.q), (&k, &x.k), (&v, &x.v)];
+        let loss = |ti: usize, e: usize, delta: f32| -> f64 {
+            let mut vals = inputs[ti].1.clone();
+            vals[e] += delta;
+            inputs[ti].0.upload_f32(dev, &vals).unwrap();
+            exec.run().unwrap();
+            inputs[ti].0.upload_f32(dev, inputs[ti].1).unwrap();
+            o.get().iter().zip(&x.dout).map(|(&o, &w)| o as f64 * w as f64).sum()
+        };
+        let analytic = [&grads.dq, &grads.dk, &grads.dv];
+        let mut rng = Rng::new(62);
+        let h = 1e-2f32;
+        for ti in 0..3 {
+            for _ in 0..6 {
+                let e = (rng.next_u64() % inputs[ti].1.len() as u64) as usize;
+                let fd = (loss(ti, e, h) - loss(ti, e, -h)) / (2.0 * h as f64);
+                let an = analytic[ti][e] as f64;
+                assert!(
+                    (fd - an).abs() <= 2e-3 + 1e-2 * an.abs(),
+                    "{a:?}: d{} [{e}]: finite difference {fd:.6} vs backward {an:.6}",
+                    ["Q", "K", "V"][ti]
+                );
+            }
+        }
+    }
+    assert_no_validation_errors();
+}
+
+/// 4,096 queries × 16,384 keys (one SD 64² view attending to four views' tokens), with a
+/// bias: sampled query rows (O, LSE, dQ) and sampled keys (dK, dV) against the f64
+/// reference, whose full forward (for every query's LSE and D) runs on two threads.
+/// On lavapipe (2 cores) this takes about a minute; run with `--ignored`.
+#[test]
+#[ignore]
+fn long_sequences_4096_by_16384() {
+    let a = Attention::new(1, 1, 4096, 16384, 40);
+    let x = Inputs::random(&a, 71, true);
+    let got = run_gpu(&a, DType::F32, &x, "attn.long");
+    let d = a.head_dim;
+    let o_row = |p: &[f64]| -> Vec<f64> {
+        let mut o = vec![0.0; d];
+        for (j, &pj) in p.iter().enumerate() {
+            for e in 0..d {
+                o[e] += pj * x.v[j * d + e] as f64;
+            }
+        }
+        o
+    };
+    // Every query's LSE and D = dO·O, rows split over two threads (the P rows are not kept).
+    let rows: Vec<(f64, f64)> = std::thread::scope(|s| {
+        let halves: Vec<_> = [0..a.nq / 2, a.nq / 2..a.nq]
+            .into_iter()
+            .map(|r| {
+                let (a, x, o_row) = (&a, &x, &o_row);
+                s.spawn(move || {
+                    r.map(|i| {
+                        let (p, lse) = probs(a, &x.q, &x.k, x.bias.as_deref(), 0, 0, i);
+                        let delta = o_row(&p).iter().zip(&x.dout[i * d..][..d]).map(|(o, w)| o * *w as f64).sum();
+                        (lse, delta)
+                    })
+                    .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        halves.into_iter().flat_map(|h| h.join().unwrap()).collect()
+    });
+    let delta: Vec<f64> = rows.iter().map(|r| r.1).collect();
+    let sc = a.scale as f64;
+    let dp = |i: usize, j: usize| -> f64 { (0..d).map(|e| x.dout[i * d + e] as f64 * x.v[j * d + e] as f64).sum() };
+    let p_ij = |i: usize, j: usize| -> f64 {
+        let s: f64 = (0..d).map(|e| x.q[i * d + e] as f64 * x.k[j * d + e] as f64).sum();
+        key_bias(&a, x.bias.as_deref(), 0, i, j).map_or(0.0, |b| (sc * s + b - rows[i].0).exp())
+    };
+    let mut rng = Rng::new(72);
+    let (mut go, mut wo, mut gdq, mut wdq) = (vec![], vec![], vec![], vec![]);
+    for _ in 0..48 {
+        let i = (rng.next_u64() % a.nq as u64) as usize;
+        let (p, w_lse) = probs(&a, &x.q, &x.k, x.bias.as_deref(), 0, 0, i);
+        let g_lse = got.lse[i] as f64;
+        assert!((g_lse - w_lse).abs() <= 1e-4 * w_lse.abs().max(1.0), "lse[{i}] {g_lse} vs {w_lse}");
+        go.extend_from_slice(&got.o[i * d..][..d]);
+        wo.extend(o_row(&p));
+        let mut dq = vec![0.0; d];
+        for (j, &pj) in p.iter().enumerate() {
+            let ds = pj * (dp(i, j) - delta[i]);
+            for e in 0..d {
+                dq[e] += sc * ds * x.k[j * d + e] as f64;
+            }
+        }
+        gdq.extend_from_slice(&got.dq[i * d..][..d]);
+        wdq.extend(dq);
+    }
+    let (mut gk, mut wk, mut gv, mut wv) = (vec![], vec![], vec![], vec![]);
+    for _ in 0..32 {
+        let j = (rng.next_u64() % a.nk as u64) as usize;
+        let (mut dk, mut dv) = (vec![0.0; d], vec![0.0; d]);
+        for i in 0..a.nq {
+            let pij = p_ij(i, j);
+            let ds = pij * (dp(i, j) - delta[i]);
+            for e in 0..d {
+                dk[e] += sc * ds * x.q[i * d + e] as f64;
+                dv[e] += pij * x.dout[i * d + e] as f64;
+            }
+        }
+        gk.extend_from_slice(&got.dk[j * d..][..d]);
+        wk.extend(dk);
+        gv.extend_from_slice(&got.dv[j * d..][..d]);
+        wv.extend(dv);
+    }
+    // Sums over 16,384 keys / 4,096 queries in f32: still far below 1e-8.
+    assert_nmse("long: O", &go, &wo, 1e-8);
+    assert_nmse("long: dQ", &gdq, &wdq, 1e-8);
+    assert_nmse("long: dK", &gk, &wk, 1e-8);
+    assert_nmse("long: dV", &gv, &wv, 1e-8);
+    assert_no_validation_errors();
+}
