@@ -253,7 +253,7 @@ fn colmap_text_and_binary_models_match_the_cameras_they_encode() {
     let d = tmp("colmap_bin/sparse/0");
     write_colmap_bin(&d, &cams, 1);
     // Found through the dataset folder too.
-    same_cameras(&load_cameras(&d.parent().unwrap().parent().unwrap().to_path_buf()).unwrap(), &cams);
+    same_cameras(&load_cameras(d.parent().unwrap().parent().unwrap()).unwrap(), &cams);
     let simple: Vec<Camera> = demo_cameras(3, 32, 32);
     let d = tmp("colmap_simple");
     write_colmap_txt(&d, &simple, "SIMPLE_PINHOLE");

@@ -169,7 +169,7 @@ fn check_scan(n: usize, inclusive: bool, seed: u64) {
     let d = device();
     let mut rng = Rng::new(seed);
     // Large values so the u32 sum wraps: the reference wraps too.
-    let x: Vec<u32> = (0..n).map(|_| ((rng.next_u64() % 5000) as u32).wrapping_mul(if seed % 2 == 0 { 1 } else { 1_000_000 })).collect();
+    let x: Vec<u32> = (0..n).map(|_| ((rng.next_u64() % 5000) as u32).wrapping_mul(if seed & 1 == 0 { 1 } else { 1_000_000 })).collect();
     let xt = Tensor::new(d, "scan.x", &[n.max(1)], DType::U32).unwrap();
     let mut xv = x.clone();
     xv.resize(n.max(1), 7);

@@ -381,7 +381,7 @@ fn gaussians_hidden_behind_opaque_ones_do_not_change_the_image() {
     let (r, _) = cam.world_to_camera();
     let fwd = [r[2][0], r[2][1], r[2][2]];
     let mut wall = GaussianScene::new(0, vec![], vec![], vec![], vec![], vec![]);
-    let mut add = |s: &mut GaussianScene, dist: f64, scale: f32, colour: f32| {
+    let add = |s: &mut GaussianScene, dist: f64, scale: f32, colour: f32| {
         s.positions.push([0, 1, 2].map(|k| (cam.position[k] + fwd[k] * dist) as f32));
         s.opacity.push(8.0);
         s.scales.push([scale; 3]);
