@@ -59,10 +59,11 @@ pub fn parse_layers(s: &str) -> anyhow::Result<Vec<usize>> {
 }
 
 pub fn probe(g: &Global, a: &ProbeArgs) -> anyhow::Result<()> {
+    let usage = |what: &str, reason: String| dstyle_vk::sd::SdError::Config { file: what.into(), reason };
     if a.size == 0 || a.size % 64 != 0 {
-        bail!("--size {} must be a positive multiple of 64", a.size);
+        return Err(usage("--size", format!("{} is not a positive multiple of 64", a.size)).into());
     }
-    let layers = parse_layers(&a.layers)?;
+    let layers = parse_layers(&a.layers).map_err(|e| usage("--layers", format!("{e:#}")))?;
     if a.model.is_file() {
         bail!(
             "{}: single-file LDM checkpoints are not supported by probe yet; pass a diffusers folder (unet/, vae/, text_encoder/)",
