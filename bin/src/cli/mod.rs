@@ -80,7 +80,8 @@ pub fn main() -> ExitCode {
                         | dstyle_vk::engine::EngineError::DeviceNotFound { .. }
                 )
             });
-            let bad_input = e.downcast_ref::<dstyle_vk::sd::SdError>().is_some_and(|e| !matches!(e, dstyle_vk::sd::SdError::Engine(_)));
+            let bad_input = e.downcast_ref::<dstyle_vk::sd::SdError>().is_some_and(|e| !matches!(e, dstyle_vk::sd::SdError::Engine(_)))
+                || e.downcast_ref::<dstyle_vk::scene::SceneError>().is_some_and(|e| matches!(e, dstyle_vk::scene::SceneError::Bad { .. }));
             ExitCode::from(if no_device {
                 3
             } else if bad_input {
