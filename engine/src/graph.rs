@@ -730,7 +730,13 @@ impl Drop for Exec {
     fn drop(&mut self) {
         let v = self.last_submit.load(Ordering::SeqCst);
         if v > 0 {
-            let _ = self.device.wait_value(v, self.device.default_timeout(), "a graph being dropped");
+            if let Err(e) = self.device.wait_value(v, self.device.default_timeout(), "a graph being dropped") {
+                // Still running (or the device is lost): destroying its command buffer,
+                // descriptors or memory now would be undefined behaviour. Leak them.
+                log::error!("graph '{}' dropped while its replay may still run ({e}); leaking its Vulkan objects", self.name);
+                std::mem::forget(std::mem::take(&mut self._buffers));
+                return;
+            }
         }
         let raw = &self.device.raw;
         // SAFETY: the last replay has completed; these objects belong to this graph.
