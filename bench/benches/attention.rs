@@ -5,7 +5,7 @@
 //!
 //! `cargo bench -p dstyle-bench --bench attention` (DSTYLE_PYTHON picks the interpreter).
 //! Extra arguments `B H NQ NK D` change the shape.
-use dstyle_bench::{device, peer, peer_value, time_exec};
+use dstyle_bench::{device, peer, peer_value};
 use dstyle_engine::{DType, Graph, Tensor};
 use dstyle_kernels::attention::{Attention, AttentionGrads};
 use dstyle_kernels::core::fill;
@@ -38,11 +38,12 @@ fn main() {
         let grads = AttentionGrads { dout: &dout, delta: &delta, dq: &dq, dk: &dk, dv: &dv };
         a.backward(&mut g, "attn.bwd", &q, &k, &v, None, &o, &lse, grads).unwrap();
         let exec = g.build().unwrap();
-        let _ = time_exec(&exec, 1, 1);
-        // Medians over 3 replays of the per-node device times.
+        exec.run().unwrap(); // warm-up: pipeline JIT
+                             // The slower of 2 replays (per-node device times), after a warm-up replay: each
+                             // replay of the full shape takes tens of seconds on lavapipe.
         let mut f = vec![];
         let mut bw = vec![];
-        for _ in 0..3 {
+        for _ in 0..2 {
             exec.run().unwrap();
             let p = exec.profile().unwrap();
             f.push(p.sum_prefix("attn.fwd"));

@@ -27,7 +27,7 @@
 // and never materialised in memory.
 //
 // ## Contract with the including kernel
-// Before including: `STORE_T` (common.glsl), `HEAD_DIM`, `HAS_BIAS` (spec constants), and
+// Before including: `STORE_T` (common.glsl), `HEAD_DIM` (spec constant), and
 // `ATTN_PUSH_FIELDS`, the kernel's own push-constant fields; this file declares the
 // push-constant block `p` as ATTN_PUSH_FIELDS followed by the K/V fields.
 // Define ATTN_KV_GRAD to get the dK/dV bindings (the key-side backward kernel).
@@ -53,11 +53,13 @@ layout(push_constant) uniform Push {
     ATTN_PUSH_FIELDS
     uint nk;                // keys per (batch, head)
     uint bias_batch_stride; // elements between the bias rows of consecutive batches
+    uint has_bias;          // 0: no bias tensor (the binding is not read)
 } p;
+#define HAS_BIAS (p.has_bias != 0u)
 
 layout(binding = 16) readonly buffer K { STORE_T v[]; } k;
 layout(binding = 17) readonly buffer V { STORE_T v[]; } v;
-// Bound to any buffer when HAS_BIAS is false (never read then).
+// Bound to any buffer when has_bias is 0 (never read then).
 layout(binding = 18) readonly buffer Bias { float v[]; } bias;
 #ifdef ATTN_KV_GRAD
 layout(binding = 19) buffer DK { STORE_T v[]; } dk;

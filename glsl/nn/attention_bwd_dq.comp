@@ -14,12 +14,14 @@
 layout(constant_id = 0) const uint SG = 8;
 layout(constant_id = 1) const uint NSUB = 4;
 layout(constant_id = 2) const uint HEAD_DIM = 40;
-layout(constant_id = 3) const bool HAS_BIAS = false;
-layout(constant_id = 4) const bool CAUSAL = false;
 layout(local_size_x_id = 5) in;
 
-#define ATTN_PUSH_FIELDS uint heads; uint nq; float scale;
+// causal: key j visible to query i iff j ≤ i (top-left aligned, as PyTorch). Masking
+// options are push constants, not specialization constants: one pipeline per head_dim
+// and dtype (llvmpipe JIT-compiles each unrolled pipeline for seconds).
+#define ATTN_PUSH_FIELDS uint heads; uint nq; float scale; uint causal;
 #include "attention_kv.glsl"
+#define CAUSAL (p.causal != 0u)
 
 layout(binding = 0) readonly buffer Q { STORE_T v[]; } q;
 layout(binding = 1) readonly buffer DOut { STORE_T v[]; } dout;

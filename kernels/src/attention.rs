@@ -81,8 +81,10 @@ struct AttnPush {
     heads: u32,
     nq: u32,
     scale: f32,
+    causal: u32,
     nk: u32,
     bias_batch_stride: u32,
+    has_bias: u32,
 }
 
 #[repr(C)]
@@ -206,19 +208,27 @@ impl Attention {
         Ok(())
     }
 
-    fn spec(&self, path: AttentionPath, has_bias: bool) -> [(&'static str, Spec); 6] {
+    /// Masking options (bias, causal) are push constants, so one pipeline serves every
+    /// mask of a head_dim and dtype (llvmpipe spends seconds compiling each).
+    fn spec(&self, path: AttentionPath) -> [(&'static str, Spec); 4] {
         [
             ("SG", Spec::U32(path.sg)),
             ("NSUB", Spec::U32(path.nsub)),
             ("HEAD_DIM", Spec::U32(self.head_dim as u32)),
-            ("HAS_BIAS", Spec::Bool(has_bias)),
-            ("CAUSAL", Spec::Bool(self.causal)),
             ("local_size_x", Spec::U32(path.sg * path.nsub)),
         ]
     }
 
-    fn push(&self, bias_stride: u32) -> AttnPush {
-        AttnPush { heads: self.heads as u32, nq: self.nq as u32, scale: self.scale, nk: self.nk as u32, bias_batch_stride: bias_stride }
+    fn push(&self, bias_stride: u32, has_bias: bool) -> AttnPush {
+        AttnPush {
+            heads: self.heads as u32,
+            nq: self.nq as u32,
+            scale: self.scale,
+            causal: u32::from(self.causal),
+            nk: self.nk as u32,
+            bias_batch_stride: bias_stride,
+            has_bias: u32::from(has_bias),
+        }
     }
 
     /// Adds the forward: `o = softmax(scale·q kᵀ + bias) v` and the row logsumexp `lse`.
@@ -257,7 +267,7 @@ impl Attention {
         if self.batch * self.heads * self.nq == 0 {
             return Ok(());
         }
-        let kern = dev.kernel_with("nn/attention_fwd", variant_for(&dev, q)?, &self.spec(path, bias.is_some()), Some(path.sg))?;
+        let kern = dev.kernel_with("nn/attention_fwd", variant_for(&dev, q)?, &self.spec(path), Some(path.sg))?;
         let groups = [self.nq.div_ceil((path.sg * path.nsub) as usize) as u32, (self.batch * self.heads) as u32, 1];
         // Without a bias tensor the binding is never read; K stands in for it.
         let bias_b = bias.unwrap_or(k).read();
@@ -265,7 +275,7 @@ impl Attention {
             name,
             &kern,
             groups,
-            &self.push(stride),
+            &self.push(stride, bias.is_some()),
             &[("q", q.read()), ("k", k.read()), ("v", v.read()), ("bias", bias_b), ("o", o.write()), ("lse", lse.write())],
         )
     }
@@ -313,8 +323,8 @@ impl Attention {
         self.rows_check(lse, "LSE")?;
         self.rows_check(grads.delta, "delta")?;
         let variant = variant_for(&dev, q)?;
-        let spec = self.spec(path, bias.is_some());
-        let push = self.push(stride);
+        let spec = self.spec(path);
+        let push = self.push(stride, bias.is_some());
         let bh = (self.batch * self.heads) as u32;
         let lanes = (path.sg * path.nsub) as usize;
         let rows = self.batch * self.heads * self.nq;

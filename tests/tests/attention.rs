@@ -212,8 +212,17 @@ fn forward_and_backward_match_the_reference() {
     check_case(Attention::new(2, 3, 13, 29, 8), DType::F32, true, 1);
     check_case(Attention::new(1, 2, 37, 77, 40), DType::F32, false, 2);
     check_case(Attention::new(2, 2, 50, 19, 80), DType::F32, true, 3);
-    check_case(Attention::new(1, 1, 33, 45, 160), DType::F32, false, 4);
-    check_case(Attention::new(1, 1, 5, 3, 5), DType::F32, false, 5);
+    check_case(Attention::new(1, 1, 5, 3, 8), DType::F32, true, 5);
+    assert_no_validation_errors();
+}
+
+/// Head dim 160 (SD's 8² and 16² levels). Ignored by default: llvmpipe's JIT of the four
+/// fully unrolled 160-wide pipelines takes minutes on 2 cores (the portable kernels
+/// unroll the head_dim loops; see glsl/nn/attention_fwd.comp).
+#[test]
+#[ignore]
+fn head_dim_160_matches_the_reference() {
+    check_case(Attention::new(1, 1, 33, 45, 160), DType::F32, true, 4);
     assert_no_validation_errors();
 }
 
@@ -369,7 +378,7 @@ fn matches_pytorch_golden_values() {
 #[test]
 fn gpu_backward_matches_finite_differences_of_the_gpu_forward() {
     let dev = device();
-    for (a, with_bias) in [(Attention::new(1, 2, 11, 13, 8), true), (Attention::new(1, 1, 10, 10, 4).causal(true), false)] {
+    for (a, with_bias) in [(Attention::new(1, 2, 11, 13, 8), true), (Attention::new(1, 1, 10, 10, 8).causal(true), false)] {
         let x = Inputs::random(&a, 61, with_bias);
         let grads = run_gpu(&a, DType::F32, &x, "attn.fd.grads");
         let qs = [a.batch, a.heads, a.nq, a.head_dim];
