@@ -13,6 +13,16 @@
 // tiles of SG, lane c holding key c (attention_kv.glsl); every lane reads element (c, d)
 // by broadcast. The online softmax rescales once per tile. The attention matrix only
 // ever exists as one SG-wide row of logits per lane.
+//
+// Measured on llvmpipe (2 cores, 1×8×4096×4096×40): every loop over head_dim and the
+// tile must be [[unroll]]ed, so that the per-lane arrays stay in registers: rolled d
+// loops index them dynamically, which was 5–8× slower (0.5 GFLOPS). Reading K/V rows
+// with uniform (same-address) loads instead of broadcasts was 6× slower (llvmpipe
+// presumably gathers them). This path reaches ~4 GFLOPS there, ~0.05× PyTorch's CPU
+// SDPA: each FMA still needs its own broadcast. Unrolling costs JIT time: seconds per
+// pipeline at head_dim 40, minutes at 160 on a loaded 2-core machine. The next step is
+// holding several queries per lane (one broadcast feeding TQ FMAs, as core/gemm does
+// with TN columns), then a shared-memory / cooperative-matrix variant for real GPUs.
 // @variant f16: STORAGE_F16
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require

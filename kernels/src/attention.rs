@@ -27,7 +27,8 @@
 //! One query (forward, dQ) or key (dK/dV) per lane; keys (resp. queries) come in tiles of
 //! one subgroup, read by `subgroupBroadcast` (the register-tiling style of `core/gemm`).
 //! Subgroup size and subgroups per workgroup are specialization constants
-//! ([`AttentionPath`]), head_dim too (it sizes the per-lane register rows).
+//! ([`AttentionPath`]), head_dim too (it sizes the per-lane register rows); the bias
+//! and causal flags are push constants, so one pipeline serves every mask.
 use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{DType, Device, EngineError, Graph, Result, Spec, Tensor};
