@@ -29,6 +29,12 @@
 //! Subgroup size and subgroups per workgroup are specialization constants
 //! ([`AttentionPath`]), head_dim too (it sizes the per-lane register rows); the bias
 //! and causal flags are push constants, so one pipeline serves every mask.
+//!
+//! ## Limits
+//! Each tensor is bound whole, so it must fit one binding (`maxStorageBufferRange`,
+//! 128 MiB on lavapipe: e.g. 4 views × 8 heads × 16,384 tokens × 40 × f32 = 84 MiB);
+//! the engine's error names the tensor otherwise. Splitting along batch·heads is the
+//! way to lift that if a caller needs it. batch·heads ≤ 65,535 (one y workgroup each).
 use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{DType, Device, EngineError, Graph, Result, Spec, Tensor};

@@ -212,17 +212,8 @@ fn forward_and_backward_match_the_reference() {
     check_case(Attention::new(2, 3, 13, 29, 8), DType::F32, true, 1);
     check_case(Attention::new(1, 2, 37, 77, 40), DType::F32, false, 2);
     check_case(Attention::new(2, 2, 50, 19, 80), DType::F32, true, 3);
-    check_case(Attention::new(1, 1, 5, 3, 8), DType::F32, true, 5);
-    assert_no_validation_errors();
-}
-
-/// Head dim 160 (SD's 8² and 16² levels). Ignored by default: llvmpipe's JIT of the four
-/// fully unrolled 160-wide pipelines takes minutes on 2 cores (the portable kernels
-/// unroll the head_dim loops; see glsl/nn/attention_fwd.comp).
-#[test]
-#[ignore]
-fn head_dim_160_matches_the_reference() {
     check_case(Attention::new(1, 1, 33, 45, 160), DType::F32, true, 4);
+    check_case(Attention::new(1, 1, 5, 3, 8), DType::F32, true, 5);
     assert_no_validation_errors();
 }
 
@@ -423,7 +414,8 @@ fn gpu_backward_matches_finite_differences_of_the_gpu_forward() {
 /// 4,096 queries × 16,384 keys (one SD 64² view attending to four views' tokens), with a
 /// bias: sampled query rows (O, LSE, dQ) and sampled keys (dK, dV) against the f64
 /// reference, whose full forward (for every query's LSE and D) runs on two threads.
-/// On lavapipe (2 cores) this takes about a minute; run with `--ignored`.
+/// On lavapipe (2 cores, otherwise idle) it takes about 25–30 s, GPU passes and CPU
+/// reference together; run with `--ignored`.
 #[test]
 #[ignore]
 fn long_sequences_4096_by_16384() {
