@@ -3,6 +3,8 @@
 //! against PyTorch golden values (`tests/golden/gen_attention.py` →
 //! `tests/fixtures/attention/golden.safetensors`), with guard regions, poisoned outputs,
 //! shapes that are not multiples of the tiles, masks and causal mode.
+// The references index rows and head_dim elements explicitly, as the formulas do.
+#![allow(clippy::needless_range_loop)]
 use dstyle_engine::{DType, Graph};
 use dstyle_kernels::attention::{Attention, AttentionGrads};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, input, round_f16, Guarded, Rng};
@@ -498,5 +500,36 @@ fn long_sequences_4096_by_16384() {
     assert_nmse("long: dQ", &gdq, &wdq, 1e-8);
     assert_nmse("long: dK", &gk, &wk, 1e-8);
     assert_nmse("long: dV", &gv, &wv, 1e-8);
+    assert_no_validation_errors();
+}
+
+/// Shape and dtype errors name the tensor and both shapes; nothing is recorded.
+#[test]
+fn wrong_shapes_and_dtypes_are_errors_naming_the_tensor() {
+    let dev = device();
+    let a = Attention::new(1, 2, 9, 7, 8);
+    let t = |n: &str, s: &[usize], dt| dstyle_engine::Tensor::new(dev, n, s, dt).unwrap();
+    let q = t("err.q", &[1, 2, 9, 8], DType::F32);
+    let k = t("err.k", &[1, 2, 7, 8], DType::F32);
+    let v_bad = t("err.v", &[1, 2, 8, 8], DType::F32);
+    let v = t("err.v", &[1, 2, 7, 8], DType::F32);
+    let o = t("err.o", &[1, 2, 9, 8], DType::F32);
+    let lse = t("err.lse", &[1, 2, 9], DType::F32);
+    let mut g = Graph::new(dev, "attn.errors");
+    let e = a.forward(&mut g, "n", &q, &k, &v_bad, None, &o, &lse).unwrap_err().to_string();
+    assert!(e.contains("err.v") && e.contains("[1, 2, 7, 8]") && e.contains("[1, 2, 8, 8]"), "{e}");
+    let bias16 = t("err.bias", &[1, 7], DType::F16);
+    let e = a.forward(&mut g, "n", &q, &k, &v, Some(&bias16), &o, &lse).unwrap_err().to_string();
+    assert!(e.contains("err.bias") && e.contains("f32"), "{e}");
+    let bias_bad = t("err.bias2", &[2, 7], DType::F32);
+    let e = a.forward(&mut g, "n", &q, &k, &v, Some(&bias_bad), &o, &lse).unwrap_err().to_string();
+    assert!(e.contains("err.bias2") && e.contains("[2, 7]"), "{e}");
+    let k16 = t("err.k16", &[1, 2, 7, 8], DType::F16);
+    let e = a.forward(&mut g, "n", &q, &k16, &v, None, &o, &lse).unwrap_err().to_string();
+    assert!(e.contains("err.k16"), "{e}");
+    let lse_bad = t("err.lse2", &[1, 2, 8], DType::F32);
+    let e = a.forward(&mut g, "n", &q, &k, &v, None, &o, &lse_bad).unwrap_err().to_string();
+    assert!(e.contains("err.lse2"), "{e}");
+    assert!(g.is_empty(), "failed ops add no node");
     assert_no_validation_errors();
 }
