@@ -69,6 +69,9 @@ pub struct AttentionPath {
     pub sg: u32,
     /// Independent subgroups per workgroup.
     pub nsub: u32,
+    /// Forward: queries per lane at head_dim ≤ 64 (each K/V broadcast feeds this many
+    /// FMAs; halved at head_dim ≤ 128 and 1 above, to bound registers and JIT time).
+    pub tq: u32,
 }
 
 impl AttentionPath {
@@ -78,7 +81,20 @@ impl AttentionPath {
     pub fn for_device(device: &Device) -> AttentionPath {
         let sg = device.info().subgroup_size.clamp(4, 64);
         let nsub = (128 / sg).clamp(1, 8).min(device.info().max_workgroup_invocations / sg).max(1);
-        AttentionPath { sg, nsub }
+        // Measured on llvmpipe (1×8×1024×1024×40 forward): 4 queries per lane is 4× faster
+        // than 1. 32-wide GPUs keep 1 (register pressure) until a dedicated variant exists.
+        let tq = if sg <= 16 { 4 } else { 1 };
+        AttentionPath { sg, nsub, tq }
+    }
+
+    /// Queries per lane of the forward for a head dimension.
+    pub fn tq_for(&self, head_dim: usize) -> u32 {
+        match head_dim {
+            0..=64 => self.tq,
+            65..=128 => self.tq.div_ceil(2),
+            _ => 1,
+        }
+        .max(1)
     }
 }
 
@@ -274,8 +290,11 @@ impl Attention {
         if self.batch * self.heads * self.nq == 0 {
             return Ok(());
         }
-        let kern = dev.kernel_with("nn/attention_fwd", variant_for(&dev, q)?, &self.spec(path), Some(path.sg))?;
-        let groups = [self.nq.div_ceil((path.sg * path.nsub) as usize) as u32, (self.batch * self.heads) as u32, 1];
+        let tq = path.tq_for(self.head_dim);
+        let mut spec = self.spec(path).to_vec();
+        spec.push(("TQ", Spec::U32(tq)));
+        let kern = dev.kernel_with("nn/attention_fwd", variant_for(&dev, q)?, &spec, Some(path.sg))?;
+        let groups = [self.nq.div_ceil((path.sg * path.nsub * tq) as usize) as u32, (self.batch * self.heads) as u32, 1];
         // Without a bias tensor the binding is never read; K stands in for it.
         let bias_b = bias.unwrap_or(k).read();
         g.dispatch(
