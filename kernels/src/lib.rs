@@ -12,12 +12,12 @@ pub mod gemm;
 pub mod gga;
 pub mod loss;
 pub mod nn;
+pub mod optim;
 pub mod reduce;
 pub mod softmax;
-pub mod tape;
-pub mod optim;
 pub mod sort;
 pub mod splat;
+pub mod tape;
 
 pub use dstyle_engine as engine;
 use dstyle_engine::{DType, Device, EngineError, Result, Tensor};
@@ -31,10 +31,7 @@ pub(crate) fn variant_for(device: &Device, t: &Tensor) -> Result<&'static str> {
             device: device.info().name.clone(),
             what: format!("16-bit storage buffers (tensor '{}' is f16)", t.name()),
         }),
-        DType::U32 => Err(EngineError::Tensor {
-            tensor: t.name().into(),
-            reason: "this op takes float tensors".into(),
-        }),
+        DType::U32 => Err(EngineError::Tensor { tensor: t.name().into(), reason: "this op takes float tensors".into() }),
     }
 }
 
@@ -45,11 +42,7 @@ pub(crate) fn same_dtype(ts: &[&Tensor]) -> Result<()> {
         if t.dtype() != d {
             return Err(EngineError::Tensor {
                 tensor: t.name().into(),
-                reason: format!(
-                    "dtype {:?} differs from '{}' ({d:?})",
-                    t.dtype(),
-                    ts[0].name()
-                ),
+                reason: format!("dtype {:?} differs from '{}' ({d:?})", t.dtype(), ts[0].name()),
             });
         }
     }
