@@ -9,7 +9,7 @@
 //! `norm, proj_in, transformer_blocks.<k>.{norm1, attn1, norm2, attn2, norm3, ff.net.0.proj,
 //! ff.net.2}, proj_out`.
 use super::config::UNetConfig;
-use super::layers::{ConvW, GroupNormW, LayerNormW, LinearW, Net};
+use super::layers::{ConvW, GroupNormW, LayerNormW, LinearW, Net, Resnet};
 use super::Result;
 use crate::weights::VarBuilder;
 use dstyle_engine::{DType, Tensor};
@@ -35,46 +35,8 @@ pub struct Tap {
     pub res: usize,
 }
 
-#[derive(Debug, Clone)]
-struct Resnet {
-    norm1: GroupNormW,
-    conv1: ConvW,
-    temb: LinearW,
-    norm2: GroupNormW,
-    conv2: ConvW,
-    shortcut: Option<ConvW>,
-}
-
-impl Resnet {
-    fn load(vb: &VarBuilder<'_>, cin: usize, cout: usize, temb: usize, c: &UNetConfig) -> Result<Resnet> {
-        let (g, eps) = (c.norm_num_groups, c.norm_eps);
-        Ok(Resnet {
-            norm1: GroupNormW::load(&vb.pp("norm1"), g, cin, eps, true)?,
-            conv1: ConvW::load(&vb.pp("conv1"), Conv2d::k3(cin, cout))?,
-            temb: LinearW::load(&vb.pp("time_emb_proj"), temb, cout, true)?,
-            norm2: GroupNormW::load(&vb.pp("norm2"), g, cout, eps, true)?,
-            conv2: ConvW::load(&vb.pp("conv2"), Conv2d::k3(cout, cout))?,
-            shortcut: if cin != cout { Some(ConvW::load(&vb.pp("conv_shortcut"), Conv2d::k1(cin, cout))?) } else { None },
-        })
-    }
-
-    fn forward(&self, net: &mut Net<'_>, name: &str, x: &Tensor, temb_silu: &Tensor) -> Result<Tensor> {
-        let h = net.group_norm(&format!("{name}.norm1"), &self.norm1, x)?;
-        let h = net.conv(&format!("{name}.conv1"), &self.conv1, &h)?;
-        // The time projection is a constant of the run: no gradient.
-        let was = std::mem::replace(&mut net.differentiate, false);
-        let t = net.linear(&format!("{name}.time_emb_proj"), &self.temb, temb_silu)?;
-        net.differentiate = was;
-        let t = t.reshape(&[self.temb.lin.out])?;
-        let h = net.add_channel_bias(&format!("{name}.temb"), &h, &t)?;
-        let h = net.group_norm(&format!("{name}.norm2"), &self.norm2, &h)?;
-        let h = net.conv(&format!("{name}.conv2"), &self.conv2, &h)?;
-        let s = match &self.shortcut {
-            Some(c) => net.conv(&format!("{name}.conv_shortcut"), c, x)?,
-            None => x.clone(),
-        };
-        net.add(&format!("{name}.residual"), &s, &h)
-    }
+fn resnet(vb: &VarBuilder<'_>, cin: usize, cout: usize, temb: usize, c: &UNetConfig) -> Result<Resnet> {
+    Resnet::load(vb, cin, cout, c.norm_num_groups, c.norm_eps, Some(temb))
 }
 
 #[derive(Debug, Clone)]
@@ -271,7 +233,7 @@ impl UNet {
             let b = vb.pp("down_blocks").pp(i);
             let cross = c.down_block_types[i] == "CrossAttnDownBlock2D";
             let resnets = (0..c.layers_per_block)
-                .map(|j| Resnet::load(&b.pp("resnets").pp(j), if j == 0 { prev } else { out }, out, temb, c))
+                .map(|j| resnet(&b.pp("resnets").pp(j), if j == 0 { prev } else { out }, out, temb, c))
                 .collect::<Result<Vec<_>>>()?;
             let attentions = if cross {
                 (0..c.layers_per_block)
@@ -291,9 +253,9 @@ impl UNet {
         let last = *ch.last().unwrap();
         let m = vb.pp("mid_block");
         let mid = (
-            Resnet::load(&m.pp("resnets").pp(0), last, last, temb, c)?,
+            resnet(&m.pp("resnets").pp(0), last, last, temb, c)?,
             Transformer::load(&m.pp("attentions").pp(0), last, c.heads(ch.len() - 1, last), c)?,
-            Resnet::load(&m.pp("resnets").pp(1), last, last, temb, c)?,
+            resnet(&m.pp("resnets").pp(1), last, last, temb, c)?,
         );
         let rev: Vec<usize> = ch.iter().rev().copied().collect();
         let mut up = vec![];
@@ -309,7 +271,7 @@ impl UNet {
                 .map(|j| {
                     let skip = if j == layers - 1 { input } else { out_ch };
                     let rin = if j == 0 { prev_out } else { out_ch };
-                    Resnet::load(&b.pp("resnets").pp(j), rin + skip, out_ch, temb, c)
+                    resnet(&b.pp("resnets").pp(j), rin + skip, out_ch, temb, c)
                 })
                 .collect::<Result<Vec<_>>>()?;
             let heads_level = ch.len() - 1 - i;
@@ -376,7 +338,7 @@ impl UNet {
         let mut skips = vec![x.clone()];
         for (i, l) in self.down.iter().enumerate() {
             for (j, r) in l.resnets.iter().enumerate() {
-                x = r.forward(net, &format!("{name}.down_blocks.{i}.resnets.{j}"), &x, &ctx.temb_silu)?;
+                x = r.forward(net, &format!("{name}.down_blocks.{i}.resnets.{j}"), &x, Some(&ctx.temb_silu))?;
                 if let Some(a) = l.attentions.get(j) {
                     x = a.forward(net, &format!("{name}.down_blocks.{i}.attentions.{j}"), &x, &ctx, &mut taps)?;
                 }
@@ -387,9 +349,9 @@ impl UNet {
                 skips.push(x.clone());
             }
         }
-        x = self.mid.0.forward(net, &format!("{name}.mid_block.resnets.0"), &x, &ctx.temb_silu)?;
+        x = self.mid.0.forward(net, &format!("{name}.mid_block.resnets.0"), &x, Some(&ctx.temb_silu))?;
         x = self.mid.1.forward(net, &format!("{name}.mid_block.attentions.0"), &x, &ctx, &mut taps)?;
-        x = self.mid.2.forward(net, &format!("{name}.mid_block.resnets.1"), &x, &ctx.temb_silu)?;
+        x = self.mid.2.forward(net, &format!("{name}.mid_block.resnets.1"), &x, Some(&ctx.temb_silu))?;
         let total = self.tap_count();
         for (i, l) in self.up.iter().enumerate() {
             for (j, r) in l.resnets.iter().enumerate() {
@@ -398,7 +360,7 @@ impl UNet {
                 }
                 let skip = skips.pop().expect("one skip per up resnet");
                 let cat = net.concat_channels(&format!("{name}.up_blocks.{i}.resnets.{j}.concat"), &x, &skip)?;
-                x = r.forward(net, &format!("{name}.up_blocks.{i}.resnets.{j}"), &cat, &ctx.temb_silu)?;
+                x = r.forward(net, &format!("{name}.up_blocks.{i}.resnets.{j}"), &cat, Some(&ctx.temb_silu))?;
                 if let Some(a) = l.attentions.get(j) {
                     x = a.forward(net, &format!("{name}.up_blocks.{i}.attentions.{j}"), &x, &ctx, &mut taps)?;
                 }

@@ -6,46 +6,12 @@
 //! `encoder.mid_block.{resnets.0, attentions.0, resnets.1}`, `encoder.conv_norm_out`,
 //! `encoder.conv_out`, `quant_conv`.
 use super::config::VaeConfig;
-use super::layers::{ConvW, GroupNormW, LinearW, Net};
+use super::layers::{ConvW, GroupNormW, LinearW, Net, Resnet};
 use super::Result;
 use crate::weights::VarBuilder;
 use dstyle_engine::Tensor;
 use dstyle_kernels::core::Strided4;
 use dstyle_kernels::nn::conv::Conv2d;
-
-/// diffusers' `ResnetBlock2D` without a time embedding (the VAE's).
-#[derive(Debug, Clone)]
-pub struct Resnet {
-    norm1: GroupNormW,
-    conv1: ConvW,
-    norm2: GroupNormW,
-    conv2: ConvW,
-    shortcut: Option<ConvW>,
-}
-
-impl Resnet {
-    fn load(vb: &VarBuilder<'_>, cin: usize, cout: usize, groups: usize, eps: f32) -> Result<Resnet> {
-        Ok(Resnet {
-            norm1: GroupNormW::load(&vb.pp("norm1"), groups, cin, eps, true)?,
-            conv1: ConvW::load(&vb.pp("conv1"), Conv2d::k3(cin, cout))?,
-            norm2: GroupNormW::load(&vb.pp("norm2"), groups, cout, eps, true)?,
-            conv2: ConvW::load(&vb.pp("conv2"), Conv2d::k3(cout, cout))?,
-            shortcut: if cin != cout { Some(ConvW::load(&vb.pp("conv_shortcut"), Conv2d::k1(cin, cout))?) } else { None },
-        })
-    }
-
-    fn forward(&self, net: &mut Net<'_>, name: &str, x: &Tensor) -> Result<Tensor> {
-        let h = net.group_norm(&format!("{name}.norm1"), &self.norm1, x)?;
-        let h = net.conv(&format!("{name}.conv1"), &self.conv1, &h)?;
-        let h = net.group_norm(&format!("{name}.norm2"), &self.norm2, &h)?;
-        let h = net.conv(&format!("{name}.conv2"), &self.conv2, &h)?;
-        let s = match &self.shortcut {
-            Some(c) => net.conv(&format!("{name}.conv_shortcut"), c, x)?,
-            None => x.clone(),
-        };
-        net.add(&format!("{name}.residual"), &s, &h)
-    }
-}
 
 /// The VAE's single-head spatial self-attention with a residual connection.
 #[derive(Debug, Clone)]
@@ -113,7 +79,7 @@ impl VaeEncoder {
         for (i, &cout) in ch.iter().enumerate() {
             let b = e.pp("down_blocks").pp(i);
             let resnets = (0..c.layers_per_block)
-                .map(|j| Resnet::load(&b.pp("resnets").pp(j), if j == 0 { cin } else { cout }, cout, g, eps))
+                .map(|j| Resnet::load(&b.pp("resnets").pp(j), if j == 0 { cin } else { cout }, cout, g, eps, None))
                 .collect::<Result<Vec<_>>>()?;
             let down =
                 if i + 1 < ch.len() { Some(ConvW::load(&b.pp("downsamplers").pp(0).pp("conv"), Conv2d::vae_down(cout))?) } else { None };
@@ -123,8 +89,11 @@ impl VaeEncoder {
         let last = *ch.last().unwrap();
         let m = e.pp("mid_block");
         let attn = if c.mid_block_add_attention { Some(VaeAttention::load(&m.pp("attentions").pp(0), last, g, eps)?) } else { None };
-        let mid =
-            (Resnet::load(&m.pp("resnets").pp(0), last, last, g, eps)?, attn, Resnet::load(&m.pp("resnets").pp(1), last, last, g, eps)?);
+        let mid = (
+            Resnet::load(&m.pp("resnets").pp(0), last, last, g, eps, None)?,
+            attn,
+            Resnet::load(&m.pp("resnets").pp(1), last, last, g, eps, None)?,
+        );
         let lc2 = 2 * c.latent_channels;
         Ok(VaeEncoder {
             conv_in: ConvW::load(&e.pp("conv_in"), Conv2d::k3(c.in_channels, ch[0]))?,
@@ -144,17 +113,17 @@ impl VaeEncoder {
         let mut x = net.conv(&format!("{name}.encoder.conv_in"), &self.conv_in, &x)?;
         for (i, (resnets, down)) in self.blocks.iter().enumerate() {
             for (j, r) in resnets.iter().enumerate() {
-                x = r.forward(net, &format!("{name}.encoder.down_blocks.{i}.resnets.{j}"), &x)?;
+                x = r.forward(net, &format!("{name}.encoder.down_blocks.{i}.resnets.{j}"), &x, None)?;
             }
             if let Some(d) = down {
                 x = net.conv(&format!("{name}.encoder.down_blocks.{i}.downsamplers.0.conv"), d, &x)?;
             }
         }
-        x = self.mid.0.forward(net, &format!("{name}.encoder.mid_block.resnets.0"), &x)?;
+        x = self.mid.0.forward(net, &format!("{name}.encoder.mid_block.resnets.0"), &x, None)?;
         if let Some(a) = &self.mid.1 {
             x = a.forward(net, &format!("{name}.encoder.mid_block.attentions.0"), &x)?;
         }
-        x = self.mid.2.forward(net, &format!("{name}.encoder.mid_block.resnets.1"), &x)?;
+        x = self.mid.2.forward(net, &format!("{name}.encoder.mid_block.resnets.1"), &x, None)?;
         let x = net.group_norm(&format!("{name}.encoder.conv_norm_out"), &self.norm_out, &x)?;
         let mut moments = net.conv(&format!("{name}.encoder.conv_out"), &self.conv_out, &x)?;
         if let Some(q) = &self.quant_conv {
