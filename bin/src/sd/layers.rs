@@ -68,8 +68,9 @@ pub struct LinearW {
 impl LinearW {
     /// Loads `weight` and, when `bias`, `bias` below `vb`.
     pub fn load(vb: &VarBuilder<'_>, inp: usize, out: usize, bias: bool) -> Result<LinearW> {
+        let w = vb.get("weight", &[out, inp])?;
         let b = if bias { Some(vb.get("bias", &[out])?) } else { None };
-        Ok(LinearW { lin: Linear::new(inp, out), w: vb.get("weight", &[out, inp])?, b })
+        Ok(LinearW { lin: Linear::new(inp, out), w, b })
     }
 }
 

@@ -3,7 +3,6 @@
 //! [`crate::weights::VarBuilder`] path cursor; configurations come from `config.json`.
 pub mod clip;
 pub mod config;
-pub mod heads;
 pub mod images;
 pub mod layers;
 pub mod probe;
