@@ -68,7 +68,8 @@ impl BatchRenderer {
         self.exec.run()?;
         self.splat.check_overflow(&self.dev)?;
         let img = self.splat.image.download_f32(&self.dev)?;
-        let dep = self.splat.depth_map.download_f32(&self.dev)?;
+        // The device marks invalid depth with 0; on the host (EXR files) it is NaN.
+        let dep: Vec<f32> = self.splat.depth_map.download_f32(&self.dev)?.into_iter().map(|z| if z > 0.0 { z } else { f32::NAN }).collect();
         let (w, h) = (self.splat.config().width, self.splat.config().height);
         let hw = (w * h) as usize;
         Ok((0..indices.len())

@@ -9,8 +9,8 @@
 //   vis    = D valid ∧ z_j > 1e-4 ∧ grid ∈ [−1, 1]²   [∧ |z_j − D_j(u, v)| ≤ 1% z_j]
 // and for j = b the identity grid with vis = 1.
 //
-// Cameras come from a table (one row of CAM_FLOATS floats per camera: world-to-camera
-// rotation R row-major, translation t, fx, fy, width, height of the render) indexed by
+// Cameras come from the rasteriser's table (kernels/src/splat camera_row: rows
+// [R₀ t₀ R₁ t₁ R₂ t₂] at 0..12, fx, fy at 16, 17, render width, height at 20, 21) indexed by
 // the per-view index tensor, so a replayed graph renders a new schedule every iteration.
 // Invalid depth is encoded as a value ≤ 0 (the rasteriser's invalid marker), never NaN:
 // llvmpipe may compile with fast-math, where NaN tests are not reliable.
@@ -38,14 +38,14 @@ Cam camera(uint view) {
     uint base = views.v[view] * p.cam_floats;
     Cam c;
     // GLSL matrices are column-major: column k holds R[·][k].
-    c.r = mat3(cams.v[base + 0], cams.v[base + 3], cams.v[base + 6],
-               cams.v[base + 1], cams.v[base + 4], cams.v[base + 7],
-               cams.v[base + 2], cams.v[base + 5], cams.v[base + 8]);
-    c.t = vec3(cams.v[base + 9], cams.v[base + 10], cams.v[base + 11]);
-    c.fx = cams.v[base + 12];
-    c.fy = cams.v[base + 13];
-    c.w = cams.v[base + 14];
-    c.h = cams.v[base + 15];
+    c.r = mat3(cams.v[base + 0], cams.v[base + 4], cams.v[base + 8],
+               cams.v[base + 1], cams.v[base + 5], cams.v[base + 9],
+               cams.v[base + 2], cams.v[base + 6], cams.v[base + 10]);
+    c.t = vec3(cams.v[base + 3], cams.v[base + 7], cams.v[base + 11]);
+    c.fx = cams.v[base + 16];
+    c.fy = cams.v[base + 17];
+    c.w = cams.v[base + 20];
+    c.h = cams.v[base + 21];
     c.cx = (c.w - 1.0) * 0.5;
     c.cy = (c.h - 1.0) * 0.5;
     return c;

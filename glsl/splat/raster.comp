@@ -4,7 +4,8 @@
 // power = −½(a dx² + c dy²) − b dx dy (skip > 0), α = min(0.99, o·e^power), skip
 // α < 1/255, stop before T(1−α) < 1e-4, C += c α T. Outputs per pixel: colour +
 // background·T (planar [views, 3, H, W]), final T, last contributor, and expected
-// z-depth Σ zαT / (1−T), NaN where 1−T < 0.5 (invalid).
+// z-depth Σ zαT / (1−T), 0 where 1−T < 0.5 (invalid: valid depths exceed the 0.2 near
+// plane; not NaN, which fast-math compilers may fold away in the consumers' tests).
 #include "common.glsl"
 layout(local_size_x = 16, local_size_y = 16) in;
 layout(binding = 0) readonly buffer Ranges { uvec2 v[]; } ranges;
@@ -86,5 +87,5 @@ void main() {
     uint o = p.slot * hw + pix;
     final_t.v[o] = T;
     n_contrib.v[o] = last;
-    depth_out.v[o] = (1.0 - T) >= 0.5 ? D / (1.0 - T) : uintBitsToFloat(0x7fc00000u);
+    depth_out.v[o] = (1.0 - T) >= 0.5 ? D / (1.0 - T) : 0.0;
 }

@@ -4,9 +4,9 @@
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{groups_1d, DType, EngineError, Graph, Result, Tensor};
 
-/// Floats per camera-table row: world-to-camera rotation (row-major 3×3), translation,
-/// fx, fy, render width, render height.
-pub const CAM_FLOATS: usize = 16;
+/// Floats per camera-table row: the rasteriser's table ([`crate::splat::camera_row`]),
+/// so one camera tensor serves the renderer and the correspondences.
+pub const CAM_FLOATS: usize = crate::splat::CAMERA_STRIDE;
 
 /// A pinhole camera as the GPU camera table stores it. The principal point is the image
 /// centre in the rasteriser's convention, cx = (W−1)/2, cy = (H−1)/2.
@@ -27,28 +27,11 @@ pub struct CameraRow {
 }
 
 impl CameraRow {
-    /// The table row.
+    /// The table row ([`crate::splat::camera_row`]'s layout; the centre is −Rᵀt).
     pub fn to_floats(&self) -> [f32; CAM_FLOATS] {
-        let r = self.rotation;
-        let t = self.translation;
-        [
-            r[0][0],
-            r[0][1],
-            r[0][2],
-            r[1][0],
-            r[1][1],
-            r[1][2],
-            r[2][0],
-            r[2][1],
-            r[2][2],
-            t[0],
-            t[1],
-            t[2],
-            self.fx,
-            self.fy,
-            self.width,
-            self.height,
-        ]
+        let (r, t) = (self.rotation, self.translation);
+        let centre: [f32; 3] = std::array::from_fn(|k| -(r[0][k] * t[0] + r[1][k] * t[1] + r[2][k] * t[2]));
+        crate::splat::camera_row(r, t, centre, self.fx, self.fy, self.width as u32, self.height as u32)
     }
 }
 

@@ -301,5 +301,5 @@ fn shape_errors_name_the_tensor() {
     let depth = Tensor::new(d, "bad.depth", &[2, 5, 5], DType::F32).unwrap();
     let mut g = g;
     let e = c.record(&mut g, "gga.bad", &cams, &views, &depth, false).unwrap_err().to_string();
-    assert!(e.contains("bad.cams") && e.contains("[C, 16]"), "{e}");
+    assert!(e.contains("bad.cams") && e.contains("[C, 32]"), "{e}");
 }

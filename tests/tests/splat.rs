@@ -250,7 +250,8 @@ fn compare_aa(case: &str, s: &GaussianScene, cam: &Camera, img: &[f32], t: &[f32
     assert_nmse(&format!("{case}: final T"), t, &want.final_t, 1e-5);
     let (mut got_d, mut want_d, mut disagree) = (vec![], vec![], 0);
     for (g, w) in depth.iter().zip(&want.depth) {
-        match (g.is_nan(), w.is_nan()) {
+        // The device marks invalid depth with 0 (valid depths are beyond the near plane).
+        match (*g <= 0.0, w.is_nan()) {
             (false, false) => {
                 got_d.push(*g);
                 want_d.push(*w);

@@ -30,8 +30,11 @@ pub const TILE: usize = 16;
 const COUNT_PAD: usize = 64;
 
 /// A camera-table row: world-to-view rotation `r` (rows) and translation `t`
-/// (x_view = r x + t), camera centre, focal lengths in pixels at the render size, and
-/// tan(fov/2) (= W / 2fx, H / 2fy).
+/// (x_view = r x + t), camera centre, focal lengths in pixels at the render size,
+/// tan(fov/2) (= W / 2fx, H / 2fy) and the render size. Layout (floats): `0..12` the
+/// rows `[r₀ t₀ r₁ t₁ r₂ t₂]`, `12..15` centre, `16, 17` fx, fy, `18, 19` tan(fov/2),
+/// `20, 21` width, height; the rest is zero. The rasteriser and the geometry-guided
+/// correspondences (`kernels::gga`) read the same table.
 pub fn camera_row(r: [[f32; 3]; 3], t: [f32; 3], centre: [f32; 3], fx: f32, fy: f32, width: u32, height: u32) -> [f32; CAMERA_STRIDE] {
     let mut row = [0.0; CAMERA_STRIDE];
     for i in 0..3 {
@@ -43,6 +46,8 @@ pub fn camera_row(r: [[f32; 3]; 3], t: [f32; 3], centre: [f32; 3], fx: f32, fy: 
     row[17] = fy;
     row[18] = width as f32 / (2.0 * fx);
     row[19] = height as f32 / (2.0 * fy);
+    row[20] = width as f32;
+    row[21] = height as f32;
     row
 }
 
@@ -248,7 +253,8 @@ pub struct Splat {
     pub final_t: Tensor,
     /// Last contributor per pixel, u32 `[slots, H, W]`.
     pub n_contrib: Tensor,
-    /// Expected z-depth `[slots, H, W]`, NaN where 1 − T < 0.5.
+    /// Expected z-depth `[slots, H, W]`, 0 where 1 − T < 0.5 (invalid; valid depths are
+    /// > 0.2, the near plane). Not NaN: fast-math shader compilers may fold NaN tests.
     pub depth_map: Tensor,
     /// dL/dcolour per slot and Gaussian `[slots, n, 3]` (filled by the backward).
     pub d_rgb: Tensor,
