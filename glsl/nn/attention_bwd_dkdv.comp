@@ -7,6 +7,7 @@
 // come in subgroup tiles, lane c holding query c, read by broadcast. Queries with
 // lse = −∞ (every key masked) contribute nothing.
 // @variant f16: STORAGE_F16
+// @variant gga: ATTN_KV_GGA
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_EXT_control_flow_attributes : require

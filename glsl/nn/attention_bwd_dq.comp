@@ -6,6 +6,7 @@
 // attention_fwd.comp (one query per lane, keys in subgroup tiles from attention_kv.glsl).
 // Rows with lse = −∞ (every key masked) get dQ = 0.
 // @variant f16: STORAGE_F16
+// @variant gga: ATTN_KV_GGA
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_EXT_control_flow_attributes : require

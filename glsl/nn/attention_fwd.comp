@@ -24,6 +24,7 @@
 // so TQ shrinks at larger head dims (kernels/src/attention.rs). Next: the same for the
 // backward kernels, then a shared-memory / cooperative-matrix variant for real GPUs.
 // @variant f16: STORAGE_F16
+// @variant gga: ATTN_KV_GGA
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_EXT_control_flow_attributes : require

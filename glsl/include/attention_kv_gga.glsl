@@ -1,0 +1,134 @@
+// Key/value side of the geometry-guided attention (SPEC.md §5): the `gga` variant of the
+// flash-attention kernels (glsl/nn/attention_*.comp), included by attention_kv.glsl when
+// ATTN_KV_GGA is defined. It provides the same interface as the plain side (AttnKey,
+// attn_key, attn_k, attn_v, attn_store_dk, attn_store_dv, the push block `p` with `nk`),
+// so the kernels themselves do not change.
+//
+// ## Semantics
+// N views (the kernels' batch index b is the reference view), `heads` heads, nq = res²
+// tokens per view (token t = y·res + x). K, V, dK, dV: (N, heads, nq, HEAD_DIM) f32, i.e.
+// view j's (res, res, HEAD_DIM) map of each head. Grid: f32 (N, N, res, res, 2), the
+// align-corners normalised (gx, gy) ∈ [−1, 1]² position in view j of view b's token t;
+// visibility: f32 (N, N, res, res), a key is visible iff the entry is > 0.5.
+// View b sees nk = N·nq keys, j-major: key index kj = j·nq + t is the key of source view
+// j sampled at grid[b][j][t]:
+//   sx = clamp((gx + 1)/2 · (res − 1), 0, res − 1), x0 = floor(sx), x1 = min(x0 + 1, res − 1),
+//   lx = sx − x0 (y likewise), weights (1−lx)(1−ly), lx(1−ly), (1−lx)ly, lx·ly,
+// i.e. the 4 neighbours clamped to the token grid (for in-range grids this is exactly
+// PyTorch's grid_sample(align_corners=True); the clamp only keeps out-of-range grids
+// addressable). A key is masked (logit ATTN_NEG, exactly like a −∞ bias) where
+// visible[b][j][t] ≤ 0.5. The own view j = b is read directly: key (b, t) is token t of
+// K_b itself and always visible, grid[b][b] and visible[b][b] are not read (the producer,
+// kernels/src/gga.rs, writes the identity and 1 there; reading them would only add the
+// rounding of the identity grid).
+//
+// ## Gradients
+// Each key lane of the key-side backward owns key (j, t) of view b; it computes dK'/dV' of
+// that sampled key as the plain kernel does and scatters them with the same 4 bilinear
+// weights into dK_j / dV_j with float atomics (several keys of one view and every
+// reference view touch one source texel), so dK/dV must be zeroed first (the Rust op
+// does it). Masked keys and zero-weight taps add nothing. Needs
+// shaderBufferFloat32AtomicAdd; the summation order varies between runs, so dK/dV are
+// reproducible only to rounding. f32 storage only (f16 would need an f32 accumulation
+// buffer for the atomics).
+#ifndef DSTYLE_ATTENTION_KV_GGA_GLSL
+#define DSTYLE_ATTENTION_KV_GGA_GLSL
+
+#ifdef STORAGE_F16
+#error "the gga variant is f32 only"
+#endif
+#ifdef ATTN_KV_GRAD
+#extension GL_EXT_shader_atomic_float : require
+#endif
+
+layout(push_constant) uniform Push {
+    ATTN_PUSH_FIELDS
+    uint nk;    // keys per (view, head) = views · nq
+    uint views; // N
+    uint res;   // tokens per side (nq = res²)
+} p;
+
+layout(binding = 16) readonly buffer K { float v[]; } k;
+layout(binding = 17) readonly buffer V { float v[]; } v;
+layout(binding = 18) readonly buffer Grid { float v[]; } grid;
+layout(binding = 19) readonly buffer Vis { float v[]; } vis;
+#ifdef ATTN_KV_GRAD
+layout(binding = 20) buffer DK { float v[]; } dk;
+layout(binding = 21) buffer DV { float v[]; } dv;
+#endif
+
+// One resolved key: the element offsets of its 4 bilinear taps in K / V / dK / dV (rows
+// of the source view's map of this head) and their weights.
+struct AttnKey {
+    uint r00, r01, r10, r11; // taps (x0,y0), (x1,y0), (x0,y1), (x1,y1)
+    vec4 w;                  // their weights
+    bool in_range;           // kj < nk
+    bool masked;             // out of range or invisible
+    float bias;              // always 0 (masking is the flag above)
+};
+
+AttnKey attn_key(uint b, uint h, uint heads, uint kj) {
+    AttnKey key;
+    uint nq = p.res * p.res;
+    key.in_range = kj < p.nk;
+    uint jj = key.in_range ? kj : 0u;
+    uint src = jj / nq, t = jj % nq;
+    uint base = (src * heads + h) * nq;
+    key.bias = 0.0;
+    if (src == b) {
+        key.r00 = (base + t) * HEAD_DIM;
+        key.r01 = key.r00;
+        key.r10 = key.r00;
+        key.r11 = key.r00;
+        key.w = vec4(1.0, 0.0, 0.0, 0.0);
+        key.masked = !key.in_range;
+        return key;
+    }
+    uint gi = (b * p.views + src) * nq + t;
+    bool visible = vis.v[gi] > 0.5;
+    // Invisible entries may hold anything (NaN included): sample a valid texel instead.
+    vec2 g = visible ? vec2(grid.v[2u * gi], grid.v[2u * gi + 1u]) : vec2(-1.0);
+    float rm1 = float(p.res - 1u);
+    float sx = clamp((g.x + 1.0) * 0.5 * rm1, 0.0, rm1);
+    float sy = clamp((g.y + 1.0) * 0.5 * rm1, 0.0, rm1);
+    float fx = floor(sx), fy = floor(sy);
+    uint x0 = uint(fx), y0 = uint(fy);
+    uint x1 = min(x0 + 1u, p.res - 1u), y1 = min(y0 + 1u, p.res - 1u);
+    float lx = sx - fx, ly = sy - fy;
+    key.r00 = (base + y0 * p.res + x0) * HEAD_DIM;
+    key.r01 = (base + y0 * p.res + x1) * HEAD_DIM;
+    key.r10 = (base + y1 * p.res + x0) * HEAD_DIM;
+    key.r11 = (base + y1 * p.res + x1) * HEAD_DIM;
+    key.w = vec4((1.0 - lx) * (1.0 - ly), lx * (1.0 - ly), (1.0 - lx) * ly, lx * ly);
+    key.masked = !key.in_range || !visible;
+    return key;
+}
+
+// The sampled key / value element: the bilinear blend of the 4 taps (computed on the fly,
+// never stored). Masked keys read valid texels; their values never count.
+float attn_k(AttnKey key, uint d) {
+    return key.w.x * k.v[key.r00 + d] + key.w.y * k.v[key.r01 + d] + key.w.z * k.v[key.r10 + d] + key.w.w * k.v[key.r11 + d];
+}
+float attn_v(AttnKey key, uint d) {
+    return key.w.x * v.v[key.r00 + d] + key.w.y * v.v[key.r01 + d] + key.w.z * v.v[key.r10 + d] + key.w.w * v.v[key.r11 + d];
+}
+
+#ifdef ATTN_KV_GRAD
+// Scatters the gradient of this sampled key's element into the source view's taps.
+void attn_store_dk(AttnKey key, uint d, float g) {
+    if (key.masked) return;
+    if (key.w.x != 0.0) atomicAdd(dk.v[key.r00 + d], key.w.x * g);
+    if (key.w.y != 0.0) atomicAdd(dk.v[key.r01 + d], key.w.y * g);
+    if (key.w.z != 0.0) atomicAdd(dk.v[key.r10 + d], key.w.z * g);
+    if (key.w.w != 0.0) atomicAdd(dk.v[key.r11 + d], key.w.w * g);
+}
+void attn_store_dv(AttnKey key, uint d, float g) {
+    if (key.masked) return;
+    if (key.w.x != 0.0) atomicAdd(dv.v[key.r00 + d], key.w.x * g);
+    if (key.w.y != 0.0) atomicAdd(dv.v[key.r01 + d], key.w.y * g);
+    if (key.w.z != 0.0) atomicAdd(dv.v[key.r10 + d], key.w.z * g);
+    if (key.w.w != 0.0) atomicAdd(dv.v[key.r11 + d], key.w.w * g);
+}
+#endif
+
+#endif

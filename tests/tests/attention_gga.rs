@@ -1,0 +1,480 @@
+//! Geometry-guided flash attention (`dstyle_kernels::attention_gga`, SPEC.md §5), forward
+//! and backward, against an explicit materialised CPU reference written from the math in
+//! f64 (warped K'/V' built by bilinear sampling, masked softmax, the gradient of every
+//! warped key scattered back through the bilinear weights), against the plain flash
+//! attention where no other view is visible, and against finite differences.
+// The references index rows and head_dim elements explicitly, as the formulas do.
+#![allow(clippy::needless_range_loop)]
+use dstyle_engine::{DType, Graph, Tensor};
+use dstyle_kernels::attention::{Attention, AttentionGrads};
+use dstyle_kernels::attention_gga::GgaAttention;
+use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, input, Guarded, Rng};
+
+// ---------------------------------------------------------------- CPU reference (f64)
+
+/// The inputs of one case: Q, K, V, dO `[N, h, nq, d]`, grid `[N, N, res, res, 2]`,
+/// visibility `[N, N, res, res]`.
+#[derive(Clone)]
+struct Inputs {
+    q: Vec<f32>,
+    k: Vec<f32>,
+    v: Vec<f32>,
+    dout: Vec<f32>,
+    grid: Vec<f32>,
+    vis: Vec<f32>,
+}
+
+/// The 4 bilinear taps (token of the source view, weight) of key (j, t) of view b, or
+/// `None` where it is masked. The own view is token t itself, always visible.
+fn taps(a: &GgaAttention, x: &Inputs, b: usize, j: usize, t: usize) -> Option<[(usize, f64); 4]> {
+    if j == b {
+        return Some([(t, 1.0), (t, 0.0), (t, 0.0), (t, 0.0)]);
+    }
+    let (n, res) = (a.views, a.res);
+    let gi = (b * n + j) * res * res + t;
+    if x.vis[gi] <= 0.5 {
+        return None;
+    }
+    let rm1 = (res - 1) as f64;
+    let coord = |g: f32| ((g as f64 + 1.0) * 0.5 * rm1).clamp(0.0, rm1);
+    let (sx, sy) = (coord(x.grid[2 * gi]), coord(x.grid[2 * gi + 1]));
+    let (x0, y0) = (sx.floor() as usize, sy.floor() as usize);
+    let (x1, y1) = ((x0 + 1).min(res - 1), (y0 + 1).min(res - 1));
+    let (lx, ly) = (sx - x0 as f64, sy - y0 as f64);
+    Some([
+        (y0 * res + x0, (1.0 - lx) * (1.0 - ly)),
+        (y0 * res + x1, lx * (1.0 - ly)),
+        (y1 * res + x0, (1.0 - lx) * ly),
+        (y1 * res + x1, lx * ly),
+    ])
+}
+
+/// Row `tok` of view `view`, head `h` of a `[N, heads, nq, d]` tensor.
+fn row<'a>(a: &GgaAttention, t: &'a [f32], view: usize, h: usize, tok: usize) -> &'a [f32] {
+    let d = a.head_dim;
+    &t[((view * a.heads + h) * a.nq() + tok) * d..][..d]
+}
+
+/// The materialised keys of view b, head h: K' and V' `[N·nq][d]` and the taps of each
+/// key (`None`: masked).
+struct Warped {
+    k: Vec<Vec<f64>>,
+    v: Vec<Vec<f64>>,
+    taps: Vec<Option<[(usize, f64); 4]>>,
+}
+
+fn warp(a: &GgaAttention, x: &Inputs, b: usize, h: usize) -> Warped {
+    let (d, nq) = (a.head_dim, a.nq());
+    let mut w = Warped { k: vec![], v: vec![], taps: vec![] };
+    for j in 0..a.views {
+        for t in 0..nq {
+            let tp = taps(a, x, b, j, t);
+            let mut kr = vec![0.0; d];
+            let mut vr = vec![0.0; d];
+            for &(tok, wt) in tp.iter().flatten() {
+                for e in 0..d {
+                    kr[e] += wt * row(a, &x.k, j, h, tok)[e] as f64;
+                    vr[e] += wt * row(a, &x.v, j, h, tok)[e] as f64;
+                }
+            }
+            w.k.push(kr);
+            w.v.push(vr);
+            w.taps.push(tp);
+        }
+    }
+    w
+}
+
+/// Row i of P over the warped keys (0 where masked) and its logsumexp.
+fn probs(a: &GgaAttention, x: &Inputs, w: &Warped, b: usize, h: usize, i: usize) -> (Vec<f64>, f64) {
+    let qr = row(a, &x.q, b, h, i);
+    let s: Vec<Option<f64>> = (0..a.nk())
+        .map(|kj| w.taps[kj].map(|_| a.scale as f64 * qr.iter().zip(&w.k[kj]).map(|(&q, k)| q as f64 * k).sum::<f64>()))
+        .collect();
+    let m = s.iter().flatten().fold(f64::NEG_INFINITY, |m, &v| m.max(v));
+    let l: f64 = s.iter().flatten().map(|v| (v - m).exp()).sum();
+    let lse = m + l.ln();
+    (s.iter().map(|v| v.map_or(0.0, |v| (v - lse).exp())).collect(), lse)
+}
+
+struct Reference {
+    o: Vec<f64>,
+    lse: Vec<f64>,
+    dq: Vec<f64>,
+    dk: Vec<f64>,
+    dv: Vec<f64>,
+}
+
+/// O, LSE and the gradients of L = Σ O ∘ dO, from the definitions.
+fn reference(a: &GgaAttention, x: &Inputs) -> Reference {
+    let (d, nq) = (a.head_dim, a.nq());
+    let len = x.q.len();
+    let mut r = Reference { o: vec![0.0; len], lse: vec![0.0; len / d], dq: vec![0.0; len], dk: vec![0.0; len], dv: vec![0.0; len] };
+    let sc = a.scale as f64;
+    for b in 0..a.views {
+        for h in 0..a.heads {
+            let w = warp(a, x, b, h);
+            let mut dkw = vec![vec![0.0; d]; a.nk()];
+            let mut dvw = vec![vec![0.0; d]; a.nk()];
+            for i in 0..nq {
+                let ri = (b * a.heads + h) * nq + i;
+                let (p, lse) = probs(a, x, &w, b, h, i);
+                r.lse[ri] = lse;
+                let dor = row(a, &x.dout, b, h, i);
+                let qr = row(a, &x.q, b, h, i);
+                let dp: Vec<f64> = w.v.iter().map(|vr| vr.iter().zip(dor).map(|(v, &g)| v * g as f64).sum()).collect();
+                let delta: f64 = p.iter().zip(&dp).map(|(p, dp)| p * dp).sum();
+                for kj in 0..a.nk() {
+                    if p[kj] == 0.0 {
+                        continue;
+                    }
+                    let ds = p[kj] * (dp[kj] - delta);
+                    for e in 0..d {
+                        r.o[ri * d + e] += p[kj] * w.v[kj][e];
+                        r.dq[ri * d + e] += sc * ds * w.k[kj][e];
+                        dkw[kj][e] += sc * ds * qr[e] as f64;
+                        dvw[kj][e] += p[kj] * dor[e] as f64;
+                    }
+                }
+            }
+            // Scatter the warped keys' gradients into their source views' tokens.
+            for kj in 0..a.nk() {
+                let j = kj / nq;
+                for &(tok, wt) in w.taps[kj].iter().flatten() {
+                    let base = ((j * a.heads + h) * nq + tok) * d;
+                    for e in 0..d {
+                        r.dk[base + e] += wt * dkw[kj][e];
+                        r.dv[base + e] += wt * dvw[kj][e];
+                    }
+                }
+            }
+        }
+    }
+    r
+}
+
+// ---------------------------------------------------------------- inputs
+
+/// The identity grid entry of token t (what the producer writes for grid[b][b]).
+fn identity(res: usize, t: usize) -> [f32; 2] {
+    let c = |i: usize| if res > 1 { 2.0 * i as f32 / (res - 1) as f32 - 1.0 } else { 0.0 };
+    [c(t % res), c(t / res)]
+}
+
+#[derive(Clone, Copy, Debug)]
+enum Geometry {
+    /// Every other view invisible; the grid there holds NaN (it must never be read).
+    Disjoint,
+    /// Every view visible everywhere, uniform random fractional grids.
+    AllVisible,
+    /// Random visibility (p = 0.6) on random grids, and the first `res` pixels of every
+    /// view b invisible in every other view (only the key (b, p) remains there).
+    Partial,
+    /// Visible grids within 0.03 of the border, exact ±1 and corners among them.
+    Border,
+}
+
+fn inputs(a: &GgaAttention, geom: Geometry, seed: u64) -> Inputs {
+    let mut r = Rng::new(seed);
+    let len = a.views * a.heads * a.nq() * a.head_dim;
+    let mut n = |len: usize| (0..len).map(|_| r.normal()).collect::<Vec<f32>>();
+    let (q, k, v, dout) = (n(len), n(len), n(len), n(len));
+    let (nv, nq) = (a.views, a.nq());
+    let mut grid = vec![0.0f32; nv * nv * nq * 2];
+    let mut vis = vec![0.0f32; nv * nv * nq];
+    for b in 0..nv {
+        for j in 0..nv {
+            for t in 0..nq {
+                let gi = (b * nv + j) * nq + t;
+                let (g, seen) = if b == j {
+                    (identity(a.res, t), true)
+                } else {
+                    match geom {
+                        Geometry::Disjoint => ([f32::NAN, f32::NAN], false),
+                        Geometry::AllVisible => ([r.uniform(-1.0, 1.0), r.uniform(-1.0, 1.0)], true),
+                        Geometry::Partial => {
+                            let g = [r.uniform(-1.0, 1.0), r.uniform(-1.0, 1.0)];
+                            (g, t >= a.res && r.uniform(0.0, 1.0) < 0.6)
+                        }
+                        Geometry::Border => {
+                            let mut edge = || match r.next_u64() % 4 {
+                                0 => 1.0,
+                                1 => -1.0,
+                                2 => 1.0 - r.uniform(0.0, 0.03),
+                                _ => -1.0 + r.uniform(0.0, 0.03),
+                            };
+                            let (e, f) = (edge(), edge());
+                            let g = match t % 3 {
+                                0 => [e, f],                    // corner region
+                                1 => [e, r.uniform(-1.0, 1.0)], // left / right edge
+                                _ => [r.uniform(-1.0, 1.0), f], // top / bottom edge
+                            };
+                            (g, true)
+                        }
+                    }
+                };
+                grid[2 * gi] = g[0];
+                grid[2 * gi + 1] = g[1];
+                vis[gi] = if seen { 1.0 } else { 0.0 };
+            }
+        }
+    }
+    Inputs { q, k, v, dout, grid, vis }
+}
+
+// ---------------------------------------------------------------- GPU runs
+
+struct GpuOut {
+    o: Vec<f32>,
+    lse: Vec<f32>,
+    dq: Vec<f32>,
+    dk: Vec<f32>,
+    dv: Vec<f32>,
+}
+
+/// GGA forward and backward in one graph; every output is guarded and poisoned (dK and
+/// dV too: the op must zero them itself).
+fn run_gga(a: &GgaAttention, x: &Inputs, name: &str) -> GpuOut {
+    let dev = device();
+    let qs = a.qshape();
+    let f = DType::F32;
+    let q = input(&format!("{name}.q"), &qs, f, &x.q);
+    let k = input(&format!("{name}.k"), &qs, f, &x.k);
+    let v = input(&format!("{name}.v"), &qs, f, &x.v);
+    let dout = input(&format!("{name}.dout"), &qs, f, &x.dout);
+    let grid = input(&format!("{name}.grid"), &a.grid_shape(), f, &x.grid);
+    let vis = input(&format!("{name}.vis"), &a.visible_shape(), f, &x.vis);
+    let o = Guarded::new(&format!("{name}.o"), &qs, f);
+    let lse = Guarded::new(&format!("{name}.lse"), &a.row_shape(), f);
+    let delta = Guarded::new(&format!("{name}.delta"), &a.row_shape(), f);
+    let dq = Guarded::new(&format!("{name}.dq"), &qs, f);
+    let dk = Guarded::new(&format!("{name}.dk"), &qs, f);
+    let dv = Guarded::new(&format!("{name}.dv"), &qs, f);
+    let mut g = Graph::new(dev, name);
+    a.forward(&mut g, &format!("{name}.fwd"), &q, &k, &v, &grid, &vis, &o.t, &lse.t).unwrap();
+    let grads = AttentionGrads { dout: &dout, delta: &delta.t, dq: &dq.t, dk: &dk.t, dv: &dv.t };
+    a.backward(&mut g, &format!("{name}.bwd"), &q, &k, &v, &grid, &vis, &o.t, &lse.t, grads).unwrap();
+    g.build().unwrap().run().unwrap();
+    delta.check_guards();
+    GpuOut { o: o.get(), lse: lse.get(), dq: dq.get(), dk: dk.get(), dv: dv.get() }
+}
+
+/// The plain flash attention with batch = N on the same Q, K, V (each view attends to
+/// its own tokens only).
+fn run_plain(a: &GgaAttention, x: &Inputs, name: &str) -> GpuOut {
+    let dev = device();
+    let pa = Attention::new(a.views, a.heads, a.nq(), a.nq(), a.head_dim);
+    let qs = a.qshape();
+    let f = DType::F32;
+    let q = input(&format!("{name}.q"), &qs, f, &x.q);
+    let k = input(&format!("{name}.k"), &qs, f, &x.k);
+    let v = input(&format!("{name}.v"), &qs, f, &x.v);
+    let dout = input(&format!("{name}.dout"), &qs, f, &x.dout);
+    let t = |n: &str, s: &[usize]| Tensor::new(dev, &format!("{name}.{n}"), s, f).unwrap();
+    let (o, lse, delta, dq, dk, dv) =
+        (t("o", &qs), t("lse", &pa.row_shape()), t("delta", &pa.row_shape()), t("dq", &qs), t("dk", &qs), t("dv", &qs));
+    let mut g = Graph::new(dev, name);
+    pa.forward(&mut g, &format!("{name}.fwd"), &q, &k, &v, None, &o, &lse).unwrap();
+    let grads = AttentionGrads { dout: &dout, delta: &delta, dq: &dq, dk: &dk, dv: &dv };
+    pa.backward(&mut g, &format!("{name}.bwd"), &q, &k, &v, None, &o, &lse, grads).unwrap();
+    g.build().unwrap().run().unwrap();
+    let get = |t: &Tensor| t.download_f32(dev).unwrap();
+    GpuOut { o: get(&o), lse: get(&lse), dq: get(&dq), dk: get(&dk), dv: get(&dv) }
+}
+
+fn check_lse(case: &str, got: &[f32], want: &[f64]) {
+    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
+        assert!((g as f64 - w).abs() <= 1e-4 * w.abs().max(1.0), "{case}: lse[{i}] = {g}, want {w}");
+    }
+}
+
+/// NMSE tolerance against the f64 reference. The GPU sums in f32 in another order (online
+/// softmax, fma, the 4-tap blend, atomics in any order for dK/dV), each output carrying a
+/// relative error of a few 1e-7 → NMSE ≲ 1e-12; 1e-9 leaves room for the long reductions
+/// of the backward without hiding a wrong term, tap or weight (NMSE ≳ 1e-4).
+const TOL: f64 = 1e-9;
+
+fn check_case(a: GgaAttention, geom: Geometry, seed: u64) -> (Inputs, GpuOut) {
+    let case = format!("{a:?} {geom:?}");
+    let x = inputs(&a, geom, seed);
+    let got = run_gga(&a, &x, &format!("gga.case{seed}"));
+    let want = reference(&a, &x);
+    assert_nmse(&format!("{case}: O"), &got.o, &want.o, TOL);
+    check_lse(&case, &got.lse, &want.lse);
+    assert_nmse(&format!("{case}: dQ"), &got.dq, &want.dq, TOL);
+    assert_nmse(&format!("{case}: dK"), &got.dk, &want.dk, TOL);
+    assert_nmse(&format!("{case}: dV"), &got.dv, &want.dv, TOL);
+    (x, got)
+}
+
+/// Same computation, same f32 arithmetic up to the key-tile order and the ×1 / ×0 of the
+/// own view's taps: the two kernels agree to a few ulps (NMSE ≲ 1e-13).
+fn check_equals_plain(case: &str, a: &GgaAttention, x: &Inputs, got: &GpuOut, seed: u64) {
+    let plain = run_plain(a, x, &format!("gga.plain{seed}"));
+    let t = 1e-11;
+    assert_nmse(&format!("{case} vs plain: O"), &got.o, &plain.o.iter().map(|&v| v as f64).collect::<Vec<_>>(), t);
+    check_lse(&format!("{case} vs plain"), &got.lse, &plain.lse.iter().map(|&v| v as f64).collect::<Vec<_>>());
+    for (what, g, p) in [("dQ", &got.dq, &plain.dq), ("dK", &got.dk, &plain.dk), ("dV", &got.dv, &plain.dv)] {
+        assert_nmse(&format!("{case} vs plain: {what}"), g, &p.iter().map(|&v| v as f64).collect::<Vec<_>>(), t);
+    }
+}
+
+// ---------------------------------------------------------------- tests
+
+/// Views that do not overlap at all (every other view invisible, NaN grids there): each
+/// view attends to its own tokens only, which is the plain attention with batch = N.
+/// res 5 gives 25 tokens per view, so key tiles of 8 straddle two views.
+#[test]
+fn disjoint_views_match_the_reference_and_plain_attention() {
+    for (a, seed) in [(GgaAttention::new(3, 2, 4, 8), 1), (GgaAttention::new(2, 2, 5, 40), 2)] {
+        let (x, got) = check_case(a, Geometry::Disjoint, seed);
+        check_equals_plain(&format!("{a:?} disjoint"), &a, &x, &got, seed);
+    }
+    assert_no_validation_errors();
+}
+
+/// One view: the keys are the view's own tokens, the plain self-attention.
+#[test]
+fn one_view_matches_plain_attention() {
+    for (a, seed) in [(GgaAttention::new(1, 2, 6, 40), 11), (GgaAttention::new(1, 3, 3, 8), 12)] {
+        let (x, got) = check_case(a, Geometry::AllVisible, seed);
+        check_equals_plain(&format!("{a:?} one view"), &a, &x, &got, seed);
+    }
+    assert_no_validation_errors();
+}
+
+/// Fully overlapping views: every key of every view visible at random fractional grid
+/// positions (4 taps each, dK/dV gathered from every reference view by atomics).
+#[test]
+fn fully_overlapping_views_with_fractional_grids() {
+    check_case(GgaAttention::new(4, 2, 4, 8), Geometry::AllVisible, 21);
+    check_case(GgaAttention::new(2, 1, 5, 40), Geometry::AllVisible, 22);
+    assert_no_validation_errors();
+}
+
+/// Random visibility, and key tokens (the first row of every view) whose other sources
+/// are all invisible: only the own view's key survives at those pixels.
+#[test]
+fn partial_visibility_and_tokens_seen_by_no_other_view() {
+    check_case(GgaAttention::new(3, 2, 5, 8), Geometry::Partial, 31);
+    check_case(GgaAttention::new(4, 1, 4, 40), Geometry::Partial, 32);
+    assert_no_validation_errors();
+}
+
+/// Visible grid positions within 0.03 of the border, exact ±1 and corners (x1 / y1
+/// clamped to the last token, zero-weight taps).
+#[test]
+fn grids_near_the_borders() {
+    check_case(GgaAttention::new(4, 1, 4, 40), Geometry::Border, 41);
+    check_case(GgaAttention::new(3, 2, 7, 8), Geometry::Border, 42);
+    assert_no_validation_errors();
+}
+
+/// The f64 reference backward agrees with central differences of the f64 reference
+/// forward for every input element of a tiny case (so the reference, scatter included,
+/// is right).
+#[test]
+fn reference_backward_matches_finite_differences() {
+    let a = GgaAttention::new(2, 1, 3, 3);
+    let x = inputs(&a, Geometry::Partial, 51);
+    let want = reference(&a, &x);
+    let loss = |y: &Inputs| -> f64 { reference(&a, y).o.iter().zip(&x.dout).map(|(o, &w)| o * w as f64).sum() };
+    let h = 1e-3f32;
+    for (ti, g) in [&want.dq, &want.dk, &want.dv].into_iter().enumerate() {
+        for e in 0..g.len() {
+            let bump = |delta: f32| {
+                let mut y = x.clone();
+                [&mut y.q, &mut y.k, &mut y.v][ti][e] += delta;
+                loss(&y)
+            };
+            let fd = (bump(h) - bump(-h)) / (2.0 * h as f64);
+            assert!((fd - g[e]).abs() <= 1e-4 + 1e-3 * g[e].abs(), "tensor {ti} element {e}: fd {fd} vs {}", g[e]);
+        }
+    }
+}
+
+/// The GPU backward agrees with central differences of the GPU forward of
+/// L = Σ w ∘ O (w = dO) for sampled elements of Q, K and V, on fractional grids with
+/// partial visibility. h = 1e-2 on N(0, 1) inputs: truncation (h²/6 · L‴ ≈ 1e-4) and the
+/// f32 rounding of L (≈ 1e-6 / 2h ≈ 5e-5) stay well under 2e-3 + 1%, while a wrong
+/// weight or a missing scatter is off by tens of percent.
+#[test]
+fn gpu_backward_matches_finite_differences_of_the_gpu_forward() {
+    let dev = device();
+    let a = GgaAttention::new(3, 1, 3, 8);
+    let x = inputs(&a, Geometry::AllVisible, 61);
+    let grads = run_gga(&a, &x, "gga.fd.grads");
+    let qs = a.qshape();
+    let f = DType::F32;
+    let q = input("gga.fd.q", &qs, f, &x.q);
+    let k = input("gga.fd.k", &qs, f, &x.k);
+    let v = input("gga.fd.v", &qs, f, &x.v);
+    let grid = input("gga.fd.grid", &a.grid_shape(), f, &x.grid);
+    let vis = input("gga.fd.vis", &a.visible_shape(), f, &x.vis);
+    let o = Guarded::new("gga.fd.o", &qs, f);
+    let lse = Guarded::new("gga.fd.lse", &a.row_shape(), f);
+    let mut g = Graph::new(dev, "gga.fd");
+    a.forward(&mut g, "gga.fd.fwd", &q, &k, &v, &grid, &vis, &o.t, &lse.t).unwrap();
+    let exec = g.build().unwrap();
+    let ins = [(&q, &x.q), (&k, &x.k), (&v, &x.v)];
+    let loss = |ti: usize, e: usize, delta: f32| -> f64 {
+        let mut vals = ins[ti].1.clone();
+        vals[e] += delta;
+        ins[ti].0.upload_f32(dev, &vals).unwrap();
+        exec.run().unwrap();
+        ins[ti].0.upload_f32(dev, ins[ti].1).unwrap();
+        o.get().iter().zip(&x.dout).map(|(&o, &w)| o as f64 * w as f64).sum()
+    };
+    let analytic = [&grads.dq, &grads.dk, &grads.dv];
+    let mut rng = Rng::new(62);
+    let h = 1e-2f32;
+    for ti in 0..3 {
+        for _ in 0..6 {
+            let e = (rng.next_u64() % ins[ti].1.len() as u64) as usize;
+            let fd = (loss(ti, e, h) - loss(ti, e, -h)) / (2.0 * h as f64);
+            let an = analytic[ti][e] as f64;
+            assert!(
+                (fd - an).abs() <= 2e-3 + 1e-2 * an.abs(),
+                "d{} [{e}]: finite difference {fd:.6} vs backward {an:.6}",
+                ["Q", "K", "V"][ti]
+            );
+        }
+    }
+    assert_no_validation_errors();
+}
+
+/// Shape and dtype errors name the tensor and both shapes; nothing is recorded.
+#[test]
+fn wrong_shapes_and_dtypes_are_errors_naming_the_tensor() {
+    let dev = device();
+    let a = GgaAttention::new(2, 2, 3, 8);
+    let t = |n: &str, s: &[usize], dt| Tensor::new(dev, n, s, dt).unwrap();
+    let qs = a.qshape();
+    let (q, k, v, o) = (t("err.q", &qs, DType::F32), t("err.k", &qs, DType::F32), t("err.v", &qs, DType::F32), t("err.o", &qs, DType::F32));
+    let lse = t("err.lse", &a.row_shape(), DType::F32);
+    let grid = t("err.grid", &a.grid_shape(), DType::F32);
+    let vis = t("err.vis", &a.visible_shape(), DType::F32);
+    let mut g = Graph::new(dev, "gga.errors");
+    let bad_grid = t("err.grid2", &[2, 2, 3, 3], DType::F32);
+    let e = a.forward(&mut g, "n", &q, &k, &v, &bad_grid, &vis, &o, &lse).unwrap_err().to_string();
+    assert!(e.contains("err.grid2") && e.contains("[2, 2, 3, 3, 2]") && e.contains("[2, 2, 3, 3]"), "{e}");
+    let bad_vis = t("err.vis2", &[2, 3, 3], DType::F32);
+    let e = a.forward(&mut g, "n", &q, &k, &v, &grid, &bad_vis, &o, &lse).unwrap_err().to_string();
+    assert!(e.contains("err.vis2"), "{e}");
+    let k16 = t("err.k16", &qs, DType::F16);
+    let e = a.forward(&mut g, "n", &q, &k16, &v, &grid, &vis, &o, &lse).unwrap_err().to_string();
+    assert!(e.contains("err.k16") && e.contains("f32"), "{e}");
+    let v_bad = t("err.v2", &[2, 2, 8, 8], DType::F32);
+    let e = a.forward(&mut g, "n", &q, &k, &v_bad, &grid, &vis, &o, &lse).unwrap_err().to_string();
+    assert!(e.contains("err.v2") && e.contains("[2, 2, 9, 8]"), "{e}");
+    let lse_bad = t("err.lse2", &[2, 2, 8], DType::F32);
+    let e = a.forward(&mut g, "n", &q, &k, &v, &grid, &vis, &o, &lse_bad).unwrap_err().to_string();
+    assert!(e.contains("err.lse2"), "{e}");
+    let delta = t("err.delta", &a.row_shape(), DType::F32);
+    let dk_bad = t("err.dk", &[2, 2, 18, 8], DType::F32);
+    let grads = AttentionGrads { dout: &o, delta: &delta, dq: &q, dk: &dk_bad, dv: &v };
+    let e = a.backward(&mut g, "n", &q, &k, &v, &grid, &vis, &o, &lse, grads).unwrap_err().to_string();
+    assert!(e.contains("err.dk") && e.contains("[2, 2, 18, 8]"), "{e}");
+    assert!(g.is_empty(), "failed ops add no node");
+    assert_no_validation_errors();
+}
