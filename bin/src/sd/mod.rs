@@ -5,6 +5,7 @@ pub mod clip;
 pub mod config;
 pub mod images;
 pub mod layers;
+pub mod ldm;
 pub mod probe;
 pub mod unet;
 pub mod vae;

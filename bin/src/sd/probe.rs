@@ -53,6 +53,42 @@ impl Sd15 {
 }
 
 impl Sd15 {
+    /// Loads a single-file LDM checkpoint (`model.diffusion_model.*`,
+    /// `first_stage_model.*`, `cond_stage_model.transformer.*`; fp32, fp16 or bf16),
+    /// with the configurations inferred from its tensor shapes and the SD1.5 values for
+    /// what shapes cannot tell (see [`super::ldm`]).
+    pub fn load_single_file(device: &Device, path: &Path, dtype: DType) -> Result<Sd15> {
+        Sd15::load_single_file_with(device, path, dtype, &super::ldm::LdmOptions::default())
+    }
+
+    /// [`Sd15::load_single_file`] with overrides for what the shapes cannot tell.
+    pub fn load_single_file_with(device: &Device, path: &Path, dtype: DType, opts: &super::ldm::LdmOptions) -> Result<Sd15> {
+        Ok(super::ldm::load_single_file(device, path, dtype, opts)?.0)
+    }
+
+    /// Loads either layout: a folder as a diffusers model, a file as a single-file LDM
+    /// checkpoint.
+    pub fn load(device: &Device, path: &Path, dtype: DType) -> Result<Sd15> {
+        Sd15::load_with(device, path, dtype, &super::ldm::LdmOptions::default())
+    }
+
+    /// [`Sd15::load`] with overrides for single files (ignored for diffusers folders,
+    /// whose `config.json` files say everything).
+    pub fn load_with(device: &Device, path: &Path, dtype: DType, opts: &super::ldm::LdmOptions) -> Result<Sd15> {
+        if path.is_dir() {
+            Sd15::load_diffusers(device, path, dtype)
+        } else if path.is_file() {
+            Sd15::load_single_file_with(device, path, dtype, opts)
+        } else {
+            Err(SdError::Config {
+                file: path.to_path_buf(),
+                reason: "no such file or folder (expected a diffusers folder or a single-file *.safetensors checkpoint)".into(),
+            })
+        }
+    }
+}
+
+impl Sd15 {
     /// The given architectures with generated weights ([`VarBuilder::random`]): the
     /// full-size SD1.5 layout with `Default` configs, or small models of its layout.
     pub fn random(device: &Device, dtype: DType, seed: u64, clip: ClipConfig, vae: VaeConfig, unet: UNetConfig) -> Result<Sd15> {

@@ -33,14 +33,18 @@ pub enum WeightError {
         tensor: String,
         /// The files searched, comma separated.
         files: String,
-        /// Names close to it, if any (", similar: ...").
+        /// The model's diffusers name when the file uses another layout, then names close
+        /// to it, if any.
         hint: String,
     },
     /// The tensor has another shape than the model expects.
-    #[error("tensor '{tensor}' in {file} has shape {got:?}, the model expects {expected:?}")]
+    #[error("tensor '{tensor}'{alias} in {file} has shape {got:?}, the model expects {expected:?}")]
     Shape {
         /// Full tensor name.
         tensor: String,
+        /// The model's diffusers name when the file uses another layout
+        /// (`" (the model's diffusers name '...')"`), else empty.
+        alias: String,
         /// The file it is in.
         file: PathBuf,
         /// Shape the model expects.

@@ -19,4 +19,4 @@ mod var;
 
 pub use error::WeightError;
 pub use file::{SafeFile, TensorMeta, WeightFiles};
-pub use var::VarBuilder;
+pub use var::{Rename, Renamed, VarBuilder};

@@ -4,6 +4,23 @@ use dstyle_engine::{DType, Device, Tensor};
 use safetensors::tensor::Dtype;
 use std::sync::Arc;
 
+/// The name a file gives a tensor the model asks for by its diffusers name (see [`Rename`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Renamed {
+    /// The tensor's name in the file.
+    pub name: String,
+    /// The file stores this `[out, in]` linear weight as a `[out, in, 1, 1]` 1×1-conv
+    /// weight (same bytes): accept that shape too.
+    pub conv1x1_as_linear: bool,
+}
+
+/// A renaming view: the model code always asks for diffusers names; a checkpoint in
+/// another layout (the single-file LDM layout, `crate::sd::ldm`) answers through this.
+pub trait Rename: std::fmt::Debug + Send + Sync {
+    /// The file's name for the diffusers name `name` (a full dotted path).
+    fn rename(&self, name: &str) -> Renamed;
+}
+
 /// A position in the weight tree: a prefix of dotted diffusers module names, the files,
 /// the device and the dtype tensors are uploaded as. Cheap to clone.
 #[derive(Debug, Clone)]
@@ -11,6 +28,8 @@ pub struct VarBuilder<'a> {
     files: &'a WeightFiles,
     /// `Some(seed)`: every tensor is generated (see [`VarBuilder::random`]).
     random: Option<u64>,
+    /// `Some`: the file uses other names than diffusers ([`VarBuilder::renamed`]).
+    rename: Option<Arc<dyn Rename>>,
     device: Device,
     dtype: DType,
     prefix: Arc<str>,
@@ -19,7 +38,31 @@ pub struct VarBuilder<'a> {
 impl<'a> VarBuilder<'a> {
     /// The root of `files`, uploading as `dtype` (F32, or F16 storage).
     pub fn new(files: &'a WeightFiles, device: &Device, dtype: DType) -> VarBuilder<'a> {
-        VarBuilder { files, random: None, device: device.clone(), dtype, prefix: "".into() }
+        VarBuilder { files, random: None, rename: None, device: device.clone(), dtype, prefix: "".into() }
+    }
+
+    /// The root of `files` whose tensors are named differently from diffusers: every
+    /// lookup goes through `rename` (paths, `contains`, errors), so the model code is the
+    /// same for every layout. Errors name the file's tensor and the diffusers name.
+    pub fn renamed(files: &'a WeightFiles, device: &Device, dtype: DType, rename: Arc<dyn Rename>) -> VarBuilder<'a> {
+        VarBuilder { files, random: None, rename: Some(rename), device: device.clone(), dtype, prefix: "".into() }
+    }
+
+    /// The file's name of the full diffusers path `full`.
+    fn file_name(&self, full: &str) -> Renamed {
+        match &self.rename {
+            Some(r) => r.rename(full),
+            None => Renamed { name: full.to_string(), conv1x1_as_linear: false },
+        }
+    }
+
+    /// `" (diffusers name '...')"` when renamed, else empty (for messages).
+    fn alias(&self, full: &str, file_name: &str) -> String {
+        if full == file_name {
+            String::new()
+        } else {
+            format!(" (the model's diffusers name '{full}')")
+        }
     }
 
     /// A builder that generates every tensor it is asked for, deterministically from
@@ -30,7 +73,7 @@ impl<'a> VarBuilder<'a> {
     pub fn random(device: &Device, dtype: DType, seed: u64) -> VarBuilder<'static> {
         static EMPTY: std::sync::OnceLock<WeightFiles> = std::sync::OnceLock::new();
         let files = EMPTY.get_or_init(|| WeightFiles::open(&[]).expect("an empty weight set"));
-        VarBuilder { files, random: Some(seed), device: device.clone(), dtype, prefix: "".into() }
+        VarBuilder { files, random: Some(seed), rename: None, device: device.clone(), dtype, prefix: "".into() }
     }
 
     fn generate(&self, full: &str, shape: &[usize], seed: u64) -> Vec<f32> {
@@ -84,17 +127,26 @@ impl<'a> VarBuilder<'a> {
     /// Whether `name` exists below this position (for legacy names handled at the leaf,
     /// e.g. `to_q` vs `query`).
     pub fn contains(&self, name: &str) -> bool {
-        self.random.is_none() && self.files.contains(&self.path(name))
+        self.random.is_none() && self.files.contains(&self.file_name(&self.path(name)).name)
     }
 
     fn lookup(&self, name: &str, shape: &[usize]) -> Result<(String, &'a super::SafeFile, &'a TensorMeta), WeightError> {
-        let full = self.path(name);
+        let model = self.path(name);
+        let renamed = self.file_name(&model);
+        let full = renamed.name;
+        let alias = self.alias(&model, &full);
         let Some((file, meta)) = self.files.find(&full) else {
-            return Err(WeightError::Missing { hint: self.hint(&full), files: self.files.describe(), tensor: full });
+            return Err(WeightError::Missing { hint: format!("{alias}{}", self.hint(&full)), files: self.files.describe(), tensor: full });
         };
-        if meta.shape != shape {
+        let conv_ok = renamed.conv1x1_as_linear
+            && shape.len() == 2
+            && meta.shape.len() == 4
+            && meta.shape[..2] == *shape
+            && meta.shape[2..] == [1, 1];
+        if meta.shape != shape && !conv_ok {
             return Err(WeightError::Shape {
                 tensor: full,
+                alias,
                 file: file.path().to_path_buf(),
                 expected: shape.to_vec(),
                 got: meta.shape.clone(),
