@@ -6,6 +6,7 @@ use super::Result;
 use crate::weights::VarBuilder;
 use dstyle_engine::{DType, Graph, Tensor};
 use dstyle_kernels::attention::{Attention, AttentionGrads};
+use dstyle_kernels::attention_gga::GgaAttention;
 use dstyle_kernels::core::{self, copy_strided, Strided4};
 use dstyle_kernels::core::{binary, BinaryOp, Broadcast};
 use dstyle_kernels::embed::{clamp, clamp_backward};
@@ -388,6 +389,42 @@ impl Net<'_> {
                 let dv = Tensor::transient(&dev, &format!("{nm}.dv"), v.shape(), dt);
                 let gr = AttentionGrads { dout: &dout, delta: &delta, dq: &dq, dk: &dk, dv: &dv };
                 att.backward(g, &format!("{nm}.backward"), &q, &k, &v, None, &o2, &lse, gr)?;
+                grads.accumulate(g, &format!("{nm}.dq.sum"), &q, dq)?;
+                grads.accumulate(g, &format!("{nm}.dk.sum"), &k, dk)?;
+                grads.accumulate(g, &format!("{nm}.dv.sum"), &v, dv)
+            });
+        }
+        Ok(o)
+    }
+
+    /// Geometry-guided attention (SPEC.md §5) of N views on `[N, H, res², D]` f32
+    /// tensors: view b attends to every view's K/V bilinearly sampled at `grid`
+    /// (`[N, N, res, res, 2]`), keys masked where `visible` (`[N, N, res, res]`) is 0; see
+    /// [`GgaAttention`]. Fused flash kernels (warped K/V never stored); the backward
+    /// recomputes probabilities from the saved logsumexp and scatters dK/dV through the
+    /// bilinear weights. The grid and visibility get no gradient (frozen geometry). f32
+    /// activations only (the dK/dV scatter accumulates with f32 atomics).
+    pub fn gga_attention(&mut self, name: &str, q: &Tensor, k: &Tensor, v: &Tensor, grid: &Tensor, visible: &Tensor) -> Result<Tensor> {
+        let [n, h, d] = [q.shape()[0], q.shape()[1], q.shape()[3]];
+        // res from the grid; a Q of another token count is then a shape error naming Q.
+        let res = grid.shape().get(2).copied().unwrap_or(0);
+        let att = GgaAttention::new(n, h, res, d);
+        let o = self.tensor(name, q.shape());
+        let lse = self.tensor_f32(&format!("{name}.lse"), &att.row_shape());
+        att.forward(self.g, name, q, k, v, grid, visible, &o, &lse)?;
+        if self.differentiate {
+            let (q, k, v, grid, vis, o2, nm) =
+                (q.clone(), k.clone(), v.clone(), grid.clone(), visible.clone(), o.clone(), name.to_string());
+            self.tape.push(name, move |g, grads| {
+                let Some(dout) = grads.get(&o2) else { return Ok(()) };
+                let dev = g.device().clone();
+                let dt = dout.dtype();
+                let delta = Tensor::transient(&dev, &format!("{nm}.delta"), &att.row_shape(), DType::F32);
+                let dq = Tensor::transient(&dev, &format!("{nm}.dq"), q.shape(), dt);
+                let dk = Tensor::transient(&dev, &format!("{nm}.dk"), k.shape(), dt);
+                let dv = Tensor::transient(&dev, &format!("{nm}.dv"), v.shape(), dt);
+                let gr = AttentionGrads { dout: &dout, delta: &delta, dq: &dq, dk: &dk, dv: &dv };
+                att.backward(g, &format!("{nm}.backward"), &q, &k, &v, &grid, &vis, &o2, &lse, gr)?;
                 grads.accumulate(g, &format!("{nm}.dq.sum"), &q, dq)?;
                 grads.accumulate(g, &format!("{nm}.dk.sum"), &k, dk)?;
                 grads.accumulate(g, &format!("{nm}.dv.sum"), &v, dv)
