@@ -193,7 +193,7 @@ fn clip_keys_without_text_model_load_the_same() {
     rewrite(&ldm_file(), &f, |n, s| {
         Some((n.replace("cond_stage_model.transformer.text_model.", "cond_stage_model.transformer."), s.to_vec()))
     });
-    let files = WeightFiles::open(&[f.clone()]).unwrap();
+    let files = WeightFiles::open(std::slice::from_ref(&f)).unwrap();
     assert_eq!(infer_configs(&files, &f, &opts()).unwrap().clip_root, "cond_stage_model.transformer");
     let a = Sd15::load_with(d, &ldm_file(), DType::F32, &opts()).unwrap();
     let b = Sd15::load_with(d, &f, DType::F32, &opts()).unwrap();
@@ -281,4 +281,71 @@ fn truncated_files_in_either_layout_are_errors_naming_the_file() {
     std::fs::write(&u, &bytes[..bytes.len() - 100]).unwrap();
     let e = load_err(&dir);
     assert!(e.contains("unet/diffusion_pytorch_model.safetensors") && e.contains("truncated"), "{e}");
+}
+
+// ---- Model lookup for the CLI (sd/locate.rs), on temp folders.
+
+/// A fake diffusers folder (`config.json` and a `.safetensors` in each part; contents
+/// are not read by the lookup), or only `parts` of it.
+fn fake_model(dir: &Path, parts: &[&str]) {
+    for p in parts {
+        std::fs::create_dir_all(dir.join(p)).unwrap();
+        std::fs::write(dir.join(p).join("config.json"), "{}").unwrap();
+        std::fs::write(dir.join(p).join("diffusion_pytorch_model.safetensors"), "").unwrap();
+    }
+}
+
+const ALL: [&str; 3] = ["unet", "vae", "text_encoder"];
+
+#[test]
+fn locate_prefers_explicit_then_hub_cache_refs_main() {
+    use dstyle_vk::sd::locate::{hub_cache_dirs, locate_sd15_in};
+    let root = tmp("locate");
+    // Explicit paths: a file, a diffusers folder, a hub repo folder; bad ones are errors.
+    assert_eq!(locate_sd15_in(Some(&ldm_file()), &[]).unwrap(), ldm_file());
+    assert_eq!(locate_sd15_in(Some(&diffusers_dir()), &[]).unwrap(), diffusers_dir());
+    let e = locate_sd15_in(Some(&root.join("none")), &[]).unwrap_err().to_string();
+    assert!(e.contains("none") && e.contains("no such file"), "{e}");
+    let e = locate_sd15_in(Some(&root), &[]).unwrap_err().to_string();
+    assert!(e.contains(root.to_str().unwrap()) && e.contains("unet/"), "{e}");
+
+    // Hub cache: refs/main's snapshot wins over other complete ones.
+    let cache = root.join("hub");
+    let repo = cache.join("models--stable-diffusion-v1-5--stable-diffusion-v1-5");
+    fake_model(&repo.join("snapshots").join("aaa"), &ALL);
+    fake_model(&repo.join("snapshots").join("ccc"), &ALL);
+    std::fs::create_dir_all(repo.join("refs")).unwrap();
+    std::fs::write(repo.join("refs").join("main"), "ccc\n").unwrap();
+    let other = root.join("empty-cache");
+    assert_eq!(locate_sd15_in(None, &[other.clone(), cache.clone()]).unwrap(), repo.join("snapshots").join("ccc"));
+    assert_eq!(locate_sd15_in(Some(&repo), &[]).unwrap(), repo.join("snapshots").join("ccc"));
+    // An incomplete refs/main snapshot (no vae/) falls back to a complete one.
+    std::fs::write(repo.join("refs").join("main"), "ddd").unwrap();
+    fake_model(&repo.join("snapshots").join("ddd"), &["unet", "text_encoder"]);
+    assert_eq!(locate_sd15_in(None, std::slice::from_ref(&cache)).unwrap(), repo.join("snapshots").join("aaa"));
+    // The runwayml repository with only the single-file checkpoint.
+    let cache2 = root.join("hub2");
+    let snap = cache2.join("models--runwayml--stable-diffusion-v1-5").join("snapshots").join("r1");
+    fake_model(&snap, &["unet"]);
+    std::fs::write(snap.join("v1-5-pruned-emaonly.safetensors"), "").unwrap();
+    assert_eq!(locate_sd15_in(None, std::slice::from_ref(&cache2)).unwrap(), snap.join("v1-5-pruned-emaonly.safetensors"));
+    // Both repos: the stable-diffusion-v1-5 one first, within the first cache folder.
+    assert_eq!(locate_sd15_in(None, &[cache2.clone(), cache.clone()]).unwrap(), snap.join("v1-5-pruned-emaonly.safetensors"));
+
+    // Nothing found: say what to download and where.
+    let e = locate_sd15_in(None, std::slice::from_ref(&other)).unwrap_err().to_string();
+    println!("{e}");
+    assert!(e.contains(other.to_str().unwrap()), "{e}");
+    assert!(
+        e.contains(r#"huggingface-cli download stable-diffusion-v1-5/stable-diffusion-v1-5 --include "unet/*" "vae/*" "text_encoder/*""#),
+        "{e}"
+    );
+    assert!(e.contains("--model"), "{e}");
+    let e = locate_sd15_in(None, &[]).unwrap_err().to_string();
+    assert!(e.contains("HF_HUB_CACHE") && e.contains("huggingface-cli download"), "{e}");
+
+    // Cache folders from the environment, in order.
+    let dirs = hub_cache_dirs(Some("/c".into()), Some("/h".into()), Some("/home/u".into()));
+    assert_eq!(dirs, [PathBuf::from("/c"), PathBuf::from("/h/hub"), PathBuf::from("/home/u/.cache/huggingface/hub")]);
+    assert_eq!(hub_cache_dirs(None, None, Some("/home/u".into())), [PathBuf::from("/home/u/.cache/huggingface/hub")]);
 }

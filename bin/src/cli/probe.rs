@@ -12,9 +12,17 @@ use std::time::Instant;
 /// Options of `probe`.
 #[derive(Debug, clap::Args)]
 pub struct ProbeArgs {
-    /// Stable Diffusion 1.5 weights: a diffusers folder (unet/, vae/, text_encoder/).
+    /// Stable Diffusion 1.5 weights: a diffusers folder (unet/, vae/, text_encoder/) or a
+    /// single-file LDM checkpoint (*.safetensors); without it, the Hugging Face cache.
     #[arg(long)]
-    model: PathBuf,
+    model: Option<PathBuf>,
+    /// Single-file checkpoints: UNet attention heads (default 8, SD1.5), which the
+    /// tensor shapes cannot tell.
+    #[arg(long)]
+    unet_heads: Option<usize>,
+    /// Single-file checkpoints: text-encoder attention heads (default width / 64).
+    #[arg(long)]
+    clip_heads: Option<usize>,
     /// The rendered image whose loss is probed.
     #[arg(long)]
     image: PathBuf,
@@ -64,17 +72,14 @@ pub fn probe(g: &Global, a: &ProbeArgs) -> anyhow::Result<()> {
         return Err(usage("--size", format!("{} is not a positive multiple of 64", a.size)).into());
     }
     let layers = parse_layers(&a.layers).map_err(|e| usage("--layers", format!("{e:#}")))?;
-    if a.model.is_file() {
-        bail!(
-            "{}: single-file LDM checkpoints are not supported by probe yet; pass a diffusers folder (unet/, vae/, text_encoder/)",
-            a.model.display()
-        );
-    }
+    let model = dstyle_vk::sd::locate_sd15(a.model.as_deref())?;
+    let opts = dstyle_vk::sd::ldm::LdmOptions { unet_heads: a.unet_heads, clip_heads: a.clip_heads, ..Default::default() };
     let imgs = [("render", &a.image, Resize::Bilinear), ("content", &a.content, Resize::Bilinear), ("style", &a.style, Resize::Bicubic)];
     let loaded = imgs.iter().map(|(_, p, _)| load_rgb(p)).collect::<Result<Vec<_>, _>>()?;
     let dev = g.open_device()?;
     let t0 = Instant::now();
-    let sd = Sd15::load_diffusers(&dev, &a.model, DType::F32)?;
+    let sd = Sd15::load_with(&dev, &model, DType::F32, &opts)?;
+    println!("model: {}", model.display());
     let t_load = t0.elapsed();
     let s = a.size;
     let mut graph = Graph::new(&dev, "probe");

@@ -364,7 +364,7 @@ fn infer_unet(s: &Shapes<'_>, opts: &LdmOptions) -> Result<UNetConfig> {
     for (i, &ch) in c.block_out_channels.iter().enumerate() {
         if ch % heads != 0 || ch % c.norm_num_groups != 0 {
             return Err(s.bad(format!(
-                "UNet level {i}: {ch} channels do not split into {heads} heads and {} groups (set the head count with an override)",
+                "UNet level {i}: {ch} channels do not split into {heads} heads and {} groups (set the head count with LdmOptions::unet_heads, --unet-heads on the command line)",
                 c.norm_num_groups
             )));
         }
@@ -414,7 +414,7 @@ fn infer_clip(s: &Shapes<'_>, opts: &LdmOptions) -> Result<(ClipConfig, String)>
         None if hidden >= 64 && hidden % 64 == 0 => hidden / 64,
         None => {
             return Err(s.bad(format!(
-                "cannot infer the text encoder's head count: width {hidden} is not a multiple of 64 (set it with an override)"
+                "cannot infer the text encoder's head count: width {hidden} is not a multiple of 64 (set it with LdmOptions::clip_heads, --clip-heads on the command line)"
             )))
         }
     };

@@ -6,6 +6,7 @@ pub mod config;
 pub mod images;
 pub mod layers;
 pub mod ldm;
+pub mod locate;
 pub mod probe;
 pub mod unet;
 pub mod vae;
@@ -13,6 +14,8 @@ pub mod vae;
 use crate::weights::WeightError;
 use dstyle_engine::EngineError;
 use std::path::PathBuf;
+
+pub use locate::locate_sd15;
 
 /// Errors of the SD models.
 #[derive(Debug, thiserror::Error)]
