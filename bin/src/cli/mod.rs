@@ -3,6 +3,7 @@ use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
 mod demo_scene;
+mod eval;
 mod info;
 mod probe;
 mod render;
@@ -55,6 +56,8 @@ enum Cmd {
     DemoScene(demo_scene::DemoSceneArgs),
     /// Single-view Attention-Aware Loss of an image and its gradient (no geometry guidance).
     Probe(probe::ProbeArgs),
+    /// Geometric short- and long-range consistency RMSE of a scene's renders (SPEC.md §8), as a table and JSON.
+    Eval(eval::EvalArgs),
 }
 
 /// Exit codes: 0 success, 1 runtime failure, 2 bad usage or input (clap uses 2 too),
@@ -67,6 +70,7 @@ pub fn main() -> ExitCode {
         Cmd::Render(a) => render::render(&cli.global, a),
         Cmd::DemoScene(a) => demo_scene::demo_scene_cmd(&cli.global, a),
         Cmd::Probe(a) => probe::probe(&cli.global, a),
+        Cmd::Eval(a) => eval::eval(&cli.global, a),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,
