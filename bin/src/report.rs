@@ -319,7 +319,7 @@ pub fn loss_plot(rows: &[LossRow], width: u32, height: u32, scale: YScale) -> Re
             (vmin - d, vmax + d)
         };
         let (step, t) = nice_ticks(lo, hi, 6, 0.0);
-        ([t[0], *t.last().unwrap()], t, step)
+        ([t[0].min(lo), t.last().unwrap().max(hi)], t, step)
     };
     let ylabels: Vec<String> = yticks.iter().map(|&v| fmt_tick(v, if log_y { v } else { ystep })).collect();
     // Horizontal range and ticks (integers).

@@ -72,8 +72,8 @@ fn plane_view(cam: &Camera) -> RenderedView {
         for x in 0..w {
             if let Some((p, z)) = plane_hit(cam, x as f64, y as f64) {
                 let c = texture(p);
-                for k in 0..3 {
-                    v.colour[k * w * h + y * w + x] = c[k] as f32;
+                for (k, ck) in c.iter().enumerate() {
+                    v.colour[k * w * h + y * w + x] = *ck as f32;
                 }
                 v.depth[y * w + x] = z as f32;
             }
@@ -145,8 +145,8 @@ fn textured_plane_warps_to_the_analytic_image() {
             if w.valid[p] {
                 // The warped colour is the texture at the target pixel's plane point.
                 let want = texture(pt);
-                for k in 0..3 {
-                    max_err = max_err.max((w.colour[k * hw + p] as f64 - want[k]).abs());
+                for (k, wk) in want.iter().enumerate() {
+                    max_err = max_err.max((w.colour[k * hw + p] as f64 - wk).abs());
                 }
             }
         }
