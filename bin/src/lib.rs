@@ -7,6 +7,7 @@ pub mod report;
 pub mod scene;
 pub mod sd;
 pub mod selfcheck;
+pub mod stylize;
 pub mod weights;
 
 pub use dstyle_engine as engine;

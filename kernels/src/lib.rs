@@ -18,6 +18,7 @@ pub mod reduce;
 pub mod softmax;
 pub mod sort;
 pub mod splat;
+pub mod style;
 pub mod tape;
 
 pub use dstyle_engine as engine;

@@ -6,7 +6,9 @@ mod demo_scene;
 mod eval;
 mod info;
 mod probe;
+mod probe_mv;
 mod render;
+mod run;
 
 /// Global options shared by every subcommand.
 #[derive(Debug, clap::Args, Clone)]
@@ -58,6 +60,8 @@ enum Cmd {
     Probe(probe::ProbeArgs),
     /// Geometric short- and long-range consistency RMSE of a scene's renders (SPEC.md §8), as a table and JSON.
     Eval(eval::EvalArgs),
+    /// Stylise a 3DGS scene after a style image (DiffStyle3D): the whole optimisation on the device.
+    Run(Box<run::RunArgs>),
 }
 
 /// Exit codes: 0 success, 1 runtime failure, 2 bad usage or input (clap uses 2 too),
@@ -71,6 +75,7 @@ pub fn main() -> ExitCode {
         Cmd::DemoScene(a) => demo_scene::demo_scene_cmd(&cli.global, a),
         Cmd::Probe(a) => probe::probe(&cli.global, a),
         Cmd::Eval(a) => eval::eval(&cli.global, a),
+        Cmd::Run(a) => run::run(&cli.global, a),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,

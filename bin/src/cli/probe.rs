@@ -23,12 +23,12 @@ pub struct ProbeArgs {
     /// Single-file checkpoints: text-encoder attention heads (default width / 64).
     #[arg(long)]
     clip_heads: Option<usize>,
-    /// The rendered image whose loss is probed.
-    #[arg(long)]
-    image: PathBuf,
-    /// The content image.
-    #[arg(long)]
-    content: PathBuf,
+    /// The rendered image whose loss is probed (single-view form).
+    #[arg(long, required_unless_present = "scene", conflicts_with = "scene")]
+    image: Option<PathBuf>,
+    /// The content image (single-view form).
+    #[arg(long, required_unless_present = "scene", conflicts_with = "scene")]
+    content: Option<PathBuf>,
     /// The style image.
     #[arg(long)]
     style: PathBuf,
@@ -44,6 +44,9 @@ pub struct ProbeArgs {
     /// Output safetensors file.
     #[arg(long)]
     out: PathBuf,
+    /// The multi-view form (`--scene …`): geometry-guided attention over rendered views.
+    #[command(flatten)]
+    mv: super::probe_mv::MultiViewArgs,
 }
 
 /// Parses `a..b` or `i,j,k`.
@@ -74,7 +77,12 @@ pub fn probe(g: &Global, a: &ProbeArgs) -> anyhow::Result<()> {
     let layers = parse_layers(&a.layers).map_err(|e| usage("--layers", format!("{e:#}")))?;
     let model = dstyle_vk::sd::locate_sd15(a.model.as_deref())?;
     let opts = dstyle_vk::sd::ldm::LdmOptions { unet_heads: a.unet_heads, clip_heads: a.clip_heads, ..Default::default() };
-    let imgs = [("render", &a.image, Resize::Bilinear), ("content", &a.content, Resize::Bilinear), ("style", &a.style, Resize::Bicubic)];
+    if a.mv.scene.is_some() {
+        let load = |dev: &dstyle_vk::engine::Device| -> anyhow::Result<Sd15> { Ok(Sd15::load_with(dev, &model, DType::F32, &opts)?) };
+        return super::probe_mv::probe_multiview(g, &a.mv, load, &a.style, a.size, layers, a.content_weight, &a.out);
+    }
+    let (image, content) = (a.image.clone().context("--image")?, a.content.clone().context("--content")?);
+    let imgs = [("render", &image, Resize::Bilinear), ("content", &content, Resize::Bilinear), ("style", &a.style, Resize::Bicubic)];
     let loaded = imgs.iter().map(|(_, p, _)| load_rgb(p)).collect::<Result<Vec<_>, _>>()?;
     let dev = g.open_device()?;
     let t0 = Instant::now();

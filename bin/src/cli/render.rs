@@ -97,7 +97,7 @@ pub fn render(g: &Global, a: &RenderArgs) -> anyhow::Result<()> {
 }
 
 /// A file stem from an image name (path separators and odd characters replaced).
-fn sanitize(name: &str) -> String {
+pub(crate) fn sanitize(name: &str) -> String {
     let s: String = name.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' }).collect();
     if s.is_empty() {
         "view".into()

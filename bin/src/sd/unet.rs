@@ -130,7 +130,11 @@ impl Transformer {
             let q = net.split_heads(&format!("{p}.attn1.q"), &q, heads)?;
             let kk = net.split_heads(&format!("{p}.attn1.k"), &kk, heads)?;
             let v = net.split_heads(&format!("{p}.attn1.v"), &v, heads)?;
-            let o = net.attention(&format!("{p}.attn1"), &q, &kk, &v)?;
+            let o = match ctx.guidance.as_ref().and_then(|g| g.at(h)) {
+                // Geometry-guided: keys/values of every view of the batch (SPEC.md §5).
+                Some((grid, vis)) => net.gga_attention(&format!("{p}.attn1.gga"), &q, &kk, &v, grid, vis)?,
+                None => net.attention(&format!("{p}.attn1"), &q, &kk, &v)?,
+            };
             taps.push(Tap { name: format!("{p}.attn1"), q, k: kk, v, out: o.clone(), res: h });
             let o = net.merge_heads(&format!("{p}.attn1.merge"), &o)?;
             let o = net.linear(&format!("{p}.attn1.to_out.0"), &b.attn1.out, &o)?;
@@ -162,10 +166,29 @@ impl Transformer {
     }
 }
 
-/// Run constants shared by every block: the text embedding and the time embedding.
+/// Run constants shared by every block: the text embedding, the time embedding and
+/// the optional geometry guidance.
 struct Context {
     text: Tensor,
     temb_silu: Tensor,
+    guidance: Option<Guidance>,
+}
+
+/// Geometry guidance of a multi-view batch (SPEC.md §5): per attention resolution
+/// (tokens per side), the sampling grids `[N, N, r, r, 2]` and visibility
+/// `[N, N, r, r]` (`kernels::gga::Correspondences`). Every attn1 at a resolution listed
+/// here becomes geometry-guided attention; the others stay plain self-attention.
+#[derive(Debug, Clone, Default)]
+pub struct Guidance {
+    /// `(res, grid, visible)`.
+    pub maps: Vec<(usize, Tensor, Tensor)>,
+}
+
+impl Guidance {
+    /// The grid and visibility at `res` tokens per side.
+    pub fn at(&self, res: usize) -> Option<(&Tensor, &Tensor)> {
+        self.maps.iter().find(|m| m.0 == res).map(|m| (&m.1, &m.2))
+    }
 }
 
 impl Context {
@@ -308,6 +331,25 @@ impl UNet {
     /// the text embedding `text: [77, cross_dim]`, up to the last tap, and returns the
     /// taps in execution order.
     pub fn forward(&self, net: &mut Net<'_>, name: &str, latent: &Tensor, timestep: &Tensor, text: &Tensor) -> Result<Vec<Tap>> {
+        self.forward_guided(net, name, latent, timestep, text, None)
+    }
+
+    /// The attention resolutions (tokens per side) of a latent `h` pixels high, from the
+    /// first level down.
+    pub fn attention_resolutions(&self, latent: usize) -> Vec<usize> {
+        (0..self.config.block_out_channels.len()).map(|i| (latent >> i).max(1)).collect()
+    }
+
+    /// [`UNet::forward`] with geometry-guided self-attention where `guidance` has maps.
+    pub fn forward_guided(
+        &self,
+        net: &mut Net<'_>,
+        name: &str,
+        latent: &Tensor,
+        timestep: &Tensor,
+        text: &Tensor,
+        guidance: Option<&Guidance>,
+    ) -> Result<Vec<Tap>> {
         let c0 = self.config.block_out_channels[0];
         // Time embedding (a constant of the run).
         let was = std::mem::replace(&mut net.differentiate, false);
@@ -331,7 +373,7 @@ impl UNet {
         let temb_silu = net.act(&format!("{name}.time_embedding.silu"), Activation::Silu, &t)?;
         let text = text.reshape(&[1, text.shape()[0], text.shape()[1]])?;
         net.differentiate = was;
-        let ctx = Context { text, temb_silu };
+        let ctx = Context { text, temb_silu, guidance: guidance.cloned() };
 
         let mut taps = vec![];
         let mut x = net.conv(&format!("{name}.conv_in"), &self.conv_in, latent)?;

@@ -1,0 +1,178 @@
+//! `dstyle-vk probe --scene …`: the multi-view form (SPEC.md §5): renders the views,
+//! builds content targets, runs the rendered branch with geometry-guided attention and
+//! writes the loss, the correspondences, the renders and dL/dSH. No update is applied.
+use super::Global;
+use anyhow::Context;
+use dstyle_vk::engine::{Device, Tensor};
+use dstyle_vk::sd::images::{load_rgb, write_safetensors};
+use dstyle_vk::sd::probe::Sd15;
+use dstyle_vk::stylize::{StyleConfig, StyleInputs, Stylizer};
+use std::path::PathBuf;
+use std::time::Instant;
+
+type Named = (String, Vec<usize>, Vec<f32>);
+
+/// Options of the multi-view probe.
+#[derive(Debug, Clone, clap::Args)]
+pub struct MultiViewArgs {
+    /// The scene: a 3DGS PLY or output folder (selects the multi-view form).
+    #[arg(long)]
+    pub scene: Option<PathBuf>,
+    /// Cameras (cameras.json or COLMAP sparse model; default: the scene folder's).
+    #[arg(long)]
+    pub cameras: Option<PathBuf>,
+    /// Camera indices of the views, e.g. `0,1,2,3`.
+    #[arg(long)]
+    pub views: Option<String>,
+    /// Content photos folder (default: renders of the original scene).
+    #[arg(long)]
+    pub content_images: Option<PathBuf>,
+    /// Turn the colours grey first (as the first iteration of a run sees them).
+    #[arg(long)]
+    pub grey_init: bool,
+    /// Also require the depth test for cross-view visibility.
+    #[arg(long)]
+    pub occlusion_test: bool,
+    /// Render size relative to each camera's own size.
+    #[arg(long, default_value_t = 1.0)]
+    pub render_scale: f64,
+}
+
+/// `mask_g.<res>`, `grid.<res>`, `visible.<res>` (per attention resolution), `render`
+/// `[N, 3, H, W]` and `depth` `[N, H, W]` (NaN where invalid) of the last replay.
+pub fn geometry_tensors(st: &Stylizer) -> anyhow::Result<Vec<Named>> {
+    let dev = st.device();
+    let mut out = vec![];
+    if let Some(p) = &st.probe {
+        for c in &p.corr {
+            out.push((format!("mask_g.{}", c.res), c.mask.shape().to_vec(), c.mask.download_f32(dev)?));
+            out.push((format!("grid.{}", c.res), c.grid.shape().to_vec(), c.grid.download_f32(dev)?));
+            out.push((format!("visible.{}", c.res), c.visible.shape().to_vec(), c.visible.download_f32(dev)?));
+        }
+    }
+    out.push(("render".into(), st.splat.image.shape().to_vec(), st.splat.image.download_f32(dev)?));
+    let depth: Vec<f32> = st.splat.depth_map.download_f32(dev)?.into_iter().map(|z| if z > 0.0 { z } else { f32::NAN }).collect();
+    out.push(("depth".into(), st.splat.depth_map.shape().to_vec(), depth));
+    Ok(out)
+}
+
+/// `{prefix}_dc` `[G, 3]` and `{prefix}_rest` `[G, K, 3]` (K = (D+1)²−1,
+/// coefficient-major like the Inria tensors) of an SH-shaped tensor `[G, K+1, 3]`.
+pub fn sh_tensors(prefix: &str, t: &Tensor, dev: &Device) -> anyhow::Result<Vec<Named>> {
+    let v = t.download_f32(dev)?;
+    let (g, k1) = (t.shape()[0], t.shape()[1]);
+    let mut dc = Vec::with_capacity(3 * g);
+    let mut rest = Vec::with_capacity(3 * g * (k1 - 1));
+    for i in 0..g {
+        let row = &v[i * k1 * 3..(i + 1) * k1 * 3];
+        dc.extend_from_slice(&row[..3]);
+        rest.extend_from_slice(&row[3..]);
+    }
+    Ok(vec![(format!("{prefix}_dc"), vec![g, 3], dc), (format!("{prefix}_rest"), vec![g, k1 - 1, 3], rest)])
+}
+
+fn parse_views(s: &str) -> anyhow::Result<Vec<usize>> {
+    let v = s
+        .split(',')
+        .map(|x| x.trim().parse::<usize>().with_context(|| format!("--views: '{x}' is not a camera index")))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    anyhow::ensure!(!v.is_empty(), "--views is empty");
+    Ok(v)
+}
+
+/// Runs the multi-view probe. `model`, `style`, `size`, `layers`, `content_weight` and
+/// `out` come from the shared probe options.
+pub fn probe_multiview(
+    g: &Global,
+    mv: &MultiViewArgs,
+    sd: impl FnOnce(&Device) -> anyhow::Result<Sd15>,
+    style: &std::path::Path,
+    size: usize,
+    layers: Vec<usize>,
+    content_weight: f32,
+    out: &std::path::Path,
+) -> anyhow::Result<()> {
+    let bad = |what: &str, reason: String| -> anyhow::Error { dstyle_vk::sd::SdError::Config { file: what.into(), reason }.into() };
+    let scene_path = mv.scene.as_ref().context("--scene")?;
+    let paths = dstyle_vk::scene::resolve_scene(scene_path)?;
+    let cam_path = mv
+        .cameras
+        .clone()
+        .or(paths.cameras.clone())
+        .ok_or_else(|| bad("--cameras", "no cameras.json next to the scene; pass --cameras".into()))?;
+    let scene = dstyle_vk::scene::read_ply(&paths.ply)?;
+    let mut cams = dstyle_vk::scene::load_cameras(&cam_path)?;
+    let views = parse_views(mv.views.as_deref().unwrap_or("0,1,2,3")).map_err(|e| bad("--views", format!("{e:#}")))?;
+    if let Some(&v) = views.iter().find(|&&v| v >= cams.len()) {
+        return Err(bad("--views", format!("camera {v} does not exist ({} cameras in {})", cams.len(), cam_path.display())));
+    }
+    cams = cams.iter().map(|c| c.scaled(mv.render_scale)).collect();
+    let (w0, h0) = (cams[0].width, cams[0].height);
+    cams = cams.iter().map(|c| if (c.width, c.height) == (w0, h0) { c.clone() } else { c.resized(w0, h0) }).collect();
+    let style_img = load_rgb(style)?;
+    let photos = match &mv.content_images {
+        Some(dir) => Some(
+            cams.iter()
+                .map(|c| {
+                    let stem = std::path::Path::new(&c.img_name).file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
+                    ["png", "jpg", "jpeg", "JPG", "PNG", "exr"]
+                        .iter()
+                        .map(|e| dir.join(format!("{stem}.{e}")))
+                        .find(|p| p.is_file())
+                        .ok_or_else(|| bad(&dir.display().to_string(), format!("no content image for camera '{}'", c.img_name)))
+                        .and_then(|p| Ok(load_rgb(&p)?))
+                })
+                .collect::<anyhow::Result<Vec<_>>>()?,
+        ),
+        None => None,
+    };
+    let dev = g.open_device()?;
+    let sd = sd(&dev)?;
+    let mut cfg = StyleConfig::defaults(size, views.len(), layers);
+    cfg.content_weight = content_weight;
+    cfg.occlusion_test = mv.occlusion_test;
+    cfg.grey_init = mv.grey_init;
+    cfg.iters = 1;
+    let t0 = Instant::now();
+    let st = Stylizer::new(
+        &dev,
+        &StyleInputs {
+            sd: &sd,
+            scene: &scene,
+            cameras: &cams,
+            style: &style_img,
+            content_photos: photos.as_deref(),
+            probe_views: Some(&views),
+            keep_geometry: true,
+        },
+        &cfg,
+        |_, _, _| {},
+    )?;
+    let t_setup = t0.elapsed().as_secs_f64();
+    let t1 = Instant::now();
+    st.wait(st.submit()?)?;
+    st.splat.check_overflow(&dev)?;
+    let t_run = t1.elapsed().as_secs_f64();
+    let nl = cfg.layers.len();
+    let loss = st.loss.total.download_f32(&dev)?;
+    let mut t: Vec<Named> = vec![
+        ("loss".into(), vec![1], loss.clone()),
+        ("loss_style".into(), vec![nl], st.loss.loss_style.download_f32(&dev)?),
+        ("loss_content".into(), vec![nl], st.loss.loss_content.download_f32(&dev)?),
+    ];
+    t.extend(geometry_tensors(&st)?);
+    t.extend(sh_tensors("grad_sh", &st.d_sh, &dev)?);
+    write_safetensors(out, &t)?;
+    println!("loss {:.6}  ({} views {:?}, layers {:?}, content weight {content_weight})", loss[0], views.len(), views, cfg.layers);
+    println!(
+        "setup (style, content targets) {t_setup:.2} s; graph run {t_run:.2} s; content targets {:?}; {}",
+        st.content_mode,
+        st.exec().memory()
+    );
+    for (k, ms) in super::run::stage_split(&st)? {
+        println!("  {k:<34} {ms:>10.1} ms");
+    }
+    super::run::check_validation(&dev)?;
+    println!("wrote {}", out.display());
+    Ok(())
+}

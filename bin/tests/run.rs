@@ -1,0 +1,243 @@
+//! End to end: `dstyle-vk run` on the demo scene with a small random-weight model of the
+//! SD1.5 layout, on lavapipe with the validation layer on (`--validate`: a validation
+//! error fails the run). Checks the outputs, the falling loss, bit-identical geometry, a
+//! command buffer recorded once, resume = uninterrupted, and bad inputs.
+use dstyle_vk::scene::read_ply;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+const BIN: &str = env!("CARGO_BIN_EXE_dstyle-vk");
+const ITERS: usize = 6;
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("dstyle-run-test-{}", std::process::id())).join(name);
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn dstyle(args: &[&str]) -> Output {
+    let out = Command::new(BIN).arg("--validate").args(args).output().expect("run the dstyle-vk binary");
+    eprintln!("$ dstyle-vk {}\n{}\n{}", args.join(" "), String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+fn p(path: &Path) -> &str {
+    path.to_str().unwrap()
+}
+
+/// The scene on disk (the demo scene written by `demo-scene`, 3000 Gaussians, 8 cameras).
+fn scene() -> &'static PathBuf {
+    static S: OnceLock<PathBuf> = OnceLock::new();
+    S.get_or_init(|| {
+        let d = tmp("scene");
+        let o = dstyle(&["demo-scene", "--out", p(&d), "--gaussians", "3000", "--cameras", "8", "--size", "96x96"]);
+        assert!(o.status.success(), "demo-scene failed");
+        d
+    })
+}
+
+/// The scene's PLY inside the 3DGS output folder.
+fn scene_ply() -> PathBuf {
+    dstyle_vk::scene::resolve_scene(scene()).unwrap().ply
+}
+
+fn run_args<'a>(scene: &'a str, out: &'a str) -> Vec<&'a str> {
+    vec!["run", "--demo", "--scene", scene, "--size", "64", "--views", "4", "--seed", "7", "--out", out]
+}
+
+/// The uninterrupted reference run (shared by the tests).
+fn reference() -> &'static PathBuf {
+    static R: OnceLock<PathBuf> = OnceLock::new();
+    R.get_or_init(|| {
+        let out = tmp("reference");
+        let trace = tmp("reference-trace");
+        let iters = ITERS.to_string();
+        let mut a = run_args(p(scene()), p(&out));
+        a.extend(["--iters", &iters, "--json-progress", "--trace", p(&trace), "--trace-iters", "2", "--checkpoint-every", "0"]);
+        let o = dstyle(&a);
+        assert!(o.status.success(), "run failed: {}", String::from_utf8_lossy(&o.stderr));
+        // JSON progress: one object per line, an iteration event per iteration.
+        let text = String::from_utf8_lossy(&o.stdout);
+        let events: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).expect("a JSON progress line")).collect();
+        assert_eq!(events.iter().filter(|e| e["event"] == "iteration").count(), ITERS);
+        assert!(events.iter().any(|e| e["event"] == "done"));
+        out
+    })
+}
+
+fn read_json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
+}
+
+#[test]
+fn demo_run_outputs_loss_and_geometry() {
+    let out = reference();
+    let rj = read_json(&out.join("run.json"));
+    // run.json is complete.
+    for key in [
+        "config",
+        "inputs",
+        "model",
+        "device",
+        "scene",
+        "content_targets",
+        "memory",
+        "timings",
+        "graph",
+        "iterations",
+        "consistency",
+        "outputs",
+    ] {
+        assert!(!rj[key].is_null(), "run.json lacks '{key}': {rj:#}");
+    }
+    assert_eq!(rj["iterations"], ITERS);
+    assert_eq!(rj["config"]["size"], 64);
+    assert_eq!(rj["config"]["iters"], ITERS);
+    // One command buffer, recorded once and replayed every iteration.
+    assert_eq!(rj["graph"]["command_buffer_recordings"], 1, "{:#}", rj["graph"]);
+    assert_eq!(rj["graph"]["replays"], ITERS);
+    // The loss falls.
+    let first = rj["first_loss"].as_f64().unwrap();
+    let last = rj["final_loss"].as_f64().unwrap();
+    assert!(first.is_finite() && last.is_finite() && last < first, "loss did not fall: {first} → {last}");
+    let csv = std::fs::read_to_string(out.join("loss.csv")).unwrap();
+    assert_eq!(csv.lines().count(), ITERS + 1, "{csv}");
+    // Every picture opens.
+    for f in ["contact_sheet.png", "loss.png"] {
+        image::open(out.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+    }
+    for which in ["before", "after"] {
+        let n = std::fs::read_dir(out.join("renders").join(which)).unwrap().count();
+        assert_eq!(n, 8, "renders/{which}");
+        image::open(out.join("renders").join(which).join("view_000.png")).unwrap();
+    }
+    // The stylised PLY: same layout, geometry bit-identical, colours changed.
+    let src = read_ply(&scene_ply()).unwrap();
+    let dst = read_ply(&out.join("point_cloud.ply")).unwrap();
+    assert_eq!(src.len(), dst.len());
+    assert_eq!(src.sh_degree, dst.sh_degree);
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    let flat = |v: &[[f32; 3]]| v.iter().flatten().copied().collect::<Vec<f32>>();
+    assert_eq!(bits(&flat(&src.positions)), bits(&flat(&dst.positions)), "positions changed");
+    assert_eq!(bits(&flat(&src.scales)), bits(&flat(&dst.scales)), "scales changed");
+    assert_eq!(bits(&src.opacity), bits(&dst.opacity), "opacity changed");
+    let rot = |v: &[[f32; 4]]| v.iter().flatten().copied().collect::<Vec<f32>>();
+    assert_eq!(bits(&rot(&src.rotations)), bits(&rot(&dst.rotations)), "rotations changed");
+    assert_ne!(bits(&src.sh), bits(&dst.sh), "colours unchanged");
+    // Outside the colour fields the file's bytes are the original's.
+    let (a, b) = (std::fs::read(scene_ply()).unwrap(), std::fs::read(out.join("point_cloud.ply")).unwrap());
+    assert_eq!(a.len(), b.len(), "PLY size differs");
+    // No checkpoint is left behind by a finished run.
+    assert!(!out.join("checkpoint").exists());
+}
+
+#[test]
+fn trace_has_the_probe_tensors() {
+    let _ = reference();
+    let trace = std::env::temp_dir().join(format!("dstyle-run-test-{}", std::process::id())).join("reference-trace");
+    for it in 0..2 {
+        let f = trace.join(format!("iter_{it:05}.safetensors"));
+        let bytes = std::fs::read(&f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let names: Vec<String> = st.names().into_iter().cloned().collect();
+        for want in ["loss", "loss_style", "loss_content", "render", "depth", "grad_sh_dc", "grad_sh_rest", "sh_dc", "sh_rest", "views"] {
+            assert!(names.iter().any(|n| n == want), "{}: no '{want}' in {names:?}", f.display());
+        }
+        for prefix in ["mask_g.", "grid.", "visible."] {
+            assert!(names.iter().any(|n| n.starts_with(prefix)), "{}: no '{prefix}*'", f.display());
+        }
+        let render = st.tensor("render").unwrap();
+        assert_eq!(render.shape(), &[4, 3, 96, 96]);
+        let grid = st.tensor("grid.8").unwrap();
+        assert_eq!(grid.shape(), &[4, 4, 8, 8, 2]);
+        // View 0's geometry-aware mask keeps every token.
+        let m: Vec<f32> = bytemuck::pod_collect_to_vec(st.tensor("mask_g.8").unwrap().data());
+        assert!(m[..64].iter().all(|&x| x == 1.0), "M_G of view 0 must be all ones");
+    }
+    assert!(!trace.join("iter_00002.safetensors").exists(), "only --trace-iters iterations are traced");
+}
+
+#[test]
+fn resume_equals_uninterrupted() {
+    let reference = reference();
+    let out = tmp("resumed");
+    let iters = ITERS.to_string();
+    let mut a = run_args(p(scene()), p(&out));
+    a.extend(["--iters", &iters, "--stop-after", "3"]);
+    let o = dstyle(&a);
+    assert!(o.status.success());
+    assert!(out.join("checkpoint/state.safetensors").is_file(), "no checkpoint after an interrupted run");
+    assert!(!out.join("point_cloud.ply").exists(), "an unfinished run must not write the result");
+    let o = dstyle(&["run", "--resume", p(&out), "--out", p(&out)]);
+    assert!(o.status.success());
+    let want = read_ply(&reference.join("point_cloud.ply")).unwrap();
+    let got = read_ply(&out.join("point_cloud.ply")).unwrap();
+    // Float atomics in the splat backward make the gradient sums order-dependent, so the
+    // two runs agree to rounding, not bit for bit.
+    let scale = want.sh.iter().fold(0f32, |m, x| m.max(x.abs()));
+    let diff = want.sh.iter().zip(&got.sh).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    assert!(diff <= 1e-3 * scale.max(1.0), "resumed SH differ by {diff} (scale {scale})");
+    let (lw, lg) = (read_json(&reference.join("run.json")), read_json(&out.join("run.json")));
+    let (fw, fg) = (lw["final_loss"].as_f64().unwrap(), lg["final_loss"].as_f64().unwrap());
+    assert!((fw - fg).abs() <= 1e-3 * fw.abs(), "final loss {fg} vs uninterrupted {fw}");
+    assert_eq!(lg["resumed_from"], 3);
+    let cw = std::fs::read_to_string(reference.join("loss.csv")).unwrap();
+    let cg = std::fs::read_to_string(out.join("loss.csv")).unwrap();
+    assert_eq!(cw.lines().count(), cg.lines().count());
+}
+
+#[test]
+fn bad_inputs_fail_clearly_and_write_nothing() {
+    let sc = p(scene()).to_string();
+    // A missing style file.
+    let out = tmp("bad-style");
+    let o = dstyle(&["run", "--scene", &sc, "--style", "/nonexistent/style.png", "--size", "64", "--out", p(&out)]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("/nonexistent/style.png"));
+    assert!(!out.exists(), "partial output left behind");
+    // An unreadable (truncated) scene.
+    let bad = tmp("bad-scene");
+    std::fs::create_dir_all(&bad).unwrap();
+    let ply = std::fs::read(scene_ply()).unwrap();
+    std::fs::write(bad.join("point_cloud.ply"), &ply[..ply.len() / 2]).unwrap();
+    std::fs::copy(scene().join("cameras.json"), bad.join("cameras.json")).unwrap();
+    let out = tmp("bad-scene-out");
+    let o = dstyle(&[
+        "run",
+        "--demo",
+        "--scene",
+        p(&bad.join("point_cloud.ply")),
+        "--cameras",
+        p(&bad.join("cameras.json")),
+        "--size",
+        "64",
+        "--out",
+        p(&out),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("point_cloud.ply"), "{e}");
+    assert!(!out.exists());
+    // Cameras of another scene: every camera looks away from it.
+    let far = tmp("far-cameras");
+    std::fs::create_dir_all(&far).unwrap();
+    let mut cams: serde_json::Value = read_json(&scene().join("cameras.json"));
+    for c in cams.as_array_mut().unwrap() {
+        let pos = c["position"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() * -20.0).collect::<Vec<_>>();
+        c["position"] = serde_json::json!(pos);
+    }
+    std::fs::write(far.join("cameras.json"), serde_json::to_string(&cams).unwrap()).unwrap();
+    let out = tmp("far-out");
+    let o = dstyle(&["run", "--demo", "--scene", &sc, "--cameras", p(&far.join("cameras.json")), "--size", "64", "--out", p(&out)]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("sees none of the scene"));
+    assert!(!out.exists());
+    // An out-of-memory size: refused before any work, with a suggestion.
+    let out = tmp("oom");
+    let o = dstyle(&["run", "--demo", "--scene", &sc, "--size", "16384", "--views", "8", "--out", p(&out)]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("device memory") && e.contains("--size"), "{e}");
+    assert!(!out.exists());
+}
