@@ -3,7 +3,9 @@ through the 16 attn1 outputs) and VAE encoder forward+backward (to the image) fo
 small test configuration or the full SD1.5 configuration, random weights.
 
 Usage: python3 sd.py small|full LATENT_SIZE. Prints `unet_fwd_ms`, `unet_bwd_ms`,
-`vae_fwd_ms`, `vae_bwd_ms` (medians of 3 after a warm-up).
+`vae_fwd_ms`, `vae_bwd_ms` (medians of 3 after a warm-up; `DSTYLE_PEER_REPS` changes
+the 3). Weights are frozen (requires_grad False): only input gradients are computed, as
+in dstyle-vk. PyTorch uses its default thread count (printed).
 """
 import json
 import os
@@ -26,6 +28,9 @@ else:
     vae = AutoencoderKL(block_out_channels=(128, 256, 512, 512), down_block_types=("DownEncoderBlock2D",) * 4, up_block_types=("UpDecoderBlock2D",) * 4, layers_per_block=2)
     cross = 768
 unet.eval(); vae.eval()
+unet.requires_grad_(False); vae.requires_grad_(False)  # input gradients only, like ours
+print("torch_threads", torch.get_num_threads())
+REPS = int(os.environ.get("DSTYLE_PEER_REPS", "3"))
 taps = []
 
 
@@ -38,7 +43,8 @@ for name, m in unet.named_modules():
         m.register_forward_hook(hook)
 
 
-def median(fn, reps=3):
+def median(fn, reps=None):
+    reps = reps or REPS
     fn()
     ts = []
     for _ in range(reps):
