@@ -109,6 +109,26 @@ fn split(p: &Profile) -> Vec<f64> {
     out
 }
 
+/// CPU seconds of this process, all threads (user + system, `/proc/self/stat`, USER_HZ
+/// = 100): lavapipe's worker threads run in-process, so this is our compute's CPU time,
+/// less sensitive than wall time to other work on a shared machine.
+fn cpu_seconds() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let rest = s.rsplit_once(')').map(|r| r.1).unwrap_or("");
+    let f: Vec<f64> = rest.split_whitespace().map(|x| x.parse().unwrap_or(0.0)).collect();
+    // Fields after the command: state is index 0, utime 11, stime 12.
+    if f.len() > 12 {
+        (f[11] + f[12]) / 100.0
+    } else {
+        f64::NAN
+    }
+}
+
+/// The 1-minute load average.
+fn loadavg() -> String {
+    std::fs::read_to_string("/proc/loadavg").ok().and_then(|s| s.split_whitespace().next().map(String::from)).unwrap_or_else(|| "?".into())
+}
+
 fn env_usize(key: &str, default: usize) -> usize {
     std::env::var(key).ok().and_then(|v| v.trim().parse().ok()).unwrap_or(default)
 }
@@ -179,6 +199,7 @@ fn diffusers_configs(clip: &ClipConfig, vae: &VaeConfig, unet: &UNetConfig) -> [
 
 struct Ours {
     wall_ms: f64,
+    cpu_ms: f64,
     device_ms: f64,
     stages: Vec<f64>,
     setup_s: f64,
@@ -218,6 +239,7 @@ fn ours(dev: &Device, size: usize, views: usize, gaussians: usize, warmup: usize
     }
     let (mut wall, mut total, mut stages) = (0.0, 0.0, vec![0.0; STAGES.len()]);
     let mut last = Profile::default();
+    let cpu0 = cpu_seconds();
     for _ in 0..k {
         let t = Instant::now();
         st.wait(st.submit().unwrap()).unwrap();
@@ -228,6 +250,7 @@ fn ours(dev: &Device, size: usize, views: usize, gaussians: usize, warmup: usize
             *a += b;
         }
     }
+    let cpu_ms = (cpu_seconds() - cpu0) * 1e3 / k as f64;
     st.splat.check_overflow(dev).unwrap();
     let kf = k as f64;
     if std::env::var("DSTYLE_BENCH_ITER_NODES").is_ok_and(|v| v == "1") {
@@ -276,6 +299,7 @@ fn ours(dev: &Device, size: usize, views: usize, gaussians: usize, warmup: usize
     let lastl = st.history_row(warmup + k - 1).unwrap().loss;
     Ours {
         wall_ms: wall / kf,
+        cpu_ms,
         device_ms: total / kf,
         stages: stages.iter().map(|v| v / kf).collect(),
         setup_s,
@@ -321,6 +345,7 @@ fn main() {
              {gaussians} Gaussians SH3, 8 cameras rendered at 192², 16 taps, content targets cached =="
         );
         let t0 = Instant::now();
+        let load0 = loadavg();
         let o = ours(&dev, size, views, gaussians, warmup, k, &dir);
         println!(
             "  ours: setup {:.1} s, {warmup} warm-up + {k} timed iterations in {:.1} s; graph of {} nodes recorded {} time(s); loss {:.4} → {:.4}",
@@ -331,9 +356,15 @@ fn main() {
             o.loss_first,
             o.loss_last
         );
+        let load1 = loadavg();
         let t1 = Instant::now();
         let p = peer("iteration.py", &[dir.display().to_string(), k.to_string()]);
-        println!("  peer: {:.1} s (model build, untimed setup, 1 warm-up + {k} timed iterations)", t1.elapsed().as_secs_f64());
+        println!(
+            "  peer: {:.1} s (model build, untimed setup, 1 warm-up + {k} timed iterations); 1-min load average: {load0} before ours, \
+             {load1} before the peer, {} after",
+            t1.elapsed().as_secs_f64(),
+            loadavg()
+        );
         if let Some(th) = peer_value(&p, "torch_threads") {
             println!("  torch threads: {th}");
         }
@@ -365,6 +396,14 @@ fn main() {
             o.wall_ms,
             pw.map(|v| format!("{v:.2}")).unwrap_or_else(|| "-".into()),
             pw.map(|v| format!("{:.2}", v / o.wall_ms)).unwrap_or_else(|| "-".into())
+        );
+        let pc = peer_value(&p, "iteration_cpu_ms");
+        println!(
+            "  {:<30} {:>11.2} {:>13} {:>11}",
+            "CPU time per iteration",
+            o.cpu_ms,
+            pc.map(|v| format!("{v:.2}")).unwrap_or_else(|| "-".into()),
+            pc.map(|v| format!("{:.2}", v / o.cpu_ms)).unwrap_or_else(|| "-".into())
         );
         println!(
             "  (no PyTorch peer for the renderer, its backward and the correspondences: the reference rasteriser is CUDA-only; \

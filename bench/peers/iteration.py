@@ -26,7 +26,8 @@ peer of the renderer and its backward (the reference rasteriser is CUDA-only), n
 correspondence computation (its outputs are inputs here).
 
 Usage: python3 iteration.py DIR K. Prints `key value` lines: `<stage>_ms` (means of K
-iterations after one warm-up), `iteration_wall_ms`, `torch_threads`.
+iterations after one warm-up), `iteration_wall_ms`, `iteration_cpu_ms` (process CPU
+time, all threads), `torch_threads`.
 """
 import json
 import math
@@ -168,6 +169,7 @@ STAGES = ["resize_fwd", "vae_fwd", "unet_fwd", "loss_fwd", "loss_bwd", "unet_bwd
 
 
 def iteration():
+    c0 = time.process_time()
     ts = [time.perf_counter()]
     render = render_in.clone().requires_grad_()
     img = F.interpolate(render.clamp(0, 1), size=(S, S), mode="bilinear", align_corners=True)
@@ -208,16 +210,19 @@ def iteration():
     opt.step()
     ts.append(time.perf_counter())
     assert torch.isfinite(d_render).all() and torch.isfinite(loss)
-    return [(b - a) * 1e3 for a, b in zip(ts, ts[1:])], float(loss.detach())
+    return [(b - a) * 1e3 for a, b in zip(ts, ts[1:])], float(loss.detach()), (time.process_time() - c0) * 1e3
 
 
 iteration()  # warm-up
 acc = [0.0] * len(STAGES)
+cpu = 0.0
 for _ in range(K):
-    t, loss = iteration()
+    t, loss, c = iteration()
     acc = [a + b for a, b in zip(acc, t)]
+    cpu += c
 for name, v in zip(STAGES, acc):
     print(f"{name}_ms", v / K)
 print("iteration_wall_ms", sum(acc) / K)
+print("iteration_cpu_ms", cpu / K)
 print("loss", loss)
 print(f"# {st.n_taps} taps, sh {list(sh_shape)}; no CPU PyTorch peer for the renderer and its backward (the reference rasteriser is CUDA-only)")
