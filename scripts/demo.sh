@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
 # The main job on the bundled demo: installs what is missing, builds dstyle-vk in
-# release mode, and runs what the pipeline has so far: the device report, the kernel
-# self-check, the procedural demo scene rendered from its ring of cameras, and the
-# single-view Attention-Aware Loss probe on two of those renders.
+# release mode, and stylises the bundled procedural scene after the bundled procedural
+# style image with `dstyle-vk run --demo` (the whole DiffStyle3D optimisation, one
+# recorded command buffer replayed per iteration).
 #
-# The probe uses the small random-weight model of the SD1.5 layout from
-# tests/fixtures/sd: the numbers show the machinery (loss, gradient, timings), not
-# artistic quality. Point `dstyle-vk probe --model` at real SD1.5 weights for that.
-# Outputs land in demo-out/.
+# Without Stable Diffusion 1.5 weights on this machine (the Hugging Face cache, or
+# DSTYLE_MODEL=path), the run uses a small RANDOMLY INITIALISED model of the SD1.5
+# layout: the result shows the machinery (loss, gradients, geometry guidance, outputs),
+# not artistic quality. Outputs land in demo-out/ (stylised PLY, before/after renders,
+# contact sheet, loss curve, run.json); DEMO_ITERS overrides the iteration count.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -20,9 +21,8 @@ bin=./target/release/dstyle-vk
 out=demo-out
 $bin info
 $bin selfcheck
-$bin demo-scene --out "$out/scene"
-$bin render --scene "$out/scene" --out "$out/render"
-echo "note: the probe below runs a small RANDOM-WEIGHT model of the SD1.5 layout; it shows the machinery, not artistic quality"
-$bin probe --model tests/fixtures/sd --image "$out/render/view_000.png" --content "$out/render/view_006.png" \
-  --style "$out/render/contact_sheet.png" --size 128 --out "$out/probe.safetensors"
-echo "demo outputs in $out/ (contact sheet: $out/render/contact_sheet.png)"
+model=()
+if [ -n "${DSTYLE_MODEL:-}" ]; then model=(--model "$DSTYLE_MODEL"); fi
+$bin run --demo "${model[@]}" --iters "${DEMO_ITERS:-40}" --out "$out/run"
+$bin eval --scene "$out/run/point_cloud.ply" --cameras "$out/run/cameras.json" --out "$out/run/eval.json" || true
+echo "demo outputs in $out/run/ (before | after: $out/run/contact_sheet.png, loss: $out/run/loss.png)"

@@ -13,7 +13,7 @@ layout(binding = 2) readonly buffer C { float v[]; } c;
 layout(binding = 3) readonly buffer Mask { float v[]; } mask;
 layout(binding = 4) readonly buffer Den { float v[]; } den;
 layout(binding = 5) writeonly buffer DA { float v[]; } da;
-layout(push_constant) uniform Push { uint rows; uint heads; uint tokens; uint d; float content_weight; float upstream; } p;
+layout(push_constant) uniform Push { uint rows; uint heads; uint tokens; uint d; float content_weight; float upstream; float style_weight; } p;
 
 void main() {
     uint row = linear_group() * 64u + gl_LocalInvocationID.x;
@@ -38,7 +38,7 @@ void main() {
     float ng = 0.0;
     for (uint k = 0u; k < p.d; ++k) {
         float na = (a.v[base + k] - ma) * ia;
-        float g = scale * ((na - (s.v[base + k] - ms) * is_) + p.content_weight * (na - (c.v[base + k] - mc) * ic));
+        float g = scale * (p.style_weight * (na - (s.v[base + k] - ms) * is_) + p.content_weight * (na - (c.v[base + k] - mc) * ic));
         ng += na * g;
     }
     bool clamped = ra <= LOSS_NORM_EPS;
@@ -46,7 +46,7 @@ void main() {
     for (uint pass = 0u; pass < 2u; ++pass) {
         for (uint k = 0u; k < p.d; ++k) {
             float na = (a.v[base + k] - ma) * ia;
-            float g = scale * ((na - (s.v[base + k] - ms) * is_) + p.content_weight * (na - (c.v[base + k] - mc) * ic));
+            float g = scale * (p.style_weight * (na - (s.v[base + k] - ms) * is_) + p.content_weight * (na - (c.v[base + k] - mc) * ic));
             float dx = clamped ? g * ia : (g - na * ng) * ia;
             if (pass == 0u) mean_dx += dx;
             else da.v[base + k] = dx - mean_dx;

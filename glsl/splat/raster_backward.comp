@@ -2,12 +2,18 @@
 // Backward of raster.comp with respect to the Gaussians' colours only (SPEC.md §2):
 // per pixel, back to front from its last contributor, T recovered by division,
 // dL/dc_i += α_i T_i dL/dC. Batches are loaded from the end of the tile's range, as in
-// Inria's renderCUDA backward. Accumulation over pixels is an atomic float add
-// (ATOMIC_FLOAT variant) or, portably, a compare-and-swap loop on the bits.
+// Inria's renderCUDA backward. Accumulation over pixels is, by default, a deterministic
+// fixed-point sum (FIXED_ACCUM variant, fixed_accum.glsl: two u32 words per value,
+// order-independent), or an atomic float add (ATOMIC_FLOAT), or a compare-and-swap loop
+// on the float bits (no variant define).
 // @variant atomic_float: ATOMIC_FLOAT
+// @variant fixed: FIXED_ACCUM
 #include "common.glsl"
 #ifdef ATOMIC_FLOAT
 #extension GL_EXT_shader_atomic_float : require
+#endif
+#ifdef FIXED_ACCUM
+#include "fixed_accum.glsl"
 #endif
 layout(local_size_x = 16, local_size_y = 16) in;
 layout(binding = 0) readonly buffer Ranges { uvec2 v[]; } ranges;
@@ -30,7 +36,9 @@ shared vec4 s_co[256];
 
 void add(uint idx, float x) {
     if (x == 0.0) return;
-#ifdef ATOMIC_FLOAT
+#if defined(FIXED_ACCUM)
+    FIXED_ADD(d_rgb, 2u * idx, x);
+#elif defined(ATOMIC_FLOAT)
     atomicAdd(d_rgb.v[idx], x);
 #else
     uint old = d_rgb.v[idx];

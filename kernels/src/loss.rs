@@ -23,6 +23,7 @@ struct FinishPush {
     heads: u32,
     d: u32,
     content_weight: f32,
+    style_weight: f32,
 }
 
 #[repr(C)]
@@ -34,6 +35,7 @@ struct BackPush {
     d: u32,
     content_weight: f32,
     upstream: f32,
+    style_weight: f32,
 }
 
 /// One layer's inputs: taps and targets `[views, heads, tokens, head_dim]` (f32), and
@@ -89,6 +91,10 @@ pub struct AttentionLoss {
     pub total: Tensor,
     /// λ.
     pub content_weight: f32,
+    /// Weight of the style terms in the total and its gradient (1 in the method; 0
+    /// leaves λ·Σ L_c, whose targets are constants — finite-difference tests use it,
+    /// since the style target depends on the rendered queries but is detached).
+    pub style_weight: f32,
     dens: Vec<Option<Tensor>>,
 }
 
@@ -101,6 +107,7 @@ impl AttentionLoss {
             loss_content: Tensor::new(d, &format!("{name}.loss_content"), &[layers], DType::F32)?,
             total: Tensor::new(d, &format!("{name}.loss"), &[1], DType::F32)?,
             content_weight,
+            style_weight: 1.0,
             dens: vec![None; layers],
         })
     }
@@ -137,7 +144,13 @@ impl AttentionLoss {
         reduce_all(g, &format!("{name}.mask_sum"), ReduceOp::Sum, x.mask, &msum)?;
         let den = Tensor::transient(&dev, &format!("{name}.den"), &[1], DType::F32);
         let kf = dev.kernel("loss/attention_loss_finish", "", &[])?;
-        let fp = FinishPush { layer: layer as u32, heads: h as u32, d: dd as u32, content_weight: self.content_weight };
+        let fp = FinishPush {
+            layer: layer as u32,
+            heads: h as u32,
+            d: dd as u32,
+            content_weight: self.content_weight,
+            style_weight: self.style_weight,
+        };
         g.dispatch(
             &format!("{name}.finish"),
             &kf,
@@ -170,8 +183,15 @@ impl AttentionLoss {
         let dev = g.device().clone();
         let rows = v * h * t;
         let k = dev.kernel("loss/attention_loss_bwd", "", &[])?;
-        let push =
-            BackPush { rows: rows as u32, heads: h as u32, tokens: t as u32, d: dd as u32, content_weight: self.content_weight, upstream };
+        let push = BackPush {
+            rows: rows as u32,
+            heads: h as u32,
+            tokens: t as u32,
+            d: dd as u32,
+            content_weight: self.content_weight,
+            upstream,
+            style_weight: self.style_weight,
+        };
         g.dispatch(
             &format!("{name}.backward"),
             &k,

@@ -425,7 +425,7 @@ fn key_overflow_is_reported_not_silently_rendered() {
 
 /// L = Σ w ⊙ image over two views; GPU dL/dsh against central differences of the f64
 /// CPU reference (colour is smooth in SH away from the clamp, which the reference shares).
-fn check_sh_gradient(degree: u32, portable: bool) {
+fn check_sh_gradient(degree: u32, deterministic: bool, portable: bool) {
     let d = device();
     // 100 Gaussians: two SH chunks of 64 for degree 1.
     let mut s = random_scene(100, degree, 100 + degree as u64);
@@ -443,6 +443,7 @@ fn check_sh_gradient(degree: u32, portable: bool) {
     let sc = upload_scene(d, "grad.scene", &s).unwrap();
     let cfg = SplatConfig {
         slots: 2,
+        deterministic,
         portable_atomics: portable,
         sh_chunk: Some(if degree == 1 { 1 } else { 1 << 20 }),
         ..SplatConfig::new(w, h)
@@ -457,8 +458,16 @@ fn check_sh_gradient(degree: u32, portable: bool) {
     let mut g = Graph::new(d, "grad");
     splat.record_forward(&mut g).unwrap();
     splat.record_backward(&mut g, &d_image, &d_sh.t).unwrap();
-    g.build().unwrap().run().unwrap();
+    let exec = g.build().unwrap();
+    exec.run().unwrap();
     let got = d_sh.get();
+    if deterministic {
+        // Fixed-point sums do not depend on the order of the atomic adds: a replay gives
+        // the same bits.
+        exec.run().unwrap();
+        let again = d_sh.get();
+        assert!(got.iter().zip(&again).all(|(a, b)| a.to_bits() == b.to_bits()), "deterministic gradients differ between replays");
+    }
     let loss = |s: &GaussianScene| -> f64 {
         views
             .iter()
@@ -485,7 +494,7 @@ fn check_sh_gradient(degree: u32, portable: bool) {
     }
     // f32 accumulation of hundreds of pixel terms against f64 central differences
     // (the colour is linear in SH, so the difference quotient is exact up to rounding).
-    assert_nmse(&format!("dL/dsh degree {degree} portable={portable}"), &got, &want, 1e-6);
+    assert_nmse(&format!("dL/dsh degree {degree} deterministic={deterministic} portable={portable}"), &got, &want, 1e-6);
     for c in 0..3 {
         assert_eq!(got[5 * k * 3 + c], 0.0, "clamped channel {c} of Gaussian 5 got a gradient");
     }
@@ -496,9 +505,11 @@ fn check_sh_gradient(degree: u32, portable: bool) {
 #[test]
 fn sh_gradient_matches_finite_differences_every_degree() {
     for degree in 0..=3 {
-        check_sh_gradient(degree, false);
+        check_sh_gradient(degree, true, false);
     }
-    check_sh_gradient(2, true);
+    // The float-atomic and compare-and-swap accumulations.
+    check_sh_gradient(1, false, false);
+    check_sh_gradient(2, false, true);
     assert_no_validation_errors();
 }
 

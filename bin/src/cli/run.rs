@@ -135,40 +135,6 @@ fn bad(what: impl Into<PathBuf>, reason: impl Into<String>) -> anyhow::Error {
     SdError::Config { file: what.into(), reason: reason.into() }.into()
 }
 
-/// The procedural demo style image: warm/cool diagonal bands with circles (256²).
-fn demo_style() -> Rgb {
-    let n = 256;
-    let mut data = vec![0f32; 3 * n * n];
-    for y in 0..n {
-        for x in 0..n {
-            let (u, v) = (x as f32 / n as f32, y as f32 / n as f32);
-            let band = ((u + v) * 6.0).fract();
-            let ring = (((u - 0.5).powi(2) + (v - 0.5).powi(2)).sqrt() * 14.0).fract();
-            let warm = [0.95, 0.55 + 0.3 * band, 0.15];
-            let cool = [0.1, 0.3 + 0.4 * ring, 0.8];
-            let t = if (band < 0.5) ^ (ring < 0.3) { 1.0 } else { 0.0 };
-            for c in 0..3 {
-                data[(c * n + y) * n + x] = warm[c] * t + cool[c] * (1.0 - t);
-            }
-        }
-    }
-    Rgb { width: n, height: n, data }
-}
-
-/// The small random-weight model of the SD1.5 layout used by `--demo` without weights.
-pub fn demo_model(dev: &Device, seed: u64) -> anyhow::Result<Sd15> {
-    use dstyle_vk::sd::config::{ClipConfig, PerBlock, UNetConfig, VaeConfig};
-    let clip = ClipConfig { hidden_size: 32, intermediate_size: 64, num_attention_heads: 2, num_hidden_layers: 2, ..ClipConfig::default() };
-    let vae = VaeConfig { block_out_channels: vec![32, 32, 32, 32], ..VaeConfig::default() };
-    let unet = UNetConfig {
-        block_out_channels: vec![32, 64, 64, 64],
-        cross_attention_dim: 32,
-        attention_head_dim: PerBlock::One(4),
-        ..UNetConfig::default()
-    };
-    Ok(Sd15::random(dev, DType::F32, seed, clip, vae, unet)?)
-}
-
 struct Resolved {
     scene: GaussianScene,
     cameras: Vec<Camera>,
@@ -200,7 +166,7 @@ fn resolve(a: &RunArgs, inputs: &RunInputs) -> anyhow::Result<Resolved> {
     cameras = cameras.iter().map(|c| if (c.width, c.height) == (w0, h0) { c.clone() } else { c.resized(w0, h0) }).collect();
     let style = match &inputs.style {
         Some(p) => load_rgb(p)?,
-        None if inputs.demo => demo_style(),
+        None if inputs.demo => dstyle_vk::stylize::demo::demo_style(),
         None => bail!(bad("--style", "a style image is required")),
     };
     let photos = match &inputs.content_images {
@@ -441,7 +407,7 @@ pub fn run(g: &Global, a: &RunArgs) -> anyhow::Result<()> {
             } else {
                 eprintln!("{line}");
             }
-            demo_model(&dev, config.seed)?
+            dstyle_vk::stylize::demo::demo_model(&dev, config.seed)?
         }
     };
     let saved = Saved { inputs: r.inputs.clone(), config: config.clone() };
@@ -582,6 +548,8 @@ pub fn run(g: &Global, a: &RunArgs) -> anyhow::Result<()> {
         bail!("the optimised colours hold a non-finite value (coefficient {i}); nothing written");
     }
     styl.write_ply(&a.out.join("point_cloud.ply"))?;
+    // The cameras next to it: the output folder is a scene other tools (and `eval`) open.
+    dstyle_vk::scene::write_cameras_json(&a.out.join("cameras.json"), &r.cameras)?;
     let profile_split = stage_split(&st)?;
     let (recordings, barriers, nodes) = (st.exec().recordings(), st.exec().barrier_count(), st.exec().node_names().len());
     let (content_mode, content_cache_bytes) = (st.content_mode, st.content_cache_bytes);
@@ -627,7 +595,7 @@ pub fn run(g: &Global, a: &RunArgs) -> anyhow::Result<()> {
         "first_loss": rows.first().map(|r| r.loss),
         "brightness_guard_fired_at": guard_fired,
         "consistency": {"before": metrics_before, "after": metrics_after},
-        "outputs": ["point_cloud.ply", "renders/before", "renders/after", "contact_sheet.png", "loss.csv", "loss.png", "run.json"],
+        "outputs": ["point_cloud.ply", "cameras.json", "renders/before", "renders/after", "contact_sheet.png", "loss.csv", "loss.png", "run.json"],
     });
     write_atomic(&a.out.join("run.json"), serde_json::to_string_pretty(&run_json)?.as_bytes())?;
     let _ = std::fs::remove_dir_all(a.out.join("checkpoint"));

@@ -12,6 +12,7 @@
 //!
 //! The multi-view probe (`dstyle-vk probe --scene`) is the same graph without the Adam
 //! step and the guard, replayed once.
+pub mod demo;
 pub mod schedule;
 
 use crate::render::camera_table_row;
@@ -70,6 +71,14 @@ pub struct StyleConfig {
     pub view_order: ViewOrder,
     /// Force recomputing content targets in the graph instead of caching them.
     pub recompute_content: bool,
+    /// Weight of the style terms (1 in the method; tests set 0 to isolate the content
+    /// term, whose targets are constants).
+    #[serde(default = "one")]
+    pub style_weight: f32,
+}
+
+fn one() -> f32 {
+    1.0
 }
 
 impl StyleConfig {
@@ -91,6 +100,7 @@ impl StyleConfig {
             iters: 600,
             view_order: ViewOrder::Sequential,
             recompute_content: false,
+            style_weight: 1.0,
         }
     }
 }
@@ -613,6 +623,7 @@ impl Stylizer {
         };
 
         let mut loss = AttentionLoss::new(&g, "loss", nl, cfg.content_weight)?;
+        loss.style_weight = cfg.style_weight;
         loss.begin(&mut g, "loss")?;
         let mut inputs = vec![];
         for (li, &l) in layers.iter().enumerate() {

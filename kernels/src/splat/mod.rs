@@ -67,7 +67,11 @@ pub struct SplatConfig {
     pub background: [f32; 3],
     /// Mip-Splatting opacity compensation (Inria's 2024 `antialiasing` flag).
     pub antialias: bool,
-    /// Use the compare-and-swap gradient accumulation even where float atomics exist.
+    /// Deterministic gradient accumulation (fixed point, order-independent: replays
+    /// give bit-identical gradients). On by default; off selects float atomics.
+    pub deterministic: bool,
+    /// With `deterministic` off: the compare-and-swap float accumulation even where
+    /// float atomics exist.
     pub portable_atomics: bool,
     /// Gaussians per SH binding (rounded up to a multiple of 64); `None`: as many as one
     /// binding holds. Small values exercise the chunked path in tests.
@@ -84,6 +88,7 @@ impl SplatConfig {
             capacity: None,
             background: [0.0; 3],
             antialias: false,
+            deterministic: true,
             portable_atomics: false,
             sh_chunk: None,
         }
@@ -256,7 +261,9 @@ pub struct Splat {
     /// Expected z-depth `[slots, H, W]`, 0 where 1 − T < 0.5 (invalid; valid depths are
     /// > 0.2, the near plane). Not NaN: fast-math shader compilers may fold NaN tests.
     pub depth_map: Tensor,
-    /// dL/dcolour per slot and Gaussian `[slots, n, 3]` (filled by the backward).
+    /// dL/dcolour per slot and Gaussian (filled by the backward): `[slots, n_pad, 6]` u32
+    /// fixed-point accumulators (`glsl/include/fixed_accum.glsl`) when deterministic,
+    /// else `[slots, n_pad, 3]` f32.
     pub d_rgb: Tensor,
 }
 
@@ -330,7 +337,8 @@ impl Splat {
             final_t: mk("final_t", &[s, h, w], DType::F32)?,
             n_contrib: mk("n_contrib", &[s, h, w], DType::U32)?,
             depth_map: mk("depth_map", &[s, h, w], DType::F32)?,
-            d_rgb: mk("d_rgb", &[s, np, 3], DType::F32)?,
+            // Fixed-point accumulators (two u32 words per value) or f32.
+            d_rgb: if cfg.deterministic { mk("d_rgb", &[s, np, 6], DType::U32)? } else { mk("d_rgb", &[s, np, 3], DType::F32)? },
             scene: scene.clone(),
             cfg,
         })
@@ -499,9 +507,21 @@ impl Splat {
             });
         }
         let dev = g.device().clone();
-        let variant = if dev.features().atomic_float_add && !self.cfg.portable_atomics { "atomic_float" } else { "" };
+        if self.cfg.deterministic && !dev.features().shader_int64 {
+            return Err(EngineError::MissingFeature {
+                device: dev.info().name.clone(),
+                what: "64-bit integers in shaders (deterministic gradient sums; set SplatConfig::deterministic = false)".into(),
+            });
+        }
+        let variant = if self.cfg.deterministic {
+            "fixed"
+        } else if dev.features().atomic_float_add && !self.cfg.portable_atomics {
+            "atomic_float"
+        } else {
+            ""
+        };
         let rb = dev.kernel("splat/raster_backward", variant, &[])?;
-        let shb = dev.kernel("splat/sh_backward", "", &[])?;
+        let shb = dev.kernel("splat/sh_backward", if self.cfg.deterministic { "fixed" } else { "" }, &[])?;
         let n = self.n as u32;
         g.fill(&format!("{}.backward.d_rgb.clear", self.name), self.d_rgb.range(), 0)?;
         for slot in 0..self.cfg.slots {

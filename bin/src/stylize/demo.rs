@@ -1,0 +1,50 @@
+//! The bundled demo pieces of `dstyle-vk run --demo`: a procedural style image and a
+//! small randomly initialised model of the SD1.5 layout (for machines without SD1.5
+//! weights: it shows the machinery, not artistic quality). The demo scene itself is
+//! `crate::scene::demo`.
+use crate::sd::config::{ClipConfig, PerBlock, UNetConfig, VaeConfig};
+use crate::sd::images::Rgb;
+use crate::sd::probe::Sd15;
+use crate::sd::Result;
+use dstyle_engine::{DType, Device};
+
+/// The procedural demo style image: warm/cool diagonal bands with circles (256²).
+pub fn demo_style() -> Rgb {
+    let n = 256;
+    let mut data = vec![0f32; 3 * n * n];
+    for y in 0..n {
+        for x in 0..n {
+            let (u, v) = (x as f32 / n as f32, y as f32 / n as f32);
+            let band = ((u + v) * 6.0).fract();
+            let ring = (((u - 0.5).powi(2) + (v - 0.5).powi(2)).sqrt() * 14.0).fract();
+            let warm = [0.95, 0.55 + 0.3 * band, 0.15];
+            let cool = [0.1, 0.3 + 0.4 * ring, 0.8];
+            let t = if (band < 0.5) ^ (ring < 0.3) { 1.0 } else { 0.0 };
+            for c in 0..3 {
+                data[(c * n + y) * n + x] = warm[c] * t + cool[c] * (1.0 - t);
+            }
+        }
+    }
+    Rgb { width: n, height: n, data }
+}
+
+/// The configurations of the demo model: SD1.5's block layout (CrossAttnDown ×3 + Down,
+/// Up + CrossAttnUp ×3, 2 layers per block, 32 GroupNorm groups, GEGLU) with small
+/// widths (UNet 32/64/64/64 channels, 4 heads; VAE 32 channels; CLIP 32 wide, 2 layers).
+pub fn demo_configs() -> (ClipConfig, VaeConfig, UNetConfig) {
+    let clip = ClipConfig { hidden_size: 32, intermediate_size: 64, num_attention_heads: 2, num_hidden_layers: 2, ..ClipConfig::default() };
+    let vae = VaeConfig { block_out_channels: vec![32, 32, 32, 32], ..VaeConfig::default() };
+    let unet = UNetConfig {
+        block_out_channels: vec![32, 64, 64, 64],
+        cross_attention_dim: 32,
+        attention_head_dim: PerBlock::One(4),
+        ..UNetConfig::default()
+    };
+    (clip, vae, unet)
+}
+
+/// The small random-weight model of the SD1.5 layout used by `--demo` without weights.
+pub fn demo_model(dev: &Device, seed: u64) -> Result<Sd15> {
+    let (clip, vae, unet) = demo_configs();
+    Sd15::random(dev, DType::F32, seed, clip, vae, unet)
+}
