@@ -6,7 +6,7 @@ use anyhow::Context;
 use dstyle_vk::engine::{Device, Tensor};
 use dstyle_vk::sd::images::{load_rgb, write_safetensors};
 use dstyle_vk::sd::probe::Sd15;
-use dstyle_vk::stylize::{StyleConfig, StyleInputs, Stylizer};
+use dstyle_vk::stylize::{content_photos, uniform_render_size, StyleConfig, StyleInputs, Stylizer};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -94,36 +94,15 @@ pub fn probe_multiview(
 ) -> anyhow::Result<()> {
     let bad = |what: &str, reason: String| -> anyhow::Error { dstyle_vk::sd::SdError::Config { file: what.into(), reason }.into() };
     let scene_path = mv.scene.as_ref().context("--scene")?;
-    let paths = dstyle_vk::scene::resolve_scene(scene_path)?;
-    let cam_path = mv
-        .cameras
-        .clone()
-        .or(paths.cameras.clone())
-        .ok_or_else(|| bad("--cameras", "no cameras.json next to the scene; pass --cameras".into()))?;
-    let scene = dstyle_vk::scene::read_ply(&paths.ply)?;
-    let mut cams = dstyle_vk::scene::load_cameras(&cam_path)?;
+    let (scene, cams, cam_path) = dstyle_vk::eval::load_inputs(scene_path, mv.cameras.as_deref())?;
     let views = parse_views(mv.views.as_deref().unwrap_or("0,1,2,3")).map_err(|e| bad("--views", format!("{e:#}")))?;
     if let Some(&v) = views.iter().find(|&&v| v >= cams.len()) {
         return Err(bad("--views", format!("camera {v} does not exist ({} cameras in {})", cams.len(), cam_path.display())));
     }
-    cams = cams.iter().map(|c| c.scaled(mv.render_scale)).collect();
-    let (w0, h0) = (cams[0].width, cams[0].height);
-    cams = cams.iter().map(|c| if (c.width, c.height) == (w0, h0) { c.clone() } else { c.resized(w0, h0) }).collect();
+    let cams = uniform_render_size(&cams, mv.render_scale)?;
     let style_img = load_rgb(style)?;
     let photos = match &mv.content_images {
-        Some(dir) => Some(
-            cams.iter()
-                .map(|c| {
-                    let stem = std::path::Path::new(&c.img_name).file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
-                    ["png", "jpg", "jpeg", "JPG", "PNG", "exr"]
-                        .iter()
-                        .map(|e| dir.join(format!("{stem}.{e}")))
-                        .find(|p| p.is_file())
-                        .ok_or_else(|| bad(&dir.display().to_string(), format!("no content image for camera '{}'", c.img_name)))
-                        .and_then(|p| Ok(load_rgb(&p)?))
-                })
-                .collect::<anyhow::Result<Vec<_>>>()?,
-        ),
+        Some(dir) => Some(content_photos(dir, &cams)?),
         None => None,
     };
     let dev = g.open_device()?;

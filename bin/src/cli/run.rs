@@ -7,11 +7,11 @@ use dstyle_vk::engine::{DType, Device};
 use dstyle_vk::kernels::splat::SplatConfig;
 use dstyle_vk::render::{render_all, to_rgb8, write_png, RenderedView};
 use dstyle_vk::report::{write_before_after_sheet, write_loss_csv, write_loss_png, LossRow};
-use dstyle_vk::scene::{load_cameras, read_ply, resolve_scene, write_atomic, Camera, GaussianScene};
+use dstyle_vk::scene::{write_atomic, Camera, GaussianScene};
 use dstyle_vk::sd::images::{load_rgb, write_safetensors, Rgb};
 use dstyle_vk::sd::probe::Sd15;
 use dstyle_vk::sd::SdError;
-use dstyle_vk::stylize::{history_columns, HistoryRow, StyleConfig, StyleInputs, Stylizer, ViewOrder};
+use dstyle_vk::stylize::{content_photos, history_columns, uniform_render_size, HistoryRow, StyleConfig, StyleInputs, Stylizer, ViewOrder};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -146,47 +146,21 @@ struct Resolved {
 
 /// Reads and checks every input before anything is written.
 fn resolve(a: &RunArgs, inputs: &RunInputs) -> anyhow::Result<Resolved> {
-    let (scene, mut cameras) = if inputs.demo && inputs.scene.is_none() {
+    let (scene, cameras) = if inputs.demo && inputs.scene.is_none() {
         (dstyle_vk::scene::demo::demo_scene(6000), dstyle_vk::scene::demo::demo_cameras(8, 192, 192))
     } else {
         let sp = inputs.scene.as_ref().context("--scene is required (or --demo)")?;
-        let paths = resolve_scene(sp)?;
-        let cam_path =
-            inputs.cameras.clone().or(paths.cameras.clone()).ok_or_else(|| bad(sp, "no cameras.json next to the scene; pass --cameras"))?;
-        (read_ply(&paths.ply)?, load_cameras(&cam_path)?)
+        let (s, c, _) = dstyle_vk::eval::load_inputs(sp, inputs.cameras.as_deref())?;
+        (s, c)
     };
-    if cameras.is_empty() {
-        bail!(bad("--cameras", "no cameras"));
-    }
-    if !(inputs.render_scale > 0.0 && inputs.render_scale <= 4.0) {
-        bail!(bad("--render-scale", format!("{} must be in (0, 4]", inputs.render_scale)));
-    }
-    cameras = cameras.iter().map(|c| c.scaled(inputs.render_scale)).collect();
-    let (w0, h0) = (cameras[0].width, cameras[0].height);
-    cameras = cameras.iter().map(|c| if (c.width, c.height) == (w0, h0) { c.clone() } else { c.resized(w0, h0) }).collect();
+    let cameras = uniform_render_size(&cameras, inputs.render_scale)?;
     let style = match &inputs.style {
         Some(p) => load_rgb(p)?,
         None if inputs.demo => dstyle_vk::stylize::demo::demo_style(),
         None => bail!(bad("--style", "a style image is required")),
     };
     let photos = match &inputs.content_images {
-        Some(dir) => {
-            if !dir.is_dir() {
-                bail!(bad(dir, "not a folder of content images"));
-            }
-            let mut v = vec![];
-            for c in &cameras {
-                let stem = Path::new(&c.img_name).file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
-                let found = ["png", "jpg", "jpeg", "JPG", "PNG", "exr"]
-                    .iter()
-                    .map(|e| dir.join(format!("{stem}.{e}")))
-                    .chain(std::iter::once(dir.join(&c.img_name)))
-                    .find(|p| p.is_file())
-                    .ok_or_else(|| bad(dir, format!("no content image for camera '{}'", c.img_name)))?;
-                v.push(load_rgb(&found)?);
-            }
-            Some(v)
-        }
+        Some(dir) => Some(content_photos(dir, &cameras)?),
         None => None,
     };
     let model = match dstyle_vk::sd::locate_sd15(inputs.model.as_deref()) {

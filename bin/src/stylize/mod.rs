@@ -182,6 +182,39 @@ pub fn resize_rgb(img: &Rgb, size: usize) -> Vec<f32> {
     out
 }
 
+/// The content photo of every camera from a folder (COLMAP `images/`): matched by the
+/// camera's image name, with or without its extension.
+pub fn content_photos(dir: &std::path::Path, cameras: &[Camera]) -> Result<Vec<Rgb>> {
+    if !dir.is_dir() {
+        return Err(SdError::Config { file: dir.into(), reason: "not a folder of content images".into() });
+    }
+    cameras
+        .iter()
+        .map(|c| {
+            let stem = std::path::Path::new(&c.img_name).file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
+            let found = ["png", "jpg", "jpeg", "JPG", "JPEG", "PNG", "exr"]
+                .iter()
+                .map(|e| dir.join(format!("{stem}.{e}")))
+                .chain(std::iter::once(dir.join(&c.img_name)))
+                .find(|p| p.is_file())
+                .ok_or_else(|| SdError::Config { file: dir.into(), reason: format!("no content image for camera '{}'", c.img_name) })?;
+            crate::sd::images::load_rgb(&found)
+        })
+        .collect()
+}
+
+/// The cameras at one render size: each scaled by `scale`, then every camera resized to
+/// the first one's size (one size per batch of views).
+pub fn uniform_render_size(cameras: &[Camera], scale: f64) -> Result<Vec<Camera>> {
+    if !(scale > 0.0 && scale <= 4.0) {
+        return Err(cfg_err("--render-scale", format!("{scale} must be in (0, 4]")));
+    }
+    let cams: Vec<Camera> = cameras.iter().map(|c| c.scaled(scale)).collect();
+    let Some(first) = cams.first() else { return Err(cfg_err("--cameras", "no cameras".into())) };
+    let (w0, h0) = (first.width, first.height);
+    Ok(cams.iter().map(|c| if (c.width, c.height) == (w0, h0) { c.clone() } else { c.resized(w0, h0) }).collect())
+}
+
 /// What the host gives a [`Stylizer`].
 pub struct StyleInputs<'a> {
     /// The frozen model.
