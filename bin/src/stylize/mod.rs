@@ -319,7 +319,7 @@ fn content_images(net: &mut Net<'_>, name: &str, src: &ContentSource, views: &Te
 }
 
 enum ContentSource {
-    Render(Splat),
+    Render(Box<Splat>),
     Photos(Vec<(usize, Tensor)>),
 }
 
@@ -500,7 +500,7 @@ impl Stylizer {
             let mut g = Graph::new(dev, "setup.content");
             let source = match &photo_table {
                 Some(t) => ContentSource::Photos(t.clone()),
-                None => ContentSource::Render(Splat::new(dev, "content.splat", &scene, c, splat_cfg.clone())?),
+                None => ContentSource::Render(Box::new(Splat::new(dev, "content.splat", &scene, c, splat_cfg.clone())?)),
             };
             if let ContentSource::Render(sp) = &source {
                 sp.cameras.upload_f32(dev, &table)?;
@@ -607,7 +607,7 @@ impl Stylizer {
                     let sp = Splat::new(dev, "content.splat", &orig, c, splat_cfg.clone())?;
                     sp.cameras.upload_f32(dev, &table)?;
                     schedule_views(&mut g, "content.schedule", &schedule, &step, &sp.views)?;
-                    ContentSource::Render(sp)
+                    ContentSource::Render(Box::new(sp))
                 }
             })
         } else {

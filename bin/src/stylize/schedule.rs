@@ -47,7 +47,7 @@ pub fn make_schedule(cameras: &[Camera], views: usize, iters: usize, order: View
             }
         }
         ViewOrder::Shuffle => {
-            let mut rng = SplitMix(seed ^ 0x5eed_0f_7e3a_u64);
+            let mut rng = SplitMix(seed ^ 0x5eed_0f7e_3a00_u64);
             let mut perm: Vec<usize> = (0..c).collect();
             let mut pos = c;
             for _ in 0..iters {
