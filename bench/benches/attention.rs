@@ -143,7 +143,8 @@ struct GgaRun {
     work_mib: f64,
 }
 
-/// Warm-up replay (pipeline JIT), then the median of `reps` replays' per-node device times.
+/// Warm-up replay (pipeline JIT), then the median of `reps` replays' per-node device times
+/// (`DSTYLE_BENCH_PROFILE=1` prints every replay's nodes).
 fn time_gga(exec: &Exec, reps: usize, fwd: &str, bwd: &str) -> GgaRun {
     exec.run().unwrap();
     let (mut f, mut b) = (vec![], vec![]);
@@ -152,6 +153,9 @@ fn time_gga(exec: &Exec, reps: usize, fwd: &str, bwd: &str) -> GgaRun {
         let p = exec.profile().unwrap();
         f.push(p.sum_prefix(fwd));
         b.push(p.sum_prefix(bwd));
+        if std::env::var_os("DSTYLE_BENCH_PROFILE").is_some() {
+            println!("{p}");
+        }
     }
     let m = exec.memory();
     let mib = |x: u64| x as f64 / (1u64 << 20) as f64;

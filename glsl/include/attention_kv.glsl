@@ -107,6 +107,11 @@ AttnKey attn_load_k_tile(uint b, uint h, uint heads, uint key0, uint lane, out f
     [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) kt[d] = attn_k(key, d);
     return key;
 }
+// The same for a key already resolved (the kernels resolve first, to skip tiles whose
+// every key is masked before loading anything).
+void attn_load_k_row(AttnKey key, out float kt[HEAD_DIM]) {
+    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) kt[d] = attn_k(key, d);
+}
 void attn_load_v_tile(AttnKey key, out float vt[HEAD_DIM]) {
     [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) vt[d] = attn_v(key, d);
 }

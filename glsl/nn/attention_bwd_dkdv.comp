@@ -10,6 +10,7 @@
 // @variant gga: ATTN_KV_GGA
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
+#extension GL_KHR_shader_subgroup_vote : require
 #extension GL_EXT_control_flow_attributes : require
 #include "common.glsl"
 
@@ -53,6 +54,8 @@ void main() {
 
     // Causal: query i sees key j iff j ≤ i, so this subgroup's keys need queries ≥ k_first.
     uint qstart = CAUSAL ? (k_first / SG) * SG : 0u;
+    // A subgroup whose every key is masked only stores its (zero) gradients.
+    if (subgroupAll(key.masked)) qstart = p.nq;
     for (uint q0 = qstart; q0 < p.nq; q0 += SG) {
         uint qi = q0 + lane;
         bool q_ok = qi < p.nq;

@@ -3,12 +3,16 @@
 // P_ij = exp(S_ij − lse_i) tile by tile from Q, K and the saved logsumexp, and
 //   dP_ij = dO_i · V_j,   dS_ij = P_ij (dP_ij − D_i),   dQ_i = scale · Σ_j dS_ij K_j.
 // Nothing of size queries × keys is stored. Same work split and tiles as
-// attention_fwd.comp (one query per lane, keys in subgroup tiles from attention_kv.glsl).
-// Rows with lse = −∞ (every key masked) get dQ = 0.
+// attention_fwd.comp (TQ queries per lane, keys in subgroup tiles from attention_kv.glsl,
+// tiles whose every key is masked skipped). Rows with lse = −∞ (every key masked) get
+// dQ = 0. TQ > 1 makes each K/V element load and broadcast feed TQ queries: the gga
+// variant uses it (each of its key elements is a 4-tap bilinear gather, 3× slower than
+// the forward at TQ = 1 on llvmpipe); the plain path keeps the default 1.
 // @variant f16: STORAGE_F16
 // @variant gga: ATTN_KV_GGA
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
+#extension GL_KHR_shader_subgroup_vote : require
 #extension GL_EXT_control_flow_attributes : require
 #include "common.glsl"
 
@@ -16,6 +20,7 @@ layout(constant_id = 0) const uint SG = 8;
 layout(constant_id = 1) const uint NSUB = 4;
 layout(constant_id = 2) const uint HEAD_DIM = 40;
 layout(local_size_x_id = 5) in;
+layout(constant_id = 6) const uint TQ = 1;        // queries per lane
 
 // causal: key j visible to query i iff j ≤ i (top-left aligned, as PyTorch). Masking
 // options are push constants, not specialization constants: one pipeline per head_dim
@@ -34,43 +39,70 @@ void main() {
     uint lane = gl_SubgroupInvocationID;
     uint bh = gl_WorkGroupID.y;
     uint b = bh / p.heads, h = bh % p.heads;
-    uint q_first = (gl_WorkGroupID.x * NSUB + gl_SubgroupID) * SG;
-    uint qi = q_first + lane;
-    bool q_ok = qi < p.nq;
-    uint qrow = (bh * p.nq + (q_ok ? qi : 0u)) * HEAD_DIM;
-
-    float qr[HEAD_DIM];
-    float dor[HEAD_DIM];
-    float acc[HEAD_DIM];
-    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
-        qr[d] = q_ok ? float(q.v[qrow + d]) * p.scale : 0.0;
-        dor[d] = q_ok ? float(dout.v[qrow + d]) : 0.0;
-        acc[d] = 0.0;
+    // This subgroup's SG·TQ queries: query t·SG + lane of the block is this lane's t-th.
+    uint q_first = (gl_WorkGroupID.x * NSUB + gl_SubgroupID) * SG * TQ;
+    uint qi[TQ];
+    uint qrow[TQ];
+    bool q_ok[TQ];
+    float qr[TQ][HEAD_DIM];
+    float dor[TQ][HEAD_DIM];
+    float acc[TQ][HEAD_DIM];
+    float lse_i[TQ];
+    float delta_i[TQ];
+    bool row_dead[TQ];
+    [[unroll]] for (uint t = 0u; t < TQ; ++t) {
+        qi[t] = q_first + t * SG + lane;
+        q_ok[t] = qi[t] < p.nq;
+        qrow[t] = (bh * p.nq + (q_ok[t] ? qi[t] : 0u)) * HEAD_DIM;
+        [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
+            qr[t][d] = q_ok[t] ? float(q.v[qrow[t] + d]) * p.scale : 0.0;
+            dor[t][d] = q_ok[t] ? float(dout.v[qrow[t] + d]) : 0.0;
+            acc[t][d] = 0.0;
+        }
+        lse_i[t] = q_ok[t] ? lse.v[bh * p.nq + qi[t]] : ATTN_NEG;
+        row_dead[t] = !(lse_i[t] > ATTN_NEG_HALF); // also catches −∞ and NaN
+        delta_i[t] = q_ok[t] ? delta.v[bh * p.nq + qi[t]] : 0.0;
     }
-    float lse_i = q_ok ? lse.v[bh * p.nq + qi] : ATTN_NEG;
-    bool row_dead = !(lse_i > ATTN_NEG_HALF); // also catches −∞ and NaN
-    float delta_i = q_ok ? delta.v[bh * p.nq + qi] : 0.0;
 
-    uint kend = CAUSAL ? min(p.nk, q_first + SG) : p.nk;
+    uint kend = CAUSAL ? min(p.nk, q_first + SG * TQ) : p.nk;
     for (uint key0 = 0u; key0 < kend; key0 += SG) {
+        AttnKey key = attn_key(b, h, p.heads, key0 + lane);
+        if (subgroupAll(key.masked)) continue; // contributes nothing
         float kt[HEAD_DIM];
         float vt[HEAD_DIM];
-        AttnKey key = attn_load_k_tile(b, h, p.heads, key0, lane, kt);
+        attn_load_k_row(key, kt);
         attn_load_v_tile(key, vt);
         float kbias = key.masked ? ATTN_NEG : key.bias;
         [[unroll]] for (uint c = 0u; c < SG; ++c) {
-            float s = 0.0, dp = 0.0;
+            float s[TQ];
+            float dp[TQ];
+            [[unroll]] for (uint t = 0u; t < TQ; ++t) {
+                s[t] = 0.0;
+                dp[t] = 0.0;
+            }
             [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
-                s = fma(qr[d], subgroupBroadcast(kt[d], c), s);
-                dp = fma(dor[d], subgroupBroadcast(vt[d], c), dp);
+                float kc = subgroupBroadcast(kt[d], c);
+                float vc = subgroupBroadcast(vt[d], c);
+                [[unroll]] for (uint t = 0u; t < TQ; ++t) {
+                    s[t] = fma(qr[t][d], kc, s[t]);
+                    dp[t] = fma(dor[t][d], vc, dp[t]);
+                }
             }
             float bc = subgroupBroadcast(kbias, c);
-            bool dead = row_dead || bc <= ATTN_NEG_HALF || (CAUSAL && key0 + c > qi);
-            float pc = dead ? 0.0 : exp(s + bc - lse_i);
-            float ds = pc * (dp - delta_i);
-            [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) acc[d] = fma(ds, subgroupBroadcast(kt[d], c), acc[d]);
+            float ds[TQ];
+            [[unroll]] for (uint t = 0u; t < TQ; ++t) {
+                bool dead = row_dead[t] || bc <= ATTN_NEG_HALF || (CAUSAL && key0 + c > qi[t]);
+                float pc = dead ? 0.0 : exp(s[t] + bc - lse_i[t]);
+                ds[t] = pc * (dp[t] - delta_i[t]);
+            }
+            [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
+                float kc = subgroupBroadcast(kt[d], c);
+                [[unroll]] for (uint t = 0u; t < TQ; ++t) acc[t][d] = fma(ds[t], kc, acc[t][d]);
+            }
         }
     }
-    if (q_ok)
-        [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) dq.v[qrow + d] = TO_STORE(acc[d] * p.scale);
+    [[unroll]] for (uint t = 0u; t < TQ; ++t) {
+        if (q_ok[t])
+            [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) dq.v[qrow[t] + d] = TO_STORE(acc[t][d] * p.scale);
+    }
 }

@@ -27,6 +27,7 @@
 // @variant gga: ATTN_KV_GGA
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
+#extension GL_KHR_shader_subgroup_vote : require
 #extension GL_EXT_control_flow_attributes : require
 #include "common.glsl"
 
@@ -75,9 +76,13 @@ void main() {
     // Subgroup-uniform bound: causal tiles entirely right of the last query are skipped.
     uint kend = CAUSAL ? min(p.nk, q_first + SG * TQ) : p.nk;
     for (uint key0 = 0u; key0 < kend; key0 += SG) {
+        // A tile whose every key is masked changes nothing (exact skip; GGA: keys of
+        // views that do not see this region).
+        AttnKey key = attn_key(b, h, p.heads, key0 + lane);
+        if (subgroupAll(key.masked)) continue;
         float kt[HEAD_DIM];
         float vt[HEAD_DIM];
-        AttnKey key = attn_load_k_tile(b, h, p.heads, key0, lane, kt);
+        attn_load_k_row(key, kt);
         attn_load_v_tile(key, vt);
         float kbias = key.masked ? ATTN_NEG : key.bias;
         float bcs[SG];

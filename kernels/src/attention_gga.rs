@@ -24,7 +24,8 @@
 //! K'/V' are never materialised: each key lane samples its key once per tile.
 //!
 //! ## Backward
-//! dQ as in the plain path (on the sampled keys). dK/dV: each key lane owns key (j, t) of
+//! dQ as in the plain path (on the sampled keys), with TQ queries per lane as in the
+//! forward. dK/dV: each key lane owns key (j, t) of
 //! view b, computes the gradient of that sampled key as the plain kernel does, and
 //! scatters it with the same 4 bilinear weights into dK_j / dV_j with float atomics
 //! (`shaderBufferFloat32AtomicAdd`; the op fails with [`EngineError::MissingFeature`]
@@ -307,11 +308,16 @@ impl GgaAttention {
             &DeltaPush { rows: rows as u32 },
             &[("o", o.read()), ("dout", grads.dout.read()), ("delta", grads.delta.write())],
         )?;
-        let kq = dev.kernel_with("nn/attention_bwd_dq", "gga", &spec, Some(path.sg))?;
+        // dQ with TQ queries per lane like the forward: every sampled K/V element (a 4-tap
+        // gather) then feeds TQ queries (on llvmpipe TQ = 1 made dQ 3× the forward).
+        let tq = path.tq_for(self.head_dim);
+        let mut qspec = spec.clone();
+        qspec.push(("TQ", Spec::U32(tq)));
+        let kq = dev.kernel_with("nn/attention_bwd_dq", "gga", &qspec, Some(path.sg))?;
         g.dispatch(
             &format!("{name}.dq"),
             &kq,
-            [self.nq().div_ceil(lanes) as u32, bh, 1],
+            [self.nq().div_ceil(lanes * tq as usize) as u32, bh, 1],
             &push,
             &[
                 ("q", q.read()),
