@@ -10,7 +10,8 @@
 //! model, one replay for full size (minutes each on lavapipe). Backward = the nodes of the
 //! tape's backward (`*.backward`, gradient sums); forward = the rest.
 //!
-//! `DSTYLE_BENCH_TOP=N` prints each graph's N slowest nodes.
+//! `DSTYLE_BENCH_TOP=N` prints each graph's N slowest nodes; `DSTYLE_BENCH_SD_ONLY=unet|vae`
+//! runs one model of each case.
 //!
 //! `DSTYLE_PYTHON=/path/to/python cargo bench -p dstyle-bench --bench sd`
 use dstyle_bench::{device, median, peer, peer_value};
@@ -138,7 +139,11 @@ fn main() {
             ("UNet", "unet", Box::new(|| unet_times(&dev, ucfg.clone(), l, reps))),
             ("VAE encoder", "vae", Box::new(|| vae_times(&dev, vcfg.clone(), 8 * l, reps))),
         ];
+        let only = std::env::var("DSTYLE_BENCH_SD_ONLY").unwrap_or_default();
         for (label, key, run) in models {
+            if !only.is_empty() && only != key {
+                continue;
+            }
             let t0 = std::time::Instant::now();
             let (ours_f, ours_b) = run();
             let wall = t0.elapsed().as_secs_f64();
