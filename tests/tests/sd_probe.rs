@@ -61,6 +61,14 @@ fn probe_matches_diffusers_taps_loss_and_image_gradient() {
 /// The full-size SD1.5 architecture (random weights, generated, never downloaded) builds
 /// and runs the probe forward and backward on a 64×64 image. Heavy on lavapipe: run with
 /// `cargo test -p dstyle-tests --test sd_probe -- --ignored` (or DSTYLE_HEAVY=1 scripts/test.sh).
+///
+/// Measured on the 2-core lavapipe (Mesa 25.0.7), lightly loaded: 117 s in all, peak
+/// 3.9 GiB (3.88 GiB of f32 weights, 4,084 transients of 421 MiB planned into 39 MiB).
+/// The slowest node, 36 s, is the text encoder's first attention: the first dispatch of
+/// the head_dim-64 causal attention pipeline (a one-time llvmpipe cost; the other 11
+/// layers' identical attentions are not among the slow nodes). Next come the UNet's
+/// conv input gradients at 1×1 and 2×2 pixels (≈0.5 s each: the implicit-GEMM pixel
+/// tiles are mostly empty at such sizes) and the GEGLU projections' backward.
 #[test]
 #[ignore]
 fn full_size_sd15_runs_forward_and_backward_at_64() {
