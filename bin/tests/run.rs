@@ -140,7 +140,7 @@ fn trace_has_the_probe_tensors() {
         let f = trace.join(format!("iter_{it:05}.safetensors"));
         let bytes = std::fs::read(&f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
         let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-        let names: Vec<String> = st.names().into_iter().cloned().collect();
+        let names: Vec<String> = st.names().into_iter().map(|s| s.to_string()).collect();
         for want in ["loss", "loss_style", "loss_content", "render", "depth", "grad_sh_dc", "grad_sh_rest", "sh_dc", "sh_rest", "views"] {
             assert!(names.iter().any(|n| n == want), "{}: no '{want}' in {names:?}", f.display());
         }
@@ -173,18 +173,18 @@ fn resume_equals_uninterrupted() {
     assert!(o.status.success());
     let want = read_ply(&reference.join("point_cloud.ply")).unwrap();
     let got = read_ply(&out.join("point_cloud.ply")).unwrap();
-    // Float atomics in the splat backward make the gradient sums order-dependent, so the
-    // two runs agree to rounding, not bit for bit.
-    let scale = want.sh.iter().fold(0f32, |m, x| m.max(x.abs()));
-    let diff = want.sh.iter().zip(&got.sh).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
-    assert!(diff <= 1e-3 * scale.max(1.0), "resumed SH differ by {diff} (scale {scale})");
+    // Gradient sums are deterministic (fixed-point accumulation), so the resumed run
+    // reproduces the uninterrupted one bit for bit.
+    assert!(want.sh.iter().zip(&got.sh).all(|(a, b)| a.to_bits() == b.to_bits()), "resumed SH differ from the uninterrupted run");
+    assert_eq!(std::fs::read(reference.join("point_cloud.ply")).unwrap(), std::fs::read(out.join("point_cloud.ply")).unwrap());
     let (lw, lg) = (read_json(&reference.join("run.json")), read_json(&out.join("run.json")));
-    let (fw, fg) = (lw["final_loss"].as_f64().unwrap(), lg["final_loss"].as_f64().unwrap());
-    assert!((fw - fg).abs() <= 1e-3 * fw.abs(), "final loss {fg} vs uninterrupted {fw}");
+    assert_eq!(lw["final_loss"], lg["final_loss"]);
     assert_eq!(lg["resumed_from"], 3);
-    let cw = std::fs::read_to_string(reference.join("loss.csv")).unwrap();
-    let cg = std::fs::read_to_string(out.join("loss.csv")).unwrap();
-    assert_eq!(cw.lines().count(), cg.lines().count());
+    // The loss history (iteration, loss, style, content; not the timings) is the same.
+    let cols = |p: &Path| -> Vec<String> {
+        std::fs::read_to_string(p).unwrap().lines().map(|l| l.split(',').take(4).collect::<Vec<_>>().join(",")).collect()
+    };
+    assert_eq!(cols(&reference.join("loss.csv")), cols(&out.join("loss.csv")));
 }
 
 #[test]
@@ -239,5 +239,75 @@ fn bad_inputs_fail_clearly_and_write_nothing() {
     assert_eq!(o.status.code(), Some(2));
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("device memory") && e.contains("--size"), "{e}");
+    assert!(!out.exists());
+}
+
+#[test]
+fn ctrl_c_checkpoints_and_exits_130() {
+    use std::io::BufRead;
+    let out = tmp("interrupted");
+    let mut a = run_args(p(scene()), p(&out));
+    a.extend(["--iters", "50", "--json-progress"]);
+    let mut child = Command::new(BIN).args(&a).stdout(std::process::Stdio::piped()).spawn().expect("spawn dstyle-vk");
+    let stdout = child.stdout.take().unwrap();
+    let mut lines = std::io::BufReader::new(stdout).lines();
+    // Wait for the first finished iteration, then interrupt.
+    loop {
+        let l = lines.next().expect("progress ended before the first iteration").unwrap();
+        if l.contains("\"iteration\"") && l.contains("\"event\"") && l.contains("\"loss\"") {
+            break;
+        }
+    }
+    let st = Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    assert!(st.success());
+    for _ in lines {}
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(130), "an interrupted run exits 130");
+    let ck = out.join("checkpoint/state.safetensors");
+    let bytes = std::fs::read(&ck).unwrap_or_else(|e| panic!("{}: {e}", ck.display()));
+    let t = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let it: Vec<f32> = bytemuck::pod_collect_to_vec(t.tensor("iteration").unwrap().data());
+    assert!(it[0] >= 1.0 && it[0] < 50.0, "checkpoint at iteration {}", it[0]);
+    assert!(!out.join("point_cloud.ply").exists(), "an interrupted run must not write the result");
+}
+
+#[test]
+fn content_targets_recomputed_or_from_photos() {
+    let reference = reference();
+    let cols = |p: &Path, n: usize| -> Vec<String> {
+        std::fs::read_to_string(p).unwrap().lines().take(n + 1).map(|l| l.split(',').take(4).collect::<Vec<_>>().join(",")).collect()
+    };
+    // Recomputed in the graph from a frozen copy of the original colours: the same
+    // targets as the cache, so the same losses bit for bit.
+    let out = tmp("recomputed");
+    let mut a = run_args(p(scene()), p(&out));
+    a.extend(["--iters", "2", "--recompute-content"]);
+    assert!(dstyle(&a).status.success());
+    assert_eq!(read_json(&out.join("run.json"))["content_targets"]["mode"], "recomputed");
+    assert_eq!(read_json(&reference.join("run.json"))["content_targets"]["mode"], "cached");
+    assert_eq!(cols(&out.join("loss.csv"), 2), cols(&reference.join("loss.csv"), 2));
+    // Photos matched to the cameras by image name (here: the original renders as PNGs).
+    let photos = tmp("photos");
+    std::fs::create_dir_all(&photos).unwrap();
+    for e in std::fs::read_dir(reference.join("renders/before")).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), photos.join(e.file_name())).unwrap();
+    }
+    let out = tmp("photos-out");
+    let mut a = run_args(p(scene()), p(&out));
+    a.extend(["--iters", "1", "--content-images", p(&photos)]);
+    assert!(dstyle(&a).status.success());
+    let rj = read_json(&out.join("run.json"));
+    let (got, want) = (rj["first_loss"].as_f64().unwrap(), read_json(&reference.join("run.json"))["first_loss"].as_f64().unwrap());
+    // 8-bit photos of the same renders: nearly the same content targets.
+    assert!((got - want).abs() <= 0.05 * want, "loss with photo targets {got} vs rendered targets {want}");
+    // A photo missing for a camera is a clear error.
+    std::fs::remove_file(photos.join("view_003.png")).unwrap();
+    let out = tmp("photos-missing");
+    let mut a = run_args(p(scene()), p(&out));
+    a.extend(["--iters", "1", "--content-images", p(&photos)]);
+    let o = dstyle(&a);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("view_003"));
     assert!(!out.exists());
 }

@@ -25,12 +25,12 @@
 // ## Gradients
 // Each key lane of the key-side backward owns key (j, t) of view b; it computes dK'/dV' of
 // that sampled key as the plain kernel does and scatters them with the same 4 bilinear
-// weights into dK_j / dV_j with float atomics (several keys of one view and every
-// reference view touch one source texel), so dK/dV must be zeroed first (the Rust op
-// does it). Masked keys and zero-weight taps add nothing. Needs
-// shaderBufferFloat32AtomicAdd; the summation order varies between runs, so dK/dV are
-// reproducible only to rounding. f32 storage only (f16 would need an f32 accumulation
-// buffer for the atomics).
+// weights into dK_j / dV_j (several keys of one view and every reference view touch one
+// source texel). The scatter adds into deterministic fixed-point accumulators
+// (fixed_accum.glsl: two u32 words per element, order-independent integer sums), so the
+// gradients are bit-identical from run to run; the Rust op zeroes them first and
+// converts them to f32 afterwards (core/fixed_to_f32). Masked keys and zero-weight taps
+// add nothing. f32 storage only.
 #ifndef DSTYLE_ATTENTION_KV_GGA_GLSL
 #define DSTYLE_ATTENTION_KV_GGA_GLSL
 
@@ -38,7 +38,7 @@
 #error "the gga variant is f32 only"
 #endif
 #ifdef ATTN_KV_GRAD
-#extension GL_EXT_shader_atomic_float : require
+#include "fixed_accum.glsl"
 #endif
 
 layout(push_constant) uniform Push {
@@ -53,8 +53,9 @@ layout(binding = 17) readonly buffer V { float v[]; } v;
 layout(binding = 18) readonly buffer Grid { float v[]; } grid;
 layout(binding = 19) readonly buffer Vis { float v[]; } vis;
 #ifdef ATTN_KV_GRAD
-layout(binding = 20) buffer DK { float v[]; } dk;
-layout(binding = 21) buffer DV { float v[]; } dv;
+// Fixed-point accumulators: element e is words (2e, 2e + 1).
+layout(binding = 20) buffer DK { uint v[]; } dk;
+layout(binding = 21) buffer DV { uint v[]; } dv;
 #endif
 
 // One resolved key: the element offsets of its 4 bilinear taps in K / V / dK / dV (rows
@@ -117,17 +118,17 @@ float attn_v(AttnKey key, uint d) {
 // Scatters the gradient of this sampled key's element into the source view's taps.
 void attn_store_dk(AttnKey key, uint d, float g) {
     if (key.masked) return;
-    if (key.w.x != 0.0) atomicAdd(dk.v[key.r00 + d], key.w.x * g);
-    if (key.w.y != 0.0) atomicAdd(dk.v[key.r01 + d], key.w.y * g);
-    if (key.w.z != 0.0) atomicAdd(dk.v[key.r10 + d], key.w.z * g);
-    if (key.w.w != 0.0) atomicAdd(dk.v[key.r11 + d], key.w.w * g);
+    if (key.w.x != 0.0) FIXED_ADD(dk, 2u * (key.r00 + d), key.w.x * g);
+    if (key.w.y != 0.0) FIXED_ADD(dk, 2u * (key.r01 + d), key.w.y * g);
+    if (key.w.z != 0.0) FIXED_ADD(dk, 2u * (key.r10 + d), key.w.z * g);
+    if (key.w.w != 0.0) FIXED_ADD(dk, 2u * (key.r11 + d), key.w.w * g);
 }
 void attn_store_dv(AttnKey key, uint d, float g) {
     if (key.masked) return;
-    if (key.w.x != 0.0) atomicAdd(dv.v[key.r00 + d], key.w.x * g);
-    if (key.w.y != 0.0) atomicAdd(dv.v[key.r01 + d], key.w.y * g);
-    if (key.w.z != 0.0) atomicAdd(dv.v[key.r10 + d], key.w.z * g);
-    if (key.w.w != 0.0) atomicAdd(dv.v[key.r11 + d], key.w.w * g);
+    if (key.w.x != 0.0) FIXED_ADD(dv, 2u * (key.r00 + d), key.w.x * g);
+    if (key.w.y != 0.0) FIXED_ADD(dv, 2u * (key.r01 + d), key.w.y * g);
+    if (key.w.z != 0.0) FIXED_ADD(dv, 2u * (key.r10 + d), key.w.z * g);
+    if (key.w.w != 0.0) FIXED_ADD(dv, 2u * (key.r11 + d), key.w.w * g);
 }
 #endif
 

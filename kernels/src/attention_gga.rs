@@ -27,14 +27,16 @@
 //! dQ as in the plain path (on the sampled keys), with TQ queries per lane as in the
 //! forward. dK/dV: each key lane owns key (j, t) of
 //! view b, computes the gradient of that sampled key as the plain kernel does, and
-//! scatters it with the same 4 bilinear weights into dK_j / dV_j with float atomics
-//! (`shaderBufferFloat32AtomicAdd`; the op fails with [`EngineError::MissingFeature`]
-//! without it). The op zero-fills dK and dV itself first. The atomics make the summation
-//! order, hence the last bits of dK/dV, vary between runs. The grid and visibility get no
-//! gradient (frozen geometry).
+//! scatters it with the same 4 bilinear weights into dK_j / dV_j. The scatter adds into
+//! fixed-point accumulators with 32-bit integer atomics (`glsl/include/fixed_accum.glsl`:
+//! 2^-44 resolution, exact order-independent sums), zeroed by the op first and converted
+//! to f32 after (`core/fixed_to_f32`), so dK/dV are bit-identical from run to run —
+//! resumed runs and farm jobs reproduce (float atomics would not). Needs `shaderInt64`
+//! ([`EngineError::MissingFeature`] otherwise). The grid and visibility get no gradient
+//! (frozen geometry).
 //!
 //! ## Limits
-//! f32 storage only (f16 would need an f32 accumulation buffer for the atomics). One
+//! f32 storage only (f16 would need f32 inputs to the accumulators). One
 //! pipeline per kernel and head_dim (`gga` variant; N, res, heads and the scale are push
 //! constants). Each tensor is bound whole (`maxStorageBufferRange`), N·heads ≤ 65,535
 //! and head_dim ≤ [`MAX_HEAD_DIM`], as for the plain path.
@@ -55,6 +57,12 @@ pub struct GgaAttention {
     pub head_dim: usize,
     /// Logit scale (default 1/√head_dim).
     pub scale: f32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct FixedPush {
+    n: u32,
 }
 
 #[repr(C)]
@@ -281,12 +289,12 @@ impl GgaAttention {
         expect(grads.dv, "dV", &qs)?;
         expect(lse, "LSE", &self.row_shape())?;
         expect(grads.delta, "delta", &self.row_shape())?;
-        if !dev.features().atomic_float_add {
+        if !dev.features().shader_int64 {
             return Err(EngineError::MissingFeature {
                 device: dev.info().name.clone(),
                 what: format!(
-                    "shaderBufferFloat32AtomicAdd (VK_EXT_shader_atomic_float), which the geometry-guided attention backward \
-                     needs to scatter dK/dV ('{}', '{}')",
+                    "64-bit integers in shaders, which the geometry-guided attention backward needs for its deterministic \
+                     dK/dV scatter ('{}', '{}')",
                     grads.dk.name(),
                     grads.dv.name()
                 ),
@@ -331,8 +339,14 @@ impl GgaAttention {
                 ("dq", grads.dq.write()),
             ],
         )?;
-        g.fill(&format!("{name}.dk.zero"), grads.dk.range(), 0)?;
-        g.fill(&format!("{name}.dv.zero"), grads.dv.range(), 0)?;
+        // Deterministic scatter: fixed-point accumulators (two u32 words per element),
+        // zeroed, scattered into, then converted to f32 (glsl/include/fixed_accum.glsl).
+        let mut acc_shape = qs.to_vec();
+        acc_shape.push(2);
+        let acc_k = Tensor::transient(&dev, &format!("{name}.dk.fixed"), &acc_shape, DType::U32);
+        let acc_v = Tensor::transient(&dev, &format!("{name}.dv.fixed"), &acc_shape, DType::U32);
+        g.fill(&format!("{name}.dk.zero"), acc_k.range(), 0)?;
+        g.fill(&format!("{name}.dv.zero"), acc_v.range(), 0)?;
         let kk = dev.kernel_with("nn/attention_bwd_dkdv", "gga", &spec, Some(path.sg))?;
         g.dispatch(
             &format!("{name}.dkdv"),
@@ -348,9 +362,21 @@ impl GgaAttention {
                 ("dout", grads.dout.read()),
                 ("lse", lse.read()),
                 ("delta", grads.delta.read()),
-                ("dk", grads.dk.write()),
-                ("dv", grads.dv.write()),
+                ("dk", acc_k.write()),
+                ("dv", acc_v.write()),
             ],
-        )
+        )?;
+        let kc = dev.kernel("core/fixed_to_f32", "", &[])?;
+        let n = grads.dk.len();
+        for (acc, out, what) in [(&acc_k, grads.dk, "dk"), (&acc_v, grads.dv, "dv")] {
+            g.dispatch(
+                &format!("{name}.{what}.convert"),
+                &kc,
+                groups_1d(n.div_ceil(256) as u64),
+                &FixedPush { n: n as u32 },
+                &[("acc", acc.read()), ("out_", out.write())],
+            )?;
+        }
+        Ok(())
     }
 }
