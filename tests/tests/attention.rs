@@ -213,9 +213,18 @@ fn check_case(a: Attention, dtype: DType, with_bias: bool, seed: u64) {
 fn forward_and_backward_match_the_reference() {
     check_case(Attention::new(2, 3, 13, 29, 8), DType::F32, true, 1);
     check_case(Attention::new(1, 2, 37, 77, 40), DType::F32, false, 2);
+    check_case(Attention::new(1, 1, 5, 3, 8), DType::F32, true, 5);
+    assert_no_validation_errors();
+}
+
+/// SD1.5's larger head dimensions (80, 160). Heavy on lavapipe: their unrolled
+/// pipelines take minutes to JIT-compile on a cold shader cache; run with `--ignored` or
+/// `DSTYLE_HEAVY=1 scripts/test.sh` (the heavy full-size SD probe uses them too).
+#[test]
+#[ignore]
+fn large_head_dims_match_the_reference() {
     check_case(Attention::new(2, 2, 50, 19, 80), DType::F32, true, 3);
     check_case(Attention::new(1, 1, 33, 45, 160), DType::F32, true, 4);
-    check_case(Attention::new(1, 1, 5, 3, 8), DType::F32, true, 5);
     assert_no_validation_errors();
 }
 

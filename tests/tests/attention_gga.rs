@@ -326,7 +326,7 @@ fn check_equals_plain(case: &str, a: &GgaAttention, x: &Inputs, got: &GpuOut, se
 /// res 5 gives 25 tokens per view, so key tiles of 8 straddle two views.
 #[test]
 fn disjoint_views_match_the_reference_and_plain_attention() {
-    for (a, seed) in [(GgaAttention::new(3, 2, 4, 8), 1), (GgaAttention::new(2, 2, 5, 40), 2)] {
+    for (a, seed) in [(GgaAttention::new(3, 2, 4, 8), 1), (GgaAttention::new(2, 2, 5, 12), 2)] {
         let (x, got) = check_case(a, Geometry::Disjoint, seed);
         check_equals_plain(&format!("{a:?} disjoint"), &a, &x, &got, seed);
     }
@@ -336,7 +336,7 @@ fn disjoint_views_match_the_reference_and_plain_attention() {
 /// One view: the keys are the view's own tokens, the plain self-attention.
 #[test]
 fn one_view_matches_plain_attention() {
-    for (a, seed) in [(GgaAttention::new(1, 2, 6, 40), 11), (GgaAttention::new(1, 3, 3, 8), 12)] {
+    for (a, seed) in [(GgaAttention::new(1, 2, 6, 12), 11), (GgaAttention::new(1, 3, 3, 8), 12)] {
         let (x, got) = check_case(a, Geometry::AllVisible, seed);
         check_equals_plain(&format!("{a:?} one view"), &a, &x, &got, seed);
     }
@@ -348,7 +348,7 @@ fn one_view_matches_plain_attention() {
 #[test]
 fn fully_overlapping_views_with_fractional_grids() {
     check_case(GgaAttention::new(4, 2, 4, 8), Geometry::AllVisible, 21);
-    check_case(GgaAttention::new(2, 1, 5, 40), Geometry::AllVisible, 22);
+    check_case(GgaAttention::new(2, 1, 5, 12), Geometry::AllVisible, 22);
     assert_no_validation_errors();
 }
 
@@ -357,7 +357,7 @@ fn fully_overlapping_views_with_fractional_grids() {
 #[test]
 fn partial_visibility_and_tokens_seen_by_no_other_view() {
     check_case(GgaAttention::new(3, 2, 5, 8), Geometry::Partial, 31);
-    check_case(GgaAttention::new(4, 1, 4, 40), Geometry::Partial, 32);
+    check_case(GgaAttention::new(4, 1, 4, 12), Geometry::Partial, 32);
     assert_no_validation_errors();
 }
 
@@ -365,7 +365,7 @@ fn partial_visibility_and_tokens_seen_by_no_other_view() {
 /// clamped to the last token, zero-weight taps).
 #[test]
 fn grids_near_the_borders() {
-    check_case(GgaAttention::new(4, 1, 4, 40), Geometry::Border, 41);
+    check_case(GgaAttention::new(4, 1, 4, 12), Geometry::Border, 41);
     check_case(GgaAttention::new(3, 2, 7, 8), Geometry::Border, 42);
     assert_no_validation_errors();
 }
@@ -476,5 +476,18 @@ fn wrong_shapes_and_dtypes_are_errors_naming_the_tensor() {
     let e = a.backward(&mut g, "n", &q, &k, &v, &grid, &vis, &o, &lse, grads).unwrap_err().to_string();
     assert!(e.contains("err.dk") && e.contains("[2, 2, 18, 8]"), "{e}");
     assert!(g.is_empty(), "failed ops add no node");
+    assert_no_validation_errors();
+}
+
+/// SD1.5's head dimension 40 (its first level). Heavy on lavapipe: the unrolled
+/// head_dim-40 pipelines take minutes to JIT-compile on a cold shader cache, so the
+/// default suite uses head dims 8 and 12 (same code, smaller register rows); run with
+/// `--ignored` or `DSTYLE_HEAVY=1 scripts/test.sh`.
+#[test]
+#[ignore]
+fn sd_head_dim_40() {
+    check_case(GgaAttention::new(4, 1, 4, 40), Geometry::Partial, 51);
+    let (x, got) = check_case(GgaAttention::new(2, 2, 5, 40), Geometry::Disjoint, 52);
+    check_equals_plain("disjoint d40", &GgaAttention::new(2, 2, 5, 40), &x, &got, 52);
     assert_no_validation_errors();
 }
