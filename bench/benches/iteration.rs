@@ -45,68 +45,15 @@ const STAGES: &[(&str, Option<&str>)] = &[
     ("VAE backward", Some("vae_bwd")),
     ("resize/clamp backward", Some("resize_bwd")),
     ("splat backward", None),
+    ("content targets (recomputed)", None),
     ("Adam", Some("adam")),
     ("guard + bookkeeping", None),
     ("other", None),
 ];
 
-/// The stage of node `i` (`bwd`: index of the first loss backward node). The same
-/// grouping as `dstyle-vk run`'s `stage_split`, with the loss, resize and bookkeeping
-/// parts kept apart.
-fn stage_of(name: &str, i: usize, bwd: usize) -> &'static str {
-    let back = i >= bwd;
-    if name.starts_with("adam") {
-        "Adam"
-    } else if name.starts_with("guard") || name.starts_with("history") || name.starts_with("schedule") {
-        "guard + bookkeeping"
-    } else if name.starts_with("splat.") && name.contains("backward") {
-        "splat backward"
-    } else if name.starts_with("splat.") {
-        if back {
-            "splat backward"
-        } else {
-            "render (splat forward)"
-        }
-    } else if name.starts_with("render.") {
-        if back {
-            "resize/clamp backward"
-        } else {
-            "clamp + resize"
-        }
-    } else if name.starts_with("gga.") {
-        "correspondences (GGA grids)"
-    } else if name.starts_with("vae") || name.starts_with("latent") {
-        if back {
-            "VAE backward"
-        } else {
-            "VAE forward"
-        }
-    } else if name.starts_with("unet") {
-        if back {
-            "UNet backward"
-        } else {
-            "UNet forward (GGA attn1)"
-        }
-    } else if name.starts_with("loss") {
-        if back {
-            "loss backward"
-        } else {
-            "loss + style targets"
-        }
-    } else {
-        "other"
-    }
-}
-
 fn split(p: &Profile) -> Vec<f64> {
-    let bwd = p.nodes.iter().position(|n| n.name.starts_with("loss.") && n.name.contains("backward")).unwrap_or(p.nodes.len());
-    let mut out = vec![0.0; STAGES.len()];
-    for (i, n) in p.nodes.iter().enumerate() {
-        let k = stage_of(&n.name, i, bwd);
-        let idx = STAGES.iter().position(|s| s.0 == k).expect("a listed stage");
-        out[idx] += n.ms;
-    }
-    out
+    let ours = dstyle_vk::stylize::stages::split(p);
+    STAGES.iter().map(|(k, _)| ours.iter().find(|e| e.0 == *k).map_or(0.0, |e| e.1)).collect()
 }
 
 /// CPU seconds of this process, all threads (user + system, `/proc/self/stat`, USER_HZ
@@ -261,8 +208,13 @@ fn ours(dev: &Device, size: usize, views: usize, gaussians: usize, warmup: usize
         }
     }
     let others: Vec<&str> = {
-        let bwd = last.nodes.iter().position(|n| n.name.starts_with("loss.") && n.name.contains("backward")).unwrap_or(last.nodes.len());
-        last.nodes.iter().enumerate().filter(|(i, n)| stage_of(&n.name, *i, bwd) == "other").map(|(_, n)| n.name.as_str()).collect()
+        let bwd = dstyle_vk::stylize::stages::backward_start(&last);
+        last.nodes
+            .iter()
+            .enumerate()
+            .filter(|(i, n)| dstyle_vk::stylize::stages::stage_of(&n.name, *i, bwd) == "other")
+            .map(|(_, n)| n.name.as_str())
+            .collect()
     };
     if !others.is_empty() {
         println!("  nodes outside the named stages: {:?}{}", &others[..others.len().min(8)], if others.len() > 8 { " …" } else { "" });

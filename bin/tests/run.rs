@@ -128,6 +128,24 @@ fn demo_run_outputs_loss_and_geometry() {
     // Outside the colour fields the file's bytes are the original's.
     let (a, b) = (std::fs::read(scene_ply()).unwrap(), std::fs::read(out.join("point_cloud.ply")).unwrap());
     assert_eq!(a.len(), b.len(), "PLY size differs");
+    let end = a.windows(11).position(|w| w == b"end_header\n").expect("a PLY header") + 11;
+    assert_eq!(a[..end], b[..end], "PLY header differs");
+    let props: Vec<String> =
+        std::str::from_utf8(&a[..end]).unwrap().lines().filter_map(|l| l.strip_prefix("property float ").map(str::to_string)).collect();
+    let stride = 4 * props.len();
+    assert_eq!((a.len() - end) % stride, 0, "the demo PLY is all floats");
+    let mut colour_differs = false;
+    for (ra, rb) in a[end..].chunks(stride).zip(b[end..].chunks(stride)) {
+        for (k, name) in props.iter().enumerate() {
+            let (fa, fb) = (&ra[4 * k..4 * k + 4], &rb[4 * k..4 * k + 4]);
+            if name.starts_with("f_") {
+                colour_differs |= fa != fb;
+            } else {
+                assert_eq!(fa, fb, "field '{name}' changed");
+            }
+        }
+    }
+    assert!(colour_differs, "no colour field changed");
     // No checkpoint is left behind by a finished run.
     assert!(!out.join("checkpoint").exists());
 }

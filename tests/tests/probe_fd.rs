@@ -59,7 +59,7 @@ fn whole_probe_gradient_matches_finite_differences() {
     by_mag.sort_by(|&a, &b| grad[b].abs().total_cmp(&grad[a].abs()));
     let dc: Vec<usize> = by_mag.iter().copied().filter(|&i| i % k3 < 3).take(2).collect();
     let rest: Vec<usize> = by_mag.iter().copied().filter(|&i| i % k3 >= 3).take(2).collect();
-    let eps: f32 = std::env::var("FD_EPS").ok().and_then(|v| v.parse().ok()).unwrap_or(1e-2);
+    let eps = 1e-2f32;
     for &i in dc.iter().chain(&rest) {
         let mut sp = sh0.clone();
         sp[i] += eps;
@@ -73,9 +73,6 @@ fn whole_probe_gradient_matches_finite_differences() {
         // quotient; the chain's piecewise-linear clamps are far from these coefficients.
         let tol = 0.05 * g.abs().max(fd.abs()) + 2e-4;
         eprintln!("coefficient {i} (gaussian {}, element {}): GPU {g:.6e}, FD {fd:.6e}", i / k3, i % k3);
-        if std::env::var("FD_NOASSERT").is_ok() {
-            continue;
-        }
         assert!((g - fd).abs() <= tol, "coefficient {i}: GPU gradient {g:e} vs finite difference {fd:e}");
     }
     assert_no_validation_errors();

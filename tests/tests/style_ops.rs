@@ -3,7 +3,7 @@
 //! cached-row gathers and the latent noise; and the host-side schedule orders.
 use dstyle_engine::{DType, Graph, Tensor};
 use dstyle_kernels::style::{brightness_guard, gather_rows, noise, record_row, schedule_views, GuardConfig, BRIGHTNESS_BINS};
-use dstyle_tests::{assert_no_validation_errors, device, Rng};
+use dstyle_tests::{assert_no_validation_errors, device, Guarded, Rng};
 use dstyle_vk::scene::demo::demo_cameras;
 use dstyle_vk::stylize::{make_schedule, ViewOrder};
 
@@ -24,12 +24,12 @@ fn schedule_and_history_follow_the_device_step() {
     let st = Tensor::new(d, "t.schedule", &[rows, slots], DType::U32).unwrap();
     st.upload_u32(d, &sched).unwrap();
     let step = Tensor::new(d, "t.step", &[1], DType::U32).unwrap();
-    let views = Tensor::new(d, "t.views", &[slots], DType::U32).unwrap();
+    let views = Guarded::new("t.views", &[slots], DType::U32);
     let src = Tensor::new(d, "t.src", &[2], DType::F32).unwrap();
     let hist = Tensor::new_readback(d, "t.hist", &[rows, 5], DType::F32).unwrap();
     hist.upload_f32(d, &[-1.0; 20]).unwrap();
     let mut g = Graph::new(d, "t.sched");
-    schedule_views(&mut g, "schedule", &st, &step, &views).unwrap();
+    schedule_views(&mut g, "schedule", &st, &step, &views.t).unwrap();
     record_row(&mut g, "record", &src, &step, &hist, 2, 0).unwrap();
     let exec = g.build().unwrap();
     for t in [0u32, 2, 3, 7] {
@@ -37,7 +37,8 @@ fn schedule_and_history_follow_the_device_step() {
         src.upload_f32(d, &[t as f32, 10.0 + t as f32]).unwrap();
         exec.run().unwrap();
         let row = (t as usize).min(rows - 1);
-        assert_eq!(views.download_u32(d).unwrap(), sched[row * slots..(row + 1) * slots], "step {t}");
+        views.check_guards();
+        assert_eq!(views.t.download_u32(d).unwrap(), sched[row * slots..(row + 1) * slots], "step {t}");
     }
     // Rows 0, 2, 3 written at columns 2..4; step 7 is past the end and writes nothing.
     let h = hist.read_mapped_f32().unwrap();
@@ -62,9 +63,9 @@ fn brightness_guard_matches_the_percentile_rule() {
     let step = Tensor::new(d, "t.step", &[1], DType::U32).unwrap();
     let hist = Tensor::new(d, "t.hist", &[n, BRIGHTNESS_BINS], DType::U32).unwrap();
     let out = Tensor::new(d, "t.out", &[2], DType::F32).unwrap();
-    let sh = Tensor::new(d, "t.sh", &[7, 4, 3], DType::F32).unwrap();
+    let sh = Guarded::new("t.sh", &[7, 4, 3], DType::F32);
     let mut g = Graph::new(d, "t.guard");
-    brightness_guard(&mut g, "guard", &img, &step, &hist, &out, &[&sh], &cfg).unwrap();
+    brightness_guard(&mut g, "guard", &img, &step, &hist, &out, &[&sh.t], &cfg).unwrap();
     let exec = g.build().unwrap();
     // Bright views (statistic above 0.9), dim views, black backgrounds, values beyond [0, 1].
     for (case, bright, it) in
@@ -84,8 +85,8 @@ fn brightness_guard_matches_the_percentile_rule() {
         }
         img.upload_f32(d, &px).unwrap();
         step.upload_u32(d, &[it]).unwrap();
-        let sh0 = rng.vec(sh.len(), -1.0, 1.0);
-        sh.upload_f32(d, &sh0).unwrap();
+        let sh0 = rng.vec(sh.t.len(), -1.0, 1.0);
+        sh.t.upload_f32(d, &sh0).unwrap();
         exec.run().unwrap();
         // CPU reference from the definition.
         let mut per_view: Vec<f64> = (0..n)
@@ -103,7 +104,7 @@ fn brightness_guard_matches_the_percentile_rule() {
         // Histogram placement: within one bin (1/4096) of the exact percentile.
         assert!((got[0] as f64 - stat).abs() <= 1.5 / BRIGHTNESS_BINS as f64, "{case}: statistic {} vs {stat}", got[0]);
         assert_eq!(got[1], if fire { 0.8 } else { 1.0 }, "{case}: factor (statistic {stat})");
-        let sh1 = sh.download_f32(d).unwrap();
+        let sh1 = sh.get();
         let f = if fire { 0.8f32 } else { 1.0 };
         assert!(sh0.iter().zip(&sh1).all(|(a, b)| (a * f - b).abs() <= 1e-7), "{case}: SH not scaled by {f}");
     }
@@ -122,15 +123,15 @@ fn gather_rows_from_chunked_tables_and_noise_statistics() {
     c1.upload_f32(d, &table[3 * len..]).unwrap();
     let views = Tensor::new(d, "t.views", &[3], DType::U32).unwrap();
     views.upload_u32(d, &[4, 0, 3]).unwrap();
-    let out = Tensor::new(d, "t.out", &[3, len], DType::F32).unwrap();
+    let out = Guarded::new("t.out", &[3, len], DType::F32);
     let step = Tensor::new(d, "t.step", &[1], DType::U32).unwrap();
     let eps = Tensor::new(d, "t.eps", &[1 << 16], DType::F32).unwrap();
     let mut g = Graph::new(d, "t.gather");
-    gather_rows(&mut g, "gather", &[(0, c0), (3, c1)], &views, &out).unwrap();
+    gather_rows(&mut g, "gather", &[(0, c0), (3, c1)], &views, &out.t).unwrap();
     noise(&mut g, "noise", &step, &eps, 42, 0.5).unwrap();
     let exec = g.build().unwrap();
     exec.run().unwrap();
-    let got = out.download_f32(d).unwrap();
+    let got = out.get();
     for (s, cam) in [4usize, 0, 3].iter().enumerate() {
         assert_eq!(got[s * len..(s + 1) * len], table[cam * len..(cam + 1) * len], "slot {s}");
     }

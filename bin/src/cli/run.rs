@@ -145,7 +145,7 @@ struct Resolved {
 }
 
 /// Reads and checks every input before anything is written.
-fn resolve(a: &RunArgs, inputs: &RunInputs) -> anyhow::Result<Resolved> {
+fn resolve(inputs: &RunInputs) -> anyhow::Result<Resolved> {
     let (scene, cameras) = if inputs.demo && inputs.scene.is_none() {
         (dstyle_vk::scene::demo::demo_scene(6000), dstyle_vk::scene::demo::demo_cameras(8, 192, 192))
     } else {
@@ -165,19 +165,15 @@ fn resolve(a: &RunArgs, inputs: &RunInputs) -> anyhow::Result<Resolved> {
     };
     let model = match dstyle_vk::sd::locate_sd15(inputs.model.as_deref()) {
         Ok(p) => Some(p),
-        Err(e) if inputs.demo && inputs.model.is_none() => {
-            let _ = e;
-            None
-        }
+        // --demo without weights: the small random model (announced by the caller).
+        Err(_) if inputs.demo && inputs.model.is_none() => None,
         Err(e) => return Err(e.into()),
     };
-    let _ = a;
     Ok(Resolved { scene, cameras, style, photos, model, inputs: inputs.clone() })
 }
 
-fn config_from(a: &RunArgs, layers_total_hint: Option<usize>) -> anyhow::Result<StyleConfig> {
+fn config_from(a: &RunArgs) -> anyhow::Result<StyleConfig> {
     let layers = super::probe::parse_layers(&a.layers).map_err(|e| bad("--layers", format!("{e:#}")))?;
-    let _ = layers_total_hint;
     let size = a.size.unwrap_or(if a.demo { 128 } else { 512 });
     let mut c = StyleConfig::defaults(size, a.views, layers);
     c.content_weight = a.content_weight;
@@ -296,52 +292,10 @@ fn write_trace(dir: &Path, it: usize, st: &Stylizer) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Stage split of one iteration from its timestamps (issue 7's benchmark table).
+/// Stage split of one iteration from its timestamps (issue 7's benchmark table); the
+/// stages that had nodes.
 pub fn stage_split(st: &Stylizer) -> anyhow::Result<Vec<(&'static str, f64)>> {
-    let p = st.exec().profile()?;
-    let names: Vec<&str> = p.nodes.iter().map(|n| n.name.as_str()).collect();
-    let bwd = names.iter().position(|n| n.starts_with("loss.") && n.contains("backward")).unwrap_or(names.len());
-    let mut out: Vec<(&'static str, f64)> = vec![];
-    let mut add = |k: &'static str, ms: f64| match out.iter_mut().find(|e| e.0 == k) {
-        Some(e) => e.1 += ms,
-        None => out.push((k, ms)),
-    };
-    for (i, n) in p.nodes.iter().enumerate() {
-        let nm = n.name.as_str();
-        let k = if nm.starts_with("adam") || nm.starts_with("guard") || nm.starts_with("history") || nm.starts_with("schedule") {
-            "Adam + guard + bookkeeping"
-        } else if nm.starts_with("splat.") && nm.contains("backward") {
-            "splat backward"
-        } else if nm.starts_with("splat.") || nm.starts_with("render.") {
-            if i < bwd {
-                "render"
-            } else {
-                "render backward (clamp, resize)"
-            }
-        } else if nm.starts_with("gga.") {
-            "correspondences"
-        } else if nm.starts_with("content.") {
-            "content targets (recomputed)"
-        } else if nm.starts_with("vae") || nm.starts_with("latent") {
-            if i < bwd {
-                "VAE forward"
-            } else {
-                "VAE backward"
-            }
-        } else if nm.starts_with("unet") {
-            if i < bwd {
-                "UNet forward"
-            } else {
-                "UNet backward"
-            }
-        } else if nm.starts_with("loss") {
-            "loss + targets"
-        } else {
-            "other"
-        };
-        add(k, n.ms);
-    }
-    Ok(out)
+    Ok(dstyle_vk::stylize::stages::split(&st.exec().profile()?).into_iter().filter(|e| e.1 > 0.0).collect())
 }
 
 pub fn run(g: &Global, a: &RunArgs) -> anyhow::Result<()> {
@@ -363,10 +317,10 @@ pub fn run(g: &Global, a: &RunArgs) -> anyhow::Result<()> {
                 demo: a.demo,
                 render_scale: a.render_scale,
             },
-            config_from(a, None)?,
+            config_from(a)?,
         ),
     };
-    let r = resolve(a, &inputs)?;
+    let r = resolve(&inputs)?;
     if config.views > r.cameras.len() {
         bail!(bad("--views", format!("{} views per iteration, but the scene has {} cameras", config.views, r.cameras.len())));
     }

@@ -14,6 +14,7 @@
 //! step and the guard, replayed once.
 pub mod demo;
 pub mod schedule;
+pub mod stages;
 
 use crate::render::camera_table_row;
 use crate::scene::{Camera, GaussianScene};
@@ -581,6 +582,9 @@ impl Stylizer {
                 if v.len() != n {
                     return Err(cfg_err("--views", format!("{} views given, the graph has {n} slots", v.len())));
                 }
+                if let Some(&bad) = v.iter().find(|&&i| i >= c) {
+                    return Err(cfg_err("--views", format!("camera {bad} does not exist ({c} cameras)")));
+                }
                 v.iter().map(|&i| i as u32).collect()
             }
             None => make_schedule(inp.cameras, n, cfg.iters.max(1), cfg.view_order, cfg.seed),
@@ -769,15 +773,14 @@ impl Stylizer {
 
     /// Waits for the iteration with timeline value `v`.
     pub fn wait(&self, v: u64) -> Result<()> {
-        let t = std::env::var("DSTYLE_TIMEOUT_S").ok().and_then(|s| s.parse::<f64>().ok()).unwrap_or(600.0);
-        Ok(self.exec.wait(v, std::time::Duration::from_secs_f64(t))?)
+        Ok(self.exec.wait(v, self.dev.default_timeout())?)
     }
 
     /// History row `i` (NaN until that iteration finished).
     pub fn history_row(&self, i: usize) -> Result<HistoryRow> {
         let cols = history_columns(self.config.layers.len());
-        let all = self.history.read_mapped_f32()?;
-        Ok(HistoryRow::parse(&all[i * cols..(i + 1) * cols], self.config.layers.len()))
+        let row = self.history.view("history.row", i * cols, &[cols])?.read_mapped_f32()?;
+        Ok(HistoryRow::parse(&row, self.config.layers.len()))
     }
 
     /// The whole history (rows of [`history_columns`] values).
