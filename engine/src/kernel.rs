@@ -88,6 +88,14 @@ fn cache_path(info: &DeviceInfo, dir: Option<PathBuf>) -> Option<PathBuf> {
     Some(dir.join(format!("pipelines-{:04x}-{:04x}-{uuid}.bin", info.vendor_id, info.device_id)))
 }
 
+/// `DSTYLE_TRACE_PIPELINES=1`: one stderr line per pipeline created (shader, variant,
+/// specialization constants, subgroup size, creation time), to find what dominates a
+/// cold first run.
+pub(crate) fn trace_pipelines() -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| std::env::var("DSTYLE_TRACE_PIPELINES").is_ok_and(|v| !v.is_empty() && v != "0"))
+}
+
 impl KernelCache {
     pub(crate) fn new(raw: &ash::Device, info: &DeviceInfo, dir: Option<PathBuf>) -> Result<KernelCache> {
         let path = cache_path(info, dir);
@@ -239,7 +247,17 @@ impl Device {
                 }
             }
             let ci = [vk::ComputePipelineCreateInfo::default().stage(stage).layout(layout)];
+            let t0 = std::time::Instant::now();
             let res = raw.create_compute_pipelines(self.kernels.cache, &ci, None);
+            if trace_pipelines() {
+                let spec_txt: Vec<String> = spec.iter().map(|(k, v)| format!("{k}={}", v.bits())).collect();
+                eprintln!(
+                    "dstyle-vk pipeline {label} spec[{}] subgroup={} workgroup={workgroup_size:?} created in {:.1} ms",
+                    spec_txt.join(","),
+                    subgroup.map_or("default".to_string(), |s| s.to_string()),
+                    t0.elapsed().as_secs_f64() * 1e3
+                );
+            }
             raw.destroy_shader_module(module, None);
             let pipeline = res.map_err(|(_, r)| EngineError::Vk { what: format!("creating pipeline {label}"), result: r })?[0];
             self.set_name(pipeline, &label);
