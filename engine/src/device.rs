@@ -621,13 +621,23 @@ impl Device {
 
     /// Submits command buffers, signalling the timeline with a fresh value, and returns it.
     pub(crate) fn submit(&self, cbs: &[vk::CommandBuffer], what: &str) -> Result<u64> {
+        self.submit_after(cbs, &[], what)
+    }
+
+    /// As [`Device::submit`], the work first waiting on other timeline semaphores reaching
+    /// the given values (a host's semaphores, or another queue's).
+    pub(crate) fn submit_after(&self, cbs: &[vk::CommandBuffer], waits: &[(vk::Semaphore, u64)], what: &str) -> Result<u64> {
         let queue = self.0.queue.lock().unwrap();
         let mut tl = self.0.timeline.lock().unwrap();
         let value = tl.last + 1;
         let cb_infos: Vec<_> = cbs.iter().map(|&cb| vk::CommandBufferSubmitInfo::default().command_buffer(cb)).collect();
         let sig =
             [vk::SemaphoreSubmitInfo::default().semaphore(tl.semaphore).value(value).stage_mask(vk::PipelineStageFlags2::ALL_COMMANDS)];
-        let submit = [vk::SubmitInfo2::default().command_buffer_infos(&cb_infos).signal_semaphore_infos(&sig)];
+        let wait: Vec<_> = waits
+            .iter()
+            .map(|&(sem, v)| vk::SemaphoreSubmitInfo::default().semaphore(sem).value(v).stage_mask(vk::PipelineStageFlags2::ALL_COMMANDS))
+            .collect();
+        let submit = [vk::SubmitInfo2::default().wait_semaphore_infos(&wait).command_buffer_infos(&cb_infos).signal_semaphore_infos(&sig)];
         // SAFETY: queue access is serialised by the mutex; command buffers are executable.
         unsafe { self.0.raw.queue_submit2(*queue, &submit, vk::Fence::null()) }.vk(|| format!("submitting {what}"))?;
         tl.last = value;

@@ -9,7 +9,7 @@
 use crate::device::Device;
 use crate::error::{EngineError, Result, VkResultExt};
 use crate::kernel::Kernel;
-use crate::memory::Buffer;
+use crate::memory::{Buffer, MemoryKind};
 use crate::planner::{self, MemoryReport, Use};
 use crate::tensor::{Access, Bound, DType, Storage, Tensor, TensorRange};
 use ash::vk;
@@ -18,7 +18,7 @@ use std::ffi::CString;
 use std::fmt;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// A bound range resolved to memory.
 struct Res {
@@ -354,6 +354,7 @@ impl Graph {
             replay_counter: self.replay_counter.clone(),
             recordings: AtomicU64::new(0),
             memory: MemoryReport::default(),
+            progress: Buffer::new(&dev, &format!("{}.progress", self.name), 4, MemoryKind::Readback)?,
         };
         let mut buffers: Vec<Arc<Buffer>> = arenas;
         let mut seen_buf = HashSet::new();
@@ -366,6 +367,7 @@ impl Graph {
         }
         exec._buffers = buffers;
         exec.memory = memory;
+        exec.progress.write_mapped(0, &[0; 4])?;
 
         // Descriptor pool sized for exactly this graph; sets allocated once.
         let dispatch_res: Vec<&Vec<Res>> =
@@ -473,6 +475,13 @@ impl Graph {
             if timestamps {
                 raw.cmd_write_timestamp2(cb, vk::PipelineStageFlags2::ALL_COMMANDS, exec.query_pool, 0);
             }
+            // Progress marks for the host-wait watchdog (see `Exec::wait`): the number of
+            // nodes done so far in this replay, written into host-visible memory. Reading
+            // timestamp queries mid-replay would block on lavapipe until the queue drains,
+            // so the watchdog reads this instead. CPU drivers JIT-compile at first dispatch
+            // and need a mark per node; on GPUs a mark every 32 nodes is plenty and cheap.
+            raw.cmd_fill_buffer(cb, exec.progress.raw, 0, 4, 0);
+            let progress_stride = if dev.info().device_type == vk::PhysicalDeviceType::CPU { 1 } else { 32 };
             let mut set_iter = sets.iter();
             let mut bound_pipeline = vk::Pipeline::null();
             let mut kernels: Vec<Arc<Kernel>> = vec![];
@@ -527,6 +536,9 @@ impl Graph {
                 if timestamps {
                     raw.cmd_write_timestamp2(cb, vk::PipelineStageFlags2::ALL_COMMANDS, exec.query_pool, i as u32 + 1);
                 }
+                if (i + 1) % progress_stride == 0 || i + 1 == self.nodes.len() {
+                    raw.cmd_fill_buffer(cb, exec.progress.raw, 0, 4, i as u32 + 1);
+                }
             }
             // Results become visible to the host (readback tensors) and to later work.
             let mb = [vk::MemoryBarrier2::default()
@@ -560,6 +572,8 @@ pub struct Exec {
     replay_counter: Option<Tensor>,
     recordings: AtomicU64,
     memory: MemoryReport,
+    /// Host-visible progress mark of the replay in flight (see `Exec::wait`).
+    progress: Arc<Buffer>,
 }
 
 impl fmt::Debug for Exec {
@@ -647,9 +661,60 @@ impl Exec {
         Ok(v)
     }
 
+    /// As [`Exec::submit`], the replay first waiting on timeline semaphores (for example a
+    /// host renderer's) reaching the given values.
+    pub fn submit_after(&self, waits: &[(vk::Semaphore, u64)]) -> Result<u64> {
+        let v = self.device.submit_after(&[self.cb], waits, &format!("graph '{}'", self.name)).map_err(|e| self.map_lost(e))?;
+        self.last_submit.store(v, Ordering::SeqCst);
+        Ok(v)
+    }
+
     /// Waits for the replay with timeline value `value`.
+    ///
+    /// `timeout` bounds how long the device may go **without progress**, not the whole
+    /// wait: a replay that takes longer than `timeout` but keeps completing nodes (or
+    /// replays) is waited for. Progress is read from the replay's progress marks and the
+    /// timeline value, so a long first run on a CPU driver that JIT-compiles pipelines at
+    /// their first dispatch is not mistaken for a hang. A real hang fails with
+    /// [`EngineError::Timeout`] naming the last node that completed.
     pub fn wait(&self, value: u64, timeout: Duration) -> Result<()> {
-        self.device.wait_value(value, timeout, &format!("graph '{}' (timeline value {value})", self.name)).map_err(|e| self.map_lost(e))
+        let what = format!("graph '{}' (timeline value {value})", self.name);
+        // Poll in slices so progress can be observed between them.
+        let slice = timeout.clamp(Duration::from_millis(1), Duration::from_millis(250));
+        let mut mark = self.progress_mark();
+        let mut idle_since = Instant::now();
+        loop {
+            match self.device.wait_value(value, slice, &what) {
+                Ok(()) => return Ok(()),
+                Err(EngineError::Timeout { .. }) => {
+                    let now = self.progress_mark();
+                    if now != mark {
+                        mark = now;
+                        idle_since = Instant::now();
+                    } else if idle_since.elapsed() >= timeout {
+                        let last = match mark.1 {
+                            0 => "none yet".to_string(),
+                            n => self.node_names.get(n as usize - 1).cloned().unwrap_or_default(),
+                        };
+                        return Err(EngineError::Timeout {
+                            what: format!("{what}: no progress; last node that completed: {last}"),
+                            waited_ms: timeout.as_millis() as u64,
+                        });
+                    }
+                }
+                Err(e) => return Err(self.map_lost(e)),
+            }
+        }
+    }
+
+    /// What changes while the device makes progress: the completed timeline value and the
+    /// replay's progress mark (nodes done, written by the command buffer into host-visible
+    /// memory; a hint without a barrier, which is all a watchdog needs).
+    fn progress_mark(&self) -> (u64, u32) {
+        let done = self.device.completed_value().unwrap_or(0);
+        let mut b = [0u8; 4];
+        let _ = self.progress.read_mapped(0, &mut b);
+        (done, u32::from_le_bytes(b))
     }
 
     /// Whether the replay with timeline value `value` has completed.
@@ -693,7 +758,7 @@ impl Exec {
             return "unknown (timestamps unreadable)".into();
         }
         match data.iter().rposition(|d| d[1] != 0) {
-            Some(0) | None => "none (lost before the first node completed)".into(),
+            Some(0) | None => "none yet".into(),
             Some(i) => self.node_names[i - 1].clone(),
         }
     }

@@ -302,3 +302,63 @@ fn planner_shares_memory_between_disjoint_lifetimes() {
     assert!(e.contains("plan.t0") && e.contains("another graph"), "{e}");
     assert_no_validation_errors();
 }
+
+/// A graph of `nodes` GEMMs of `n`³, chained through one output (each node overwrites it).
+fn slow_graph(d: &Device, name: &str, nodes: usize, n: usize) -> dstyle_engine::Exec {
+    let a = Tensor::new(d, &format!("{name}.a"), &[n, n], DType::F32).unwrap();
+    let c = Tensor::new(d, &format!("{name}.c"), &[n, n], DType::F32).unwrap();
+    a.upload_f32(d, &vec![0.5; n * n]).unwrap();
+    let mut g = Graph::new(d, name);
+    for i in 0..nodes {
+        dstyle_kernels::gemm::Gemm::new(n, n, n).record(&mut g, &format!("{name}.gemm.{i}"), &a, &a, &c).unwrap();
+    }
+    g.build().unwrap()
+}
+
+#[test]
+fn wait_outlasts_its_timeout_while_nodes_keep_completing() {
+    // The timeout bounds the time without progress, not the whole replay: a replay five
+    // times longer than the timeout, made of 40 nodes that each take a fortieth of it,
+    // must be waited for (a CPU driver's first run can be long while making progress).
+    let d = device();
+    let exec = slow_graph(d, "progress", 40, 192);
+    let v = exec.submit().unwrap();
+    exec.wait(v, Duration::from_secs(600)).unwrap(); // warm-up: pipeline JIT
+    let t0 = std::time::Instant::now();
+    let v = exec.submit().unwrap();
+    exec.wait(v, Duration::from_secs(600)).unwrap();
+    let whole = t0.elapsed();
+    let timeout = whole / 5;
+    let t1 = std::time::Instant::now();
+    let v = exec.submit().unwrap();
+    exec.wait(v, timeout).unwrap_or_else(|e| panic!("a progressing replay of ~{whole:?} failed with timeout {timeout:?}: {e}"));
+    // Meaningful only if this replay really outlasted the timeout.
+    let took = t1.elapsed();
+    assert!(took > timeout, "replay took {took:?}, not longer than the timeout {timeout:?}: the test proves nothing");
+    assert_no_validation_errors();
+}
+
+#[test]
+fn a_replay_that_never_starts_is_a_timeout_naming_the_last_node() {
+    // The replay waits on a host timeline semaphore that nobody signals until the wait
+    // has failed: no node can complete, so the watchdog reports a hang.
+    let d = device();
+    let exec = slow_graph(d, "hang", 2, 16);
+    let mut ti = vk::SemaphoreTypeCreateInfo::default().semaphore_type(vk::SemaphoreType::TIMELINE).initial_value(0);
+    let ci = vk::SemaphoreCreateInfo::default().push_next(&mut ti);
+    // SAFETY: valid device; destroyed below after the replay completed.
+    let sem = unsafe { d.raw().create_semaphore(&ci, None) }.unwrap();
+    let v = exec.submit_after(&[(sem, 1)]).unwrap();
+    let err = exec.wait(v, Duration::from_millis(300)).unwrap_err();
+    let msg = err.to_string();
+    assert!(matches!(err, EngineError::Timeout { waited_ms: 300, .. }), "{msg}");
+    assert!(msg.contains("graph 'hang'") && msg.contains("no progress") && msg.contains("last node that completed: none yet"), "{msg}");
+    // Release it: the same replay then completes.
+    let si = vk::SemaphoreSignalInfo::default().semaphore(sem).value(1);
+    // SAFETY: valid semaphore; 1 is greater than its current value.
+    unsafe { d.raw().signal_semaphore(&si) }.unwrap();
+    exec.wait(v, Duration::from_secs(600)).unwrap();
+    // SAFETY: the only submission waiting on it has completed.
+    unsafe { d.raw().destroy_semaphore(sem, None) };
+    assert_no_validation_errors();
+}
