@@ -16,10 +16,25 @@ target is softmax(Q_N K_s^T / sqrt(d)) V_s with K_s, V_s from the style image's 
 forward pass (detached); the content target is the content image's own attn1 result
 (detached); the mask is all ones (single view, no geometry guidance).
 
+Two fixtures (a few MB in all, committed; the Rust tests never need Python):
+
+  sd/       every level 32 wide (UNet and VAE): text encoder (fp16), VAE encoder (fp32),
+            UNet (bf16).
+  sd_wide/  widths that change between levels like SD1.5's (320, 640, 1280, 1280) and
+            its VAE's (128, 256, 512, 512): UNet (8, 16, 24, 24) with 2 heads (head
+            dims 4, 8, 12, 12), VAE (8, 16, 24, 24), 4 GroupNorm groups, so down-block
+            resnets have `conv_shortcut`s where the width grows and up blocks concatenate
+            skips of other widths; images 64x64. UNet in bf16, VAE encoder in fp16; no
+            text encoder of its own: it uses sd/text_encoder (so it stays small, 1.2 MB
+            in all), and the golden values are computed with exactly that one.
+
+torch.clamp's backward rule at the bounds is checked first (check_clamp_rule): the
+engine's clamp follows it.
+
 Run with the pinned versions of requirements-sd.txt:
-    python -m venv /tmp/golden && /tmp/golden/bin/pip install -r tests/golden/requirements-sd.txt
-    /tmp/golden/bin/python tests/golden/gen_sd.py
-It writes tests/fixtures/sd/ (a few MB, committed). The Rust tests never need Python.
+    python -m venv bench/.venv && bench/.venv/bin/pip install -r tests/golden/requirements-sd.txt
+    bench/.venv/bin/python tests/golden/gen_sd.py            # both fixtures
+    bench/.venv/bin/python tests/golden/gen_sd.py sd_wide    # only sd_wide/ (reads sd/text_encoder)
 """
 import json
 import os
@@ -31,11 +46,27 @@ from diffusers import AutoencoderKL, UNet2DConditionModel
 from diffusers.models.attention_processor import Attention
 from transformers import CLIPTextConfig, CLIPTextModel
 
-OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "fixtures", "sd")
-SIZE = 128  # working image size: latents 16x16, attention at 16, 8, 4, 2 tokens per side
+FIXTURES = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "fixtures")
+SIZE = 128  # sd/'s working image size: latents 16x16, attention at 16, 8, 4, 2 tokens per side
+WIDE_SIZE = 64  # sd_wide/'s: latents 8x8, attention at 8, 4, 2, 1 tokens per side
 SCALING = 0.18215
 CONTENT_WEIGHT = 0.1
+WHICH = sys.argv[1:] or ["sd", "sd_wide"]
+assert all(w in ("sd", "sd_wide") for w in WHICH), f"usage: gen_sd.py [sd] [sd_wide], not {WHICH}"
 
+
+def check_clamp_rule():
+    """torch.clamp's backward: dy where lo <= x <= hi (the bounds included), 0 outside,
+    for scalar and tensor bounds. (hardtanh, by contrast, passes nothing at the bounds.)"""
+    for lo, hi in ((0.0, 1.0), (-4.0, 4.0)):
+        x = torch.tensor([lo - 1.0, lo, lo + 0.25, (lo + hi) / 2, hi - 0.25, hi, hi + 1.0], requires_grad=True)
+        want = [0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0]
+        for y in (x.clamp(lo, hi), torch.clamp(x, min=torch.tensor(lo), max=torch.tensor(hi))):
+            (g,) = torch.autograd.grad(y.sum(), x)
+            assert g.tolist() == want, (lo, hi, g.tolist())
+
+
+check_clamp_rule()
 torch.manual_seed(1234)
 torch.use_deterministic_algorithms(True)
 
@@ -52,55 +83,112 @@ def randomise(model, std=0.2):
     return model
 
 
-text_cfg = CLIPTextConfig(
-    vocab_size=49408,
-    hidden_size=16,
-    intermediate_size=24,
-    num_hidden_layers=2,
-    num_attention_heads=2,
-    max_position_embeddings=77,
-    hidden_act="quick_gelu",
-    projection_dim=16,
-    bos_token_id=49406,
-    eos_token_id=49407,
-    pad_token_id=49407,
-)
-# Stored in fp16: round first, so the golden values use exactly the stored weights.
-text_encoder = randomise(CLIPTextModel(text_cfg)).half().float().eval()
+def randomise_scaled(model):
+    """Random weights scaled by 1/sqrt(fan-in), so that activations stay O(1) through
+    narrow layers (randomise's fixed std fades them out at 8 channels: the latent, and
+    with it the taps' dependence on the image, would be tiny)."""
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.endswith("norm.weight") or ".norm" in name and name.endswith("weight"):
+                p.copy_(1.0 + 0.1 * torch.randn_like(p))
+            elif p.dim() >= 2:
+                p.copy_(torch.randn_like(p) / p[0].numel() ** 0.5)
+            else:
+                p.copy_(0.1 * torch.randn_like(p))
+    return model
 
-vae = randomise(
-    AutoencoderKL(
-        in_channels=3,
-        out_channels=3,
-        down_block_types=("DownEncoderBlock2D",) * 4,
-        up_block_types=("UpDecoderBlock2D",) * 4,
-        block_out_channels=(32, 32, 32, 32),
-        layers_per_block=2,
-        latent_channels=4,
-        norm_num_groups=32,
-        sample_size=SIZE,
-        scaling_factor=SCALING,
-    ),
-    std=0.1,
-).eval()  # stored in fp32
 
-unet = randomise(
-    UNet2DConditionModel(
-        sample_size=SIZE // 8,
-        in_channels=4,
-        out_channels=4,
-        down_block_types=("CrossAttnDownBlock2D",) * 3 + ("DownBlock2D",),
-        up_block_types=("UpBlock2D",) + ("CrossAttnUpBlock2D",) * 3,
-        block_out_channels=(32, 32, 32, 32),
-        layers_per_block=2,
-        cross_attention_dim=16,
-        attention_head_dim=8,
-        norm_num_groups=32,
-        flip_sin_to_cos=True,
-        freq_shift=0,
-    ),
-    std=0.1,
-).to(torch.bfloat16).float().eval()  # stored in bf16: round first
+def sd_models():
+    """sd/: every level 32 wide. Built first after seeding with 1234, in this order (the
+    committed sd/ fixture depends on it)."""
+    text_cfg = CLIPTextConfig(
+        vocab_size=49408,
+        hidden_size=16,
+        intermediate_size=24,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        max_position_embeddings=77,
+        hidden_act="quick_gelu",
+        projection_dim=16,
+        bos_token_id=49406,
+        eos_token_id=49407,
+        pad_token_id=49407,
+    )
+    # Stored in fp16: round first, so the golden values use exactly the stored weights.
+    text_encoder = randomise(CLIPTextModel(text_cfg)).half().float().eval()
+
+    vae = randomise(
+        AutoencoderKL(
+            in_channels=3,
+            out_channels=3,
+            down_block_types=("DownEncoderBlock2D",) * 4,
+            up_block_types=("UpDecoderBlock2D",) * 4,
+            block_out_channels=(32, 32, 32, 32),
+            layers_per_block=2,
+            latent_channels=4,
+            norm_num_groups=32,
+            sample_size=SIZE,
+            scaling_factor=SCALING,
+        ),
+        std=0.1,
+    ).eval()  # stored in fp32
+
+    unet = randomise(
+        UNet2DConditionModel(
+            sample_size=SIZE // 8,
+            in_channels=4,
+            out_channels=4,
+            down_block_types=("CrossAttnDownBlock2D",) * 3 + ("DownBlock2D",),
+            up_block_types=("UpBlock2D",) + ("CrossAttnUpBlock2D",) * 3,
+            block_out_channels=(32, 32, 32, 32),
+            layers_per_block=2,
+            cross_attention_dim=16,
+            attention_head_dim=8,
+            norm_num_groups=32,
+            flip_sin_to_cos=True,
+            freq_shift=0,
+        ),
+        std=0.1,
+    ).to(torch.bfloat16).float().eval()  # stored in bf16: round first
+    return text_encoder, vae, torch.float32, unet
+
+
+def sd_wide_models():
+    """sd_wide/: widths that change between levels like SD1.5's; the text encoder is
+    sd/'s (read back from its folder, fp16-exact)."""
+    torch.manual_seed(5678)
+    text_encoder = CLIPTextModel.from_pretrained(os.path.join(FIXTURES, "sd", "text_encoder")).float().eval()
+    vae = randomise_scaled(
+        AutoencoderKL(
+            in_channels=3,
+            out_channels=3,
+            down_block_types=("DownEncoderBlock2D",) * 4,
+            up_block_types=("UpDecoderBlock2D",) * 4,
+            block_out_channels=(8, 16, 24, 24),
+            layers_per_block=2,
+            latent_channels=4,
+            norm_num_groups=4,
+            sample_size=WIDE_SIZE,
+            scaling_factor=SCALING,
+        ),
+    ).half().float().eval()  # stored in fp16: round first
+    unet = randomise_scaled(
+        UNet2DConditionModel(
+            sample_size=WIDE_SIZE // 8,
+            in_channels=4,
+            out_channels=4,
+            down_block_types=("CrossAttnDownBlock2D",) * 3 + ("DownBlock2D",),
+            up_block_types=("UpBlock2D",) + ("CrossAttnUpBlock2D",) * 3,
+            block_out_channels=(8, 16, 24, 24),
+            layers_per_block=2,
+            cross_attention_dim=16,
+            attention_head_dim=2,  # SD1.x configs: the number of heads
+            norm_num_groups=4,
+            flip_sin_to_cos=True,
+            freq_shift=0,
+        ),
+    ).to(torch.bfloat16).float().eval()  # stored in bf16: round first
+    return text_encoder, vae, torch.float16, unet
 
 
 class TapProcessor:
@@ -133,38 +221,11 @@ class TapProcessor:
         return attn.to_out[1](out)
 
 
-store = {}
-# Execution order: down blocks, the mid block, then up blocks (attn_processors lists the
-# mid block last).
-order = {"down_blocks": 0, "mid_block": 1, "up_blocks": 2}
-attn1 = sorted((n for n in unet.attn_processors if n.endswith("attn1.processor")), key=lambda n: order[n.split(".")[0]])
-assert len(attn1) == 16, attn1
-procs = {}
-for name in unet.attn_processors:
-    procs[name] = TapProcessor(store, attn1.index(name)) if name in attn1 else unet.attn_processors[name]
-unet.set_attn_processor(procs)
-
-tokens = torch.tensor([[49406] + [49407] * 76])
-with torch.no_grad():
-    text_embedding = text_encoder(tokens).last_hidden_state  # (1, 77, 16)
-
-
-def image(seed):
+def image(seed, size):
     g = torch.Generator().manual_seed(seed)
     # Smooth random images: low-frequency noise upsampled, in [0, 1].
     low = torch.rand(1, 3, 8, 8, generator=g)
-    return torch.nn.functional.interpolate(low, size=(SIZE, SIZE), mode="bilinear", align_corners=True).clamp(0, 1)
-
-
-def encode(img, clamp):
-    lat = vae.encode(img * 2 - 1).latent_dist.mean * SCALING
-    return lat.clamp(-4, 4) if clamp else lat
-
-
-def unet_taps(latent):
-    store.pop("tap", None)
-    unet(latent, torch.tensor([1]), encoder_hidden_states=text_embedding)
-    return dict(store["tap"]), dict(store["k"]), dict(store["v"])
+    return torch.nn.functional.interpolate(low, size=(size, size), mode="bilinear", align_corners=True).clamp(0, 1)
 
 
 def normalise(x):
@@ -172,69 +233,104 @@ def normalise(x):
     return x / x.norm(dim=-1, keepdim=True).clamp_min(1e-6)
 
 
-render, content, style = image(1), image(2), image(3)
-with torch.no_grad():
-    store.pop("override", None)
-    _, k_s, v_s = unet_taps(encode(style, clamp=False))
-    content_taps, _, _ = unet_taps(encode(content, clamp=False))
-    style_kv = {i: (k_s[i], v_s[i]) for i in range(16)}
+def write_fixture(name, size, text_encoder, vae, vae_dtype, unet, own_text_encoder):
+    out_dir = os.path.join(FIXTURES, name)
+    store = {}
+    # Execution order: down blocks, the mid block, then up blocks (attn_processors lists the
+    # mid block last).
+    order = {"down_blocks": 0, "mid_block": 1, "up_blocks": 2}
+    attn1 = sorted((n for n in unet.attn_processors if n.endswith("attn1.processor")), key=lambda n: order[n.split(".")[0]])
+    assert len(attn1) == 16, attn1
+    procs = {}
+    for pname in unet.attn_processors:
+        procs[pname] = TapProcessor(store, attn1.index(pname)) if pname in attn1 else unet.attn_processors[pname]
+    unet.set_attn_processor(procs)
 
-render_in = render.clone().requires_grad_(True)
-latent = encode(render_in, clamp=True)
-store["override"] = style_kv
-taps, _, _ = unet_taps(latent)
-store.pop("override")
-loss_style, loss_content = [], []
-for i in range(16):
-    a = normalise(taps[i])
-    s = normalise(store["style_target"][i])
-    c = normalise(content_taps[i])
-    count = a.numel() + 1e-6  # masked_mean with the all-ones mask
-    loss_style.append(((a - s) ** 2).sum() / count)
-    loss_content.append(((a - c) ** 2).sum() / count)
-loss = sum(ls + CONTENT_WEIGHT * lc for ls, lc in zip(loss_style, loss_content))
-loss.backward()
+    tokens = torch.tensor([[49406] + [49407] * 76])
+    with torch.no_grad():
+        text_embedding = text_encoder(tokens).last_hidden_state  # (1, 77, 16)
 
-# The VAE encoder alone: gradient of sum(w * latent_mean_scaled) for a fixed w, to test
-# the encoder's backward without the UNet.
-vae_in = render.clone().requires_grad_(True)
-vae_lat = encode(vae_in, clamp=False)
-vae_w = torch.randn(vae_lat.shape, generator=torch.Generator().manual_seed(77))
-(vae_lat * vae_w).sum().backward()
+    def encode(img, clamp):
+        lat = vae.encode(img * 2 - 1).latent_dist.mean * SCALING
+        return lat.clamp(-4, 4) if clamp else lat
 
-os.makedirs(OUT, exist_ok=True)
-# Weights: text encoder in fp16, VAE in fp32, UNet in bf16, so that every dtype the
-# loader accepts is exercised; the golden values above were computed from exactly
-# these (rounded) values. Only the VAE's encoder half is kept (the decoder is never
-# used), which keeps the fixtures small.
-text_encoder.half().save_pretrained(os.path.join(OUT, "text_encoder"), safe_serialization=True)
-unet.to(torch.bfloat16).save_pretrained(os.path.join(OUT, "unet"), safe_serialization=True)
-os.makedirs(os.path.join(OUT, "vae"), exist_ok=True)
-vae.save_config(os.path.join(OUT, "vae"))
-enc = {k: v.contiguous() for k, v in vae.state_dict().items() if k.startswith("encoder.") or k.startswith("quant_conv.")}
-save_file(enc, os.path.join(OUT, "vae", "diffusion_pytorch_model.safetensors"))
+    def unet_taps(latent):
+        store.pop("tap", None)
+        unet(latent, torch.tensor([1]), encoder_hidden_states=text_embedding)
+        return dict(store["tap"]), dict(store["k"]), dict(store["v"])
 
-golden = {
-    "text_embedding": text_embedding[0].contiguous(),
-    "image.render": render[0].contiguous(),
-    "image.content": content[0].contiguous(),
-    "image.style": style[0].contiguous(),
-    "latent": latent.detach()[0].contiguous(),
-    "loss": loss.detach().reshape(1),
-    "loss_style": torch.stack(loss_style).detach(),
-    "loss_content": torch.stack(loss_content).detach(),
-    "grad_image": render_in.grad[0].contiguous(),
-    "vae.latent": vae_lat.detach()[0].contiguous(),
-    "vae.weight": vae_w[0].contiguous(),
-    "vae.grad_image": vae_in.grad[0].contiguous(),
-}
-for i in range(16):
-    golden[f"tap.{i}"] = taps[i].detach().contiguous()
-    golden[f"content_tap.{i}"] = content_taps[i].contiguous()
-save_file({k: v.float().contiguous() for k, v in golden.items()}, os.path.join(OUT, "golden.safetensors"))
-with open(os.path.join(OUT, "versions.json"), "w") as f:
-    import diffusers
-    import transformers
+    render, content, style = image(1, size), image(2, size), image(3, size)
+    with torch.no_grad():
+        store.pop("override", None)
+        _, k_s, v_s = unet_taps(encode(style, clamp=False))
+        content_taps, _, _ = unet_taps(encode(content, clamp=False))
+        style_kv = {i: (k_s[i], v_s[i]) for i in range(16)}
 
-    json.dump({"torch": torch.__version__, "diffusers": diffusers.__version__, "transformers": transformers.__version__, "python": sys.version.split()[0]}, f, indent=1)
-print("loss", float(loss.detach()), "taps", [tuple(taps[i].shape) for i in range(16)])
+    render_in = render.clone().requires_grad_(True)
+    latent = encode(render_in, clamp=True)
+    store["override"] = style_kv
+    taps, _, _ = unet_taps(latent)
+    store.pop("override")
+    loss_style, loss_content = [], []
+    for i in range(16):
+        a = normalise(taps[i])
+        s = normalise(store["style_target"][i])
+        c = normalise(content_taps[i])
+        count = a.numel() + 1e-6  # masked_mean with the all-ones mask
+        loss_style.append(((a - s) ** 2).sum() / count)
+        loss_content.append(((a - c) ** 2).sum() / count)
+    loss = sum(ls + CONTENT_WEIGHT * lc for ls, lc in zip(loss_style, loss_content))
+    loss.backward()
+
+    # The VAE encoder alone: gradient of sum(w * latent_mean_scaled) for a fixed w, to test
+    # the encoder's backward without the UNet.
+    vae_in = render.clone().requires_grad_(True)
+    vae_lat = encode(vae_in, clamp=False)
+    vae_w = torch.randn(vae_lat.shape, generator=torch.Generator().manual_seed(77))
+    (vae_lat * vae_w).sum().backward()
+
+    os.makedirs(out_dir, exist_ok=True)
+    # Weights: sd/ has the text encoder in fp16, VAE in fp32, UNet in bf16, so that every
+    # dtype the loader accepts is exercised; the golden values above were computed from
+    # exactly these (rounded) values. Only the VAE's encoder half is kept (the decoder is
+    # never used), which keeps the fixtures small.
+    if own_text_encoder:
+        text_encoder.half().save_pretrained(os.path.join(out_dir, "text_encoder"), safe_serialization=True)
+    unet.to(torch.bfloat16).save_pretrained(os.path.join(out_dir, "unet"), safe_serialization=True)
+    os.makedirs(os.path.join(out_dir, "vae"), exist_ok=True)
+    vae.save_config(os.path.join(out_dir, "vae"))
+    enc = {k: v.to(vae_dtype).contiguous() for k, v in vae.state_dict().items() if k.startswith("encoder.") or k.startswith("quant_conv.")}
+    save_file(enc, os.path.join(out_dir, "vae", "diffusion_pytorch_model.safetensors"))
+
+    golden = {
+        "text_embedding": text_embedding[0].contiguous(),
+        "image.render": render[0].contiguous(),
+        "image.content": content[0].contiguous(),
+        "image.style": style[0].contiguous(),
+        "latent": latent.detach()[0].contiguous(),
+        "loss": loss.detach().reshape(1),
+        "loss_style": torch.stack(loss_style).detach(),
+        "loss_content": torch.stack(loss_content).detach(),
+        "grad_image": render_in.grad[0].contiguous(),
+        "vae.latent": vae_lat.detach()[0].contiguous(),
+        "vae.weight": vae_w[0].contiguous(),
+        "vae.grad_image": vae_in.grad[0].contiguous(),
+    }
+    for i in range(16):
+        golden[f"tap.{i}"] = taps[i].detach().contiguous()
+        golden[f"content_tap.{i}"] = content_taps[i].contiguous()
+    save_file({k: v.float().contiguous() for k, v in golden.items()}, os.path.join(out_dir, "golden.safetensors"))
+    with open(os.path.join(out_dir, "versions.json"), "w") as f:
+        import diffusers
+        import transformers
+
+        json.dump({"torch": torch.__version__, "diffusers": diffusers.__version__, "transformers": transformers.__version__, "python": sys.version.split()[0]}, f, indent=1)
+    print(name, "loss", float(loss.detach()), "taps", [tuple(taps[i].shape) for i in range(16)])
+
+
+if "sd" in WHICH:
+    te, vae, vae_dtype, unet = sd_models()
+    write_fixture("sd", SIZE, te, vae, vae_dtype, unet, own_text_encoder=True)
+if "sd_wide" in WHICH:
+    te, vae, vae_dtype, unet = sd_wide_models()
+    write_fixture("sd_wide", WIDE_SIZE, te, vae, vae_dtype, unet, own_text_encoder=False)

@@ -71,8 +71,18 @@ fn whole_probe_gradient_matches_finite_differences() {
         let g = grad[i] as f64;
         // f32 loss (≈1e-7 relative) over 2ε: ≈1e-5 absolute noise in the difference
         // quotient; the chain's piecewise-linear clamps are far from these coefficients.
-        let tol = 0.05 * g.abs().max(fd.abs()) + 2e-4;
+        let floor = 2e-4;
+        let tol = 0.05 * g.abs().max(fd.abs()) + floor;
         eprintln!("coefficient {i} (gaussian {}, element {}): GPU {g:.6e}, FD {fd:.6e}", i / k3, i % k3);
+        // The comparison is relative only if both sides are well above the absolute
+        // floor: at ≥ 50× the floor it adds at most 2% of the value to the 5% relative
+        // tolerance, so a gradient that is off by a factor cannot pass on tiny values.
+        // Seen on lavapipe: |GPU|, |FD| from 3.7e-2 to 1.1e-1 (185× to 550× the floor),
+        // so 50× leaves a margin of ≈4 for other drivers and summation orders.
+        assert!(
+            g.abs().min(fd.abs()) >= 50.0 * floor,
+            "coefficient {i}: GPU gradient {g:e} / finite difference {fd:e} too close to the tolerance floor {floor:e}"
+        );
         assert!((g - fd).abs() <= tol, "coefficient {i}: GPU gradient {g:e} vs finite difference {fd:e}");
     }
     assert_no_validation_errors();

@@ -30,29 +30,84 @@ fn embedding_reads_both_row_ranges_of_a_large_table() {
     assert_no_validation_errors();
 }
 
+/// The derivative of `clamp(x, lo, hi)`, written from the definition: 1 on (lo, hi), 0
+/// outside [lo, hi]; at x == lo and x == hi, where the derivative does not exist, the
+/// subgradient 1 that torch.clamp's backward picks (`where(lo <= x && x <= hi, dy, 0)`,
+/// checked on torch 2.8: `tests/golden/check_clamp.py`).
+fn clamp_slope(x: f32, lo: f32, hi: f32) -> f32 {
+    let inside = x > lo && x < hi;
+    // No derivative at the bounds: torch's subgradient there is 1.
+    let at_bound = x == lo || x == hi;
+    if inside || at_bound {
+        1.0
+    } else {
+        0.0
+    }
+}
+
+/// One clamp case: values at, next to and away from both bounds, and random ones.
+fn clamp_values(lo: f32, hi: f32, rng: &mut Rng) -> Vec<f32> {
+    let mut x = vec![lo, hi, lo.next_down(), lo.next_up(), hi.next_down(), hi.next_up(), 0.5 * (lo + hi), lo - 1.0, hi + 1.0];
+    x.extend([f32::INFINITY, f32::NEG_INFINITY, -0.0, 0.0]);
+    if lo == 0.0 && hi == 1.0 {
+        // An 8-bit image: 0 and 1 exactly, and every level between.
+        x.extend((0..=255).map(|k| k as f32 / 255.0));
+    }
+    x.extend(rng.vec(1031, lo - 2.0 * (hi - lo), hi + 2.0 * (hi - lo)));
+    x
+}
+
 #[test]
 fn clamp_and_its_gradient() {
     let d = device();
     let mut rng = Rng::new(9);
-    let n = 1031;
-    let x: Vec<f32> = rng.vec(n, -6.0, 6.0);
-    let dy: Vec<f32> = rng.vec(n, -1.0, 1.0);
-    let tx = input("clamp.x", &[n], DType::F32, &x);
-    let tdy = input("clamp.dy", &[n], DType::F32, &dy);
-    let y = Guarded::new("clamp.y", &[n], DType::F32);
-    let dx = Guarded::new("clamp.dx", &[n], DType::F32);
+    let h = 1e-2f32;
     let mut g = Graph::new(d, "clamp");
-    clamp(&mut g, "clamp", &tx, &y.t, -4.0, 4.0).unwrap();
-    clamp_backward(&mut g, "clamp.backward", &tx, &tdy, &dx.t, -4.0, 4.0).unwrap();
-    g.build().unwrap().run().unwrap();
-    let (gy, gdx) = (y.get(), dx.get());
-    for i in 0..n {
-        assert_eq!(gy[i], x[i].clamp(-4.0, 4.0));
-        // The derivative of clamp: 1 inside [lo, hi], 0 outside (a finite difference of
-        // the clamp at points away from the bounds gives exactly that).
-        let inside = (-4.0..=4.0).contains(&x[i]);
-        assert_eq!(gdx[i], if inside { dy[i] } else { 0.0 }, "element {i}");
+    let mut cases = vec![];
+    // The render clamp to [0, 1] and the latent clamp to ±4.
+    for (lo, hi) in [(0.0f32, 1.0f32), (-4.0, 4.0)] {
+        let x = clamp_values(lo, hi, &mut rng);
+        let n = x.len();
+        let dy: Vec<f32> = rng.vec(n, -1.0, 1.0);
+        let xp: Vec<f32> = x.iter().map(|v| v + h).collect();
+        let xm: Vec<f32> = x.iter().map(|v| v - h).collect();
+        let name = |what: &str| format!("clamp[{lo},{hi}].{what}");
+        let (tx, tdy) = (input(&name("x"), &[n], DType::F32, &x), input(&name("dy"), &[n], DType::F32, &dy));
+        let (txp, txm) = (input(&name("x+h"), &[n], DType::F32, &xp), input(&name("x-h"), &[n], DType::F32, &xm));
+        let outs: Vec<Guarded> = ["y", "y+h", "y-h", "dx"].iter().map(|w| Guarded::new(&name(w), &[n], DType::F32)).collect();
+        clamp(&mut g, &name("fwd"), &tx, &outs[0].t, lo, hi).unwrap();
+        clamp(&mut g, &name("fwd+h"), &txp, &outs[1].t, lo, hi).unwrap();
+        clamp(&mut g, &name("fwd-h"), &txm, &outs[2].t, lo, hi).unwrap();
+        clamp_backward(&mut g, &name("backward"), &tx, &tdy, &outs[3].t, lo, hi).unwrap();
+        cases.push((lo, hi, x, dy, (tx, tdy, txp, txm), outs));
     }
-    assert!(x.iter().any(|v| v.abs() > 4.0) && x.iter().any(|v| v.abs() < 4.0));
+    g.build().unwrap().run().unwrap();
+    for (lo, hi, x, dy, _inputs, outs) in &cases {
+        let (lo, hi) = (*lo, *hi);
+        let (y, yp, ym, dx) = (outs[0].get(), outs[1].get(), outs[2].get(), outs[3].get());
+        let (mut at_bounds, mut away) = (0, 0);
+        for i in 0..x.len() {
+            let what = format!("clamp to [{lo}, {hi}] at x = {:e} (element {i})", x[i]);
+            assert_eq!(y[i], x[i].clamp(lo, hi), "{what}");
+            // Exactly the definition, bounds included (0 · dy is +0 or −0: compare values).
+            assert_eq!(dx[i], clamp_slope(x[i], lo, hi) * dy[i], "gradient of {what}");
+            at_bounds += usize::from(x[i] == lo || x[i] == hi);
+            // Away from the bounds the gradient is the central difference of the forward
+            // kernel: (y(x+h) − y(x−h)) / 2h is 1 inside and 0 outside, up to the rounding
+            // of x ± h (≤ 1 ulp of 6 over 2h ≈ 5e-5).
+            if (x[i] - lo).abs() > 2.0 * h && (x[i] - hi).abs() > 2.0 * h && x[i].is_finite() {
+                let fd = (yp[i] as f64 - ym[i] as f64) / (2.0 * h as f64);
+                assert!(
+                    (dx[i] as f64 - fd * dy[i] as f64).abs() <= 1e-4,
+                    "{what}: gradient {} vs finite difference {}",
+                    dx[i],
+                    fd * dy[i] as f64
+                );
+                away += 1;
+            }
+        }
+        assert!(at_bounds >= 2 && away > 500, "[{lo}, {hi}]: {at_bounds} values at the bounds, {away} away from them");
+        assert!(x.iter().any(|&v| v < lo - 2.0 * h) && x.iter().any(|&v| v > hi + 2.0 * h));
+    }
     assert_no_validation_errors();
 }

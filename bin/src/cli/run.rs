@@ -32,7 +32,7 @@ pub struct RunArgs {
     /// The style image (PNG / JPEG / EXR).
     #[arg(long, required_unless_present_any = ["demo", "resume"])]
     pub style: Option<PathBuf>,
-    /// Stable Diffusion 1.5: a diffusers folder or a single-file checkpoint (default: the Hugging Face cache).
+    /// Stable Diffusion 1.5: a diffusers folder or a single-file checkpoint (default: the Hugging Face cache); `random`: the bundled small random-weight model, never searching for weights.
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Output folder.
@@ -163,12 +163,8 @@ fn resolve(inputs: &RunInputs) -> anyhow::Result<Resolved> {
         Some(dir) => Some(content_photos(dir, &cameras)?),
         None => None,
     };
-    let model = match dstyle_vk::sd::locate_sd15(inputs.model.as_deref()) {
-        Ok(p) => Some(p),
-        // --demo without weights: the small random model (announced by the caller).
-        Err(_) if inputs.demo && inputs.model.is_none() => None,
-        Err(e) => return Err(e.into()),
-    };
+    // None: the small random model (`--model random`, or --demo without weights; announced by the caller).
+    let model = dstyle_vk::sd::locate::locate_run_model(inputs.model.as_deref(), inputs.demo)?;
     Ok(Resolved { scene, cameras, style, photos, model, inputs: inputs.clone() })
 }
 
@@ -329,7 +325,8 @@ pub fn run(g: &Global, a: &RunArgs) -> anyhow::Result<()> {
     let sd = match &r.model {
         Some(p) => Sd15::load(&dev, p, DType::F32)?,
         None => {
-            let line = "no Stable Diffusion 1.5 weights found: using a small randomly initialised model of the SD1.5 layout — the result shows the machinery, not artistic quality (pass --model or see `dstyle-vk run --help`)";
+            let why = if inputs.model.is_some() { "--model random" } else { "no Stable Diffusion 1.5 weights found" };
+            let line = format!("{why}: using a small randomly initialised model of the SD1.5 layout — the result shows the machinery, not artistic quality (pass --model or see `dstyle-vk run --help`)");
             if progress_json {
                 println!("{}", serde_json::json!({"event": "demo_model", "detail": line}));
             } else {

@@ -1,5 +1,7 @@
 //! Finding the Stable Diffusion 1.5 weights for the CLI: an explicit `--model` path, else
-//! the Hugging Face hub cache, else an error saying exactly what to download.
+//! the Hugging Face hub cache, else an error saying exactly what to download. The
+//! `--model` value [`RANDOM_MODEL`] asks for the bundled small random-weight model of
+//! the SD1.5 layout explicitly, without looking for weights anywhere.
 use super::{Result, SdError};
 use std::ffi::OsString;
 use std::path::{Path, PathBuf};
@@ -14,6 +16,33 @@ const SINGLE_FILES: [&str; 2] = ["v1-5-pruned-emaonly.safetensors", "v1-5-pruned
 /// The command that fetches the parts we use.
 pub const DOWNLOAD_HINT: &str =
     "huggingface-cli download stable-diffusion-v1-5/stable-diffusion-v1-5 --include \"unet/*\" \"vae/*\" \"text_encoder/*\"";
+
+/// The `--model` value of `dstyle-vk run` that selects the bundled small randomly
+/// initialised model of the SD1.5 layout (`crate::stylize::demo::demo_model`) without
+/// searching for weights: neither the Hugging Face cache nor anything else is looked at,
+/// so the run is the same on every machine (what the tests use). A folder that happens
+/// to be called `random` is passed as `./random`.
+pub const RANDOM_MODEL: &str = "random";
+
+/// Whether a `--model` value is [`RANDOM_MODEL`] (the exact word, not a path to it).
+pub fn is_random_model(model: &Path) -> bool {
+    model.as_os_str() == RANDOM_MODEL
+}
+
+/// The model `dstyle-vk run` uses: `Ok(None)` for the bundled random-weight model, which
+/// is chosen by `--model random` ([`RANDOM_MODEL`]) or, for `--demo` without `--model`,
+/// when no SD1.5 weights are found; otherwise the weights [`locate_sd15`] finds (an
+/// explicit `--model` that cannot be used is an error, with or without `--demo`).
+pub fn locate_run_model(explicit: Option<&Path>, demo: bool) -> Result<Option<PathBuf>> {
+    if explicit.is_some_and(is_random_model) {
+        return Ok(None);
+    }
+    match locate_sd15(explicit) {
+        Ok(p) => Ok(Some(p)),
+        Err(_) if demo && explicit.is_none() => Ok(None),
+        Err(e) => Err(e),
+    }
+}
 
 /// The model to use: `explicit` (a diffusers folder or a single-file checkpoint, or a
 /// hub repository folder `models--…`) when given, else the first SD1.5 snapshot in the
@@ -74,6 +103,15 @@ fn in_repo(repo: &Path) -> Option<PathBuf> {
 /// [`locate_sd15`] over the given cache folders.
 pub fn locate_sd15_in(explicit: Option<&Path>, caches: &[PathBuf]) -> Result<PathBuf> {
     if let Some(p) = explicit {
+        if is_random_model(p) {
+            return Err(SdError::Config {
+                file: p.to_path_buf(),
+                reason: format!(
+                    "--model {RANDOM_MODEL} (the bundled random-weight model) is only available to `dstyle-vk run`; \
+                     a folder of that name is ./{RANDOM_MODEL}"
+                ),
+            });
+        }
         if p.is_file() {
             return Ok(p.to_path_buf());
         }

@@ -43,7 +43,8 @@ pub fn demo_configs() -> (ClipConfig, VaeConfig, UNetConfig) {
     (clip, vae, unet)
 }
 
-/// The small random-weight model of the SD1.5 layout used by `--demo` without weights.
+/// The small random-weight model of the SD1.5 layout: what `run --model random`
+/// (`crate::sd::locate::RANDOM_MODEL`) selects, and `--demo` uses without weights.
 pub fn demo_model(dev: &Device, seed: u64) -> Result<Sd15> {
     let (clip, vae, unet) = demo_configs();
     Sd15::random(dev, DType::F32, seed, clip, vae, unet)
