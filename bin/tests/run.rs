@@ -16,8 +16,38 @@ fn tmp(name: &str) -> PathBuf {
     d
 }
 
+/// A Hugging Face hub cache with an SD1.5 snapshot in the layout the lookup accepts
+/// (`refs/main`, `unet/`, `vae/`, `text_encoder/`, each with `config.json` and a
+/// `*.safetensors`) whose files are not a model: a run that picked it up would fail. Every
+/// command of these tests sees it through `HF_HUB_CACHE` and `HF_HOME`, so each one must
+/// select its model explicitly (`--model random`, the bundled random-weight model) and
+/// never depends on a model cache of the machine it runs on.
+fn fake_hf_cache() -> &'static PathBuf {
+    static C: OnceLock<PathBuf> = OnceLock::new();
+    C.get_or_init(|| {
+        let cache = tmp("fake-hf-cache");
+        let repo = cache.join("models--stable-diffusion-v1-5--stable-diffusion-v1-5");
+        std::fs::create_dir_all(repo.join("refs")).unwrap();
+        std::fs::write(repo.join("refs").join("main"), "0123abcd").unwrap();
+        for part in ["unet", "vae", "text_encoder"] {
+            let d = repo.join("snapshots").join("0123abcd").join(part);
+            std::fs::create_dir_all(&d).unwrap();
+            std::fs::write(d.join("config.json"), "not a config").unwrap();
+            std::fs::write(d.join("diffusion_pytorch_model.safetensors"), "not safetensors").unwrap();
+        }
+        cache
+    })
+}
+
+/// `dstyle-vk` with the fake model cache as the user's Hugging Face cache.
+fn command() -> Command {
+    let mut c = Command::new(BIN);
+    c.env("HF_HUB_CACHE", fake_hf_cache()).env("HF_HOME", fake_hf_cache());
+    c
+}
+
 fn dstyle(args: &[&str]) -> Output {
-    let out = Command::new(BIN).arg("--validate").args(args).output().expect("run the dstyle-vk binary");
+    let out = command().arg("--validate").args(args).output().expect("run the dstyle-vk binary");
     eprintln!("$ dstyle-vk {}\n{}\n{}", args.join(" "), String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     out
 }
@@ -43,7 +73,7 @@ fn scene_ply() -> PathBuf {
 }
 
 fn run_args<'a>(scene: &'a str, out: &'a str) -> Vec<&'a str> {
-    vec!["run", "--demo", "--scene", scene, "--size", "64", "--views", "4", "--seed", "7", "--out", out]
+    vec!["run", "--demo", "--model", "random", "--scene", scene, "--size", "64", "--views", "4", "--seed", "7", "--out", out]
 }
 
 /// The uninterrupted reference run (shared by the tests).
@@ -210,7 +240,7 @@ fn bad_inputs_fail_clearly_and_write_nothing() {
     let sc = p(scene()).to_string();
     // A missing style file.
     let out = tmp("bad-style");
-    let o = dstyle(&["run", "--scene", &sc, "--style", "/nonexistent/style.png", "--size", "64", "--out", p(&out)]);
+    let o = dstyle(&["run", "--model", "random", "--scene", &sc, "--style", "/nonexistent/style.png", "--size", "64", "--out", p(&out)]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("/nonexistent/style.png"));
     assert!(!out.exists(), "partial output left behind");
@@ -224,6 +254,8 @@ fn bad_inputs_fail_clearly_and_write_nothing() {
     let o = dstyle(&[
         "run",
         "--demo",
+        "--model",
+        "random",
         "--scene",
         p(&bad.join("point_cloud.ply")),
         "--cameras",
@@ -247,13 +279,26 @@ fn bad_inputs_fail_clearly_and_write_nothing() {
     }
     std::fs::write(far.join("cameras.json"), serde_json::to_string(&cams).unwrap()).unwrap();
     let out = tmp("far-out");
-    let o = dstyle(&["run", "--demo", "--scene", &sc, "--cameras", p(&far.join("cameras.json")), "--size", "64", "--out", p(&out)]);
+    let o = dstyle(&[
+        "run",
+        "--demo",
+        "--model",
+        "random",
+        "--scene",
+        &sc,
+        "--cameras",
+        p(&far.join("cameras.json")),
+        "--size",
+        "64",
+        "--out",
+        p(&out),
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("sees none of the scene"));
     assert!(!out.exists());
     // An out-of-memory size: refused before any work, with a suggestion.
     let out = tmp("oom");
-    let o = dstyle(&["run", "--demo", "--scene", &sc, "--size", "16384", "--views", "8", "--out", p(&out)]);
+    let o = dstyle(&["run", "--demo", "--model", "random", "--scene", &sc, "--size", "16384", "--views", "8", "--out", p(&out)]);
     assert_eq!(o.status.code(), Some(2));
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("device memory") && e.contains("--size"), "{e}");
@@ -266,7 +311,7 @@ fn ctrl_c_checkpoints_and_exits_130() {
     let out = tmp("interrupted");
     let mut a = run_args(p(scene()), p(&out));
     a.extend(["--iters", "50", "--json-progress"]);
-    let mut child = Command::new(BIN).args(&a).stdout(std::process::Stdio::piped()).spawn().expect("spawn dstyle-vk");
+    let mut child = command().args(&a).stdout(std::process::Stdio::piped()).spawn().expect("spawn dstyle-vk");
     let stdout = child.stdout.take().unwrap();
     let mut lines = std::io::BufReader::new(stdout).lines();
     // Wait for the first finished iteration, then interrupt.
@@ -328,4 +373,42 @@ fn content_targets_recomputed_or_from_photos() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("view_003"));
     assert!(!out.exists());
+}
+
+#[test]
+fn explicit_random_model_ignores_a_populated_model_cache() {
+    let cache = fake_hf_cache();
+    // The reference run (`--demo --model random`, the fake cache in HF_HUB_CACHE and
+    // HF_HOME) used the bundled random model and said so.
+    let rj = read_json(&reference().join("run.json"));
+    assert_eq!(rj["model"], "random small SD1.5-layout model (demo)", "{:#}", rj["model"]);
+    assert_eq!(rj["inputs"]["model"], "random");
+    // The fake cache is one the lookup takes: `--demo` without `--model` finds its
+    // snapshot and fails on its files, so the explicit choice above really bypassed it.
+    let out = tmp("cache-picked-up");
+    let o = dstyle(&["run", "--demo", "--scene", p(scene()), "--size", "64", "--iters", "1", "--out", p(&out)]);
+    assert!(!o.status.success(), "a run on the fake cache's non-model must fail");
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains(p(cache)) && e.contains("0123abcd"), "the error names the cached snapshot: {e}");
+    assert!(!out.exists());
+    // `random` is the exact word: a path to a folder of that name is looked up as a model.
+    let o = dstyle(&["run", "--model", "./random", "--demo", "--scene", p(scene()), "--size", "64", "--out", p(&out)]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("./random"));
+    // The probe has no random model: a clear error, not a lookup.
+    let o = dstyle(&[
+        "probe",
+        "--model",
+        "random",
+        "--scene",
+        p(scene()),
+        "--views",
+        "0,1,2,3",
+        "--style",
+        "/nonexistent.png",
+        "--out",
+        p(&out),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("only available to `dstyle-vk run`"));
 }

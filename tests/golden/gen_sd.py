@@ -3,7 +3,7 @@
 Builds SMALL random-weight models with the SD1.5 block layout (CLIP text encoder,
 AutoencoderKL encoder, UNet2DConditionModel with CrossAttnDown x3 + Down, Up +
 CrossAttnUp x3, 16 self-attention layers), saves them as diffusers folders, and
-computes, exactly as SPEC.md §3-§4 prescribe:
+computes, exactly as docs/method.md §3-§4 prescribe:
 
   text_embedding   CLIP last hidden state of the empty prompt (49406, 49407 x 76)
   latent           VAE latent_dist.mean * 0.18215 of the rendered image, clamped to +-4
@@ -24,9 +24,13 @@ Two fixtures (a few MB in all, committed; the Rust tests never need Python):
             its VAE's (128, 256, 512, 512): UNet (8, 16, 24, 24) with 2 heads (head
             dims 4, 8, 12, 12), VAE (8, 16, 24, 24), 4 GroupNorm groups, so down-block
             resnets have `conv_shortcut`s where the width grows and up blocks concatenate
-            skips of other widths; images 64x64. UNet in bf16, VAE encoder in fp16; no
-            text encoder of its own: it uses sd/text_encoder (so it stays small, 1.2 MB
+            skips of other widths; images 64x64; weights scaled by 1/sqrt(fan-in) so
+            that activations stay O(1) at 8 channels. UNet in bf16, VAE encoder in fp16;
+            no text encoder of its own: it uses sd/text_encoder (so it stays small, 1.3 MB
             in all), and the golden values are computed with exactly that one.
+
+With the pinned versions (torch 2.8.0+cu128 from PyPI, CPU) sd/ regenerates byte for
+byte; sd_wide/ is written after it, from its own seed, so it changes nothing in sd/.
 
 torch.clamp's backward rule at the bounds is checked first (check_clamp_rule): the
 engine's clamp follows it.
