@@ -16,10 +16,9 @@
 //! `DSTYLE_PYTHON=/path/to/python cargo bench -p dstyle-bench --bench sd`
 use dstyle_bench::{device, median, peer, peer_value};
 use dstyle_engine::{DType, Graph, Tensor};
+use dstyle_kernels::autodiff::{Grads, Net, Tape};
 use dstyle_kernels::core::fill;
-use dstyle_kernels::tape::{Grads, Tape};
 use dstyle_vk::sd::config::{UNetConfig, VaeConfig};
-use dstyle_vk::sd::layers::Net;
 use dstyle_vk::sd::unet::UNet;
 use dstyle_vk::sd::vae::VaeEncoder;
 use dstyle_vk::weights::VarBuilder;
@@ -83,7 +82,7 @@ fn unet_times(dev: &dstyle_engine::Device, cfg: UNetConfig, l: usize, reps: usiz
     for (i, t) in taps.iter().enumerate() {
         let d = Tensor::transient(dev, &format!("seed.{i}"), t.out.shape(), DType::F32);
         fill(&mut g, &format!("seed.{i}"), &d, 1e-3).unwrap();
-        grads.seed(&t.out, d);
+        grads.seed(&mut g, &t.out, d).unwrap();
     }
     tape.backward(&mut g, &mut grads).unwrap();
     let exec = g.build().unwrap();
@@ -103,7 +102,7 @@ fn vae_times(dev: &dstyle_engine::Device, cfg: VaeConfig, s: usize, reps: usize)
     let d = Tensor::transient(dev, "seed", z.shape(), DType::F32);
     fill(&mut g, "seed", &d, 1e-3).unwrap();
     let mut grads = Grads::new();
-    grads.seed(&z, d);
+    grads.seed(&mut g, &z, d).unwrap();
     tape.backward(&mut g, &mut grads).unwrap();
     let exec = g.build().unwrap();
     split_times(&exec, reps)

@@ -1,5 +1,6 @@
 //! Small SD helpers: token + position embedding lookup (`glsl/sd/embedding.comp`) and
 //! clamping with its gradient (`glsl/sd/clamp*.comp`).
+use crate::autodiff::Net;
 use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{groups_1d, DType, EngineError, Graph, Result, Tensor};
@@ -102,4 +103,18 @@ fn clamp_like(
     let dev = g.device().clone();
     let k = dev.kernel(shader, variant_for(&dev, x)?, &[])?;
     g.dispatch(name, &k, groups_1d((x.len() as u64).div_ceil(256)), &ClampPush { n: x.len() as u32, lo, hi }, b)
+}
+
+impl Net<'_> {
+    /// `y = clamp(x, lo, hi)` (zero gradient where clamped). Input gradient:
+    /// [`clamp_backward`].
+    pub fn clamp(&mut self, name: &str, x: &Tensor, lo: f32, hi: f32) -> Result<Tensor> {
+        self.unary(
+            name,
+            x,
+            x.shape(),
+            |g, y| clamp(g, name, x, y, lo, hi),
+            move |g, name, x, dy, dx| clamp_backward(g, name, x, dy, dx, lo, hi),
+        )
+    }
 }

@@ -5,8 +5,13 @@
 //! splits work that exceeds one binding's range (`maxStorageBufferRange`) into several
 //! dispatches. Push constants are `#[repr(C)]` structs whose size the engine checks
 //! against the shader's reflected block.
+//!
+//! The [`autodiff`] layer sits on top: [`autodiff::Net`] records a model's forward and
+//! the input-gradient rule of each op on a [`autodiff::Tape`]; each rule is defined beside
+//! its op.
 pub mod attention;
 pub mod attention_gga;
+pub mod autodiff;
 pub mod core;
 pub mod embed;
 pub mod gemm;
@@ -19,7 +24,6 @@ pub mod softmax;
 pub mod sort;
 pub mod splat;
 pub mod style;
-pub mod tape;
 
 pub use dstyle_engine as engine;
 use dstyle_engine::{DType, Device, EngineError, Result, Tensor};

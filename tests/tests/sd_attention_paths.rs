@@ -2,9 +2,8 @@
 //! kernels) agrees with the flash path forward and backward, and with the math at a
 //! 300-wide head.
 use dstyle_engine::{DType, Graph, Tensor};
-use dstyle_kernels::tape::{Grads, Tape};
+use dstyle_kernels::autodiff::{Grads, Net, Tape};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, input, Rng};
-use dstyle_vk::sd::layers::Net;
 
 fn run(shape: [usize; 4], nk: usize, materialise: bool, seed: u64) -> (Vec<f32>, Vec<Vec<f32>>) {
     let d = device();
@@ -25,7 +24,7 @@ fn run(shape: [usize; 4], nk: usize, materialise: bool, seed: u64) -> (Vec<f32>,
         }
     };
     let mut grads = Grads::new();
-    grads.seed(&o, dout);
+    grads.seed(&mut g, &o, dout).unwrap();
     tape.backward(&mut g, &mut grads).unwrap();
     let outs: Vec<Tensor> = [&o, &grads.get(&q).unwrap(), &grads.get(&k).unwrap(), &grads.get(&v).unwrap()]
         .iter()

@@ -4,9 +4,8 @@
 use dstyle_engine::{DType, Graph, Tensor};
 use dstyle_kernels::attention::AttentionGrads;
 use dstyle_kernels::attention_gga::GgaAttention;
-use dstyle_kernels::tape::{Grads, Tape};
+use dstyle_kernels::autodiff::{Grads, Net, Tape};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, input, Rng};
-use dstyle_vk::sd::layers::Net;
 
 struct Case {
     a: GgaAttention,
@@ -54,7 +53,7 @@ fn via_net(c: &Case, shared: bool) -> Vec<Vec<f32>> {
         net.gga_attention("net.gga", &c.q, &c.k, v, &c.grid, &c.vis).unwrap()
     };
     let mut grads = Grads::new();
-    grads.seed(&o, c.dout.clone());
+    grads.seed(&mut g, &o, c.dout.clone()).unwrap();
     tape.backward(&mut g, &mut grads).unwrap();
     assert!(!grads.has(&c.grid) && !grads.has(&c.vis), "the geometry gets no gradient");
     let mut outs = vec![keep(&mut g, &o, "net.keep.o"), keep(&mut g, &grads.get(&c.q).unwrap(), "net.keep.dq")];

@@ -2,10 +2,9 @@
 //! a small random-weight AutoencoderKL of the SD1.5 layout): the latent mean and the
 //! input gradient of a weighted sum of it, through the tape.
 use dstyle_engine::{DType, Graph, Tensor};
-use dstyle_kernels::tape::{Grads, Tape};
+use dstyle_kernels::autodiff::{Grads, Net, Tape};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device};
 use dstyle_vk::sd::config::VaeConfig;
-use dstyle_vk::sd::layers::Net;
 use dstyle_vk::sd::vae::VaeEncoder;
 use dstyle_vk::weights::{VarBuilder, WeightFiles};
 use std::path::PathBuf;
@@ -46,7 +45,7 @@ fn latent_and_input_gradient_match_diffusers() {
     dstyle_kernels::core::copy(&mut g, "vae.latent.copy", &latent, &latent_out).unwrap();
     // d(Σ w·latent)/d latent = w
     let mut grads = Grads::new();
-    grads.seed(&latent, weight.clone());
+    grads.seed(&mut g, &latent, weight.clone()).unwrap();
     tape.backward(&mut g, &mut grads).unwrap();
     let dimage = grads.get(&image).expect("the gradient reaches the image");
     dstyle_kernels::core::copy(&mut g, "vae.grad.copy", &dimage, &grad_out).unwrap();

@@ -6,15 +6,15 @@
 //! mlp.{fc1,fc2}}`, `text_model.final_layer_norm`. Pre-LayerNorm blocks, causal
 //! self-attention, quick-GELU MLP.
 use super::config::ClipConfig;
-use super::layers::{LayerNormW, LinearW, Net};
+use super::load::LoadLayers;
 use super::Result;
 use crate::weights::VarBuilder;
 use dstyle_engine::{DType, Graph, Tensor};
 use dstyle_kernels::attention::Attention;
+use dstyle_kernels::autodiff::{LayerNormW, LinearW, Net, Tape};
 use dstyle_kernels::core;
 use dstyle_kernels::embed::embedding;
 use dstyle_kernels::nn::act::Activation;
-use dstyle_kernels::tape::Tape;
 
 /// The token ids of the empty prompt: start, then end ×76 (the end token pads).
 pub fn empty_prompt_tokens() -> Vec<u32> {
@@ -63,14 +63,14 @@ impl ClipTextEncoder {
                 let l = tm.pp("encoder").pp("layers").pp(i);
                 let at = l.pp("self_attn");
                 Ok(Layer {
-                    ln1: LayerNormW::load(&l.pp("layer_norm1"), h, eps)?,
-                    q: LinearW::load(&at.pp("q_proj"), h, h, true)?,
-                    k: LinearW::load(&at.pp("k_proj"), h, h, true)?,
-                    v: LinearW::load(&at.pp("v_proj"), h, h, true)?,
-                    out: LinearW::load(&at.pp("out_proj"), h, h, true)?,
-                    ln2: LayerNormW::load(&l.pp("layer_norm2"), h, eps)?,
-                    fc1: LinearW::load(&l.pp("mlp").pp("fc1"), h, m, true)?,
-                    fc2: LinearW::load(&l.pp("mlp").pp("fc2"), m, h, true)?,
+                    ln1: l.pp("layer_norm1").load_layer_norm(h, eps)?,
+                    q: at.pp("q_proj").load_linear(h, h, true)?,
+                    k: at.pp("k_proj").load_linear(h, h, true)?,
+                    v: at.pp("v_proj").load_linear(h, h, true)?,
+                    out: at.pp("out_proj").load_linear(h, h, true)?,
+                    ln2: l.pp("layer_norm2").load_layer_norm(h, eps)?,
+                    fc1: l.pp("mlp").pp("fc1").load_linear(h, m, true)?,
+                    fc2: l.pp("mlp").pp("fc2").load_linear(m, h, true)?,
                 })
             })
             .collect::<Result<Vec<_>>>()?;
@@ -78,7 +78,7 @@ impl ClipTextEncoder {
             token_embedding: emb.pp("token_embedding").get("weight", &[c.vocab_size, h])?,
             position_embedding: emb.pp("position_embedding").get("weight", &[c.max_position_embeddings, h])?,
             layers,
-            final_ln: LayerNormW::load(&tm.pp("final_layer_norm"), h, eps)?,
+            final_ln: tm.pp("final_layer_norm").load_layer_norm(h, eps)?,
             dtype: vb.dtype(),
             config,
         })
@@ -97,7 +97,7 @@ impl ClipTextEncoder {
         embedding(g, &format!("{name}.embeddings"), ids, &self.token_embedding, &self.position_embedding, &x0)?;
         let act = if c.hidden_act == "gelu" { Activation::Gelu } else { Activation::QuickGelu };
         let mut tape = Tape::new();
-        let mut net = Net { g, tape: &mut tape, dtype: self.dtype, differentiate: false };
+        let mut net = Net::new(g, &mut tape, self.dtype, false);
         // Token-major [1, T, H·D] so the head split/merge nodes apply.
         let mut x = x0.reshape(&[1, t, h])?;
         for (i, l) in self.layers.iter().enumerate() {

@@ -1,13 +1,15 @@
 //! Stable Diffusion 1.5 on the engine (SPEC.md §3): the models mirror diffusers' /
 //! transformers' module trees, so weight names follow from construction through the
 //! [`crate::weights::VarBuilder`] path cursor; configurations come from `config.json`.
+pub mod attention;
 pub mod clip;
 pub mod config;
 pub mod images;
-pub mod layers;
 pub mod ldm;
+pub mod load;
 pub mod locate;
 pub mod probe;
+pub mod resnet;
 pub mod unet;
 pub mod vae;
 

@@ -4,16 +4,15 @@
 //! to the rendered image.
 use super::clip::{empty_prompt_tokens, ClipTextEncoder};
 use super::config::{ClipConfig, UNetConfig, VaeConfig};
-use super::layers::Net;
 use super::unet::UNet;
 use super::vae::VaeEncoder;
 use super::{Result, SdError};
 use crate::weights::{VarBuilder, WeightFiles};
 use dstyle_engine::{DType, Device, Graph, Tensor};
 use dstyle_kernels::attention::Attention;
+use dstyle_kernels::autodiff::{Grads, Net, Tape};
 use dstyle_kernels::core;
 use dstyle_kernels::loss::{AttentionLoss, LayerInputs};
-use dstyle_kernels::tape::{Grads, Tape};
 use std::path::Path;
 
 /// The three frozen models of SD1.5.
@@ -195,7 +194,7 @@ pub fn build_probe(
         let d_tap = Tensor::transient(&dev, &format!("loss.{l}.d_tap"), t.out.shape(), DType::F32);
         let x = LayerInputs { taps: &t.out, style: target, content: &content_taps[l].out, mask };
         loss.backward(g, &format!("loss.{l}"), li, x, &d_tap, 1.0)?;
-        grads.seed(&t.out, d_tap);
+        grads.seed(g, &t.out, d_tap)?;
     }
     tape.backward(g, &mut grads)?;
     let grad_image = Tensor::new(&dev, "probe.grad_image", &s, DType::F32)?;

@@ -5,15 +5,16 @@
 //!
 //! Module tree: `time_embedding.linear_{1,2}`, `conv_in`, `down_blocks.<i>.{resnets,
 //! attentions, downsamplers.0.conv}`, `mid_block.{resnets, attentions}`,
-//! `up_blocks.<i>.{resnets, attentions, upsamplers.0.conv}`; a transformer is
-//! `norm, proj_in, transformer_blocks.<k>.{norm1, attn1, norm2, attn2, norm3, ff.net.0.proj,
-//! ff.net.2}, proj_out`.
+//! `up_blocks.<i>.{resnets, attentions, upsamplers.0.conv}`; the blocks are
+//! [`super::resnet::Resnet`] and [`super::attention::SpatialTransformer`].
+use super::attention::SpatialTransformer;
 use super::config::UNetConfig;
-use super::layers::{ConvW, GroupNormW, LayerNormW, LinearW, Net, Resnet};
+use super::load::LoadLayers;
+use super::resnet::Resnet;
 use super::Result;
 use crate::weights::VarBuilder;
 use dstyle_engine::{DType, Tensor};
-use dstyle_kernels::core::{copy_strided, Strided4};
+use dstyle_kernels::autodiff::{ConvW, LinearW, Net};
 use dstyle_kernels::nn::act::Activation;
 use dstyle_kernels::nn::conv::Conv2d;
 use dstyle_kernels::nn::timestep::TimestepEmbedding;
@@ -39,142 +40,7 @@ fn resnet(vb: &VarBuilder<'_>, cin: usize, cout: usize, temb: usize, c: &UNetCon
     Resnet::load(vb, cin, cout, c.norm_num_groups, c.norm_eps, Some(temb))
 }
 
-#[derive(Debug, Clone)]
-struct AttnW {
-    q: LinearW,
-    k: LinearW,
-    v: LinearW,
-    out: LinearW,
-    heads: usize,
-}
-
-impl AttnW {
-    fn load(vb: &VarBuilder<'_>, inner: usize, kv_dim: usize, heads: usize) -> Result<AttnW> {
-        let bias = vb.contains("to_q.bias");
-        Ok(AttnW {
-            q: LinearW::load(&vb.pp("to_q"), inner, inner, bias)?,
-            k: LinearW::load(&vb.pp("to_k"), kv_dim, inner, bias)?,
-            v: LinearW::load(&vb.pp("to_v"), kv_dim, inner, bias)?,
-            out: LinearW::load(&vb.pp("to_out").pp(0), inner, inner, true)?,
-            heads,
-        })
-    }
-}
-
-#[derive(Debug, Clone)]
-struct Block {
-    norm1: LayerNormW,
-    attn1: AttnW,
-    norm2: LayerNormW,
-    attn2: AttnW,
-    norm3: LayerNormW,
-    ff_in: LinearW,
-    ff_out: LinearW,
-}
-
-#[derive(Debug, Clone)]
-struct Transformer {
-    norm: GroupNormW,
-    proj_in_conv: Option<ConvW>,
-    proj_in_lin: Option<LinearW>,
-    blocks: Vec<Block>,
-    proj_out_conv: Option<ConvW>,
-    proj_out_lin: Option<LinearW>,
-}
-
-impl Transformer {
-    fn load(vb: &VarBuilder<'_>, c: usize, heads: usize, cfg: &UNetConfig) -> Result<Transformer> {
-        let lin = cfg.use_linear_projection;
-        let blocks = (0..cfg.transformer_layers_per_block)
-            .map(|k| {
-                let b = vb.pp("transformer_blocks").pp(k);
-                Ok(Block {
-                    norm1: LayerNormW::load(&b.pp("norm1"), c, 1e-5)?,
-                    attn1: AttnW::load(&b.pp("attn1"), c, c, heads)?,
-                    norm2: LayerNormW::load(&b.pp("norm2"), c, 1e-5)?,
-                    attn2: AttnW::load(&b.pp("attn2"), c, cfg.cross_attention_dim, heads)?,
-                    norm3: LayerNormW::load(&b.pp("norm3"), c, 1e-5)?,
-                    ff_in: LinearW::load(&b.pp("ff").pp("net").pp(0).pp("proj"), c, 8 * c, true)?,
-                    ff_out: LinearW::load(&b.pp("ff").pp("net").pp(2), 4 * c, c, true)?,
-                })
-            })
-            .collect::<Result<Vec<_>>>()?;
-        Ok(Transformer {
-            norm: GroupNormW::load(&vb.pp("norm"), cfg.norm_num_groups, c, 1e-6, false)?,
-            proj_in_conv: if lin { None } else { Some(ConvW::load(&vb.pp("proj_in"), Conv2d::k1(c, c))?) },
-            proj_in_lin: if lin { Some(LinearW::load(&vb.pp("proj_in"), c, c, true)?) } else { None },
-            blocks,
-            proj_out_conv: if lin { None } else { Some(ConvW::load(&vb.pp("proj_out"), Conv2d::k1(c, c))?) },
-            proj_out_lin: if lin { Some(LinearW::load(&vb.pp("proj_out"), c, c, true)?) } else { None },
-        })
-    }
-
-    fn forward(&self, net: &mut Net<'_>, name: &str, x: &Tensor, ctx: &Context, taps: &mut Vec<Tap>) -> Result<Tensor> {
-        let (n, h, w) = (x.shape()[0], x.shape()[2], x.shape()[3]);
-        let mut t = net.group_norm(&format!("{name}.norm"), &self.norm, x)?;
-        if let Some(p) = &self.proj_in_conv {
-            t = net.conv(&format!("{name}.proj_in"), p, &t)?;
-        }
-        let mut t = net.to_tokens(&format!("{name}.tokens"), &t)?;
-        if let Some(p) = &self.proj_in_lin {
-            t = net.linear(&format!("{name}.proj_in"), p, &t)?;
-        }
-        for (k, b) in self.blocks.iter().enumerate() {
-            let p = format!("{name}.transformer_blocks.{k}");
-            // attn1: the tap.
-            let a = net.layer_norm(&format!("{p}.norm1"), &b.norm1, &t)?;
-            let heads = b.attn1.heads;
-            let q = net.linear(&format!("{p}.attn1.to_q"), &b.attn1.q, &a)?;
-            let kk = net.linear(&format!("{p}.attn1.to_k"), &b.attn1.k, &a)?;
-            let v = net.linear(&format!("{p}.attn1.to_v"), &b.attn1.v, &a)?;
-            let q = net.split_heads(&format!("{p}.attn1.q"), &q, heads)?;
-            let kk = net.split_heads(&format!("{p}.attn1.k"), &kk, heads)?;
-            let v = net.split_heads(&format!("{p}.attn1.v"), &v, heads)?;
-            let o = match ctx.guidance.as_ref().and_then(|g| g.at(h)) {
-                // Geometry-guided: keys/values of every view of the batch (SPEC.md §5).
-                Some((grid, vis)) => net.gga_attention(&format!("{p}.attn1.gga"), &q, &kk, &v, grid, vis)?,
-                None => net.attention(&format!("{p}.attn1"), &q, &kk, &v)?,
-            };
-            taps.push(Tap { name: format!("{p}.attn1"), q, k: kk, v, out: o.clone(), res: h });
-            let o = net.merge_heads(&format!("{p}.attn1.merge"), &o)?;
-            let o = net.linear(&format!("{p}.attn1.to_out.0"), &b.attn1.out, &o)?;
-            t = net.add(&format!("{p}.attn1.residual"), &o, &t)?;
-            // attn2: cross-attention to the (constant) text embedding.
-            let a = net.layer_norm(&format!("{p}.norm2"), &b.norm2, &t)?;
-            let q = net.linear(&format!("{p}.attn2.to_q"), &b.attn2.q, &a)?;
-            let q = net.split_heads(&format!("{p}.attn2.q"), &q, heads)?;
-            let (kc, vc) = ctx.cross_kv(net, &format!("{p}.attn2"), &b.attn2, n)?;
-            let o = net.attention(&format!("{p}.attn2"), &q, &kc, &vc)?;
-            let o = net.merge_heads(&format!("{p}.attn2.merge"), &o)?;
-            let o = net.linear(&format!("{p}.attn2.to_out.0"), &b.attn2.out, &o)?;
-            t = net.add(&format!("{p}.attn2.residual"), &o, &t)?;
-            // Feed-forward with GEGLU.
-            let a = net.layer_norm(&format!("{p}.norm3"), &b.norm3, &t)?;
-            let f = net.linear(&format!("{p}.ff.net.0.proj"), &b.ff_in, &a)?;
-            let f = net.geglu(&format!("{p}.ff.net.0"), &f)?;
-            let f = net.linear(&format!("{p}.ff.net.2"), &b.ff_out, &f)?;
-            t = net.add(&format!("{p}.ff.residual"), &f, &t)?;
-        }
-        if let Some(p) = &self.proj_out_lin {
-            t = net.linear(&format!("{name}.proj_out"), p, &t)?;
-        }
-        let mut y = net.to_nchw(&format!("{name}.nchw"), &t, h, w)?;
-        if let Some(p) = &self.proj_out_conv {
-            y = net.conv(&format!("{name}.proj_out"), p, &y)?;
-        }
-        net.add(&format!("{name}.residual"), &y, x)
-    }
-}
-
-/// Run constants shared by every block: the text embedding, the time embedding and
-/// the optional geometry guidance.
-struct Context {
-    text: Tensor,
-    temb_silu: Tensor,
-    guidance: Option<Guidance>,
-}
-
-/// Geometry guidance of a multi-view batch (SPEC.md §5): per attention resolution
+/// Geometry guidance of a multi-view batch (docs/method.md §5): per attention resolution
 /// (tokens per side), the sampling grids `[N, N, r, r, 2]` and visibility
 /// `[N, N, r, r]` (`kernels::gga::Correspondences`). Every attn1 at a resolution listed
 /// here becomes geometry-guided attention; the others stay plain self-attention.
@@ -191,42 +57,10 @@ impl Guidance {
     }
 }
 
-impl Context {
-    /// Cross-attention keys and values `[n, heads, 77, d]` (constants: no gradient).
-    fn cross_kv(&self, net: &mut Net<'_>, name: &str, a: &AttnW, n: usize) -> Result<(Tensor, Tensor)> {
-        let was = std::mem::replace(&mut net.differentiate, false);
-        let k = net.linear(&format!("{name}.to_k"), &a.k, &self.text)?;
-        let v = net.linear(&format!("{name}.to_v"), &a.v, &self.text)?;
-        let k = net.split_heads(&format!("{name}.k"), &k, a.heads)?;
-        let v = net.split_heads(&format!("{name}.v"), &v, a.heads)?;
-        let out = if n == 1 {
-            (k, v)
-        } else {
-            // The same text for every view: broadcast along the batch.
-            let s = k.shape().to_vec();
-            let rep = |net: &mut Net<'_>, t: &Tensor, nm: &str| -> Result<Tensor> {
-                let y = net.tensor(nm, &[n, s[1], s[2], s[3]]);
-                let st = Strided4 {
-                    shape: [n, s[1], s[2], s[3]],
-                    src_stride: [0, s[2] * s[3], s[3], 1],
-                    dst_stride: Strided4::contiguous([n, s[1], s[2], s[3]]),
-                    src_offset: 0,
-                    dst_offset: 0,
-                };
-                copy_strided(net.g, nm, t, &y, &st)?;
-                Ok(y)
-            };
-            (rep(net, &k, &format!("{name}.k.views"))?, rep(net, &v, &format!("{name}.v.views"))?)
-        };
-        net.differentiate = was;
-        Ok(out)
-    }
-}
-
 #[derive(Debug, Clone)]
 struct Level {
     resnets: Vec<Resnet>,
-    attentions: Vec<Transformer>,
+    attentions: Vec<SpatialTransformer>,
     sampler: Option<ConvW>,
 }
 
@@ -239,7 +73,7 @@ pub struct UNet {
     time_2: LinearW,
     conv_in: ConvW,
     down: Vec<Level>,
-    mid: (Resnet, Transformer, Resnet),
+    mid: (Resnet, SpatialTransformer, Resnet),
     up: Vec<Level>,
 }
 
@@ -260,13 +94,13 @@ impl UNet {
                 .collect::<Result<Vec<_>>>()?;
             let attentions = if cross {
                 (0..c.layers_per_block)
-                    .map(|j| Transformer::load(&b.pp("attentions").pp(j), out, c.heads(i, out), c))
+                    .map(|j| SpatialTransformer::load(&b.pp("attentions").pp(j), out, c.heads(i, out), c))
                     .collect::<Result<Vec<_>>>()?
             } else {
                 vec![]
             };
             let sampler = if i + 1 < ch.len() {
-                Some(ConvW::load(&b.pp("downsamplers").pp(0).pp("conv"), Conv2d::new(out, out, 3, 2, 1))?)
+                Some(b.pp("downsamplers").pp(0).pp("conv").load_conv(Conv2d::new(out, out, 3, 2, 1))?)
             } else {
                 None
             };
@@ -277,7 +111,7 @@ impl UNet {
         let m = vb.pp("mid_block");
         let mid = (
             resnet(&m.pp("resnets").pp(0), last, last, temb, c)?,
-            Transformer::load(&m.pp("attentions").pp(0), last, c.heads(ch.len() - 1, last), c)?,
+            SpatialTransformer::load(&m.pp("attentions").pp(0), last, c.heads(ch.len() - 1, last), c)?,
             resnet(&m.pp("resnets").pp(1), last, last, temb, c)?,
         );
         let rev: Vec<usize> = ch.iter().rev().copied().collect();
@@ -300,19 +134,19 @@ impl UNet {
             let heads_level = ch.len() - 1 - i;
             let attentions = if cross {
                 (0..layers)
-                    .map(|j| Transformer::load(&b.pp("attentions").pp(j), out_ch, c.heads(heads_level, out_ch), c))
+                    .map(|j| SpatialTransformer::load(&b.pp("attentions").pp(j), out_ch, c.heads(heads_level, out_ch), c))
                     .collect::<Result<Vec<_>>>()?
             } else {
                 vec![]
             };
             let sampler =
-                if i + 1 < rev.len() { Some(ConvW::load(&b.pp("upsamplers").pp(0).pp("conv"), Conv2d::k3(out_ch, out_ch))?) } else { None };
+                if i + 1 < rev.len() { Some(b.pp("upsamplers").pp(0).pp("conv").load_conv(Conv2d::k3(out_ch, out_ch))?) } else { None };
             up.push(Level { resnets, attentions, sampler });
         }
         Ok(UNet {
-            time_1: LinearW::load(&vb.pp("time_embedding").pp("linear_1"), c0, temb, true)?,
-            time_2: LinearW::load(&vb.pp("time_embedding").pp("linear_2"), temb, temb, true)?,
-            conv_in: ConvW::load(&vb.pp("conv_in"), Conv2d::k3(c.in_channels, c0))?,
+            time_1: vb.pp("time_embedding").pp("linear_1").load_linear(c0, temb, true)?,
+            time_2: vb.pp("time_embedding").pp("linear_2").load_linear(temb, temb, true)?,
+            conv_in: vb.pp("conv_in").load_conv(Conv2d::k3(c.in_channels, c0))?,
             down,
             mid,
             up,
@@ -351,15 +185,6 @@ impl UNet {
         guidance: Option<&Guidance>,
     ) -> Result<Vec<Tap>> {
         let c0 = self.config.block_out_channels[0];
-        // Time embedding (a constant of the run).
-        let was = std::mem::replace(&mut net.differentiate, false);
-        let emb = net.tensor_f32(&format!("{name}.time_proj"), &[1, c0]);
-        TimestepEmbedding {
-            flip_sin_to_cos: self.config.flip_sin_to_cos,
-            freq_shift: self.config.freq_shift,
-            ..TimestepEmbedding::sd15(c0)
-        }
-        .record(net.g, &format!("{name}.time_proj"), timestep, &emb)?;
         if net.dtype != DType::F32 {
             return Err(dstyle_engine::EngineError::Tensor {
                 tensor: latent.name().into(),
@@ -367,22 +192,38 @@ impl UNet {
             }
             .into());
         }
-        let t = net.linear(&format!("{name}.time_embedding.linear_1"), &self.time_1, &emb)?;
-        let t = net.act(&format!("{name}.time_embedding.act"), Activation::Silu, &t)?;
-        let t = net.linear(&format!("{name}.time_embedding.linear_2"), &self.time_2, &t)?;
-        let temb_silu = net.act(&format!("{name}.time_embedding.silu"), Activation::Silu, &t)?;
-        let text = text.reshape(&[1, text.shape()[0], text.shape()[1]])?;
-        net.differentiate = was;
-        let ctx = Context { text, temb_silu, guidance: guidance.cloned() };
+        let &[tokens, width] = text.shape() else {
+            return Err(dstyle_engine::EngineError::Tensor {
+                tensor: text.name().into(),
+                reason: format!("the text embedding must be [tokens, width], got {:?}", text.shape()),
+            }
+            .into());
+        };
+        let text = text.reshape(&[1, tokens, width])?;
+        // The time embedding is a constant of the run.
+        let temb_silu = net.detached(|net| -> Result<Tensor> {
+            let emb = net.tensor_f32(&format!("{name}.time_proj"), &[1, c0]);
+            TimestepEmbedding {
+                flip_sin_to_cos: self.config.flip_sin_to_cos,
+                freq_shift: self.config.freq_shift,
+                ..TimestepEmbedding::sd15(c0)
+            }
+            .record(net.g, &format!("{name}.time_proj"), timestep, &emb)?;
+            let t = net.linear(&format!("{name}.time_embedding.linear_1"), &self.time_1, &emb)?;
+            let t = net.act(&format!("{name}.time_embedding.act"), Activation::Silu, &t)?;
+            let t = net.linear(&format!("{name}.time_embedding.linear_2"), &self.time_2, &t)?;
+            Ok(net.act(&format!("{name}.time_embedding.silu"), Activation::Silu, &t)?)
+        })?;
+        let temb = Some(&temb_silu);
 
         let mut taps = vec![];
         let mut x = net.conv(&format!("{name}.conv_in"), &self.conv_in, latent)?;
         let mut skips = vec![x.clone()];
         for (i, l) in self.down.iter().enumerate() {
             for (j, r) in l.resnets.iter().enumerate() {
-                x = r.forward(net, &format!("{name}.down_blocks.{i}.resnets.{j}"), &x, Some(&ctx.temb_silu))?;
+                x = r.forward(net, &format!("{name}.down_blocks.{i}.resnets.{j}"), &x, temb)?;
                 if let Some(a) = l.attentions.get(j) {
-                    x = a.forward(net, &format!("{name}.down_blocks.{i}.attentions.{j}"), &x, &ctx, &mut taps)?;
+                    x = a.forward(net, &format!("{name}.down_blocks.{i}.attentions.{j}"), &x, &text, guidance, &mut taps)?;
                 }
                 skips.push(x.clone());
             }
@@ -391,9 +232,9 @@ impl UNet {
                 skips.push(x.clone());
             }
         }
-        x = self.mid.0.forward(net, &format!("{name}.mid_block.resnets.0"), &x, Some(&ctx.temb_silu))?;
-        x = self.mid.1.forward(net, &format!("{name}.mid_block.attentions.0"), &x, &ctx, &mut taps)?;
-        x = self.mid.2.forward(net, &format!("{name}.mid_block.resnets.1"), &x, Some(&ctx.temb_silu))?;
+        x = self.mid.0.forward(net, &format!("{name}.mid_block.resnets.0"), &x, temb)?;
+        x = self.mid.1.forward(net, &format!("{name}.mid_block.attentions.0"), &x, &text, guidance, &mut taps)?;
+        x = self.mid.2.forward(net, &format!("{name}.mid_block.resnets.1"), &x, temb)?;
         let total = self.tap_count();
         for (i, l) in self.up.iter().enumerate() {
             for (j, r) in l.resnets.iter().enumerate() {
@@ -402,9 +243,9 @@ impl UNet {
                 }
                 let skip = skips.pop().expect("one skip per up resnet");
                 let cat = net.concat_channels(&format!("{name}.up_blocks.{i}.resnets.{j}.concat"), &x, &skip)?;
-                x = r.forward(net, &format!("{name}.up_blocks.{i}.resnets.{j}"), &cat, Some(&ctx.temb_silu))?;
+                x = r.forward(net, &format!("{name}.up_blocks.{i}.resnets.{j}"), &cat, temb)?;
                 if let Some(a) = l.attentions.get(j) {
-                    x = a.forward(net, &format!("{name}.up_blocks.{i}.attentions.{j}"), &x, &ctx, &mut taps)?;
+                    x = a.forward(net, &format!("{name}.up_blocks.{i}.attentions.{j}"), &x, &text, guidance, &mut taps)?;
                 }
             }
             if taps.len() == total {

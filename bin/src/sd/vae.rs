@@ -5,54 +5,16 @@
 //! `encoder.down_blocks.<i>.downsamplers.0.conv` (3×3 stride 2 after (0,1,0,1) padding),
 //! `encoder.mid_block.{resnets.0, attentions.0, resnets.1}`, `encoder.conv_norm_out`,
 //! `encoder.conv_out`, `quant_conv`.
+use super::attention::AttentionBlock;
 use super::config::VaeConfig;
-use super::layers::{ConvW, GroupNormW, LinearW, Net, Resnet};
+use super::load::LoadLayers;
+use super::resnet::Resnet;
 use super::Result;
 use crate::weights::VarBuilder;
 use dstyle_engine::Tensor;
+use dstyle_kernels::autodiff::{ConvW, GroupNormW, Net};
 use dstyle_kernels::core::Strided4;
 use dstyle_kernels::nn::conv::Conv2d;
-
-/// The VAE's single-head spatial self-attention with a residual connection.
-#[derive(Debug, Clone)]
-struct VaeAttention {
-    norm: GroupNormW,
-    q: LinearW,
-    k: LinearW,
-    v: LinearW,
-    out: LinearW,
-}
-
-impl VaeAttention {
-    fn load(vb: &VarBuilder<'_>, c: usize, groups: usize, eps: f32) -> Result<VaeAttention> {
-        Ok(VaeAttention {
-            norm: GroupNormW::load(&vb.pp("group_norm"), groups, c, eps, false)?,
-            q: LinearW::load(&vb.pp("to_q"), c, c, true)?,
-            k: LinearW::load(&vb.pp("to_k"), c, c, true)?,
-            v: LinearW::load(&vb.pp("to_v"), c, c, true)?,
-            out: LinearW::load(&vb.pp("to_out").pp(0), c, c, true)?,
-        })
-    }
-
-    fn forward(&self, net: &mut Net<'_>, name: &str, x: &Tensor) -> Result<Tensor> {
-        let (h, w) = (x.shape()[2], x.shape()[3]);
-        let n = net.group_norm(&format!("{name}.group_norm"), &self.norm, x)?;
-        let t = net.to_tokens(&format!("{name}.tokens"), &n)?;
-        let q = net.linear(&format!("{name}.to_q"), &self.q, &t)?;
-        let k = net.linear(&format!("{name}.to_k"), &self.k, &t)?;
-        let v = net.linear(&format!("{name}.to_v"), &self.v, &t)?;
-        let (q, k, v) = (
-            net.split_heads(&format!("{name}.q.heads"), &q, 1)?,
-            net.split_heads(&format!("{name}.k.heads"), &k, 1)?,
-            net.split_heads(&format!("{name}.v.heads"), &v, 1)?,
-        );
-        let o = net.attention(&format!("{name}.attention"), &q, &k, &v)?;
-        let o = net.merge_heads(&format!("{name}.merge"), &o)?;
-        let o = net.linear(&format!("{name}.to_out.0"), &self.out, &o)?;
-        let o = net.to_nchw(&format!("{name}.nchw"), &o, h, w)?;
-        net.add(&format!("{name}.residual"), &o, x)
-    }
-}
 
 /// A loaded VAE encoder.
 #[derive(Debug)]
@@ -61,7 +23,7 @@ pub struct VaeEncoder {
     pub config: VaeConfig,
     conv_in: ConvW,
     blocks: Vec<(Vec<Resnet>, Option<ConvW>)>,
-    mid: (Resnet, Option<VaeAttention>, Resnet),
+    mid: (Resnet, Option<AttentionBlock>, Resnet),
     norm_out: GroupNormW,
     conv_out: ConvW,
     quant_conv: Option<ConvW>,
@@ -81,14 +43,13 @@ impl VaeEncoder {
             let resnets = (0..c.layers_per_block)
                 .map(|j| Resnet::load(&b.pp("resnets").pp(j), if j == 0 { cin } else { cout }, cout, g, eps, None))
                 .collect::<Result<Vec<_>>>()?;
-            let down =
-                if i + 1 < ch.len() { Some(ConvW::load(&b.pp("downsamplers").pp(0).pp("conv"), Conv2d::vae_down(cout))?) } else { None };
+            let down = if i + 1 < ch.len() { Some(b.pp("downsamplers").pp(0).pp("conv").load_conv(Conv2d::vae_down(cout))?) } else { None };
             blocks.push((resnets, down));
             cin = cout;
         }
         let last = *ch.last().unwrap();
         let m = e.pp("mid_block");
-        let attn = if c.mid_block_add_attention { Some(VaeAttention::load(&m.pp("attentions").pp(0), last, g, eps)?) } else { None };
+        let attn = if c.mid_block_add_attention { Some(AttentionBlock::load(&m.pp("attentions").pp(0), last, g, eps)?) } else { None };
         let mid = (
             Resnet::load(&m.pp("resnets").pp(0), last, last, g, eps, None)?,
             attn,
@@ -96,12 +57,12 @@ impl VaeEncoder {
         );
         let lc2 = 2 * c.latent_channels;
         Ok(VaeEncoder {
-            conv_in: ConvW::load(&e.pp("conv_in"), Conv2d::k3(c.in_channels, ch[0]))?,
+            conv_in: e.pp("conv_in").load_conv(Conv2d::k3(c.in_channels, ch[0]))?,
             blocks,
             mid,
-            norm_out: GroupNormW::load(&e.pp("conv_norm_out"), g, last, eps, true)?,
-            conv_out: ConvW::load(&e.pp("conv_out"), Conv2d::k3(last, lc2))?,
-            quant_conv: if c.use_quant_conv { Some(ConvW::load(&vb.pp("quant_conv"), Conv2d::k1(lc2, lc2))?) } else { None },
+            norm_out: e.pp("conv_norm_out").load_group_norm(g, last, eps, true)?,
+            conv_out: e.pp("conv_out").load_conv(Conv2d::k3(last, lc2))?,
+            quant_conv: if c.use_quant_conv { Some(vb.pp("quant_conv").load_conv(Conv2d::k1(lc2, lc2))?) } else { None },
             config,
         })
     }
@@ -140,6 +101,6 @@ impl VaeEncoder {
             dst_offset: 0,
         };
         let mean = net.permute(&format!("{name}.latent_mean"), &moments, &[n, lc, s[2], s[3]], pick)?;
-        net.affine(&format!("{name}.scale"), &mean, self.config.scaling_factor, 0.0)
+        Ok(net.affine(&format!("{name}.scale"), &mean, self.config.scaling_factor, 0.0)?)
     }
 }

@@ -20,12 +20,12 @@ use crate::render::camera_table_row;
 use crate::scene::{Camera, GaussianScene};
 use crate::sd::clip::empty_prompt_tokens;
 use crate::sd::images::Rgb;
-use crate::sd::layers::Net;
 use crate::sd::probe::Sd15;
 use crate::sd::unet::{Guidance, Tap};
 use crate::sd::{Result, SdError};
 use dstyle_engine::{DType, Device, EngineError, Exec, Graph, Tensor};
 use dstyle_kernels::attention::Attention;
+use dstyle_kernels::autodiff::{Grads, Net, Tape};
 use dstyle_kernels::core;
 use dstyle_kernels::gga::Correspondences;
 use dstyle_kernels::loss::{AttentionLoss, LayerInputs};
@@ -33,7 +33,6 @@ use dstyle_kernels::nn::sample::{resize, resize_bilinear_backward, Resize};
 use dstyle_kernels::optim::{adam_step, AdamConfig};
 use dstyle_kernels::splat::{Splat, SplatConfig, SplatScene};
 use dstyle_kernels::style::{brightness_guard, gather_rows, noise, record_row, schedule_views, GuardConfig, BRIGHTNESS_BINS};
-use dstyle_kernels::tape::{Grads, Tape};
 pub use schedule::{make_schedule, SplitMix, ViewOrder};
 
 /// ᾱ at t = 1 of SD1.5's schedule (SPEC.md §3, `--add-noise`).
@@ -704,7 +703,7 @@ impl Stylizer {
             let (target, content, mask) = &inputs[li];
             let d_tap = Tensor::transient(dev, &format!("loss.{l}.d_tap"), t.out.shape(), DType::F32);
             loss.backward(&mut g, &format!("loss.{l}"), li, LayerInputs { taps: &t.out, style: target, content, mask }, &d_tap, 1.0)?;
-            grads.seed(&t.out, d_tap);
+            grads.seed(&mut g, &t.out, d_tap)?;
         }
         tape.backward(&mut g, &mut grads)?;
         let d_image = match grads.get(&splat.image) {

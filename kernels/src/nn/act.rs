@@ -2,6 +2,7 @@
 //! SiLU, exact GELU, quick GELU, GEGLU and nearest 2× upsampling, each with its input
 //! gradient. Work is split so that every binding fits `maxStorageBufferRange`.
 use super::{bound, chunks, dims4, expect_shape, max_elems};
+use crate::autodiff::Net;
 use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{groups_1d, Access, EngineError, Graph, Result, Spec, Tensor};
@@ -214,4 +215,40 @@ pub fn upsample2x(g: &mut Graph, name: &str, x: &Tensor, y: &Tensor) -> Result<(
 /// Gradient of [`upsample2x`]: each input pixel sums its 2×2 block of `dy`.
 pub fn upsample2x_backward(g: &mut Graph, name: &str, dy: &Tensor, dx: &Tensor) -> Result<()> {
     upsample_dispatch(g, name, "nn/upsample2x_bwd", ("dx", dx, Access::Write), ("dy", dy, Access::Read), true)
+}
+
+impl Net<'_> {
+    /// `y = act(x)`. Input gradient: [`activation_backward`].
+    pub fn act(&mut self, name: &str, act: Activation, x: &Tensor) -> Result<Tensor> {
+        self.unary(
+            name,
+            x,
+            x.shape(),
+            |g, y| activation(g, name, act, x, y),
+            move |g, name, x, dy, dx| activation_backward(g, name, act, x, dy, dx),
+        )
+    }
+
+    /// GEGLU: `[rows, 2F]` → `[rows, F]`, value · gelu_erf(gate). Input gradient:
+    /// [`geglu_backward`].
+    pub fn geglu(&mut self, name: &str, h: &Tensor) -> Result<Tensor> {
+        let mut shape = h.shape().to_vec();
+        // An odd or missing last dimension is refused by the op's shape check.
+        if let Some(last) = shape.last_mut() {
+            *last /= 2;
+        }
+        self.unary(name, h, &shape, |g, y| geglu(g, name, h, y), geglu_backward)
+    }
+
+    /// Nearest 2× upsampling of `[n, c, h, w]`. Input gradient: [`upsample2x_backward`].
+    pub fn upsample2x(&mut self, name: &str, x: &Tensor) -> Result<Tensor> {
+        let [n, c, h, w] = dims4(x, "upsample")?;
+        self.unary(
+            name,
+            x,
+            &[n, c, 2 * h, 2 * w],
+            |g, y| upsample2x(g, name, x, y),
+            |g, name, _x, dy, dx| upsample2x_backward(g, name, dy, dx),
+        )
+    }
 }

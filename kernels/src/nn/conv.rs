@@ -2,6 +2,7 @@
 //! with respect to the input, both implicit GEMMs in the register-tiled style of
 //! `core/gemm` (no im2col buffer, which at 512² would be 9× the activation).
 use super::{bound, chunks, dims4, expect_shape, max_elems};
+use crate::autodiff::Net;
 use crate::gemm::GemmPath;
 use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
@@ -216,6 +217,33 @@ impl Conv2d {
             }
         }
         Ok(())
+    }
+}
+
+/// A convolution with its frozen weights (what a model holds; [`Net::conv`] applies it).
+#[derive(Debug, Clone)]
+pub struct ConvW {
+    /// Shape.
+    pub conv: Conv2d,
+    /// `[cout, cin, kh, kw]`.
+    pub w: Tensor,
+    /// `[cout]`.
+    pub b: Option<Tensor>,
+}
+
+impl Net<'_> {
+    /// `y = conv(x)`; `x: [n, cin, h, w]`. Input gradient: [`Conv2d::backward_input`].
+    pub fn conv(&mut self, name: &str, c: &ConvW, x: &Tensor) -> Result<Tensor> {
+        let [n, _, h, w] = dims4(x, "conv2d input")?;
+        let (ho, wo) = c.conv.out_hw(h, w);
+        let cw = c.clone();
+        self.unary(
+            name,
+            x,
+            &[n, c.conv.cout, ho, wo],
+            |g, y| c.conv.forward(g, name, x, &c.w, c.b.as_ref(), y, false),
+            move |g, name, _x, dy, dx| cw.conv.backward_input(g, name, dy, &cw.w, dx, false),
+        )
     }
 }
 

@@ -2,6 +2,7 @@
 //! weights, and their input gradient `dx = dy W`: both are `core/gemm` calls (the
 //! register-tiled GEMM), the bias a broadcast add. Weights are frozen: no dW, no db.
 use super::expect_shape;
+use crate::autodiff::Net;
 use crate::core::{binary, BinaryOp, Broadcast};
 use crate::gemm::Gemm;
 use crate::same_dtype;
@@ -92,6 +93,37 @@ impl Linear {
     /// Forward floating-point operations for `rows` rows.
     pub fn flops(&self, rows: usize) -> f64 {
         2.0 * (rows * self.inp * self.out) as f64
+    }
+}
+
+/// A linear layer with its frozen weights.
+#[derive(Debug, Clone)]
+pub struct LinearW {
+    /// Shape.
+    pub lin: Linear,
+    /// `[out, in]`.
+    pub w: Tensor,
+    /// `[out]`.
+    pub b: Option<Tensor>,
+}
+
+impl Net<'_> {
+    /// `y = x Wᵀ + b` on `[rows, in]` (any leading shape). Input gradient:
+    /// [`Linear::backward_input`].
+    pub fn linear(&mut self, name: &str, l: &LinearW, x: &Tensor) -> Result<Tensor> {
+        l.lin.rows(x, l.lin.inp, "linear input")?;
+        let mut shape = x.shape().to_vec();
+        if let Some(last) = shape.last_mut() {
+            *last = l.lin.out;
+        }
+        let lw = l.clone();
+        self.unary(
+            name,
+            x,
+            &shape,
+            |g, y| l.lin.forward(g, name, x, &l.w, l.b.as_ref(), y, false),
+            move |g, name, _x, dy, dx| lw.lin.backward_input(g, name, dy, &lw.w, dx, false),
+        )
     }
 }
 

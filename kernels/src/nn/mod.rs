@@ -21,6 +21,10 @@
 //! | [`ChannelConcat`] | views (1 image) or strided copies | `split_grad` |
 //! | [`TimestepEmbedding`] | `record` | — (timesteps are not differentiated) |
 //!
+//! Each op's differentiable [`Net`](crate::autodiff::Net) method (forward plus its
+//! input-gradient rule) and its weight struct ([`ConvW`], [`GroupNormW`], …) sit in the
+//! op's module.
+//!
 //! Most backward ops take `accumulate` so that gradients of a tensor used twice (residual
 //! branches) are summed in place rather than by extra add nodes.
 pub mod act;
@@ -33,9 +37,9 @@ pub mod timestep;
 
 pub use act::Activation;
 pub use concat::ChannelConcat;
-pub use conv::Conv2d;
-pub use linear::Linear;
-pub use norm::{GroupNorm, LayerNorm};
+pub use conv::{Conv2d, ConvW};
+pub use linear::{Linear, LinearW};
+pub use norm::{GroupNorm, GroupNormW, LayerNorm, LayerNormW};
 pub use sample::Resize;
 pub use timestep::TimestepEmbedding;
 

@@ -3,6 +3,7 @@
 //! `(mean, rstd)` in an f32 stats tensor that the backward reads; gamma and beta are
 //! frozen, so only the input gradient is computed.
 use super::{bound, dims4, expect_shape, max_elems};
+use crate::autodiff::Net;
 use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{groups_1d, Access, DType, Device, EngineError, Graph, Result, Spec, Tensor};
@@ -156,6 +157,34 @@ impl GroupNorm {
     }
 }
 
+/// A GroupNorm (optionally with a fused SiLU) with its frozen affine weights.
+#[derive(Debug, Clone)]
+pub struct GroupNormW {
+    /// Shape and epsilon.
+    pub gn: GroupNorm,
+    /// γ.
+    pub w: Tensor,
+    /// β.
+    pub b: Tensor,
+}
+
+impl Net<'_> {
+    /// `y = [silu](groupnorm(x))`. Input gradient: [`GroupNorm::backward_input`], reading
+    /// the stats the forward saved.
+    pub fn group_norm(&mut self, name: &str, n: &GroupNormW, x: &Tensor) -> Result<Tensor> {
+        let [batch, ..] = dims4(x, "group norm input")?;
+        let stats = self.tensor_f32(&format!("{name}.stats"), &[batch, n.gn.groups, 2]);
+        let (nw, st) = (n.clone(), stats.clone());
+        self.unary(
+            name,
+            x,
+            x.shape(),
+            |g, y| n.gn.forward(g, name, x, &n.w, &n.b, y, &stats),
+            move |g, name, x, dy, dx| nw.gn.backward_input(g, name, x, dy, &nw.w, &nw.b, &st, dx, false),
+        )
+    }
+}
+
 /// LayerNorm over the last dimension (`torch.nn.LayerNorm` with affine weights).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LayerNorm {
@@ -270,5 +299,34 @@ impl LayerNorm {
             )?;
         }
         Ok(())
+    }
+}
+
+/// A LayerNorm with its frozen affine weights.
+#[derive(Debug, Clone)]
+pub struct LayerNormW {
+    /// Width and epsilon.
+    pub ln: LayerNorm,
+    /// γ.
+    pub w: Tensor,
+    /// β.
+    pub b: Tensor,
+}
+
+impl Net<'_> {
+    /// `y = layernorm(x)` over the last dimension. Input gradient:
+    /// [`LayerNorm::backward_input`], reading the stats the forward saved.
+    pub fn layer_norm(&mut self, name: &str, n: &LayerNormW, x: &Tensor) -> Result<Tensor> {
+        // A zero width is refused by the forward's check; max(1) only keeps this division sound.
+        let rows = x.len() / n.ln.channels.max(1);
+        let stats = self.tensor_f32(&format!("{name}.stats"), &[rows, 2]);
+        let (nw, st) = (n.clone(), stats.clone());
+        self.unary(
+            name,
+            x,
+            x.shape(),
+            |g, y| n.ln.forward(g, name, x, &n.w, &n.b, y, &stats),
+            move |g, name, x, dy, dx| nw.ln.backward_input(g, name, x, dy, &nw.w, &st, dx, false),
+        )
     }
 }

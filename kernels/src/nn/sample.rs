@@ -2,6 +2,7 @@
 //! bilinear grid sampling and bilinear resize (align-corners) with input gradients, and
 //! the bicubic resize of the style image (forward only). All on NCHW planes.
 use super::{bound, chunks, dims4, expect_shape, max_elems};
+use crate::autodiff::Net;
 use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{groups_1d, Access, DType, EngineError, Graph, Result, Tensor};
@@ -210,4 +211,23 @@ pub fn resize(g: &mut Graph, name: &str, mode: Resize, x: &Tensor, y: &Tensor) -
 /// Gradient of the bilinear [`resize`] with respect to `x` (a deterministic gather).
 pub fn resize_bilinear_backward(g: &mut Graph, name: &str, dy: &Tensor, dx: &Tensor) -> Result<()> {
     resize_dispatch(g, name, "nn/resize_bilinear_bwd", ("dy", dy, Access::Read), ("dx", dx, Access::Write), true)
+}
+
+impl Net<'_> {
+    /// Bilinear resize (align_corners = True) of `x: [n, c, h, w]` to `[n, c, ho, wo]`.
+    /// Input gradient: [`resize_bilinear_backward`]. A resize to the size `x` already has
+    /// is `x` itself (no node): the identity needs no interpolation.
+    pub fn resize_bilinear(&mut self, name: &str, x: &Tensor, ho: usize, wo: usize) -> Result<Tensor> {
+        let [n, c, h, w] = dims4(x, "resize input")?;
+        if (h, w) == (ho, wo) {
+            return Ok(x.clone());
+        }
+        self.unary(
+            name,
+            x,
+            &[n, c, ho, wo],
+            |g, y| resize(g, name, Resize::Bilinear, x, y),
+            |g, name, _x, dy, dx| resize_bilinear_backward(g, name, dy, dx),
+        )
+    }
 }

@@ -62,9 +62,12 @@ impl Grads {
     pub fn new() -> Grads {
         Grads::default()
     }
-    /// Seeds the gradient of `t` (usually dL/dloss or dL/dtap from a loss node).
-    pub fn seed(&mut self, t: &Tensor, grad: Tensor) {
-        self.map.insert(t.key(), grad);
+    /// Seeds the gradient of `t` (usually dL/dloss or dL/dtap from a loss node). Seeds
+    /// add up like any other contribution: seeding a tensor that already has a gradient
+    /// (two losses reading the same tap) sums the two in a node `{t}.seed.sum`, since
+    /// overwriting would silently drop the first loss.
+    pub fn seed(&mut self, g: &mut Graph, t: &Tensor, grad: Tensor) -> Result<()> {
+        self.accumulate(g, &format!("{}.seed.sum", t.name()), t, grad)
     }
     /// The gradient of `t`, if anything downstream produced one.
     pub fn get(&self, t: &Tensor) -> Option<Tensor> {
