@@ -1,4 +1,4 @@
-//! `dstyle-kernels`: typed GPU ops that add nodes to an engine [`Graph`].
+//! `dstyle-kernels`: typed GPU ops that add nodes to an engine [`Graph`](dstyle_engine::Graph).
 //!
 //! Each op checks shapes and dtypes (errors name the tensors), picks the shader variant
 //! for the tensors' dtype (f32, or f16 storage with f32 arithmetic) and the device, and
