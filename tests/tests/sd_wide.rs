@@ -8,11 +8,10 @@
 //! Checked: the VAE latent and input gradient on their own, then the whole single-view
 //! probe (latent, the 16 taps, the loss and its per-layer terms, dL/d image).
 use dstyle_engine::{DType, Graph, Tensor};
-use dstyle_kernels::tape::{Grads, Tape};
+use dstyle_kernels::autodiff::{Grads, Net, Tape};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device};
 use dstyle_vk::sd::clip::ClipTextEncoder;
 use dstyle_vk::sd::config::{ClipConfig, UNetConfig, VaeConfig};
-use dstyle_vk::sd::layers::Net;
 use dstyle_vk::sd::probe::{build_probe, Sd15};
 use dstyle_vk::sd::unet::UNet;
 use dstyle_vk::sd::vae::VaeEncoder;
@@ -62,7 +61,7 @@ fn wide_vae_latent_and_input_gradient_match_diffusers() {
     dstyle_kernels::core::copy(&mut g, "wide.vae.latent.copy", &latent, &latent_out).unwrap();
     // d(Σ w·latent)/d latent = w
     let mut grads = Grads::new();
-    grads.seed(&latent, weight.clone());
+    grads.seed(&mut g, &latent, weight.clone()).unwrap();
     tape.backward(&mut g, &mut grads).unwrap();
     let dimage = grads.get(&image).expect("the gradient reaches the image");
     dstyle_kernels::core::copy(&mut g, "wide.vae.grad.copy", &dimage, &grad_out).unwrap();
