@@ -1,4 +1,4 @@
-//! Scene and camera readers: round trips, the real files in /work/shared/data/real, and
+//! Scene and camera readers: round trips, the real files in tests/fixtures/real, and
 //! every bad-input case (an error naming the file and the problem, never a panic).
 use dstyle_vk::scene::colmap::read_colmap;
 use dstyle_vk::scene::demo::{demo_cameras, demo_scene};
@@ -6,7 +6,8 @@ use dstyle_vk::scene::ply::parse_ply;
 use dstyle_vk::scene::{load_cameras, read_cameras_json, read_ply, resolve_scene, select_cameras, write_cameras_json, Camera};
 use std::path::{Path, PathBuf};
 
-const REAL: &str = "/work/shared/data/real";
+/// Files written by other tools (provenance: tests/fixtures/README.md).
+const REAL: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/fixtures/real");
 
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("dstyle-scene-tests-{}", std::process::id())).join(name);

@@ -560,7 +560,7 @@ fn adam_matches_reference_with_two_groups_and_device_step() {
 /// reference from a ring camera that sees it whole.
 #[test]
 fn real_donut_ply_renders_like_the_reference() {
-    let path = std::path::Path::new("/work/shared/data/real/donut_mipsplatting_fused.ply");
+    let path = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/fixtures/real/donut_mipsplatting_fused.ply"));
     let s = dstyle_vk::scene::read_ply(path).unwrap();
     let centre = [0.004, 0.014, 0.05];
     let (w, h) = (64u32, 48u32);
