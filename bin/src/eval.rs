@@ -1,4 +1,4 @@
-//! Geometric consistency of a set of renders (SPEC.md §8), computed from the known
+//! Geometric consistency of a set of renders (docs/method.md §8), computed from the known
 //! geometry instead of optical flow.
 //!
 //! For camera pairs (i, i+1) (short range) and (i, i+7) (long range), in file order and
@@ -12,11 +12,11 @@
 //!    X = C2W_t · ((x − cx)·z/fx, (y − cy)·z/fy, z) + centre_t, with the rasteriser's
 //!    principal point cx = (W−1)/2, cy = (H−1)/2 and pixel centres at integers;
 //! 2. transform X into the source camera (world-to-camera of i): (X_s, Y_s, z_s); require
-//!    z_s > 1e-4 (as SPEC.md §5);
+//!    z_s > 1e-4 (as docs/method.md §5);
 //! 3. project: u = fx_s·X_s/z_s + cx_s, v = fy_s·Y_s/z_s + cy_s; require (u, v) inside
 //!    [0, W_s−1] × [0, H_s−1] (the bilinear footprint stays inside the image; 10⁻³ px of
 //!    slack for rounding);
-//! 4. occlusion test (SPEC.md §5's): the source's depth at the nearest pixel
+//! 4. occlusion test (docs/method.md §5's): the source's depth at the nearest pixel
 //!    (round(u), round(v)) must be valid and |z_s − D_s| ≤ 1% of z_s, otherwise the
 //!    point is hidden from (or not rendered by) the source and the pixel is not compared;
 //! 5. sample the source colour bilinearly at (u, v) from the taps that pass the same
@@ -38,6 +38,7 @@
 //! so views rendered at a working size other than the camera's own are handled.
 use crate::render::RenderedView;
 use crate::scene::{load_cameras, read_ply, resolve_scene, Camera, GaussianScene, SceneError};
+use glam::{DMat3, DVec3};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -45,9 +46,9 @@ use std::path::{Path, PathBuf};
 pub const SHORT_RANGE: usize = 1;
 /// Camera offset of the long-range pairs (i, i+7).
 pub const LONG_RANGE: usize = 7;
-/// Relative depth tolerance of the occlusion test (SPEC.md §5).
+/// Relative depth tolerance of the occlusion test (docs/method.md §5).
 pub const OCCLUSION_TOLERANCE: f64 = 0.01;
-/// Smallest source-camera depth a warped point may have (SPEC.md §5).
+/// Smallest source-camera depth a warped point may have (docs/method.md §5).
 pub const MIN_Z: f64 = 1e-4;
 /// Slack in pixels on the inside-the-source test, for rounding at the image border.
 const BORDER_SLACK: f64 = 1e-3;
@@ -151,7 +152,7 @@ pub struct RangeReport {
     pub pooled_rmse: Option<f64>,
 }
 
-/// The geometric consistency of a set of views (SPEC.md §8).
+/// The geometric consistency of a set of views (docs/method.md §8).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ConsistencyReport {
     /// How the warp is done ([`METHOD`]).
@@ -169,10 +170,10 @@ pub struct ConsistencyReport {
 /// A pinhole camera at a given image size, in f64.
 #[derive(Debug, Clone, Copy)]
 struct Pinhole {
-    w2c: [[f64; 3]; 3],
-    t: [f64; 3],
-    c2w: [[f64; 3]; 3],
-    centre: [f64; 3],
+    w2c: DMat3,
+    t: DVec3,
+    c2w: DMat3,
+    centre: DVec3,
     fx: f64,
     fy: f64,
     cx: f64,
@@ -188,8 +189,8 @@ impl Pinhole {
         Pinhole {
             w2c,
             t,
-            c2w: c.rotation,
-            centre: c.position,
+            c2w: c.camera_to_world(),
+            centre: c.centre(),
             fx: c.fx,
             fy: c.fy,
             cx: (width as f64 - 1.0) / 2.0,
@@ -200,16 +201,13 @@ impl Pinhole {
     }
 
     /// World point of pixel (x, y) at z-depth `z`.
-    fn lift(&self, x: f64, y: f64, z: f64) -> [f64; 3] {
-        let p = [(x - self.cx) * z / self.fx, (y - self.cy) * z / self.fy, z];
-        let m = &self.c2w;
-        [0, 1, 2].map(|i| m[i][0] * p[0] + m[i][1] * p[1] + m[i][2] * p[2] + self.centre[i])
+    fn lift(&self, x: f64, y: f64, z: f64) -> DVec3 {
+        self.c2w * DVec3::new((x - self.cx) * z / self.fx, (y - self.cy) * z / self.fy, z) + self.centre
     }
 
     /// Camera-space point of a world point.
-    fn world_to_cam(&self, w: [f64; 3]) -> [f64; 3] {
-        let m = &self.w2c;
-        [0, 1, 2].map(|i| m[i][0] * w[0] + m[i][1] * w[1] + m[i][2] * w[2] + self.t[i])
+    fn world_to_cam(&self, w: DVec3) -> DVec3 {
+        self.w2c * w + self.t
     }
 }
 
@@ -257,12 +255,12 @@ pub fn warp(source: &RenderedView, source_cam: &Camera, target: &RenderedView, t
                 continue;
             }
             let q = s.world_to_cam(t.lift(x as f64, y as f64, z as f64));
-            if q[2] <= MIN_Z {
+            if q.z <= MIN_Z {
                 rej.behind_source += 1;
                 continue;
             }
-            let u = s.fx * q[0] / q[2] + s.cx;
-            let v = s.fy * q[1] / q[2] + s.cy;
+            let u = s.fx * q.x / q.z + s.cx;
+            let v = s.fy * q.y / q.z + s.cy;
             let (umax, vmax) = ((sw - 1) as f64, (sh - 1) as f64);
             if !(u >= -BORDER_SLACK && u <= umax + BORDER_SLACK && v >= -BORDER_SLACK && v <= vmax + BORDER_SLACK) {
                 rej.outside_source += 1;
@@ -273,10 +271,10 @@ pub fn warp(source: &RenderedView, source_cam: &Camera, target: &RenderedView, t
             let (x0, y0) = ((u.floor() as usize).min(sw.saturating_sub(2)), (v.floor() as usize).min(sh.saturating_sub(2)));
             let (x1, y1) = ((x0 + 1).min(sw - 1), (y0 + 1).min(sh - 1));
             let (ax, ay) = (u - x0 as f64, v - y0 as f64);
-            // Occlusion test at the nearest pixel (SPEC.md §5): decides validity.
+            // Occlusion test at the nearest pixel (docs/method.md §5): decides validity.
             let passes = |tx: usize, ty: usize| {
                 let ds = source.depth[ty * sw + tx];
-                valid_depth(ds).then(|| (q[2] - ds as f64).abs() <= OCCLUSION_TOLERANCE * q[2])
+                valid_depth(ds).then(|| (q.z - ds as f64).abs() <= OCCLUSION_TOLERANCE * q.z)
             };
             match passes(u.round() as usize, v.round() as usize) {
                 None => {

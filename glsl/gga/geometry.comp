@@ -1,5 +1,5 @@
 #version 450
-// Geometry-guided correspondences (SPEC.md §5) at one attention resolution r×r:
+// Geometry-guided correspondences (docs/method.md §5) at one attention resolution r×r:
 // for reference view b, source view j and token (x, y) of b,
 //   p      = (x·(W−1)/(r−1), y·(H−1)/(r−1))          (align corners; centre when r = 1)
 //   D      = depth_b at the nearest render pixel of p   (≤ 0: invalid)
@@ -9,12 +9,13 @@
 //   vis    = D valid ∧ z_j > 1e-4 ∧ grid ∈ [−1, 1]²   [∧ |z_j − D_j(u, v)| ≤ 1% z_j]
 // and for j = b the identity grid with vis = 1.
 //
-// Cameras come from the rasteriser's table (kernels/src/splat camera_row: rows
-// [R₀ t₀ R₁ t₁ R₂ t₂] at 0..12, fx, fy at 16, 17, render width, height at 20, 21) indexed by
-// the per-view index tensor, so a replayed graph renders a new schedule every iteration.
+// Cameras come from the rasteriser's table (rows of kernels/src/splat/camera.rs CameraRow;
+// the offsets CAM_* are declared once in splat_common.glsl) indexed by the per-view index
+// tensor, so a replayed graph renders a new schedule every iteration.
 // Invalid depth is encoded as a value ≤ 0 (the rasteriser's invalid marker), never NaN:
 // llvmpipe may compile with fast-math, where NaN tests are not reliable.
 #include "common.glsl"
+#include "../splat/splat_common.glsl"
 layout(local_size_x = 64) in;
 
 layout(binding = 0) readonly buffer Cameras { float v[]; } cams;
@@ -29,23 +30,23 @@ layout(push_constant) uniform Push {
     uint height;    // render (depth) size, shared by the views
     uint width;
     uint occlusion; // 1: also require the depth test against view j
-    uint cam_floats;
 } p;
 
 struct Cam { mat3 r; vec3 t; float fx, fy, cx, cy, w, h; };
 
 Cam camera(uint view) {
-    uint base = views.v[view] * p.cam_floats;
+    uint base = views.v[view] * CAM_STRIDE;
+    uint bv = base + CAM_VIEW;
     Cam c;
     // GLSL matrices are column-major: column k holds R[·][k].
-    c.r = mat3(cams.v[base + 0], cams.v[base + 4], cams.v[base + 8],
-               cams.v[base + 1], cams.v[base + 5], cams.v[base + 9],
-               cams.v[base + 2], cams.v[base + 6], cams.v[base + 10]);
-    c.t = vec3(cams.v[base + 3], cams.v[base + 7], cams.v[base + 11]);
-    c.fx = cams.v[base + 16];
-    c.fy = cams.v[base + 17];
-    c.w = cams.v[base + 20];
-    c.h = cams.v[base + 21];
+    c.r = mat3(cams.v[bv + 0u], cams.v[bv + 4u], cams.v[bv + 8u],
+               cams.v[bv + 1u], cams.v[bv + 5u], cams.v[bv + 9u],
+               cams.v[bv + 2u], cams.v[bv + 6u], cams.v[bv + 10u]);
+    c.t = vec3(cams.v[bv + 3u], cams.v[bv + 7u], cams.v[bv + 11u]);
+    c.fx = cams.v[base + CAM_FOCAL];
+    c.fy = cams.v[base + CAM_FOCAL + 1u];
+    c.w = cams.v[base + CAM_SIZE];
+    c.h = cams.v[base + CAM_SIZE + 1u];
     c.cx = (c.w - 1.0) * 0.5;
     c.cy = (c.h - 1.0) * 0.5;
     return c;

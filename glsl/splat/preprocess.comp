@@ -42,13 +42,14 @@ void main() {
     depth.v[o] = 0.0;
     for (uint c = 0u; c < 3u; ++c) rgb.v[o * 3u + c] = 0.0;
     uint cam = min(views.v[p.slot], p.num_cameras - 1u) * CAM_STRIDE;
-    mat3 W = mat3(cameras.v[cam + 0u], cameras.v[cam + 4u], cameras.v[cam + 8u],
-                  cameras.v[cam + 1u], cameras.v[cam + 5u], cameras.v[cam + 9u],
-                  cameras.v[cam + 2u], cameras.v[cam + 6u], cameras.v[cam + 10u]);  // columns
-    vec3 tw = vec3(cameras.v[cam + 3u], cameras.v[cam + 7u], cameras.v[cam + 11u]);
-    vec3 campos = vec3(cameras.v[cam + 12u], cameras.v[cam + 13u], cameras.v[cam + 14u]);
-    float fx = cameras.v[cam + 16u], fy = cameras.v[cam + 17u];
-    float tanx = cameras.v[cam + 18u], tany = cameras.v[cam + 19u];
+    uint cv = cam + CAM_VIEW, cc = cam + CAM_CENTRE;
+    mat3 W = mat3(cameras.v[cv + 0u], cameras.v[cv + 4u], cameras.v[cv + 8u],
+                  cameras.v[cv + 1u], cameras.v[cv + 5u], cameras.v[cv + 9u],
+                  cameras.v[cv + 2u], cameras.v[cv + 6u], cameras.v[cv + 10u]);  // columns
+    vec3 tw = vec3(cameras.v[cv + 3u], cameras.v[cv + 7u], cameras.v[cv + 11u]);
+    vec3 campos = vec3(cameras.v[cc], cameras.v[cc + 1u], cameras.v[cc + 2u]);
+    float fx = cameras.v[cam + CAM_FOCAL], fy = cameras.v[cam + CAM_FOCAL + 1u];
+    float tanx = cameras.v[cam + CAM_TAN_FOV], tany = cameras.v[cam + CAM_TAN_FOV + 1u];
 
     vec3 m = vec3(means.v[3u * i], means.v[3u * i + 1u], means.v[3u * i + 2u]);
     vec3 t = W * m + tw;

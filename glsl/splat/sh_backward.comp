@@ -42,7 +42,8 @@ void main() {
     if (g != vec3(0.0)) {
         vec3 m = vec3(means.v[3u * i], means.v[3u * i + 1u], means.v[3u * i + 2u]);
         uint cam = min(views.v[p.slot], p.num_cameras - 1u) * CAM_STRIDE;
-        vec3 campos = vec3(cameras.v[cam + 12u], cameras.v[cam + 13u], cameras.v[cam + 14u]);
+        uint cc = cam + CAM_CENTRE;
+        vec3 campos = vec3(cameras.v[cc], cameras.v[cc + 1u], cameras.v[cc + 2u]);
         sh_basis(p.degree, normalize(m - campos), basis);
     }
     for (uint k = 0u; k < p.coeffs; ++k)

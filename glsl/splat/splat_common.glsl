@@ -1,11 +1,21 @@
-// Shared definitions of the splatting kernels (SPEC.md §2, Inria-compatible).
+// Shared definitions of the splatting kernels (docs/method.md §2, Inria-compatible).
 #ifndef DSTYLE_SPLAT_COMMON
 #define DSTYLE_SPLAT_COMMON
 
-// Camera table row (32 floats): world-to-view rotation rows with the translation as the
-// 4th column (0..11), camera centre (12..14), fx, fy at the render size (16, 17),
-// tan(fov/2) x, y (18, 19).
+// Camera table row: 32 floats per camera, defined once in kernels/src/splat/camera.rs
+// (CameraRow; its test checks these offsets against the Rust ones). Float offsets:
+//   CAM_VIEW     0..11  world-to-view rows with the translation as 4th column [r0 t0 r1 t1 r2 t2]
+//   CAM_CENTRE  12..14  camera centre in world coordinates
+//   CAM_FOCAL   16, 17  fx, fy in pixels at the render size
+//   CAM_TAN_FOV 18, 19  tan(fov/2) along x, y
+//   CAM_SIZE    20, 21  render width, height in pixels
+// The principal point is the image centre, ((W-1)/2, (H-1)/2), and is not stored.
 const uint CAM_STRIDE = 32u;
+const uint CAM_VIEW = 0u;
+const uint CAM_CENTRE = 12u;
+const uint CAM_FOCAL = 16u;
+const uint CAM_TAN_FOV = 18u;
+const uint CAM_SIZE = 20u;
 const uint TILE = 16u;
 
 const float SH_C0 = 0.28209479177387814;

@@ -1,39 +1,11 @@
-//! Geometry-guided correspondences between the views of a batch (SPEC.md §5):
+//! Geometry-guided correspondences between the views of a batch (docs/method.md §5):
 //! sampling grids g_{b←j}, visibility v_{b←j} and the geometry-aware mask M_G at one
-//! attention resolution (`glsl/gga/{geometry,mask}.comp`).
+//! attention resolution (`glsl/gga/{geometry,mask}.comp`). Cameras come from the
+//! rasteriser's camera table (rows of [`crate::splat::CameraRow`]), so one table serves
+//! the renderer and the correspondences.
+use crate::splat::CAMERA_STRIDE;
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{groups_1d, DType, EngineError, Graph, Result, Tensor};
-
-/// Floats per camera-table row: the rasteriser's table ([`crate::splat::camera_row`]),
-/// so one camera tensor serves the renderer and the correspondences.
-pub const CAM_FLOATS: usize = crate::splat::CAMERA_STRIDE;
-
-/// A pinhole camera as the GPU camera table stores it. The principal point is the image
-/// centre in the rasteriser's convention, cx = (W−1)/2, cy = (H−1)/2.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct CameraRow {
-    /// World-to-camera rotation, row-major: x_cam = R x_world + t.
-    pub rotation: [[f32; 3]; 3],
-    /// World-to-camera translation.
-    pub translation: [f32; 3],
-    /// Focal length in pixels along x.
-    pub fx: f32,
-    /// Focal length in pixels along y.
-    pub fy: f32,
-    /// Render width in pixels.
-    pub width: f32,
-    /// Render height in pixels.
-    pub height: f32,
-}
-
-impl CameraRow {
-    /// The table row ([`crate::splat::camera_row`]'s layout; the centre is −Rᵀt).
-    pub fn to_floats(&self) -> [f32; CAM_FLOATS] {
-        let (r, t) = (self.rotation, self.translation);
-        let centre: [f32; 3] = std::array::from_fn(|k| -(r[0][k] * t[0] + r[1][k] * t[1] + r[2][k] * t[2]));
-        crate::splat::camera_row(r, t, centre, self.fx, self.fy, self.width as u32, self.height as u32)
-    }
-}
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
@@ -43,7 +15,6 @@ struct GeometryPush {
     height: u32,
     width: u32,
     occlusion: u32,
-    cam_floats: u32,
 }
 
 #[repr(C)]
@@ -53,7 +24,7 @@ struct MaskPush {
     res: u32,
 }
 
-/// The outputs of [`correspondences`] at one resolution.
+/// The outputs of [`Correspondences::record`] at one resolution.
 #[derive(Debug, Clone)]
 pub struct Correspondences {
     /// Tokens per side.
@@ -101,15 +72,15 @@ impl Correspondences {
         })
     }
 
-    /// Adds the grid/visibility and mask nodes. `cameras` is the `[C, CAM_FLOATS]`
+    /// Adds the grid/visibility and mask nodes. `cameras` is the `[C, CAMERA_STRIDE]`
     /// table, `views` the `[N]` u32 camera index of each view, `depth` the `[N, H, W]`
     /// rendered z-depth (≤ 0 where invalid).
     pub fn record(&self, g: &mut Graph, name: &str, cameras: &Tensor, views: &Tensor, depth: &Tensor, occlusion: bool) -> Result<()> {
         let dev = g.device().clone();
-        if cameras.shape().len() != 2 || cameras.shape()[1] != CAM_FLOATS || cameras.dtype() != DType::F32 {
+        if cameras.shape().len() != 2 || cameras.shape()[1] != CAMERA_STRIDE || cameras.dtype() != DType::F32 {
             return Err(EngineError::Tensor {
                 tensor: cameras.name().into(),
-                reason: format!("camera table must be f32 [C, {CAM_FLOATS}], is {:?} {:?}", cameras.dtype(), cameras.shape()),
+                reason: format!("camera table must be f32 [C, {CAMERA_STRIDE}], is {:?} {:?}", cameras.dtype(), cameras.shape()),
             });
         }
         let n = views.len();
@@ -129,14 +100,7 @@ impl Correspondences {
         check(&self.mask, &[n, res, res], DType::F32)?;
         let (h, w) = (depth.shape()[1], depth.shape()[2]);
         let k = dev.kernel("gga/geometry", "", &[])?;
-        let push = GeometryPush {
-            n_views: n as u32,
-            res: res as u32,
-            height: h as u32,
-            width: w as u32,
-            occlusion: u32::from(occlusion),
-            cam_floats: CAM_FLOATS as u32,
-        };
+        let push = GeometryPush { n_views: n as u32, res: res as u32, height: h as u32, width: w as u32, occlusion: u32::from(occlusion) };
         let total = (n * n * res * res) as u64;
         g.dispatch(
             &format!("{name}.geometry"),

@@ -1,4 +1,4 @@
-//! The geometric consistency metric (SPEC.md §8): CPU checks on synthetic views whose warp
+//! The geometric consistency metric (docs/method.md §8): CPU checks on synthetic views whose warp
 //! is known analytically (identity pose, a textured plane seen by two cameras, an occluder,
 //! cameras that do not overlap), the pair/skip bookkeeping, bad input, and the GPU renderer
 //! end to end on a procedural plane and on the demo scene.
@@ -85,7 +85,7 @@ fn plane_view(cam: &Camera) -> RenderedView {
 /// Pixel position of world point `p` in `cam`, and its depth.
 fn project(cam: &Camera, p: [f64; 3]) -> (f64, f64, f64) {
     let (r, t) = cam.world_to_camera();
-    let q = [0, 1, 2].map(|i| r[i][0] * p[0] + r[i][1] * p[1] + r[i][2] * p[2] + t[i]);
+    let q = (r * glam::DVec3::from_array(p) + t).to_array();
     let (cx, cy) = ((cam.width as f64 - 1.0) / 2.0, (cam.height as f64 - 1.0) / 2.0);
     (cam.fx * q[0] / q[2] + cx, cam.fy * q[1] / q[2] + cy, q[2])
 }

@@ -1,7 +1,8 @@
 //! Geometry-guided correspondences (grids, visibility, M_G) against a CPU reference
-//! written from SPEC.md §5, on analytically rendered depth (a unit sphere).
+//! written from docs/method.md §5, on analytically rendered depth (a unit sphere).
 use dstyle_engine::{DType, Graph, Tensor};
-use dstyle_kernels::gga::{CameraRow, Correspondences, CAM_FLOATS};
+use dstyle_kernels::gga::Correspondences;
+use dstyle_kernels::splat::{CameraRow, CAMERA_STRIDE};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device};
 
 type V3 = [f64; 3];
@@ -42,14 +43,14 @@ impl Cam {
     }
     fn row(&self) -> CameraRow {
         let f = |v: V3| [v[0] as f32, v[1] as f32, v[2] as f32];
-        CameraRow {
-            rotation: [f(self.r[0]), f(self.r[1]), f(self.r[2])],
-            translation: f(self.t),
-            fx: self.fx as f32,
-            fy: self.fy as f32,
-            width: self.w as f32,
-            height: self.h as f32,
-        }
+        CameraRow::from_pose(
+            [f(self.r[0]), f(self.r[1]), f(self.r[2])],
+            f(self.t),
+            self.fx as f32,
+            self.fy as f32,
+            self.w as u32,
+            self.h as u32,
+        )
     }
     fn cx(&self) -> f64 {
         (self.w as f64 - 1.0) / 2.0
@@ -94,7 +95,7 @@ struct Reference {
     mask: Vec<f32>,
 }
 
-/// SPEC.md §5 from the math, in f64.
+/// docs/method.md §5 from the math, in f64.
 fn reference(cams: &[Cam], depth: &[Vec<f32>], res: usize, occlusion: bool) -> Reference {
     let n = cams.len();
     let (w, h) = (cams[0].w, cams[0].h);
@@ -179,12 +180,12 @@ fn run_gpu(cams: &[Cam], depth: &[Vec<f32>], res: usize, occlusion: bool) -> Gpu
     // The table holds more cameras than views, in another order: views index into it.
     let mut table: Vec<f32> = vec![];
     let order: Vec<usize> = (0..n).rev().collect();
-    table.extend_from_slice(&[9.0; CAM_FLOATS]); // an unused row first
+    table.extend_from_slice(&[9.0; CAMERA_STRIDE]); // an unused row first
     for &c in &order {
         table.extend_from_slice(&cams[c].row().to_floats());
     }
     let view_idx: Vec<u32> = (0..n).map(|v| 1 + order.iter().position(|&c| c == v).unwrap() as u32).collect();
-    let cam_t = Tensor::new(d, "gga.cameras", &[n + 1, CAM_FLOATS], DType::F32).unwrap();
+    let cam_t = Tensor::new(d, "gga.cameras", &[n + 1, CAMERA_STRIDE], DType::F32).unwrap();
     cam_t.upload_f32(d, &table).unwrap();
     let views = Tensor::new(d, "gga.views", &[n], DType::U32).unwrap();
     views.upload_u32(d, &view_idx).unwrap();

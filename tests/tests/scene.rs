@@ -201,6 +201,8 @@ fn write_colmap_txt(dir: &Path, cams: &[Camera], model: &str) {
 /// COLMAP pose (world-to-camera quaternion w,x,y,z and translation) of a camera.
 fn pose(cam: &Camera) -> ([f64; 4], [f64; 3]) {
     let (r, t) = cam.world_to_camera();
+    // Rows of R: glam matrices are column-major.
+    let (r, t) = (r.transpose().to_cols_array_2d(), t.to_array());
     let w = (1.0 + r[0][0] + r[1][1] + r[2][2]).max(1e-12).sqrt() / 2.0;
     ([w, (r[2][1] - r[1][2]) / (4.0 * w), (r[0][2] - r[2][0]) / (4.0 * w), (r[1][0] - r[0][1]) / (4.0 * w)], t)
 }

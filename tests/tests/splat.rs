@@ -1,4 +1,4 @@
-//! The splatting renderer against a CPU reference written from SPEC.md §2 in f64 (not a
+//! The splatting renderer against a CPU reference written from docs/method.md §2 in f64 (not a
 //! port of the shaders: per pixel it sorts the Gaussians of its tile by depth and
 //! composites them), the SH backward against central differences of that reference,
 //! and the renderer's properties (determinism, occlusion, replays, overflow).
@@ -75,10 +75,12 @@ struct Projected {
     rect: [i64; 4],
 }
 
-/// SPEC.md §2 per Gaussian, in f64. `None`: culled or off screen.
+/// docs/method.md §2 per Gaussian, in f64. `None`: culled or off screen.
 fn project(s: &GaussianScene, i: usize, cam: &Camera, antialias: bool) -> Option<Projected> {
     let (w, h) = (cam.width as f64, cam.height as f64);
     let (r, t) = cam.world_to_camera();
+    // Rows of R (glam matrices are column-major), for the hand-written f64 reference.
+    let (r, t): (M3, [f64; 3]) = (r.transpose().to_cols_array_2d(), t.to_array());
     let m = s.positions[i].map(|v| v as f64);
     let v: [f64; 3] = [0, 1, 2].map(|k| r[k][0] * m[0] + r[k][1] * m[1] + r[k][2] * m[2] + t[k]);
     if v[2] <= 0.2 {
@@ -380,7 +382,7 @@ fn render_is_deterministic_and_replays_new_views_without_rerecording() {
 fn gaussians_hidden_behind_opaque_ones_do_not_change_the_image() {
     let cam = &demo_cameras(1, 64, 48)[0];
     let (r, _) = cam.world_to_camera();
-    let fwd = [r[2][0], r[2][1], r[2][2]];
+    let fwd = r.row(2).to_array();
     let mut wall = GaussianScene::new(0, vec![], vec![], vec![], vec![], vec![]);
     let add = |s: &mut GaussianScene, dist: f64, scale: f32, colour: f32| {
         s.positions.push([0, 1, 2].map(|k| (cam.position[k] + fwd[k] * dist) as f32));

@@ -1,5 +1,5 @@
 //! `dstyle-vk eval`: the geometric short- and long-range consistency of a scene's renders
-//! (SPEC.md §8), printed as a table and written as JSON. The metric itself is
+//! (docs/method.md §8), printed as a table and written as JSON. The metric itself is
 //! `dstyle_vk::eval::consistency`; see its module docs for the warp direction and tests.
 use super::Global;
 use anyhow::Context;

@@ -58,7 +58,7 @@ enum Cmd {
     DemoScene(demo_scene::DemoSceneArgs),
     /// Single-view Attention-Aware Loss of an image and its gradient (no geometry guidance).
     Probe(probe::ProbeArgs),
-    /// Geometric short- and long-range consistency RMSE of a scene's renders (SPEC.md §8), as a table and JSON.
+    /// Geometric short- and long-range consistency RMSE of a scene's renders (docs/method.md §8), as a table and JSON.
     Eval(eval::EvalArgs),
     /// Stylise a 3DGS scene after a style image (DiffStyle3D): the whole optimisation on the device.
     Run(Box<run::RunArgs>),

@@ -2,9 +2,9 @@
 use super::Global;
 use anyhow::{bail, Context};
 use dstyle_vk::kernels::splat::SplatConfig;
-use dstyle_vk::render::{contact_sheet, render_all, to_rgb8, write_depth_exr, write_png};
-use dstyle_vk::scene::{load_cameras, read_ply, resolve_scene, select_cameras};
-use std::path::PathBuf;
+use dstyle_vk::render::{check_render_fits, contact_sheet, render_all, to_rgb8, write_depth_exr, write_png, DeviceLimits, RenderTooLarge};
+use dstyle_vk::scene::{load_cameras, read_ply, resolve_scene, select_cameras, SceneError};
+use std::path::{Path, PathBuf};
 
 /// Options of `render`.
 #[derive(Debug, clap::Args)]
@@ -71,9 +71,7 @@ pub fn render(g: &Global, a: &RenderArgs) -> anyhow::Result<()> {
         }
         cams = cams.iter().map(|c| c.scaled(s)).collect();
     }
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let dev = g.open_device()?;
-    eprintln!("{} Gaussians (SH degree {}), {} cameras, on {}", scene.len(), scene.sh_degree, cams.len(), dev.info().name);
     let cfg = SplatConfig {
         slots: a.batch.max(1),
         capacity: a.max_keys,
@@ -81,6 +79,11 @@ pub fn render(g: &Global, a: &RenderArgs) -> anyhow::Result<()> {
         antialias: a.antialias,
         ..SplatConfig::new(1, 1)
     };
+    // Like `run`: a size that cannot fit is bad input (exit 2), refused before any GPU
+    // work and before the output folder exists, with a size that does fit.
+    check_render_fits(&DeviceLimits::from(dev.info()), &scene, &cams, &cfg).map_err(|e| too_large(a, &cam_path, &e))?;
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    eprintln!("{} Gaussians (SH degree {}), {} cameras, on {}", scene.len(), scene.sh_degree, cams.len(), dev.info().name);
     let bar = indicatif::ProgressBar::new(cams.len() as u64);
     bar.set_style(indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} views {elapsed} (eta {eta})").unwrap());
     let views = render_all(&dev, &scene, &cams, &cfg, |done| bar.set_position(done as u64))?;
@@ -94,6 +97,24 @@ pub fn render(g: &Global, a: &RenderArgs) -> anyhow::Result<()> {
     write_png(&a.out.join("contact_sheet.png"), w, h, &sheet)?;
     eprintln!("wrote {} views to {}", views.len(), a.out.display());
     Ok(())
+}
+
+/// [`RenderTooLarge`] as bad input naming the cameras' file, with the option that fixes it
+/// in the terms the user gave the size in.
+fn too_large(a: &RenderArgs, cameras: &Path, e: &RenderTooLarge) -> SceneError {
+    let mut problem = e.to_string();
+    if let Some(k) = e.fitting_scale {
+        let (w, h) = e.fitting_size;
+        problem += &match (&a.size, a.scale) {
+            (Some(_), _) => format!("; try --size {w}x{h}"),
+            (None, Some(s)) => format!("; try --scale {}", (s * k * 1e4).floor() / 1e4),
+            (None, None) => format!("; try --scale {k}"),
+        };
+        if e.slots > 1 {
+            problem += " or a smaller --batch";
+        }
+    }
+    SceneError::Bad { file: cameras.to_path_buf(), problem }
 }
 
 /// A file stem from an image name (path separators and odd characters replaced).

@@ -4,6 +4,7 @@
 //! camera-to-world, its rows as written by the Inria trainer; the principal point is the
 //! image centre, (W−1)/2, (H−1)/2 in pixel-centre coordinates.
 use super::{read_file, write_atomic, Result, SceneError};
+use glam::{DMat3, DVec3};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -18,9 +19,9 @@ pub struct Camera {
     pub width: u32,
     /// Image height in pixels.
     pub height: u32,
-    /// Camera centre in world coordinates.
+    /// Camera centre in world coordinates (as stored; [`Camera::centre`] for the vector).
     pub position: [f64; 3],
-    /// Camera-to-world rotation, rows.
+    /// Camera-to-world rotation, rows, as stored ([`Camera::camera_to_world`] for the matrix).
     pub rotation: [[f64; 3]; 3],
     /// Focal length in pixels along x.
     pub fx: f64,
@@ -29,13 +30,23 @@ pub struct Camera {
 }
 
 impl Camera {
-    /// World-to-camera rotation (rows) and translation: x_cam = R x_world + t.
-    pub fn world_to_camera(&self) -> ([[f64; 3]; 3], [f64; 3]) {
-        let c = &self.rotation;
-        let r = [[c[0][0], c[1][0], c[2][0]], [c[0][1], c[1][1], c[2][1]], [c[0][2], c[1][2], c[2][2]]];
-        let p = self.position;
-        let t = [0, 1, 2].map(|i| -(r[i][0] * p[0] + r[i][1] * p[1] + r[i][2] * p[2]));
-        (r, t)
+    /// Camera-to-world rotation (the matrix whose rows `rotation` holds; its columns are
+    /// the camera's right, down and forward axes in world coordinates).
+    pub fn camera_to_world(&self) -> DMat3 {
+        // glam matrices are built from columns: the stored rows are the transpose's columns.
+        DMat3::from_cols_array_2d(&self.rotation).transpose()
+    }
+
+    /// Camera centre in world coordinates.
+    pub fn centre(&self) -> DVec3 {
+        DVec3::from_array(self.position)
+    }
+
+    /// World-to-camera rotation and translation: x_cam = R x_world + t, R = C2Wᵀ,
+    /// t = −R · centre.
+    pub fn world_to_camera(&self) -> (DMat3, DVec3) {
+        let r = self.camera_to_world().transpose();
+        (r, -(r * self.centre()))
     }
 
     /// The camera at another resolution (focal lengths scale with it).
@@ -67,12 +78,12 @@ impl Camera {
         if self.fx <= 0.0 || self.fy <= 0.0 {
             return bad("focal lengths must be positive");
         }
-        let r = &self.rotation;
-        for a in 0..3 {
-            for b in 0..3 {
-                let dot: f64 = (0..3).map(|k| r[a][k] * r[b][k]).sum();
+        // Rows orthonormal: R Rᵀ = I (to the precision cameras.json files are written with).
+        let rows = self.rotation.map(DVec3::from_array);
+        for (a, ra) in rows.iter().enumerate() {
+            for (b, rb) in rows.iter().enumerate() {
                 let want = if a == b { 1.0 } else { 0.0 };
-                if (dot - want).abs() > 1e-3 {
+                if (ra.dot(*rb) - want).abs() > 1e-3 {
                     return bad("'rotation' is not a rotation matrix (rows not orthonormal)");
                 }
             }

@@ -4,6 +4,7 @@
 //! centre (the rasteriser's convention), and images are ordered by name.
 use super::cameras::Camera;
 use super::{read_file, Result, SceneError};
+use glam::{DMat3, DQuat, DVec3, DVec4};
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -200,24 +201,22 @@ pub fn read_colmap(dir: &Path) -> Result<Vec<Camera>> {
         let k = intr.get(&im.camera_id).ok_or_else(|| {
             SceneError::bad(&images_file, format!("image '{}' refers to camera {}, which cameras.* does not define", im.name, im.camera_id))
         })?;
-        let [w, x, y, z] = im.qvec;
-        let nq = (w * w + x * x + y * y + z * z).sqrt();
+        // qvec is (w, x, y, z); normalised here by division (not glam's multiply by the
+        // reciprocal), which keeps the poses bit-identical to COLMAP's own qvec2rotmat.
+        let q = DVec4::from_array(im.qvec);
+        let nq = q.length();
         if !(nq > 0.0 && nq.is_finite()) || im.tvec.iter().any(|t| !t.is_finite()) {
             return Err(SceneError::bad(&images_file, format!("image '{}': bad pose", im.name)));
         }
-        let (w, x, y, z) = (w / nq, x / nq, y / nq, z / nq);
-        // World-to-camera rotation from the quaternion (COLMAP's qvec2rotmat).
-        let r = [
-            [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
-            [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
-            [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)],
-        ];
-        let t = im.tvec;
-        // Camera-to-world rotation = Rᵀ; centre = −Rᵀ t.
-        let rot = [0, 1, 2].map(|i| [r[0][i], r[1][i], r[2][i]]);
-        let position = [0, 1, 2].map(|i| -(r[0][i] * t[0] + r[1][i] * t[1] + r[2][i] * t[2]));
+        let q = q / nq;
+        // World-to-camera rotation of the unit quaternion.
+        let r = DMat3::from_quat(DQuat::from_xyzw(q.y, q.z, q.w, q.x));
+        // Camera-to-world rotation = Rᵀ (stored as rows); centre = −Rᵀ t.
+        let c2w = r.transpose();
+        let position = (-(c2w * DVec3::from_array(im.tvec))).to_array();
+        let rotation = r.to_cols_array_2d();
         let stem = Path::new(&im.name).file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-        cams.push(Camera { id: idx as i64, img_name: stem, width: k.width, height: k.height, position, rotation: rot, fx: k.fx, fy: k.fy });
+        cams.push(Camera { id: idx as i64, img_name: stem, width: k.width, height: k.height, position, rotation, fx: k.fx, fy: k.fy });
     }
     Ok(cams)
 }

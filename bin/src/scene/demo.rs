@@ -4,6 +4,7 @@
 //! gives the same bytes on every machine (only integer hashing and f32/f64 arithmetic).
 use super::cameras::Camera;
 use super::ply::GaussianScene;
+use glam::{DMat3, DVec3, DVec4};
 use std::f64::consts::PI;
 
 const C0: f64 = 0.282_094_791_773_878_14;
@@ -20,16 +21,16 @@ impl Mix {
     }
 }
 
-/// Quaternion (w, x, y, z) rotating +z onto the unit vector `n`.
+/// Quaternion rotating +z onto the unit vector `n`, in the PLY's (w, x, y, z) order.
 fn quat_z_to(n: [f64; 3]) -> [f64; 4] {
-    let (x, y, z) = (n[0], n[1], n[2]);
-    if z < -0.999_999 {
+    let n = DVec3::from_array(n);
+    if n.z < -0.999_999 {
         return [0.0, 1.0, 0.0, 0.0];
     }
-    // q = (1 + z, −y, x, 0) normalised: axis ẑ × n, half the angle.
-    let q = [1.0 + z, -y, x, 0.0];
-    let l = q.iter().map(|v| v * v).sum::<f64>().sqrt();
-    q.map(|v| v / l)
+    // (w, x, y, z) = (1 + n·ẑ, ẑ × n) normalised: axis ẑ × n, half the angle. Divided by
+    // the length (not glam's reciprocal multiply) so the demo's bytes stay the same.
+    let q = DVec4::new(1.0 + n.z, -n.y, n.x, 0.0);
+    (q / q.length()).to_array()
 }
 
 fn planet_colour(n: [f64; 3]) -> [f64; 3] {
@@ -101,17 +102,16 @@ pub fn demo_cameras(n: usize, width: u32, height: u32) -> Vec<Camera> {
     (0..n)
         .map(|i| {
             let a = 2.0 * PI * i as f64 / n as f64;
-            let p = [4.5 * a.cos(), 4.5 * a.sin(), 1.6];
-            let l = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
-            let f = p.map(|v| -v / l);
-            let up = [0.0, 0.0, 1.0];
-            let cross = |a: [f64; 3], b: [f64; 3]| [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
-            let r = cross(f, up);
-            let rl = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
-            let r = r.map(|v| v / rl);
-            let d = cross(f, r);
+            let p = DVec3::new(4.5 * a.cos(), 4.5 * a.sin(), 1.6);
+            // Divided by the length rather than glam's normalize (a multiply by the
+            // reciprocal), so the demo's bytes stay what they always were.
+            let f = -p / p.length();
+            let r = f.cross(DVec3::Z);
+            let r = r / r.length();
+            let d = f.cross(r);
             // Camera-to-world columns are the camera axes (right, down, forward).
-            let rotation = [[r[0], d[0], f[0]], [r[1], d[1], f[1]], [r[2], d[2], f[2]]];
+            let rotation = DMat3::from_cols(r, d, f).transpose().to_cols_array_2d();
+            let p = p.to_array();
             Camera { id: i as i64, img_name: format!("view_{i:03}"), width, height, position: p, rotation, fx, fy: fx }
         })
         .collect()

@@ -1,4 +1,4 @@
-//! Differentiable Gaussian splatting (SPEC.md §2), Inria-compatible, as graph nodes.
+//! Differentiable Gaussian splatting (docs/method.md §2), Inria-compatible, as graph nodes.
 //!
 //! Per view slot: preprocess → inclusive scan of tiles touched → key duplication →
 //! radix sort by (tile << 32 | depth bits), only the bits needed → tile ranges →
@@ -6,7 +6,7 @@
 //! one pass to every SH coefficient summed over the views.
 //!
 //! Static graph: kernels read camera parameters from a camera table tensor
-//! (`[cameras, 32]`, see [`camera_row`]) through a per-slot view index tensor
+//! (`[cameras, 32]`, rows of [`CameraRow`]) through a per-slot view index tensor
 //! (`views`, u32 `[slots]`), so a replayed graph renders whatever cameras the host (or
 //! an earlier node) writes there, without re-recording. The duplicated-key buffers have a
 //! capacity fixed at build time; the number each view needed is written to `needed`, and
@@ -18,38 +18,18 @@
 //! The SH (n·(D+1)²·12 bytes: 192 MB for 10^6 degree-3 Gaussians) may exceed
 //! `maxStorageBufferRange`; the kernels that touch them run in chunks of Gaussians, each
 //! binding its own range of the SH.
+mod camera;
+
+pub use camera::{CameraRow, CAMERA_STRIDE, CAM_CENTRE, CAM_FOCAL, CAM_SIZE, CAM_TAN_FOV, CAM_VIEW};
+
 use crate::sort::{RadixSort, ScanPlan};
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{groups_1d, DType, Device, EngineError, Graph, Result, Tensor};
 
-/// Floats per camera-table row.
-pub const CAMERA_STRIDE: usize = 32;
 /// Tile edge in pixels.
 pub const TILE: usize = 16;
 /// Slots of `count` per view (one u32 used; padded so views stay offset-aligned).
 const COUNT_PAD: usize = 64;
-
-/// A camera-table row: world-to-view rotation `r` (rows) and translation `t`
-/// (x_view = r x + t), camera centre, focal lengths in pixels at the render size,
-/// tan(fov/2) (= W / 2fx, H / 2fy) and the render size. Layout (floats): `0..12` the
-/// rows `[r₀ t₀ r₁ t₁ r₂ t₂]`, `12..15` centre, `16, 17` fx, fy, `18, 19` tan(fov/2),
-/// `20, 21` width, height; the rest is zero. The rasteriser and the geometry-guided
-/// correspondences (`kernels::gga`) read the same table.
-pub fn camera_row(r: [[f32; 3]; 3], t: [f32; 3], centre: [f32; 3], fx: f32, fy: f32, width: u32, height: u32) -> [f32; CAMERA_STRIDE] {
-    let mut row = [0.0; CAMERA_STRIDE];
-    for i in 0..3 {
-        row[4 * i..4 * i + 3].copy_from_slice(&r[i]);
-        row[4 * i + 3] = t[i];
-    }
-    row[12..15].copy_from_slice(&centre);
-    row[16] = fx;
-    row[17] = fy;
-    row[18] = width as f32 / (2.0 * fx);
-    row[19] = height as f32 / (2.0 * fy);
-    row[20] = width as f32;
-    row[21] = height as f32;
-    row
-}
 
 /// Build-time settings of a [`Splat`].
 #[derive(Debug, Clone)]
@@ -231,7 +211,7 @@ pub struct Splat {
     tiles_x: usize,
     tiles_y: usize,
     capacity: usize,
-    /// Camera table `[cameras, 32]` (write rows with [`camera_row`]).
+    /// Camera table `[cameras, 32]` (rows of [`CameraRow`]).
     pub cameras: Tensor,
     /// Camera index per slot, u32 `[slots]`.
     pub views: Tensor,
