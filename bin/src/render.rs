@@ -178,8 +178,8 @@ pub struct RenderTooLarge {
 
 impl RenderTooLarge {
     fn message(&self) -> String {
-        let mut m =
-            format!("camera '{}' renders at {}×{} ({} views per batch): {}", self.camera, self.width, self.height, self.slots, self.what);
+        let batch = if self.slots == 1 { "one view per batch".to_string() } else { format!("{} views per batch", self.slots) };
+        let mut m = format!("camera '{}' renders at {}×{} ({batch}): {}", self.camera, self.width, self.height, self.what);
         match self.fitting_scale {
             Some(k) => {
                 let (w, h) = self.fitting_size;
