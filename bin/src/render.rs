@@ -117,9 +117,9 @@ pub fn fits_heap(need: u64, heap: u64) -> bool {
 
 /// What one recorded renderer of `width`×`height` with `slots` views needs: total bytes
 /// (its tensors plus the uploaded scene), the image binding (all slots' colour, bound
-/// whole by the rasteriser) and the largest single tensor. Mirrors the tensors
-/// `Splat::new` and `upload_scene` allocate, so that a size that cannot work is refused
-/// before any of them exists.
+/// whole by the rasteriser) and the largest single tensor. Counts the tensors
+/// `Splat::new` and `upload_scene` allocate (rounded up: the sort's scratch is counted per
+/// view), so that a size that cannot work is refused before any of them exists.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct Need {
     total: u64,

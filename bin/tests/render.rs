@@ -1,7 +1,7 @@
 //! `dstyle-vk render` end to end on lavapipe with the validation layer on: the outputs of
 //! a small render, and a camera too large for the device refused before any GPU work
-//! (exit 2, the size and a size that fits named, nothing written); the fit check itself
-//! against made-up device limits.
+//! (exit 2, the size and a size that fits named, nothing written; `eval` likewise); and
+//! the fit check itself against made-up device limits.
 use dstyle_vk::kernels::splat::SplatConfig;
 use dstyle_vk::render::{check_render_fits, fits_heap, DeviceLimits};
 use dstyle_vk::scene::demo::{demo_cameras, demo_scene};
@@ -70,6 +70,13 @@ fn a_camera_too_large_for_the_device_is_refused_before_any_work() {
     assert!(k > 0.0 && k < 1.0, "suggested scale {k}");
     // The output folder is made only after the check: its absence shows the refusal came first.
     assert!(!out.exists(), "nothing is written on bad input");
+    // `eval` renders the same way and refuses the same cameras the same way.
+    let json = out.join("eval.json");
+    let o = dstyle(&["eval", "--scene", p(&s), "--cameras", p(&huge), "--out", p(&json)]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "eval: {err}");
+    assert!(err.contains("100000×100000") && err.contains("try --scale "), "eval: {err}");
+    assert!(!out.exists(), "eval writes nothing on bad input");
 }
 
 /// A demo scene and cameras at 640×480 with a made-up device: 1 GiB heap, 256 MiB per

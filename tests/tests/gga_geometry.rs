@@ -58,10 +58,10 @@ impl Cam {
     fn cy(&self) -> f64 {
         (self.h as f64 - 1.0) / 2.0
     }
-    fn to_cam(&self, x: V3) -> V3 {
+    fn to_cam(self, x: V3) -> V3 {
         [dot(self.r[0], x) + self.t[0], dot(self.r[1], x) + self.t[1], dot(self.r[2], x) + self.t[2]]
     }
-    fn to_world(&self, xc: V3) -> V3 {
+    fn to_world(self, xc: V3) -> V3 {
         let d = sub(xc, self.t);
         [0, 1, 2].map(|k| self.r[0][k] * d[0] + self.r[1][k] * d[1] + self.r[2][k] * d[2])
     }
@@ -258,7 +258,7 @@ fn grids_visibility_and_mask_match_the_math() {
         }
         assert!(gpu.mask[..rr].iter().all(|&m| m == 1.0));
         // Overlapping neighbours must see each other somewhere.
-        assert!(gpu.vis[rr..2 * rr].iter().any(|&v| v == 1.0), "view 0 must see part of view 1 at res {res}");
+        assert!(gpu.vis[rr..2 * rr].contains(&1.0), "view 0 must see part of view 1 at res {res}");
     }
     assert_no_validation_errors();
 }

@@ -180,8 +180,8 @@ fn cpu_render_aa(s: &GaussianScene, cam: &Camera, bg: [f64; 3], antialias: bool)
                 if t * (1.0 - alpha) < 1e-4 {
                     break;
                 }
-                for ch in 0..3 {
-                    c[ch] += g.rgb[ch] * alpha * t;
+                for (cc, gc) in c.iter_mut().zip(g.rgb) {
+                    *cc += gc * alpha * t;
                 }
                 d += g.depth * alpha * t;
                 t *= 1.0 - alpha;

@@ -5,7 +5,7 @@ use super::Global;
 use anyhow::Context;
 use dstyle_vk::eval::{consistency, load_inputs, require_visible, ConsistencyReport, EvalError};
 use dstyle_vk::kernels::splat::SplatConfig;
-use dstyle_vk::render::render_all;
+use dstyle_vk::render::{check_render_fits, render_all, DeviceLimits};
 use dstyle_vk::scene::{write_atomic, SceneError};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -81,17 +81,20 @@ pub fn eval(g: &Global, a: &EvalArgs) -> anyhow::Result<()> {
         }
         cams = cams.iter().map(|c| c.scaled(s)).collect();
     }
-    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
     let dev = g.open_device()?;
-    eprintln!("{} Gaussians (SH degree {}), {} cameras, on {}", scene.len(), scene.sh_degree, cams.len(), dev.info().name);
     let cfg = SplatConfig {
         slots: a.batch.max(1),
         background: if a.white_background { [1.0; 3] } else { [0.0; 3] },
         antialias: a.antialias,
         ..SplatConfig::new(1, 1)
     };
+    // The renders must fit the device: refused as bad input before any GPU work (as `render`).
+    check_render_fits(&DeviceLimits::from(dev.info()), &scene, &cams, &cfg)
+        .map_err(|e| super::render::too_large(a.size.is_some(), a.scale, &cam_path, &e))?;
+    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    eprintln!("{} Gaussians (SH degree {}), {} cameras, on {}", scene.len(), scene.sh_degree, cams.len(), dev.info().name);
     let t0 = Instant::now();
     let views = render_all(&dev, &scene, &cams, &cfg, |_| {})?;
     let render_seconds = t0.elapsed().as_secs_f64();

@@ -81,7 +81,8 @@ pub fn render(g: &Global, a: &RenderArgs) -> anyhow::Result<()> {
     };
     // Like `run`: a size that cannot fit is bad input (exit 2), refused before any GPU
     // work and before the output folder exists, with a size that does fit.
-    check_render_fits(&DeviceLimits::from(dev.info()), &scene, &cams, &cfg).map_err(|e| too_large(a, &cam_path, &e))?;
+    check_render_fits(&DeviceLimits::from(dev.info()), &scene, &cams, &cfg)
+        .map_err(|e| too_large(a.size.is_some(), a.scale, &cam_path, &e))?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     eprintln!("{} Gaussians (SH degree {}), {} cameras, on {}", scene.len(), scene.sh_degree, cams.len(), dev.info().name);
     let bar = indicatif::ProgressBar::new(cams.len() as u64);
@@ -99,16 +100,17 @@ pub fn render(g: &Global, a: &RenderArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// [`RenderTooLarge`] as bad input naming the cameras' file, with the option that fixes it
-/// in the terms the user gave the size in.
-fn too_large(a: &RenderArgs, cameras: &Path, e: &RenderTooLarge) -> SceneError {
+/// [`RenderTooLarge`] as bad input (exit 2) naming the cameras' file, with the option
+/// that fixes it in the terms the size was given in (`--size` given, or `--scale`);
+/// `render` and `eval` share it.
+pub(crate) fn too_large(size_given: bool, scale: Option<f64>, cameras: &Path, e: &RenderTooLarge) -> SceneError {
     let mut problem = e.to_string();
     if let Some(k) = e.fitting_scale {
         let (w, h) = e.fitting_size;
-        problem += &match (&a.size, a.scale) {
-            (Some(_), _) => format!("; try --size {w}x{h}"),
-            (None, Some(s)) => format!("; try --scale {}", (s * k * 1e4).floor() / 1e4),
-            (None, None) => format!("; try --scale {k}"),
+        problem += &match (size_given, scale) {
+            (true, _) => format!("; try --size {w}x{h}"),
+            (false, Some(s)) => format!("; try --scale {}", (s * k * 1e4).floor() / 1e4),
+            (false, None) => format!("; try --scale {k}"),
         };
         if e.slots > 1 {
             problem += " or a smaller --batch";

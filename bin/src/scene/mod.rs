@@ -98,7 +98,13 @@ pub fn resolve_scene(path: &Path) -> Result<ScenePaths> {
         let name = e.file_name().to_string_lossy().into_owned();
         let Some(n) = name.strip_prefix("iteration_").and_then(|n| n.parse::<u64>().ok()) else { continue };
         let ply = e.path().join("point_cloud.ply");
-        if ply.is_file() && best.as_ref().map_or(true, |(b, _)| n > *b) {
+        // A later iteration than the best so far (written out: `is_none_or` is newer than
+        // the crate's minimum Rust).
+        let later = match &best {
+            Some((b, _)) => n > *b,
+            None => true,
+        };
+        if ply.is_file() && later {
             best = Some((n, ply));
         }
     }
