@@ -79,9 +79,8 @@ pub fn clamp(g: &mut Graph, name: &str, x: &Tensor, y: &Tensor, lo: f32, hi: f32
 
 /// `dx = dy · [lo ≤ x ≤ hi]`: torch.clamp's backward exactly, the bounds included
 /// (`x == lo` and `x == hi` pass `dy`, the subgradient 1 where the derivative does not
-/// exist; checked on torch 2.8 by `tests/golden/gen_sd.py`'s `check_clamp_rule`). The
-/// sentence of docs/method.md §6 that torch.clamp passes nothing at exactly 0 or 1 does
-/// not hold for torch.clamp (it holds for `hardtanh`); this follows torch.
+/// exist; checked on torch 2.8 by `tests/golden/gen_sd.py`'s `check_clamp_rule`, see
+/// docs/method.md §6). `hardtanh`, unlike torch.clamp, passes nothing at the bounds.
 pub fn clamp_backward(g: &mut Graph, name: &str, x: &Tensor, dy: &Tensor, dx: &Tensor, lo: f32, hi: f32) -> Result<()> {
     same_dtype(&[x, dy])?;
     clamp_like(g, name, "sd/clamp_bwd", &[("x", x.read()), ("dy", dy.read()), ("dx", dx.write())], x, dx, lo, hi)
