@@ -1,4 +1,4 @@
-//! One whole DiffStyle3D iteration (SPEC.md §3–§6), split by stage, next to the same
+//! One whole DiffStyle3D iteration (docs/method.md §3–§6), split by stage, next to the same
 //! iteration in PyTorch/diffusers on the CPU, measured in the same run (issue 7).
 //!
 //! Ours: the [`Stylizer`]'s recorded iteration graph on the demo scene (6000 Gaussians,
@@ -6,7 +6,7 @@
 //! taps, content targets cached. After warm-up replays (lavapipe JIT-compiles on the
 //! first ones) K iterations are replayed; the wall time is submit → timeline wait per
 //! iteration, the stage split comes from the per-node timestamps of each replay (mean
-//! over the K replays), grouped by node name.
+//! over the K replays), grouped by the stage tags the stage functions give their nodes.
 //!
 //! The peer (`bench/peers/iteration.py`) gets, through files this bench writes, the
 //! inputs of the last timed iteration (the N renders, the correspondences `grid`,
@@ -24,35 +24,36 @@
 //! `DSTYLE_BENCH_ITER_NODES=1` prints the slowest nodes of the last replay.
 use dstyle_bench::{device, peer, peer_value};
 use dstyle_engine::{Device, Profile};
+use dstyle_vk::io::write_safetensors;
 use dstyle_vk::scene::demo::{demo_cameras, demo_scene};
 use dstyle_vk::sd::config::{ClipConfig, UNetConfig, VaeConfig};
-use dstyle_vk::sd::images::write_safetensors;
 use dstyle_vk::stylize::demo::{demo_configs, demo_model, demo_style};
+use dstyle_vk::stylize::stages;
 use dstyle_vk::stylize::{StyleConfig, StyleInputs, Stylizer};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// The stages of the table, in order: (label, peer key or None where PyTorch has no peer).
 const STAGES: &[(&str, Option<&str>)] = &[
-    ("render (splat forward)", None),
-    ("correspondences (GGA grids)", None),
-    ("clamp + resize", Some("resize_fwd")),
-    ("VAE forward", Some("vae_fwd")),
-    ("UNet forward (GGA attn1)", Some("unet_fwd")),
-    ("loss + style targets", Some("loss_fwd")),
-    ("loss backward", Some("loss_bwd")),
-    ("UNet backward", Some("unet_bwd")),
-    ("VAE backward", Some("vae_bwd")),
-    ("resize/clamp backward", Some("resize_bwd")),
-    ("splat backward", None),
-    ("content targets (recomputed)", None),
-    ("Adam", Some("adam")),
-    ("guard + bookkeeping", None),
-    ("other", None),
+    (stages::RENDER, None),
+    (stages::CORRESPONDENCES, None),
+    (stages::CLAMP_RESIZE, Some("resize_fwd")),
+    (stages::VAE, Some("vae_fwd")),
+    (stages::UNET, Some("unet_fwd")),
+    (stages::LOSS, Some("loss_fwd")),
+    (stages::LOSS_BACKWARD, Some("loss_bwd")),
+    (stages::UNET_BACKWARD, Some("unet_bwd")),
+    (stages::VAE_BACKWARD, Some("vae_bwd")),
+    (stages::RESIZE_BACKWARD, Some("resize_bwd")),
+    (stages::SPLAT_BACKWARD, None),
+    (stages::CONTENT, None),
+    (stages::ADAM, Some("adam")),
+    (stages::BOOKKEEPING, None),
+    (stages::OTHER, None),
 ];
 
 fn split(p: &Profile) -> Vec<f64> {
-    let ours = dstyle_vk::stylize::stages::split(p);
+    let ours = stages::split(p);
     STAGES.iter().map(|(k, _)| ours.iter().find(|e| e.0 == *k).map_or(0.0, |e| e.1)).collect()
 }
 
@@ -207,15 +208,7 @@ fn ours(dev: &Device, size: usize, views: usize, gaussians: usize, warmup: usize
             println!("    {:<72} {:>9.2} ms", x.name, x.ms);
         }
     }
-    let others: Vec<&str> = {
-        let bwd = dstyle_vk::stylize::stages::backward_start(&last);
-        last.nodes
-            .iter()
-            .enumerate()
-            .filter(|(i, n)| dstyle_vk::stylize::stages::stage_of(&n.name, *i, bwd) == "other")
-            .map(|(_, n)| n.name.as_str())
-            .collect()
-    };
+    let others: Vec<&str> = last.nodes.iter().filter(|n| stages::stage_of(n) == stages::OTHER).map(|n| n.name.as_str()).collect();
     if !others.is_empty() {
         println!("  nodes outside the named stages: {:?}{}", &others[..others.len().min(8)], if others.len() > 8 { " …" } else { "" });
     }
@@ -324,7 +317,7 @@ fn main() {
         let mut peer_sum = 0.0;
         for (i, (label, key)) in STAGES.iter().enumerate() {
             let ours_ms = o.stages[i];
-            if *label == "other" && ours_ms == 0.0 {
+            if *label == stages::OTHER && ours_ms == 0.0 {
                 continue;
             }
             let theirs = key.and_then(|k| peer_value(&p, &format!("{k}_ms")));

@@ -1,7 +1,8 @@
-//! `dstyle-vk` as a library: scene and camera I/O, the SD1.5 models and the
-//! stylisation pipeline, on the `dstyle-engine` runtime. The CLI (`src/main.rs`) is a
-//! thin layer over this.
+//! `dstyle-vk` as a library: scene and camera I/O, tensor files ([`io`]), the SD1.5
+//! models and the stylisation pipeline (with checkpoints to save and resume a run), on
+//! the `dstyle-engine` runtime. The CLI (`src/main.rs`) is a thin layer over this.
 pub mod eval;
+pub mod io;
 pub mod render;
 pub mod report;
 pub mod scene;

@@ -41,6 +41,8 @@ enum Op {
 
 struct Node {
     name: String,
+    /// The stage tag current when the node was added ([`Graph::set_stage`]).
+    tag: Option<Arc<str>>,
     op: Op,
     /// For dispatches: one per slot, in slot order. Fill: [dst]. Copy: [src, dst].
     bounds: Vec<Bound>,
@@ -67,6 +69,7 @@ pub struct Graph {
     name: String,
     nodes: Vec<Node>,
     replay_counter: Option<Tensor>,
+    stage: Option<Arc<str>>,
 }
 
 impl fmt::Debug for Graph {
@@ -92,7 +95,26 @@ pub fn groups_1d(groups: u64) -> [u32; 3] {
 impl Graph {
     /// An empty graph.
     pub fn new(device: &Device, name: &str) -> Graph {
-        Graph { device: device.clone(), name: name.to_string(), nodes: vec![], replay_counter: None }
+        Graph { device: device.clone(), name: name.to_string(), nodes: vec![], replay_counter: None, stage: None }
+    }
+
+    /// Tags every node added from now on with `stage` (None: untagged) and returns the
+    /// previous tag. Profiles report the tag of each node ([`NodeTime::stage`]), so
+    /// callers group timings by what recorded a node rather than by its name.
+    pub fn set_stage(&mut self, stage: Option<&str>) -> Option<Arc<str>> {
+        std::mem::replace(&mut self.stage, stage.map(Arc::from))
+    }
+
+    /// The tag nodes added now get.
+    pub fn stage(&self) -> Option<&str> {
+        self.stage.as_deref()
+    }
+
+    /// Tags the nodes added through the returned guard with `stage`; dropping the guard
+    /// restores the previous tag (scopes nest).
+    pub fn staged(&mut self, stage: &str) -> StageGuard<'_> {
+        let previous = self.set_stage(Some(stage));
+        StageGuard { graph: self, previous }
     }
 
     /// The device.
@@ -205,7 +227,12 @@ impl Graph {
         if let Some(missing) = kernel.reflection.bindings.iter().find(|b| !seen.contains(b.name.as_str())) {
             return Err(berr(format!("binding '{}' is not given", missing.name)));
         }
-        self.nodes.push(Node { name: name.into(), op: Op::Dispatch { kernel: kernel.clone(), groups, push, slots }, bounds });
+        self.nodes.push(Node {
+            name: name.into(),
+            tag: self.stage.clone(),
+            op: Op::Dispatch { kernel: kernel.clone(), groups, push, slots },
+            bounds,
+        });
         Ok(())
     }
 
@@ -217,7 +244,12 @@ impl Graph {
                 reason: format!("fill '{name}' of '{}' is not 4-byte aligned", dst.name),
             });
         }
-        self.nodes.push(Node { name: name.into(), op: Op::Fill { value }, bounds: vec![Bound { range: dst, access: Access::Write }] });
+        self.nodes.push(Node {
+            name: name.into(),
+            tag: self.stage.clone(),
+            op: Op::Fill { value },
+            bounds: vec![Bound { range: dst, access: Access::Write }],
+        });
         Ok(())
     }
 
@@ -234,6 +266,7 @@ impl Graph {
         }
         self.nodes.push(Node {
             name: name.into(),
+            tag: self.stage.clone(),
             op: Op::Copy,
             bounds: vec![Bound { range: src, access: Access::Read }, Bound { range: dst, access: Access::Write }],
         });
@@ -328,6 +361,8 @@ impl Graph {
     /// executable graph.
     pub fn build(mut self) -> Result<Exec> {
         if let Some(counter) = self.replay_counter.clone() {
+            // The graph's own bookkeeping belongs to no caller's stage.
+            self.stage = None;
             let k = self.device.kernel("engine/counter_increment", "", &[])?;
             let name = format!("{}.replay_counter.increment", self.name);
             self.dispatch(&name, &k, [1, 1, 1], &(), &[("counter", counter.write())])?;
@@ -347,6 +382,7 @@ impl Graph {
             dpool: vk::DescriptorPool::null(),
             query_pool: vk::QueryPool::null(),
             node_names: self.nodes.iter().map(|n| n.name.clone()).collect(),
+            node_stages: self.nodes.iter().map(|n| n.tag.clone()).collect(),
             barrier_before: barriers.iter().map(|b| b.is_some()).collect(),
             last_submit: AtomicU64::new(0),
             _kernels: vec![],
@@ -544,6 +580,32 @@ impl Graph {
     }
 }
 
+/// A [`Graph`] whose new nodes carry a stage tag ([`Graph::staged`]); derefs to the
+/// graph and restores the previous tag when dropped.
+pub struct StageGuard<'g> {
+    graph: &'g mut Graph,
+    previous: Option<Arc<str>>,
+}
+
+impl std::ops::Deref for StageGuard<'_> {
+    type Target = Graph;
+    fn deref(&self) -> &Graph {
+        self.graph
+    }
+}
+
+impl std::ops::DerefMut for StageGuard<'_> {
+    fn deref_mut(&mut self) -> &mut Graph {
+        self.graph
+    }
+}
+
+impl Drop for StageGuard<'_> {
+    fn drop(&mut self) {
+        self.graph.stage = self.previous.take();
+    }
+}
+
 /// A recorded graph: one command buffer, replayed by [`Exec::submit`].
 pub struct Exec {
     device: Device,
@@ -553,6 +615,7 @@ pub struct Exec {
     dpool: vk::DescriptorPool,
     query_pool: vk::QueryPool,
     node_names: Vec<String>,
+    node_stages: Vec<Option<Arc<str>>>,
     barrier_before: Vec<bool>,
     last_submit: AtomicU64,
     _kernels: Vec<Arc<Kernel>>,
@@ -573,6 +636,8 @@ impl fmt::Debug for Exec {
 pub struct NodeTime {
     /// Node name.
     pub name: String,
+    /// The node's stage tag ([`Graph::set_stage`]); None when it was added untagged.
+    pub stage: Option<Arc<str>>,
     /// Milliseconds.
     pub ms: f64,
 }
@@ -592,6 +657,10 @@ impl Profile {
     /// Sums nodes whose name starts with `prefix`.
     pub fn sum_prefix(&self, prefix: &str) -> f64 {
         self.nodes.iter().filter(|n| n.name.starts_with(prefix)).map(|n| n.ms).sum()
+    }
+    /// Sums nodes tagged `stage` (None: the untagged nodes).
+    pub fn sum_stage(&self, stage: Option<&str>) -> f64 {
+        self.nodes.iter().filter(|n| n.stage.as_deref() == stage).map(|n| n.ms).sum()
     }
 }
 
@@ -615,6 +684,10 @@ impl Exec {
     /// Node names in execution order.
     pub fn node_names(&self) -> &[String] {
         &self.node_names
+    }
+    /// Node stage tags in execution order ([`Graph::set_stage`]).
+    pub fn node_stages(&self) -> &[Option<Arc<str>>] {
+        &self.node_stages
     }
     /// Number of barriers the recorder derived (not counting the fixed one at the start
     /// and end of the command buffer).
@@ -720,7 +793,11 @@ impl Exec {
             .node_names
             .iter()
             .enumerate()
-            .map(|(i, name)| NodeTime { name: name.clone(), ms: data[i + 1].saturating_sub(data[i]) as f64 * period * 1e-6 })
+            .map(|(i, name)| NodeTime {
+                name: name.clone(),
+                stage: self.node_stages[i].clone(),
+                ms: data[i + 1].saturating_sub(data[i]) as f64 * period * 1e-6,
+            })
             .collect();
         Ok(Profile { nodes })
     }

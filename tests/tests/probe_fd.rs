@@ -7,7 +7,7 @@
 use dstyle_tests::{assert_no_validation_errors, device};
 use dstyle_vk::engine::DType;
 use dstyle_vk::scene::demo::{demo_cameras, demo_scene};
-use dstyle_vk::sd::probe::Sd15;
+use dstyle_vk::sd::Sd15;
 use dstyle_vk::stylize::demo::demo_style;
 use dstyle_vk::stylize::{StyleConfig, StyleInputs, Stylizer};
 use std::path::PathBuf;

@@ -2,7 +2,8 @@
 //! the image) against diffusers golden values from tests/golden/gen_sd.py.
 use dstyle_engine::{DType, Graph, Tensor};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device};
-use dstyle_vk::sd::probe::{build_probe, Sd15};
+use dstyle_vk::sd::probe::build_probe;
+use dstyle_vk::sd::Sd15;
 use dstyle_vk::weights::{VarBuilder, WeightFiles};
 use std::path::PathBuf;
 

@@ -1,4 +1,5 @@
-//! Subcommands. Each lives in its own file; this file only dispatches.
+//! Subcommands. Each lives in its own file; this file dispatches and holds what they
+//! share (option parsing, the validation check, how library errors name options).
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
@@ -58,7 +59,7 @@ enum Cmd {
     DemoScene(demo_scene::DemoSceneArgs),
     /// Single-view Attention-Aware Loss of an image and its gradient (no geometry guidance).
     Probe(probe::ProbeArgs),
-    /// Geometric short- and long-range consistency RMSE of a scene's renders (SPEC.md §8), as a table and JSON.
+    /// Geometric short- and long-range consistency RMSE of a scene's renders (docs/method.md §8), as a table and JSON.
     Eval(eval::EvalArgs),
     /// Stylise a 3DGS scene after a style image (DiffStyle3D): the whole optimisation on the device.
     Run(Box<run::RunArgs>),
@@ -80,7 +81,7 @@ pub fn main() -> ExitCode {
     match res {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", describe(&e));
             let no_device = e.downcast_ref::<dstyle_vk::engine::EngineError>().is_some_and(|e| {
                 matches!(
                     e,
@@ -100,4 +101,70 @@ pub fn main() -> ExitCode {
             })
         }
     }
+}
+
+/// The command-line option of a library setting ([`dstyle_vk::sd::SdError::Setting`]).
+fn flag(field: &str) -> String {
+    match field {
+        "content_photos" => "--content-images".into(),
+        "probe_views" => "--views".into(),
+        f => format!("--{}", f.replace('_', "-")),
+    }
+}
+
+/// An error chain as `{:#}` prints it, with library settings named as options.
+fn describe(e: &anyhow::Error) -> String {
+    use dstyle_vk::sd::SdError;
+    let parts: Vec<String> = e
+        .chain()
+        .map(|c| match c.downcast_ref::<SdError>() {
+            Some(SdError::Setting { field, reason }) => format!("{}: {reason}", flag(field)),
+            Some(SdError::Memory { reason, try_instead }) => {
+                let items: Vec<String> =
+                    try_instead.iter().map(|(f, v)| if v == "true" { flag(f) } else { format!("{} {v}", flag(f)) }).collect();
+                let list = match items.split_last() {
+                    Some((last, rest)) if !rest.is_empty() => format!("{} or {last}", rest.join(", ")),
+                    Some((last, _)) => last.clone(),
+                    None => "other settings".into(),
+                };
+                format!("{reason}; try {list}")
+            }
+            _ => c.to_string(),
+        })
+        .collect();
+    // What anyhow's `{:#}` prints: the chain joined with ": ".
+    parts.join(": ")
+}
+
+/// Parses `a..b` or `i,j,k` (`--layers`).
+pub fn parse_layers(s: &str) -> anyhow::Result<Vec<usize>> {
+    use anyhow::{bail, Context};
+    let s = s.trim();
+    if let Some((a, b)) = s.split_once("..") {
+        let (a, b): (usize, usize) = (a.trim().parse().context("--layers start")?, b.trim().parse().context("--layers end")?);
+        if a >= b {
+            bail!("--layers {s}: empty range");
+        }
+        return Ok((a..b).collect());
+    }
+    let v = s
+        .split(',')
+        .map(|x| x.trim().parse::<usize>().with_context(|| format!("--layers: '{x}' is not a layer index")))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    if v.is_empty() {
+        bail!("--layers is empty");
+    }
+    Ok(v)
+}
+
+/// With `--validate`: a validation error anywhere in the command fails it.
+pub fn check_validation(dev: &dstyle_vk::engine::Device) -> anyhow::Result<()> {
+    if dev.validation_enabled() && dev.validation().error_count() > 0 {
+        anyhow::bail!(
+            "the Vulkan validation layer reported {} error(s): {:#?}",
+            dev.validation().error_count(),
+            dev.validation().messages()
+        );
+    }
+    Ok(())
 }

@@ -1,11 +1,14 @@
 //! `dstyle-vk probe`: the single-view Attention-Aware Loss of an image against a style
-//! and a content image, with its gradient (SPEC.md §3–§4, no geometry guidance).
+//! and a content image, with its gradient (docs/method.md §3–§4, no geometry guidance).
 use super::Global;
-use anyhow::{bail, Context};
+use anyhow::Context;
 use dstyle_vk::engine::{DType, Graph, Tensor};
+use dstyle_vk::io::write_safetensors;
 use dstyle_vk::kernels::nn::sample::{resize, Resize};
-use dstyle_vk::sd::images::{load_rgb, write_safetensors};
-use dstyle_vk::sd::probe::{build_probe, Sd15};
+use dstyle_vk::sd::images::load_rgb;
+use dstyle_vk::sd::probe::build_probe;
+use dstyle_vk::sd::Sd15;
+use dstyle_vk::stylize::stages::profile_split;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -49,32 +52,12 @@ pub struct ProbeArgs {
     mv: super::probe_mv::MultiViewArgs,
 }
 
-/// Parses `a..b` or `i,j,k`.
-pub fn parse_layers(s: &str) -> anyhow::Result<Vec<usize>> {
-    let s = s.trim();
-    if let Some((a, b)) = s.split_once("..") {
-        let (a, b): (usize, usize) = (a.trim().parse().context("--layers start")?, b.trim().parse().context("--layers end")?);
-        if a >= b {
-            bail!("--layers {s}: empty range");
-        }
-        return Ok((a..b).collect());
-    }
-    let v = s
-        .split(',')
-        .map(|x| x.trim().parse::<usize>().with_context(|| format!("--layers: '{x}' is not a layer index")))
-        .collect::<anyhow::Result<Vec<_>>>()?;
-    if v.is_empty() {
-        bail!("--layers is empty");
-    }
-    Ok(v)
-}
-
 pub fn probe(g: &Global, a: &ProbeArgs) -> anyhow::Result<()> {
     let usage = |what: &str, reason: String| dstyle_vk::sd::SdError::Config { file: what.into(), reason };
     if a.size == 0 || a.size % 64 != 0 {
         return Err(usage("--size", format!("{} is not a positive multiple of 64", a.size)).into());
     }
-    let layers = parse_layers(&a.layers).map_err(|e| usage("--layers", format!("{e:#}")))?;
+    let layers = super::parse_layers(&a.layers).map_err(|e| usage("--layers", format!("{e:#}")))?;
     let model = dstyle_vk::sd::locate_sd15(a.model.as_deref())?;
     let opts = dstyle_vk::sd::ldm::LdmOptions { unet_heads: a.unet_heads, clip_heads: a.clip_heads, ..Default::default() };
     if a.mv.scene.is_some() {
@@ -116,24 +99,11 @@ pub fn probe(g: &Global, a: &ProbeArgs) -> anyhow::Result<()> {
         tensors.push((format!("tap.{i}"), t.shape().to_vec(), t.download_f32(&dev)?));
     }
     write_safetensors(&a.out, &tensors)?;
-    let p = exec.profile()?;
-    let stage =
-        |prefix: &str| p.nodes.iter().filter(|n| n.name.starts_with(prefix) && !n.name.contains(".backward")).map(|n| n.ms).sum::<f64>();
-    let backward: f64 = p.nodes.iter().filter(|n| n.name.contains(".backward")).map(|n| n.ms).sum();
     println!("loss {loss:.6}  (layers {:?}, content weight {})", layers, a.content_weight);
     println!("weights loaded in {:.2} s; graph built and run in {:.2} s; {}", t_load.as_secs_f64(), t_run.as_secs_f64(), exec.memory());
-    println!("stage                    ms");
-    for (label, prefix) in [
-        ("text encoder", "text_encoder"),
-        ("style VAE+UNet", "style."),
-        ("content VAE+UNet", "content."),
-        ("render VAE", "render.vae"),
-        ("render UNet", "render.unet"),
-        ("loss", "loss."),
-    ] {
-        println!("{label:<22} {:>8.1}", stage(prefix));
+    for (k, ms) in profile_split(&exec)? {
+        println!("  {k:<34} {ms:>10.1} ms");
     }
-    println!("{:<22} {:>8.1}", "backward", backward);
     println!("wrote {}", a.out.display());
     Ok(())
 }

@@ -1,16 +1,17 @@
-//! `dstyle-vk probe --scene …`: the multi-view form (SPEC.md §5): renders the views,
+//! `dstyle-vk probe --scene …`: the multi-view form (docs/method.md §5): renders the views,
 //! builds content targets, runs the rendered branch with geometry-guided attention and
 //! writes the loss, the correspondences, the renders and dL/dSH. No update is applied.
 use super::Global;
 use anyhow::Context;
-use dstyle_vk::engine::{Device, Tensor};
-use dstyle_vk::sd::images::{load_rgb, write_safetensors};
-use dstyle_vk::sd::probe::Sd15;
+use dstyle_vk::engine::Device;
+use dstyle_vk::io::write_safetensors;
+use dstyle_vk::sd::images::load_rgb;
+use dstyle_vk::sd::Sd15;
+use dstyle_vk::stylize::stages::profile_split;
+use dstyle_vk::stylize::trace::{geometry_tensors, loss_tensors, sh_tensors};
 use dstyle_vk::stylize::{content_photos, uniform_render_size, StyleConfig, StyleInputs, Stylizer};
 use std::path::PathBuf;
 use std::time::Instant;
-
-type Named = (String, Vec<usize>, Vec<f32>);
 
 /// Options of the multi-view probe.
 #[derive(Debug, Clone, clap::Args)]
@@ -36,39 +37,6 @@ pub struct MultiViewArgs {
     /// Render size relative to each camera's own size.
     #[arg(long, default_value_t = 1.0)]
     pub render_scale: f64,
-}
-
-/// `mask_g.<res>`, `grid.<res>`, `visible.<res>` (per attention resolution), `render`
-/// `[N, 3, H, W]` and `depth` `[N, H, W]` (NaN where invalid) of the last replay.
-pub fn geometry_tensors(st: &Stylizer) -> anyhow::Result<Vec<Named>> {
-    let dev = st.device();
-    let mut out = vec![];
-    if let Some(p) = &st.probe {
-        for c in &p.corr {
-            out.push((format!("mask_g.{}", c.res), c.mask.shape().to_vec(), c.mask.download_f32(dev)?));
-            out.push((format!("grid.{}", c.res), c.grid.shape().to_vec(), c.grid.download_f32(dev)?));
-            out.push((format!("visible.{}", c.res), c.visible.shape().to_vec(), c.visible.download_f32(dev)?));
-        }
-    }
-    out.push(("render".into(), st.splat.image.shape().to_vec(), st.splat.image.download_f32(dev)?));
-    let depth: Vec<f32> = st.splat.depth_map.download_f32(dev)?.into_iter().map(|z| if z > 0.0 { z } else { f32::NAN }).collect();
-    out.push(("depth".into(), st.splat.depth_map.shape().to_vec(), depth));
-    Ok(out)
-}
-
-/// `{prefix}_dc` `[G, 3]` and `{prefix}_rest` `[G, K, 3]` (K = (D+1)²−1,
-/// coefficient-major like the Inria tensors) of an SH-shaped tensor `[G, K+1, 3]`.
-pub fn sh_tensors(prefix: &str, t: &Tensor, dev: &Device) -> anyhow::Result<Vec<Named>> {
-    let v = t.download_f32(dev)?;
-    let (g, k1) = (t.shape()[0], t.shape()[1]);
-    let mut dc = Vec::with_capacity(3 * g);
-    let mut rest = Vec::with_capacity(3 * g * (k1 - 1));
-    for i in 0..g {
-        let row = &v[i * k1 * 3..(i + 1) * k1 * 3];
-        dc.extend_from_slice(&row[..3]);
-        rest.extend_from_slice(&row[3..]);
-    }
-    Ok(vec![(format!("{prefix}_dc"), vec![g, 3], dc), (format!("{prefix}_rest"), vec![g, k1 - 1, 3], rest)])
 }
 
 fn parse_views(s: &str) -> anyhow::Result<Vec<usize>> {
@@ -132,13 +100,8 @@ pub fn probe_multiview(
     st.wait(st.submit()?)?;
     st.splat.check_overflow(&dev)?;
     let t_run = t1.elapsed().as_secs_f64();
-    let nl = cfg.layers.len();
-    let loss = st.loss.total.download_f32(&dev)?;
-    let mut t: Vec<Named> = vec![
-        ("loss".into(), vec![1], loss.clone()),
-        ("loss_style".into(), vec![nl], st.loss.loss_style.download_f32(&dev)?),
-        ("loss_content".into(), vec![nl], st.loss.loss_content.download_f32(&dev)?),
-    ];
+    let mut t = loss_tensors(&st)?;
+    let loss = t[0].2.clone();
     t.extend(geometry_tensors(&st)?);
     t.extend(sh_tensors("grad_sh", &st.d_sh, &dev)?);
     write_safetensors(out, &t)?;
@@ -148,10 +111,10 @@ pub fn probe_multiview(
         st.content_mode,
         st.exec().memory()
     );
-    for (k, ms) in super::run::stage_split(&st)? {
+    for (k, ms) in profile_split(st.exec())? {
         println!("  {k:<34} {ms:>10.1} ms");
     }
-    super::run::check_validation(&dev)?;
+    super::check_validation(&dev)?;
     println!("wrote {}", out.display());
     Ok(())
 }

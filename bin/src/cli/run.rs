@@ -1,23 +1,26 @@
-//! `dstyle-vk run`: the whole DiffStyle3D optimisation (SPEC.md §3–§7). One recorded
+//! `dstyle-vk run`: the whole DiffStyle3D optimisation (docs/method.md §3–§7). One recorded
 //! command buffer per iteration, replayed; the host submits, keeps two iterations in
 //! flight, and reads the loss history asynchronously for the progress bar.
 use super::Global;
 use anyhow::{bail, Context};
-use dstyle_vk::engine::{DType, Device};
+use dstyle_vk::engine::DType;
 use dstyle_vk::kernels::splat::SplatConfig;
 use dstyle_vk::render::{render_all, to_rgb8, write_png, RenderedView};
 use dstyle_vk::report::{write_before_after_sheet, write_loss_csv, write_loss_png, LossRow};
 use dstyle_vk::scene::{write_atomic, Camera, GaussianScene};
-use dstyle_vk::sd::images::{load_rgb, write_safetensors, Rgb};
-use dstyle_vk::sd::probe::Sd15;
-use dstyle_vk::sd::SdError;
-use dstyle_vk::stylize::{content_photos, history_columns, uniform_render_size, HistoryRow, StyleConfig, StyleInputs, Stylizer, ViewOrder};
+use dstyle_vk::sd::images::{load_rgb, Rgb};
+use dstyle_vk::sd::{Sd15, SdError};
+use dstyle_vk::stylize::stages::profile_split;
+use dstyle_vk::stylize::trace::write_trace;
+use dstyle_vk::stylize::{
+    checkpoint, content_photos, history_columns, uniform_render_size, HistoryRow, StyleConfig, StyleInputs, Stylizer, ViewOrder,
+};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
-/// Options of `run` (defaults: SPEC.md; `--demo` changes the size/iteration defaults).
+/// Options of `run` (defaults: docs/method.md; `--demo` changes the size/iteration defaults).
 #[derive(Debug, Clone, clap::Args)]
 pub struct RunArgs {
     /// The scene: a 3DGS PLY, or a 3DGS output folder (highest iteration + cameras.json).
@@ -124,13 +127,6 @@ struct RunInputs {
     render_scale: f64,
 }
 
-/// The checkpointed configuration (inputs + method settings).
-#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
-struct Saved {
-    inputs: RunInputs,
-    config: StyleConfig,
-}
-
 fn bad(what: impl Into<PathBuf>, reason: impl Into<String>) -> anyhow::Error {
     SdError::Config { file: what.into(), reason: reason.into() }.into()
 }
@@ -173,7 +169,7 @@ fn resolve(inputs: &RunInputs) -> anyhow::Result<Resolved> {
 }
 
 fn config_from(a: &RunArgs) -> anyhow::Result<StyleConfig> {
-    let layers = super::probe::parse_layers(&a.layers).map_err(|e| bad("--layers", format!("{e:#}")))?;
+    let layers = super::parse_layers(&a.layers).map_err(|e| bad("--layers", format!("{e:#}")))?;
     let size = a.size.unwrap_or(if a.demo { 128 } else { 512 });
     let mut c = StyleConfig::defaults(size, a.views, layers);
     c.content_weight = a.content_weight;
@@ -240,73 +236,15 @@ impl Progress {
     }
 }
 
-fn save_checkpoint(dir: &Path, st: &Stylizer, saved: &Saved) -> anyhow::Result<()> {
-    let dev = st.device();
-    let ck = dir.join("checkpoint");
-    std::fs::create_dir_all(&ck).with_context(|| format!("creating {}", ck.display()))?;
-    let step = st.step.download_u32(dev)?[0];
-    let hist = st.history_raw()?;
-    let sh = st.scene.sh.download_f32(dev)?;
-    let tensors = vec![
-        ("sh".to_string(), st.scene.sh.shape().to_vec(), sh),
-        ("adam.m".into(), st.adam_m.shape().to_vec(), st.adam_m.download_f32(dev)?),
-        ("adam.v".into(), st.adam_v.shape().to_vec(), st.adam_v.download_f32(dev)?),
-        ("iteration".into(), vec![1], vec![step as f32]),
-        ("history".into(), st.history.shape().to_vec(), hist),
-    ];
-    write_safetensors(&ck.join("state.safetensors"), &tensors)?;
-    write_atomic(&ck.join("run.json"), serde_json::to_string_pretty(saved)?.as_bytes())?;
-    Ok(())
-}
-
-fn load_checkpoint(dir: &Path) -> anyhow::Result<(Saved, std::collections::HashMap<String, Vec<f32>>)> {
-    let ck = dir.join("checkpoint");
-    let cfg = ck.join("run.json");
-    let text = std::fs::read_to_string(&cfg).map_err(|e| bad(&cfg, format!("cannot read the checkpoint: {e}")))?;
-    let saved: Saved = serde_json::from_str(&text).map_err(|e| bad(&cfg, format!("not a dstyle-vk checkpoint: {e}")))?;
-    let path = ck.join("state.safetensors");
-    let bytes = std::fs::read(&path).map_err(|e| bad(&path, format!("cannot read the checkpoint: {e}")))?;
-    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| bad(&path, format!("corrupt checkpoint: {e}")))?;
-    let mut out = std::collections::HashMap::new();
-    for name in ["sh", "adam.m", "adam.v", "iteration", "history"] {
-        let t = st.tensor(name).map_err(|_| bad(&path, format!("checkpoint has no '{name}'")))?;
-        out.insert(name.to_string(), bytemuck::pod_collect_to_vec::<u8, f32>(t.data()));
-    }
-    Ok((saved, out))
-}
-
-fn write_trace(dir: &Path, it: usize, st: &Stylizer) -> anyhow::Result<()> {
-    let dev = st.device();
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let nl = st.config.layers.len();
-    let mut t: Vec<(String, Vec<usize>, Vec<f32>)> = vec![
-        ("loss".into(), vec![1], st.loss.total.download_f32(dev)?),
-        ("loss_style".into(), vec![nl], st.loss.loss_style.download_f32(dev)?),
-        ("loss_content".into(), vec![nl], st.loss.loss_content.download_f32(dev)?),
-        ("views".into(), vec![st.config.views], st.splat.views.download_u32(dev)?.iter().map(|&v| v as f32).collect()),
-    ];
-    t.extend(super::probe_mv::geometry_tensors(st)?);
-    t.extend(super::probe_mv::sh_tensors("grad_sh", &st.d_sh, dev)?);
-    t.extend(super::probe_mv::sh_tensors("sh", &st.scene.sh, dev)?);
-    write_safetensors(&dir.join(format!("iter_{it:05}.safetensors")), &t)?;
-    Ok(())
-}
-
-/// Stage split of one iteration from its timestamps (issue 7's benchmark table); the
-/// stages that had nodes.
-pub fn stage_split(st: &Stylizer) -> anyhow::Result<Vec<(&'static str, f64)>> {
-    Ok(dstyle_vk::stylize::stages::split(&st.exec().profile()?).into_iter().filter(|e| e.1 > 0.0).collect())
-}
-
 pub fn run(g: &Global, a: &RunArgs) -> anyhow::Result<()> {
     let t_start = Instant::now();
     // Inputs and configuration (from the checkpoint when resuming).
     let resumed = match &a.resume {
-        Some(dir) => Some(load_checkpoint(dir)?),
+        Some(dir) => Some(checkpoint::load::<RunInputs>(dir)?),
         None => None,
     };
     let (inputs, config) = match &resumed {
-        Some((s, _)) => (s.inputs.clone(), s.config.clone()),
+        Some(ck) => (ck.inputs.clone(), ck.config.clone()),
         None => (
             RunInputs {
                 scene: a.scene.clone(),
@@ -338,7 +276,6 @@ pub fn run(g: &Global, a: &RunArgs) -> anyhow::Result<()> {
             dstyle_vk::stylize::demo::demo_model(&dev, config.seed)?
         }
     };
-    let saved = Saved { inputs: r.inputs.clone(), config: config.clone() };
     let setup_bar = (!progress_json).then(|| {
         let b = indicatif::ProgressBar::new(1);
         b.set_style(indicatif::ProgressStyle::with_template("setup: {msg} {bar:24} {pos}/{len}").expect("valid template"));
@@ -375,9 +312,9 @@ pub fn run(g: &Global, a: &RunArgs) -> anyhow::Result<()> {
     // Nothing is written before every input was read and the iteration was built.
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let mut start = 0usize;
-    if let Some((_, t)) = &resumed {
-        start = t["iteration"][0] as usize;
-        st.restore(&t["sh"], &t["adam.m"], &t["adam.v"], start as u32, &t["history"])?;
+    if let Some(ck) = &resumed {
+        start = ck.state.iteration as usize;
+        st.restore(&ck.state)?;
     }
     let total = config.iters;
     let prog = Progress::new(progress_json, total, start);
@@ -427,7 +364,7 @@ pub fn run(g: &Global, a: &RunArgs) -> anyhow::Result<()> {
                 done += 1;
             }
             next = done;
-            save_checkpoint(&a.out, &st, &saved)?;
+            checkpoint::save(&a.out, &st, &r.inputs)?;
             if stop.load(Ordering::SeqCst) {
                 interrupted = true;
                 break;
@@ -441,10 +378,10 @@ pub fn run(g: &Global, a: &RunArgs) -> anyhow::Result<()> {
     prog.finish();
     let loop_s = t_loop.elapsed().as_secs_f64();
     if interrupted || done < total {
-        save_checkpoint(&a.out, &st, &saved)?;
+        checkpoint::save(&a.out, &st, &r.inputs)?;
         prog.event(
             "stopped",
-            serde_json::json!({"iteration": done, "checkpoint": a.out.join("checkpoint"), "resume": format!("dstyle-vk run --resume {} --out {}", a.out.display(), a.out.display())}),
+            serde_json::json!({"iteration": done, "checkpoint": checkpoint::folder(&a.out), "resume": format!("dstyle-vk run --resume {} --out {}", a.out.display(), a.out.display())}),
         );
         if interrupted {
             std::process::exit(130);
@@ -478,7 +415,7 @@ pub fn run(g: &Global, a: &RunArgs) -> anyhow::Result<()> {
     styl.write_ply(&a.out.join("point_cloud.ply"))?;
     // The cameras next to it: the output folder is a scene other tools (and `eval`) open.
     dstyle_vk::scene::write_cameras_json(&a.out.join("cameras.json"), &r.cameras)?;
-    let profile_split = stage_split(&st)?;
+    let profile_split = profile_split(st.exec())?;
     let (recordings, barriers, nodes) = (st.exec().recordings(), st.exec().barrier_count(), st.exec().node_names().len());
     let (content_mode, content_cache_bytes) = (st.content_mode, st.content_cache_bytes);
     drop(st);
@@ -517,7 +454,7 @@ pub fn run(g: &Global, a: &RunArgs) -> anyhow::Result<()> {
         "timings": {"setup_s": setup_s, "loop_s": loop_s, "per_iteration_s": per_it, "total_s": t_start.elapsed().as_secs_f64(),
             "iteration_stage_ms": profile_split.iter().map(|(k, v)| serde_json::json!({"stage": k, "ms": v})).collect::<Vec<_>>()},
         "graph": {"nodes": nodes, "barriers": barriers, "command_buffer_recordings": recordings, "replays": done - start},
-        "resumed_from": resumed.as_ref().map(|(_, t)| t["iteration"][0] as usize),
+        "resumed_from": resumed.as_ref().map(|ck| ck.state.iteration as usize),
         "iterations": done,
         "final_loss": rows.last().map(|r| r.loss),
         "first_loss": rows.first().map(|r| r.loss),
@@ -526,26 +463,18 @@ pub fn run(g: &Global, a: &RunArgs) -> anyhow::Result<()> {
         "outputs": ["point_cloud.ply", "cameras.json", "renders/before", "renders/after", "contact_sheet.png", "loss.csv", "loss.png", "run.json"],
     });
     write_atomic(&a.out.join("run.json"), serde_json::to_string_pretty(&run_json)?.as_bytes())?;
-    let _ = std::fs::remove_dir_all(a.out.join("checkpoint"));
+    let _ = std::fs::remove_dir_all(checkpoint::folder(&a.out));
     if a.profile {
         eprintln!("one iteration, by stage (timestamp queries):");
         for (k, ms) in &profile_split {
             eprintln!("  {k:<34} {ms:>10.1} ms");
         }
     }
-    check_validation(&dev)?;
+    super::check_validation(&dev)?;
     prog.event(
         "done",
         serde_json::json!({"iterations": done, "first_loss": rows.first().map(|r| r.loss), "final_loss": rows.last().map(|r| r.loss),
             "per_iteration_s": per_it, "out": a.out}),
     );
-    Ok(())
-}
-
-/// With `--validate`: a validation error anywhere in the run fails it.
-pub fn check_validation(dev: &Device) -> anyhow::Result<()> {
-    if dev.validation_enabled() && dev.validation().error_count() > 0 {
-        bail!("the Vulkan validation layer reported {} error(s): {:#?}", dev.validation().error_count(), dev.validation().messages());
-    }
     Ok(())
 }

@@ -1,5 +1,5 @@
-//! Loading user images (PNG, JPEG, EXR) as `[3, H, W]` f32 in [0, 1], and writing
-//! probe outputs as safetensors (to a temporary name, then renamed).
+//! Loading user images (PNG, JPEG, EXR) as `[3, H, W]` f32 in [0, 1] (writing tensors
+//! is [`crate::io`]).
 use super::{Result, SdError};
 use std::path::Path;
 
@@ -57,19 +57,4 @@ pub fn load_rgb(path: &Path) -> Result<Rgb> {
         }
     }
     Ok(Rgb { width: w, height: h, data })
-}
-
-/// Writes f32 tensors to a safetensors file atomically.
-pub fn write_safetensors(path: &Path, tensors: &[(String, Vec<usize>, Vec<f32>)]) -> Result<()> {
-    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> =
-        tensors.iter().map(|(n, s, v)| (n.clone(), s.clone(), bytemuck::cast_slice(v).to_vec())).collect();
-    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = bytes
-        .iter()
-        .map(|(n, s, b)| {
-            Ok((n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).map_err(|e| bad(path, e))?))
-        })
-        .collect::<Result<_>>()?;
-    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-    safetensors::serialize_to_file(views, None, &tmp).map_err(|e| bad(&tmp, format!("cannot write: {e}")))?;
-    std::fs::rename(&tmp, path).map_err(|e| bad(path, format!("cannot rename {}: {e}", tmp.display())))
 }

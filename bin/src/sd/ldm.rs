@@ -20,8 +20,10 @@
 //! - CLIP heads: width / 64 (the CLIP family's 64-wide heads: 12 at SD1.5's 768);
 //! - GroupNorm groups 32, norm epsilons, timestep embedding (`flip_sin_to_cos`, shift 0),
 //!   CLIP `quick_gelu` and LayerNorm eps 1e-5, VAE `scaling_factor` 0.18215.
+use super::clip::ClipTextEncoder;
 use super::config::{ClipConfig, PerBlock, UNetConfig, VaeConfig};
-use super::probe::Sd15;
+use super::unet::UNet;
+use super::vae::VaeEncoder;
 use super::{Result, SdError};
 use crate::weights::{Rename, Renamed, VarBuilder, WeightFiles};
 use dstyle_engine::{DType, Device};
@@ -433,9 +435,23 @@ fn infer_clip(s: &Shapes<'_>, opts: &LdmOptions) -> Result<(ClipConfig, String)>
     Ok((c, root))
 }
 
+/// The three models of a single-file checkpoint and the configurations inferred for
+/// them ([`crate::sd::Sd15`] bundles the models).
+#[derive(Debug)]
+pub struct LdmModels {
+    /// Text encoder.
+    pub clip: ClipTextEncoder,
+    /// VAE encoder.
+    pub vae: VaeEncoder,
+    /// UNet.
+    pub unet: UNet,
+    /// What was inferred from the tensor shapes.
+    pub configs: LdmConfigs,
+}
+
 /// Loads a single-file LDM checkpoint: checks the layout, infers the configurations,
 /// and loads the three models through the [`LdmTable`] views.
-pub fn load_single_file(device: &Device, path: &Path, dtype: DType, opts: &LdmOptions) -> Result<(Sd15, LdmConfigs)> {
+pub fn load_single_file(device: &Device, path: &Path, dtype: DType, opts: &LdmOptions) -> Result<LdmModels> {
     if !path.is_file() {
         return Err(SdError::Config {
             file: path.to_path_buf(),
@@ -446,10 +462,10 @@ pub fn load_single_file(device: &Device, path: &Path, dtype: DType, opts: &LdmOp
     let cfg = infer_configs(&files, path, opts)?;
     let table = Arc::new(LdmTable::new(&cfg.unet, &cfg.vae, &cfg.clip_root));
     let vb = |c: Component, dt: DType| VarBuilder::renamed(&files, device, dt, table.view(c));
-    let sd = Sd15 {
-        clip: super::clip::ClipTextEncoder::load(&vb(Component::Clip, DType::F32), cfg.clip.clone())?,
-        vae: super::vae::VaeEncoder::load(&vb(Component::Vae, dtype), cfg.vae.clone())?,
-        unet: super::unet::UNet::load(&vb(Component::Unet, dtype), cfg.unet.clone())?,
-    };
-    Ok((sd, cfg))
+    Ok(LdmModels {
+        clip: ClipTextEncoder::load(&vb(Component::Clip, DType::F32), cfg.clip.clone())?,
+        vae: VaeEncoder::load(&vb(Component::Vae, dtype), cfg.vae.clone())?,
+        unet: UNet::load(&vb(Component::Unet, dtype), cfg.unet.clone())?,
+        configs: cfg,
+    })
 }

@@ -1,4 +1,4 @@
-//! Stable Diffusion 1.5 on the engine (SPEC.md §3): the models mirror diffusers' /
+//! Stable Diffusion 1.5 on the engine (docs/method.md §3): the models mirror diffusers' /
 //! transformers' module trees, so weight names follow from construction through the
 //! [`crate::weights::VarBuilder`] path cursor; configurations come from `config.json`.
 pub mod clip;
@@ -7,6 +7,7 @@ pub mod images;
 pub mod layers;
 pub mod ldm;
 pub mod locate;
+pub mod model;
 pub mod probe;
 pub mod unet;
 pub mod vae;
@@ -16,6 +17,7 @@ use dstyle_engine::EngineError;
 use std::path::PathBuf;
 
 pub use locate::locate_sd15;
+pub use model::Sd15;
 
 /// Errors of the SD models.
 #[derive(Debug, thiserror::Error)]
@@ -26,6 +28,28 @@ pub enum SdError {
     /// The engine failed.
     #[error(transparent)]
     Engine(#[from] EngineError),
+    /// A file could not be read or written.
+    #[error(transparent)]
+    Io(#[from] crate::io::IoError),
+    /// A setting is out of range. `field` names the [`crate::stylize::StyleConfig`]
+    /// field or the [`crate::stylize::StyleInputs`] member (`views`, `layers`,
+    /// `content_photos`, …); front ends map it to their own option names.
+    #[error("{field}: {reason}")]
+    Setting {
+        /// The field.
+        field: &'static str,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The run does not fit in the device's memory; `try_instead` lists settings
+    /// (field, value) that would make it smaller.
+    #[error("{reason}; try {}", suggestions(try_instead))]
+    Memory {
+        /// How much is needed and how much there is.
+        reason: String,
+        /// `(field, value)` pairs, e.g. `("size", "256")`, `("recompute_content", "true")`.
+        try_instead: Vec<(&'static str, String)>,
+    },
     /// A `config.json` could not be used.
     #[error("{file}: {reason}")]
     Config {
@@ -34,6 +58,16 @@ pub enum SdError {
         /// What is wrong.
         reason: String,
     },
+}
+
+/// `size = 256, views = 2 or recompute_content = true`.
+fn suggestions(s: &[(&'static str, String)]) -> String {
+    let items: Vec<String> = s.iter().map(|(f, v)| format!("{f} = {v}")).collect();
+    match items.split_last() {
+        Some((last, rest)) if !rest.is_empty() => format!("{} or {last}", rest.join(", ")),
+        Some((last, _)) => last.clone(),
+        None => "other settings".into(),
+    }
 }
 
 /// Result alias.

@@ -4,8 +4,8 @@
 //! `crate::scene::demo`.
 use crate::sd::config::{ClipConfig, PerBlock, UNetConfig, VaeConfig};
 use crate::sd::images::Rgb;
-use crate::sd::probe::Sd15;
 use crate::sd::Result;
+use crate::sd::Sd15;
 use dstyle_engine::{DType, Device};
 
 /// The procedural demo style image: warm/cool diagonal bands with circles (256²).

@@ -1,4 +1,4 @@
-//! The view schedule of a run (SPEC.md §5): which N cameras each iteration renders.
+//! The view schedule of a run (docs/method.md §5): which N cameras each iteration renders.
 //! The whole schedule is computed on the host when the run starts and lives in a GPU
 //! buffer; the recorded iteration picks its row by the device's iteration counter.
 use crate::scene::Camera;

@@ -1,0 +1,107 @@
+//! Encode stage, the differentiated branch (docs/method.md §3): clamp the renders to
+//! [0, 1] and resize them to S × S, VAE encode, clamp the latent to ±4, optionally add
+//! the t = 1 noise, and run the UNet (with geometry-guided self-attention when given),
+//! keeping every self-attention tap.
+use super::{Cond, Tapes};
+use crate::sd::layers::Net;
+use crate::sd::unet::{Guidance, Tap};
+use crate::sd::{Result, Sd15};
+use crate::stylize::config::ALPHA_BAR_1;
+use crate::stylize::stages;
+use dstyle_engine::{DType, Tensor};
+use dstyle_kernels::nn::sample::{resize, resize_bilinear_backward, Resize};
+use dstyle_kernels::style::noise;
+
+/// The noise of `add_noise`: √ᾱ₁ z + √(1−ᾱ₁) ε with ε drawn per iteration.
+#[derive(Debug, Clone, Copy)]
+pub struct Noise<'a> {
+    /// The iteration index (u32 `[1]`): seeds ε per iteration.
+    pub step: &'a Tensor,
+    /// The run's seed.
+    pub seed: u32,
+}
+
+/// Inputs of [`record_encode`].
+#[derive(Debug, Clone, Copy)]
+pub struct EncodeIn<'a> {
+    /// The frozen model.
+    pub sd: &'a Sd15,
+    /// Text embedding and timestep.
+    pub cond: &'a Cond,
+    /// The images `[N, 3, H, W]` whose gradient is wanted.
+    pub image: &'a Tensor,
+    /// Working size S.
+    pub size: usize,
+    /// Clamp to [0, 1] and resize to S first (renders); false: `image` already is
+    /// `[N, 3, S, S]` in [0, 1] (the single-view probe's file).
+    pub prepare: bool,
+    /// Add noise to the latent.
+    pub noise: Option<Noise<'a>>,
+    /// Geometry guidance of the self-attention (None: plain self-attention).
+    pub guidance: Option<&'a Guidance>,
+}
+
+/// The differentiated branch's tensors.
+#[derive(Debug)]
+pub struct Encoded {
+    /// What the VAE encoded: `[N, 3, S, S]` in [0, 1] (the guard's input).
+    pub image: Tensor,
+    /// The clamped latent, before noise.
+    pub latent: Tensor,
+    /// Every self-attention tap of the UNet.
+    pub taps: Vec<Tap>,
+}
+
+/// Records the branch; each part pushes its backward builders on its own tape.
+pub fn record_encode(g: &mut dstyle_engine::Graph, tapes: &mut Tapes, x: EncodeIn<'_>) -> Result<Encoded> {
+    let image = if x.prepare {
+        let mut g = g.staged(stages::CLAMP_RESIZE);
+        let mut net = Net { g: &mut g, tape: &mut tapes.image, dtype: DType::F32, differentiate: true };
+        let img = net.clamp("render.clamp", x.image, 0.0, 1.0)?;
+        resize_net(&mut net, "render.resize", &img, x.size)?
+    } else {
+        x.image.clone()
+    };
+    let (latent, z) = {
+        let mut g = g.staged(stages::VAE);
+        let mut net = Net { g: &mut g, tape: &mut tapes.vae, dtype: DType::F32, differentiate: true };
+        let z = x.sd.vae.forward(&mut net, "vae", &image)?;
+        let latent = net.clamp("latent.clamp", &z, -4.0, 4.0)?;
+        let z = match x.noise {
+            Some(nz) => {
+                let a = ALPHA_BAR_1.sqrt() as f32;
+                let sigma = (1.0 - ALPHA_BAR_1).sqrt() as f32;
+                let eps = net.tensor_f32("latent.noise", latent.shape());
+                noise(net.g, "latent.noise", nz.step, &eps, nz.seed, sigma)?;
+                let zs = net.affine("latent.scale", &latent, a, 0.0)?;
+                net.add("latent.add_noise", &zs, &eps)?
+            }
+            None => latent.clone(),
+        };
+        (latent, z)
+    };
+    let mut g = g.staged(stages::UNET);
+    let mut net = Net { g: &mut g, tape: &mut tapes.unet, dtype: DType::F32, differentiate: true };
+    let taps = x.sd.unet.forward_guided(&mut net, "unet", &z, &x.cond.timestep, &x.cond.text, x.guidance)?;
+    Ok(Encoded { image, latent, taps })
+}
+
+/// A differentiable bilinear resize (align-corners) on the tape.
+pub fn resize_net(net: &mut Net<'_>, name: &str, x: &Tensor, size: usize) -> Result<Tensor> {
+    let s = x.shape().to_vec();
+    if s[2] == size && s[3] == size {
+        return Ok(x.clone());
+    }
+    let y = net.tensor_f32(name, &[s[0], s[1], size, size]);
+    resize(net.g, name, Resize::Bilinear, x, &y)?;
+    if net.differentiate {
+        let (x2, y2, nm) = (x.clone(), y.clone(), name.to_string());
+        net.tape.push(name, move |g, grads| {
+            let Some(dy) = grads.get(&y2) else { return Ok(()) };
+            let dx = Tensor::transient(g.device(), &format!("{nm}.dx"), x2.shape(), DType::F32);
+            resize_bilinear_backward(g, &format!("{nm}.backward"), &dy, &dx)?;
+            grads.accumulate(g, &format!("{nm}.dx.sum"), &x2, dx)
+        });
+    }
+    Ok(y)
+}
