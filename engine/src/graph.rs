@@ -105,11 +105,6 @@ impl Graph {
         std::mem::replace(&mut self.stage, stage.map(Arc::from))
     }
 
-    /// The tag nodes added now get.
-    pub fn stage(&self) -> Option<&str> {
-        self.stage.as_deref()
-    }
-
     /// Tags the nodes added through the returned guard with `stage`; dropping the guard
     /// restores the previous tag (scopes nest).
     pub fn staged(&mut self, stage: &str) -> StageGuard<'_> {
@@ -657,10 +652,6 @@ impl Profile {
     /// Sums nodes whose name starts with `prefix`.
     pub fn sum_prefix(&self, prefix: &str) -> f64 {
         self.nodes.iter().filter(|n| n.name.starts_with(prefix)).map(|n| n.ms).sum()
-    }
-    /// Sums nodes tagged `stage` (None: the untagged nodes).
-    pub fn sum_stage(&self, stage: Option<&str>) -> f64 {
-        self.nodes.iter().filter(|n| n.stage.as_deref() == stage).map(|n| n.ms).sum()
     }
 }
 
