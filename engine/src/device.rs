@@ -5,6 +5,7 @@
 //! which case it never destroys them.
 use crate::error::{EngineError, Result, VkResultExt};
 use crate::kernel::KernelCache;
+use crate::tier::{self, CoopMatShape, CoopType, KernelTier, KERNELS_ENV};
 use ash::vk;
 use gpu_allocator::vulkan::{Allocator, AllocatorCreateDesc};
 use std::ffi::{c_void, CStr, CString};
@@ -25,6 +26,9 @@ pub struct DeviceOptions {
     /// Where to persist the `VkPipelineCache`. `None`: `$XDG_CACHE_HOME/dstyle-vk` or
     /// `~/.cache/dstyle-vk`; `DSTYLE_PIPELINE_CACHE=off` disables persistence.
     pub pipeline_cache_dir: Option<std::path::PathBuf>,
+    /// Kernel tier for the ops that have several (GEMM, convolution). `None`:
+    /// `DSTYLE_KERNELS`, else the device's default (see [`crate::tier`]).
+    pub kernels: Option<KernelTier>,
 }
 
 /// Optional capabilities this engine uses when present. Kernels pick variants from these.
@@ -46,6 +50,10 @@ pub struct Features {
     pub compute_full_subgroups: bool,
     /// Timestamp queries on the compute queue.
     pub timestamps: bool,
+    /// `VK_KHR_cooperative_matrix` with its `cooperativeMatrix` feature (enabled when
+    /// present; the coopmat kernels use it only with the f16 shape in
+    /// [`DeviceInfo::coopmat_shape`]).
+    pub cooperative_matrix: bool,
 }
 
 /// Limits and facts that matter to kernels.
@@ -87,6 +95,12 @@ pub struct DeviceInfo {
     pub timestamp_period_ns: f32,
     /// Size of the largest device-local heap.
     pub device_local_heap: u64,
+    /// Every shape `vkGetPhysicalDeviceCooperativeMatrixPropertiesKHR` lists (empty
+    /// without `VK_KHR_cooperative_matrix`).
+    pub coopmat_shapes: Vec<CoopMatShape>,
+    /// The shape the coopmat kernels use, when listed: f16 × f16 + f32, 16×16×16,
+    /// subgroup scope ([`tier::pick_coopmat_shape`]).
+    pub coopmat_shape: Option<CoopMatShape>,
 }
 
 /// Collected validation-layer messages.
@@ -196,6 +210,7 @@ pub struct DeviceInner {
     pub(crate) recorded_command_buffers: AtomicU64,
     pub(crate) next_id: AtomicU64,
     pub(crate) default_timeout: Duration,
+    tier: KernelTier,
 }
 
 /// A Vulkan device with its queue, allocator, pipeline cache and timeline semaphore.
@@ -253,7 +268,7 @@ fn create_instance(entry: &ash::Entry, validation: bool) -> Result<(ash::Instanc
     Ok((instance, debug_utils))
 }
 
-fn query_adapter(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) -> Option<AdapterInfo> {
+fn query_adapter(entry: &ash::Entry, instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize) -> Option<AdapterInfo> {
     // SAFETY: queries on a valid physical device.
     unsafe {
         let props = instance.get_physical_device_properties(pd);
@@ -273,9 +288,14 @@ fn query_adapter(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize)
         let mut fa = vk::PhysicalDeviceShaderAtomicFloatFeaturesEXT::default();
         let exts = instance.enumerate_device_extension_properties(pd).unwrap_or_default();
         let has_atomic_float = exts.iter().any(|e| e.extension_name_as_c_str().is_ok_and(|n| n == ash::ext::shader_atomic_float::NAME));
+        let has_coopmat = exts.iter().any(|e| e.extension_name_as_c_str().is_ok_and(|n| n == ash::khr::cooperative_matrix::NAME));
+        let mut fcm = vk::PhysicalDeviceCooperativeMatrixFeaturesKHR::default();
         let mut f2 = vk::PhysicalDeviceFeatures2::default().push_next(&mut f11).push_next(&mut f12).push_next(&mut f13);
         if has_atomic_float {
             f2 = f2.push_next(&mut fa);
+        }
+        if has_coopmat {
+            f2 = f2.push_next(&mut fcm);
         }
         instance.get_physical_device_features2(pd, &mut f2);
         let base = f2.features;
@@ -295,6 +315,9 @@ fn query_adapter(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize)
         let mut p2b = vk::PhysicalDeviceProperties2::default().push_next(&mut maint3);
         instance.get_physical_device_properties2(pd, &mut p2b);
 
+        let cooperative_matrix = has_coopmat && fcm.cooperative_matrix != 0;
+        let coopmat_shapes = if cooperative_matrix { coopmat_shapes(entry, instance, pd) } else { vec![] };
+        let coopmat_shape = tier::pick_coopmat_shape(&coopmat_shapes);
         let lim = props.limits;
         let name = props.device_name_as_c_str().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
         let drv = format!(
@@ -321,6 +344,8 @@ fn query_adapter(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize)
             max_push_constants: lim.max_push_constants_size,
             timestamp_period_ns: lim.timestamp_period,
             device_local_heap,
+            coopmat_shapes,
+            coopmat_shape,
         };
         let features = Features {
             storage_f16: f11.storage_buffer16_bit_access != 0,
@@ -331,9 +356,35 @@ fn query_adapter(instance: &ash::Instance, pd: vk::PhysicalDevice, index: usize)
             subgroup_size_control: f13.subgroup_size_control != 0,
             compute_full_subgroups: f13.compute_full_subgroups != 0,
             timestamps: qf[family].timestamp_valid_bits > 0 && lim.timestamp_compute_and_graphics != 0,
+            cooperative_matrix,
         };
         Some(AdapterInfo { index, info, features })
     }
+}
+
+/// The cooperative-matrix shapes a device lists (empty when the query fails: the
+/// coopmat kernels then run emulated, which is correct, only slow).
+///
+/// # Safety
+/// `pd` must be a physical device of `instance`, which supports `VK_KHR_cooperative_matrix`.
+unsafe fn coopmat_shapes(entry: &ash::Entry, instance: &ash::Instance, pd: vk::PhysicalDevice) -> Vec<CoopMatShape> {
+    let cm = ash::khr::cooperative_matrix::Instance::new(entry, instance);
+    // SAFETY: the extension is supported by `pd` (checked by the caller).
+    let props = unsafe { cm.get_physical_device_cooperative_matrix_properties(pd) }.unwrap_or_default();
+    props
+        .iter()
+        .map(|p| CoopMatShape {
+            m: p.m_size,
+            n: p.n_size,
+            k: p.k_size,
+            a: CoopType::from_vk(p.a_type),
+            b: CoopType::from_vk(p.b_type),
+            c: CoopType::from_vk(p.c_type),
+            result: CoopType::from_vk(p.result_type),
+            saturating: p.saturating_accumulation != 0,
+            subgroup_scope: p.scope == vk::ScopeKHR::SUBGROUP,
+        })
+        .collect()
 }
 
 /// Lists the Vulkan devices this engine can use (Vulkan 1.3 with timeline semaphores and
@@ -343,7 +394,7 @@ pub fn enumerate_devices() -> Result<Vec<AdapterInfo>> {
     let (instance, _) = create_instance(&entry, false)?;
     // SAFETY: the instance is valid; it is destroyed before returning.
     let pds = unsafe { instance.enumerate_physical_devices() }.vk(|| "enumerating physical devices".into());
-    let out = pds.map(|pds| pds.iter().enumerate().filter_map(|(i, &pd)| query_adapter(&instance, pd, i)).collect());
+    let out = pds.map(|pds| pds.iter().enumerate().filter_map(|(i, &pd)| query_adapter(&entry, &instance, pd, i)).collect());
     unsafe { instance.destroy_instance(None) };
     out
 }
@@ -386,7 +437,8 @@ impl Device {
     ) -> Result<Device> {
         // SAFETY: valid instance.
         let pds = unsafe { instance.enumerate_physical_devices() }.vk(|| "enumerating physical devices".into())?;
-        let adapters: Vec<_> = pds.iter().enumerate().filter_map(|(i, &pd)| query_adapter(instance, pd, i).map(|a| (pd, a))).collect();
+        let adapters: Vec<_> =
+            pds.iter().enumerate().filter_map(|(i, &pd)| query_adapter(entry, instance, pd, i).map(|a| (pd, a))).collect();
         if adapters.is_empty() {
             return Err(EngineError::NoDevice(format!(
                 " ({} physical device(s), none with Vulkan 1.3, timeline semaphores and synchronization2)",
@@ -436,6 +488,10 @@ impl Device {
         if f.atomic_float_add {
             ext_names.push(ash::ext::shader_atomic_float::NAME.as_ptr());
         }
+        let mut fcm = vk::PhysicalDeviceCooperativeMatrixFeaturesKHR::default().cooperative_matrix(true);
+        if f.cooperative_matrix {
+            ext_names.push(ash::khr::cooperative_matrix::NAME.as_ptr());
+        }
         let mut dci = vk::DeviceCreateInfo::default()
             .queue_create_infos(&qci)
             .enabled_extension_names(&ext_names)
@@ -445,6 +501,9 @@ impl Device {
             .push_next(&mut f13);
         if f.atomic_float_add {
             dci = dci.push_next(&mut fa);
+        }
+        if f.cooperative_matrix {
+            dci = dci.push_next(&mut fcm);
         }
         // SAFETY: valid create info; features were checked as supported.
         let raw = unsafe { instance.create_device(pd, &dci, None) }.vk(|| format!("creating device '{}'", adapter.info.name))?;
@@ -463,7 +522,7 @@ impl Device {
     /// never destroys them; dropping the last [`Device`] handle only frees what the engine
     /// created (its allocator's memory, pipelines, semaphores).
     pub fn from_external(ext: ExternalDevice, options: &DeviceOptions) -> Result<Device> {
-        let mut adapter = query_adapter(&ext.instance, ext.physical_device, 0).ok_or_else(|| EngineError::MissingFeature {
+        let mut adapter = query_adapter(&ext.entry, &ext.instance, ext.physical_device, 0).ok_or_else(|| EngineError::MissingFeature {
             device: "host device".into(),
             what: "Vulkan 1.3 with timeline semaphores and synchronization2".into(),
         })?;
@@ -479,6 +538,7 @@ impl Device {
             subgroup_size_control: sup.subgroup_size_control && want.subgroup_size_control,
             compute_full_subgroups: sup.compute_full_subgroups && want.compute_full_subgroups,
             timestamps: sup.timestamps,
+            cooperative_matrix: sup.cooperative_matrix && want.cooperative_matrix,
         };
         Self::assemble(
             ext.entry,
@@ -542,6 +602,21 @@ impl Device {
         // SAFETY: valid device.
         let timeline_sem = unsafe { raw.create_semaphore(&sci, None) }.vk(|| "creating the timeline semaphore".into())?;
         let kernels = KernelCache::new(&raw, &adapter.info, options.pipeline_cache_dir.clone())?;
+        let tier = match options.kernels {
+            Some(t) => t,
+            None => match std::env::var(KERNELS_ENV) {
+                Ok(v) if !v.trim().is_empty() => {
+                    v.parse::<KernelTier>().map_err(|e| EngineError::BadOption { option: KERNELS_ENV.into(), reason: e.to_string() })?
+                }
+                _ => tier::default_tier(&adapter.info, &adapter.features),
+            },
+        };
+        if tier == KernelTier::Coopmat && !tier::coopmat_native(&adapter.info, &adapter.features) {
+            log::warn!(
+                "kernel tier coopmat on '{}' without the f16 cooperative-matrix shape: its kernels run the emulated tile multiply",
+                adapter.info.name
+            );
+        }
         let timeout_s = std::env::var("DSTYLE_TIMEOUT_S").ok().and_then(|v| v.parse::<u64>().ok()).unwrap_or(600);
         let inner = DeviceInner {
             entry,
@@ -563,6 +638,7 @@ impl Device {
             recorded_command_buffers: AtomicU64::new(0),
             next_id: AtomicU64::new(1),
             default_timeout: Duration::from_secs(timeout_s),
+            tier,
         };
         let dev = Device(Arc::new(inner));
         dev.set_name(timeline_sem, "engine.timeline");
@@ -576,6 +652,26 @@ impl Device {
     /// Optional features enabled on the device.
     pub fn features(&self) -> &Features {
         &self.0.features
+    }
+    /// The kernel tier ops use on this device: [`DeviceOptions::kernels`], else
+    /// `DSTYLE_KERNELS`, else [`Device::default_kernel_tier`].
+    pub fn kernel_tier(&self) -> KernelTier {
+        self.0.tier
+    }
+    /// The tier this device would use without an override: `portable` on CPU devices,
+    /// `tiled` on GPUs (`coopmat` stays opt-in until verified on hardware; see [`crate::tier`]).
+    pub fn default_kernel_tier(&self) -> KernelTier {
+        tier::default_tier(&self.0.info, &self.0.features)
+    }
+    /// Every tier that runs on this device (all three; `coopmat` is emulated where
+    /// [`Device::coopmat_native`] is false).
+    pub fn supported_tiers(&self) -> Vec<KernelTier> {
+        tier::supported_tiers(&self.0.info, &self.0.features)
+    }
+    /// Whether the coopmat tier uses real cooperative matrices here (else its kernels
+    /// run the emulated tile multiply).
+    pub fn coopmat_native(&self) -> bool {
+        tier::coopmat_native(&self.0.info, &self.0.features)
     }
     /// The validation-layer log (empty counters when validation is off).
     pub fn validation(&self) -> &ValidationLog {

@@ -46,6 +46,9 @@ pub enum EngineError {
     /// A tensor's shape, size or dtype does not fit the operation.
     #[error("tensor '{tensor}': {reason}")]
     Tensor { tensor: String, reason: String },
+    /// A configuration value (environment variable or option) is not valid.
+    #[error("{option}: {reason}")]
+    BadOption { option: String, reason: String },
     /// A graph could not be built.
     #[error("graph '{graph}': {reason}")]
     Graph { graph: String, reason: String },

@@ -7,6 +7,7 @@
 //! - [`Kernel`]: a reflected compute pipeline, bound by name, specialised by name.
 //! - [`Graph`] / [`Exec`]: nodes that declare their reads and writes, barriers derived
 //!   from them, recorded once into one command buffer and replayed.
+//! - [`KernelTier`]: which kernel family (portable / tiled / coopmat) ops run on a device.
 pub mod device;
 pub mod error;
 pub mod graph;
@@ -15,6 +16,7 @@ pub mod memory;
 pub mod planner;
 pub mod reflect;
 pub mod tensor;
+pub mod tier;
 
 pub use ash::vk;
 pub use device::{enumerate_devices, AdapterInfo, Device, DeviceInfo, DeviceOptions, ExternalDevice, Features};
@@ -24,3 +26,4 @@ pub use kernel::{Kernel, Spec};
 pub use memory::{Buffer, MemoryKind};
 pub use planner::MemoryReport;
 pub use tensor::{Access, Bound, DType, Tensor, TensorKey, TensorRange};
+pub use tier::{CoopMatShape, CoopType, KernelTier, ParseTierError};

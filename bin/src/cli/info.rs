@@ -1,6 +1,6 @@
 //! `dstyle-vk info` and `dstyle-vk selfcheck`.
 use super::Global;
-use dstyle_vk::engine::{enumerate_devices, vk};
+use dstyle_vk::engine::{enumerate_devices, tier, vk, KernelTier};
 
 /// Options of `info`.
 #[derive(Debug, clap::Args)]
@@ -50,6 +50,29 @@ pub fn info(_g: &Global, _a: &InfoArgs) -> anyhow::Result<()> {
             yn(f.subgroup_size_control),
             yn(f.timestamps)
         );
+        println!(
+            "  cooperative matrix     {}",
+            if f.cooperative_matrix { format!("yes, {} shape(s)", i.coopmat_shapes.len()) } else { "no".into() }
+        );
+        for s in &i.coopmat_shapes {
+            let used = if i.coopmat_shape == Some(*s) { "  (used by the coopmat kernels)" } else { "" };
+            println!("    {s}{used}");
+        }
+        // What the device would run: an override (DSTYLE_KERNELS, --kernels) applies when
+        // the device is opened, so it is shown here as well.
+        let default = tier::default_tier(i, f);
+        let chosen = match std::env::var(tier::KERNELS_ENV) {
+            Ok(v) if !v.trim().is_empty() => v.parse::<KernelTier>()?,
+            _ => default,
+        };
+        let tiers: Vec<String> = tier::supported_tiers(i, f)
+            .iter()
+            .map(|t| match (*t, tier::coopmat_native(i, f)) {
+                (KernelTier::Coopmat, false) => format!("{t} (emulated)"),
+                _ => t.to_string(),
+            })
+            .collect();
+        println!("  kernel tiers           {} (default {default}; in use {chosen})", tiers.join(", "));
     }
     Ok(())
 }
