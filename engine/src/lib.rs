@@ -20,6 +20,8 @@ pub mod tier;
 
 pub use ash::vk;
 pub use device::{enumerate_devices, AdapterInfo, Device, DeviceInfo, DeviceOptions, ExternalDevice, Features};
+/// The embedded shaders (ops check which variants were compiled).
+pub use dstyle_glsl as shaders;
 pub use error::{EngineError, Result};
 pub use graph::{groups_1d, Exec, Graph, NodeTime, Profile};
 pub use kernel::{Kernel, Spec};

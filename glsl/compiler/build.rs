@@ -3,9 +3,21 @@
 //! symbols undefined. This build script adds the system's static glslang / SPIRV-Tools
 //! archives. They are passed unbundled (`-bundle`) so that they land on the final link line
 //! after `shaderc_combined` and resolve its references.
+//!
+//! Debian 12's glslang is 12.0, which knows `GL_NV_cooperative_matrix` but not
+//! `GL_KHR_cooperative_matrix` (glslang ≥ 13); bookworm-backports has no newer glslang.
+//! The default build therefore compiles every shader except the hardware backend of the
+//! coopmat tier (`glsl/build.rs` probes the compiler); the `build-from-source` feature
+//! (`--features dstyle-glsl/coopmat-hw`) builds shaderc's vendored glslang 15 instead.
 use std::path::Path;
 
 fn main() {
+    // Built from source (feature `build-from-source`), shaderc's own archive carries its
+    // vendored glslang and SPIRV-Tools: linking the system ones as well would duplicate
+    // every symbol.
+    if std::env::var_os("CARGO_FEATURE_BUILD_FROM_SOURCE").is_some() {
+        return;
+    }
     let arch = std::env::var("CARGO_CFG_TARGET_ARCH").unwrap_or_else(|_| "x86_64".into());
     let debian_arch = match arch.as_str() {
         "x86" => "i386",

@@ -9,19 +9,31 @@
 // columns), and the A values are shared through subgroupBroadcast. On llvmpipe a
 // subgroup is one SIMD register, so broadcasts are register shuffles and loads stay
 // vector loads; shared-memory tiles would be scalarised there. Real GPUs get faster
-// variants of this op (shared-memory tiles, cooperative matrices) selected by device
-// features; this one stays the reference every variant is tested against.
+// variants of this op (shared-memory tiles, cooperative matrices) selected by the
+// device's kernel tier; this one stays the reference every variant is tested against.
+//
+// Tier variants (TILE_SIMT: `tiled`, TILE_COOPMAT: `coopmat`, emulated without
+// TILE_MMA_KHR) run the workgroup tile multiply of include/tile_mma.glsl; this file gives
+// them only the element loads (transposes, batch offsets) and the alpha/beta epilogue.
 // @variant f16: STORAGE_F16
+// @variant tiled: TILE_SIMT
+// @variant tiled_f16: TILE_SIMT STORAGE_F16
+// @variant coopmat_emu: TILE_COOPMAT
+// @variant coopmat_emu_f16: TILE_COOPMAT STORAGE_F16
+// @variant coopmat: TILE_COOPMAT TILE_MMA_KHR
+// @variant coopmat_f16: TILE_COOPMAT TILE_MMA_KHR STORAGE_F16
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #include "common.glsl"
 
+#if !defined(TILE_SIMT) && !defined(TILE_COOPMAT)
 layout(constant_id = 0) const uint SG = 8;        // subgroup size: rows per broadcast step
 layout(constant_id = 1) const uint NSUB = 8;      // subgroups per workgroup, stacked along M
 layout(constant_id = 2) const uint TN = 4;        // columns per lane
+#endif
 layout(constant_id = 3) const bool TRANS_A = false;
 layout(constant_id = 4) const bool TRANS_B = false;
-layout(local_size_x_id = 5) in;                  // = SG * NSUB (spec name local_size_x)
+layout(local_size_x_id = 5) in;                  // = SG * NSUB, or the tile's threads
 
 layout(binding = 0) readonly buffer A { STORE_T v[]; } a;
 layout(binding = 1) readonly buffer B { STORE_T v[]; } b;
@@ -34,6 +46,29 @@ layout(push_constant) uniform Push {
     float alpha; float beta;
 } p;
 
+#if defined(TILE_SIMT) || defined(TILE_COOPMAT)
+uint g_base_a, g_base_b, g_base_c;
+// A stored M x K is contiguous along k, stored K x M along m; likewise B.
+const bool TILE_A_K_FAST = !TRANS_A;
+const bool TILE_B_N_FAST = !TRANS_B;
+float tile_load_a(uint m, uint k) { return float(a.v[g_base_a + (TRANS_A ? k * p.lda + m : m * p.lda + k)]); }
+float tile_load_b(uint k, uint n) { return float(b.v[g_base_b + (TRANS_B ? n * p.ldb + k : k * p.ldb + n)]); }
+void tile_store_c(uint m, uint n, float acc) {
+    uint ci = g_base_c + m * p.ldc + n;
+    float v = p.alpha * acc;
+    if (p.beta != 0.0) v += p.beta * float(c.v[ci]);
+    c.v[ci] = TO_STORE(v);
+}
+#include "tile_mma.glsl"
+
+void main() {
+    uint batch = gl_WorkGroupID.z;
+    g_base_a = batch * p.stride_a;
+    g_base_b = batch * p.stride_b;
+    g_base_c = batch * p.stride_c;
+    tile_mma(gl_WorkGroupID.y * BM, gl_WorkGroupID.x * BN, p.M, p.N, p.K);
+}
+#else
 void main() {
     uint lane = gl_SubgroupInvocationID;
     uint sub = gl_SubgroupID;
@@ -107,3 +142,4 @@ void main() {
         }
     }
 }
+#endif

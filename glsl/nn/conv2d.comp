@@ -14,14 +14,26 @@
 // Bindings cover one chunk (the op splits work over images and channels to respect
 // maxStorageBufferRange): x holds `cin` channels starting at global channel ci_base,
 // y holds `cout` channels starting at co_base; w and bias are whole.
+//
+// Tier variants (TILE_SIMT `tiled`, TILE_COOPMAT `coopmat`) run the same GEMM view through
+// include/tile_mma.glsl: A = the weights (row co, k = ci*KH*KW + tap, contiguous), B = the
+// implicit im2col of x (k, pixel), decoded per element; bias and accumulate in the epilogue.
 // @variant f16: STORAGE_F16
+// @variant tiled: TILE_SIMT
+// @variant tiled_f16: TILE_SIMT STORAGE_F16
+// @variant coopmat_emu: TILE_COOPMAT
+// @variant coopmat_emu_f16: TILE_COOPMAT STORAGE_F16
+// @variant coopmat: TILE_COOPMAT TILE_MMA_KHR
+// @variant coopmat_f16: TILE_COOPMAT TILE_MMA_KHR STORAGE_F16
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #include "common.glsl"
 
+#if !defined(TILE_SIMT) && !defined(TILE_COOPMAT)
 layout(constant_id = 0) const uint SG = 8;
 layout(constant_id = 1) const uint NSUB = 8;
 layout(constant_id = 2) const uint TN = 4;
+#endif
 layout(constant_id = 3) const uint KH = 3;
 layout(constant_id = 4) const uint KW = 3;
 layout(constant_id = 5) const uint S = 1;
@@ -40,6 +52,34 @@ layout(push_constant) uniform Push {
     uint has_bias; uint accumulate;
 } p;
 
+#if defined(TILE_SIMT) || defined(TILE_COOPMAT)
+const uint KTAPS = KH * KW;
+const bool TILE_A_K_FAST = true;
+const bool TILE_B_N_FAST = true;
+uint g_xb, g_yb;
+float tile_load_a(uint m, uint k) { return float(w.v[((p.co_base + m) * p.cin_total + p.ci_base) * KTAPS + k]); }
+float tile_load_b(uint k, uint n) {
+    uint ci = k / KTAPS, tap = k % KTAPS;
+    int iy = int((n / p.wo) * S) - p.pad_top + int(tap / KW);
+    int ix = int((n % p.wo) * S) - p.pad_left + int(tap % KW);
+    if (iy < 0 || ix < 0 || iy >= int(p.h) || ix >= int(p.w_)) return 0.0;
+    return float(x.v[g_xb + ci * (p.h * p.w_) + uint(iy) * p.w_ + uint(ix)]);
+}
+void tile_store_c(uint m, uint n, float acc) {
+    uint yi = g_yb + m * (p.ho * p.wo) + n;
+    float v = acc;
+    if (p.has_bias != 0u) v += float(bias.v[p.co_base + m]);
+    if (p.accumulate != 0u) v += float(y.v[yi]);
+    y.v[yi] = TO_STORE(v);
+}
+#include "tile_mma.glsl"
+
+void main() {
+    g_xb = gl_WorkGroupID.z * p.x_img_stride;
+    g_yb = gl_WorkGroupID.z * p.y_img_stride;
+    tile_mma(gl_WorkGroupID.y * BM, gl_WorkGroupID.x * BN, p.cout, p.ho * p.wo, p.cin * KTAPS);
+}
+#else
 void main() {
     uint lane = gl_SubgroupInvocationID;
     uint sub = gl_SubgroupID;
@@ -110,3 +150,4 @@ void main() {
         }
     }
 }
+#endif

@@ -10,14 +10,27 @@
 //
 // Bindings cover one chunk: dy holds `cout` channels starting at co_base, dx holds `cin`
 // channels starting at ci_base.
+//
+// Tier variants (TILE_SIMT `tiled`, TILE_COOPMAT `coopmat`) run the same per-phase GEMM
+// through include/tile_mma.glsl: A = w (row ci, k = co * NT + phase tap), B = the gathered
+// dy (k, phase pixel); only the NT = ceil((KH-ky0)/S) * ceil((KW-kx0)/S) taps of the phase
+// enter K, so stride 2 multiplies no zeros here either.
 // @variant f16: STORAGE_F16
+// @variant tiled: TILE_SIMT
+// @variant tiled_f16: TILE_SIMT STORAGE_F16
+// @variant coopmat_emu: TILE_COOPMAT
+// @variant coopmat_emu_f16: TILE_COOPMAT STORAGE_F16
+// @variant coopmat: TILE_COOPMAT TILE_MMA_KHR
+// @variant coopmat_f16: TILE_COOPMAT TILE_MMA_KHR STORAGE_F16
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #include "common.glsl"
 
+#if !defined(TILE_SIMT) && !defined(TILE_COOPMAT)
 layout(constant_id = 0) const uint SG = 8;
 layout(constant_id = 1) const uint NSUB = 8;
 layout(constant_id = 2) const uint TN = 4;
+#endif
 layout(constant_id = 3) const uint KH = 3;
 layout(constant_id = 4) const uint KW = 3;
 layout(constant_id = 5) const uint S = 1;
@@ -36,6 +49,55 @@ layout(push_constant) uniform Push {
     uint py; uint px; uint hc; uint wc;   // this dispatch's phase and its pixel grid
 } p;
 
+#if defined(TILE_SIMT) || defined(TILE_COOPMAT)
+const uint KTAPS = KH * KW;
+// A's m (ci) has stride KTAPS, its k strides over co: m is the nearer-contiguous index.
+const bool TILE_A_K_FAST = false;
+const bool TILE_B_N_FAST = true;
+uint g_yb, g_xb, g_ky0, g_kx0, g_nkx, g_nt;
+// Phase tap t of the K index: (co, ky, kx).
+void phase_tap(uint k, out uint co, out uint ky, out uint kx) {
+    co = k / g_nt;
+    uint t = k % g_nt;
+    ky = g_ky0 + (t / g_nkx) * S;
+    kx = g_kx0 + (t % g_nkx) * S;
+}
+float tile_load_a(uint m, uint k) {
+    uint co, ky, kx;
+    phase_tap(k, co, ky, kx);
+    return float(w.v[((p.co_base + co) * p.cin_total + p.ci_base + m) * KTAPS + ky * KW + kx]);
+}
+float tile_load_b(uint k, uint n) {
+    uint co, ky, kx;
+    phase_tap(k, co, ky, kx);
+    // ny = iy + pad_top - ky is a multiple of S by the choice of ky0 (the phase).
+    int ny = int((n / p.wc) * S + p.py) + p.pad_top - int(ky);
+    int nx = int((n % p.wc) * S + p.px) + p.pad_left - int(kx);
+    if (ny < 0 || nx < 0) return 0.0;
+    uint oy = uint(ny) / S, ox = uint(nx) / S;
+    if (oy >= p.ho || ox >= p.wo) return 0.0;
+    return float(dy.v[g_yb + co * (p.ho * p.wo) + oy * p.wo + ox]);
+}
+void tile_store_c(uint m, uint n, float acc) {
+    uint iy = (n / p.wc) * S + p.py, ix = (n % p.wc) * S + p.px;
+    uint xi = g_xb + m * (p.h * p.w_) + iy * p.w_ + ix;
+    float v = acc;
+    if (p.accumulate != 0u) v += float(dx.v[xi]);
+    dx.v[xi] = TO_STORE(v);
+}
+#include "tile_mma.glsl"
+
+void main() {
+    g_yb = gl_WorkGroupID.z * p.dy_img_stride;
+    g_xb = gl_WorkGroupID.z * p.dx_img_stride;
+    g_ky0 = (p.py + uint(p.pad_top)) % S;
+    g_kx0 = (p.px + uint(p.pad_left)) % S;
+    uint nky = g_ky0 < KH ? (KH - g_ky0 + S - 1u) / S : 0u;
+    g_nkx = g_kx0 < KW ? (KW - g_kx0 + S - 1u) / S : 0u;
+    g_nt = nky * g_nkx;
+    tile_mma(gl_WorkGroupID.y * BM, gl_WorkGroupID.x * BN, p.cin, p.hc * p.wc, p.cout * g_nt);
+}
+#else
 void main() {
     uint lane = gl_SubgroupInvocationID;
     uint sub = gl_SubgroupID;
@@ -108,3 +170,4 @@ void main() {
         }
     }
 }
+#endif

@@ -1,8 +1,10 @@
 //! Batched strided GEMM (`glsl/core/gemm.comp`) with transposes, f32 or f16 storage
-//! (f32 accumulation).
+//! (f32 accumulation), in every kernel tier ([`KernelTier`]): `portable` (subgroup
+//! register tiles, [`GemmPath`]), `tiled` (shared-memory tiles, [`TileCfg`]) and
+//! `coopmat` (cooperative matrices, emulated where the device has none).
 use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
-use dstyle_engine::{Device, EngineError, Graph, Result, Spec, Tensor};
+use dstyle_engine::{Device, EngineError, Graph, KernelTier, Result, Spec, Tensor};
 
 /// `C[b] = alpha · op(A[b]) · op(B[b]) + beta · C[b]` for `b < batch`, row-major.
 #[derive(Debug, Clone, Copy)]
@@ -124,6 +126,149 @@ impl GemmPath {
     }
 }
 
+/// Workgroup tile of the `tiled` tier (`glsl/include/tile_mma.glsl`, SIMT backend): a
+/// BM × BN tile of C per workgroup, K staged through shared memory BK at a time, each
+/// invocation holding a TM × TN register micro-tile.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TileCfg {
+    /// Tile rows (M).
+    pub bm: u32,
+    /// Tile columns (N).
+    pub bn: u32,
+    /// K slice staged per step.
+    pub bk: u32,
+    /// Rows per invocation.
+    pub tm: u32,
+    /// Columns per invocation.
+    pub tn: u32,
+}
+
+impl TileCfg {
+    /// 128 × 128 tiles, 8 × 8 per invocation: for GPUs with ≥ 48 KiB of shared memory,
+    /// where the larger tile halves the global loads per FMA of the 64 × 64 one.
+    pub const LARGE: TileCfg = TileCfg { bm: 128, bn: 128, bk: 8, tm: 8, tn: 8 };
+    /// 64 × 64 tiles, 4 × 4 per invocation (fits the 16 KiB every Vulkan device has).
+    pub const SMALL: TileCfg = TileCfg { bm: 64, bn: 64, bk: 16, tm: 4, tn: 4 };
+
+    /// The tile for a device: [`TileCfg::LARGE`] on GPUs with ≥ 48 KiB of shared memory,
+    /// else [`TileCfg::SMALL`]. Both are 256 invocations (8 subgroups of 32, 4 of 64).
+    pub fn for_device(device: &Device) -> TileCfg {
+        let info = device.info();
+        let gpu = info.device_type != dstyle_engine::vk::PhysicalDeviceType::CPU;
+        if gpu && info.max_shared_memory >= 48 * 1024 && info.max_workgroup_invocations >= 256 {
+            TileCfg::LARGE
+        } else {
+            TileCfg::SMALL
+        }
+    }
+    /// Invocations per workgroup.
+    pub fn threads(&self) -> u32 {
+        (self.bm / self.tm.max(1)) * (self.bn / self.tn.max(1))
+    }
+    /// Shared memory the tile needs (f32 A and B tiles with their row padding, see
+    /// tile_mma.glsl).
+    pub fn shared_bytes(&self) -> u32 {
+        4 * (self.bm * (self.bk + 1) + self.bk * (self.bn + 4))
+    }
+    /// Fails unless the tile is consistent and fits the device.
+    pub(crate) fn check(&self, device: &Device) -> Result<()> {
+        let info = device.info();
+        let ok = self.tm > 0
+            && self.tn > 0
+            && self.bk > 0
+            && self.bm % self.tm == 0
+            && self.bn % self.tn == 0
+            && self.threads() <= info.max_workgroup_invocations
+            && self.shared_bytes() <= info.max_shared_memory;
+        if ok {
+            Ok(())
+        } else {
+            Err(EngineError::MissingFeature {
+                device: info.name.clone(),
+                what: format!(
+                    "room for GEMM tile {self:?} ({} invocations, {} bytes of shared memory; the device has {} and {})",
+                    self.threads(),
+                    self.shared_bytes(),
+                    info.max_workgroup_invocations,
+                    info.max_shared_memory
+                ),
+            })
+        }
+    }
+    pub(crate) fn spec(&self) -> [(&'static str, Spec); 6] {
+        [
+            ("BM", Spec::U32(self.bm)),
+            ("BN", Spec::U32(self.bn)),
+            ("BK", Spec::U32(self.bk)),
+            ("TM", Spec::U32(self.tm)),
+            ("TN", Spec::U32(self.tn)),
+            ("local_size_x", Spec::U32(self.threads())),
+        ]
+    }
+}
+
+/// Tile of the coopmat kernels: fixed 64 × 64 (four subgroups of 32 × 32, see tile_mma.glsl).
+pub(crate) const COOP_TILE: u32 = 64;
+
+/// A tier-variant kernel of a tile_mma shader: the shader variant, the workgroup size,
+/// the tile (BM, BN) and the subgroup size to require.
+pub(crate) struct TilePlan {
+    pub variant: &'static str,
+    pub spec: Vec<(&'static str, Spec)>,
+    pub tile: (u32, u32),
+    pub subgroup: Option<u32>,
+}
+
+/// Picks the `tiled` or `coopmat` variant of `shader` for a tensor's dtype. The coopmat
+/// tier uses the hardware backend when the device has the f16 cooperative-matrix shape
+/// and the variant was compiled, else the emulation (same tiling, plain FMAs).
+pub(crate) fn tile_plan(device: &Device, shader: &str, t: &Tensor, tier: KernelTier, tiled: TileCfg) -> Result<TilePlan> {
+    let f16 = variant_for(device, t)? == "f16";
+    match tier {
+        KernelTier::Tiled => {
+            tiled.check(device)?;
+            Ok(TilePlan {
+                variant: if f16 { "tiled_f16" } else { "tiled" },
+                spec: tiled.spec().to_vec(),
+                tile: (tiled.bm, tiled.bn),
+                subgroup: None,
+            })
+        }
+        KernelTier::Coopmat => {
+            let native = device.coopmat_native() && dstyle_glsl_has(shader, "coopmat");
+            let variant = match (native, f16) {
+                (true, false) => "coopmat",
+                (true, true) => "coopmat_f16",
+                (false, false) => "coopmat_emu",
+                (false, true) => "coopmat_emu_f16",
+            };
+            // Shared memory of the emulated backend (f32 A, B and C tiles; the hardware
+            // one needs less): 64·24 + 16·72 + 64·68 words.
+            const COOP_SHARED: u32 = 4 * (64 * 24 + 16 * 72 + 64 * 68);
+            let info = device.info();
+            if info.max_shared_memory < COOP_SHARED || info.max_workgroup_invocations < 4 * info.subgroup_size {
+                return Err(EngineError::MissingFeature {
+                    device: info.name.clone(),
+                    what: format!("{COOP_SHARED} bytes of shared memory and 4 subgroups per workgroup for the coopmat tier"),
+                });
+            }
+            // Four subgroups, each owning a 32 × 32 fragment: the subgroup size must be
+            // fixed (gl_SubgroupID indexes the fragments).
+            let sg = info.subgroup_size;
+            Ok(TilePlan { variant, spec: vec![("local_size_x", Spec::U32(4 * sg))], tile: (COOP_TILE, COOP_TILE), subgroup: Some(sg) })
+        }
+        KernelTier::Portable => {
+            Err(EngineError::Tensor { tensor: t.name().into(), reason: "internal: the portable tier has no tile plan".into() })
+        }
+    }
+}
+
+/// Whether the shader's `variant` is embedded (the hardware coopmat variants are built
+/// only by a compiler that knows GL_KHR_cooperative_matrix).
+fn dstyle_glsl_has(shader: &str, variant: &str) -> bool {
+    dstyle_engine::shaders::find(shader, variant).is_some()
+}
+
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
 struct GemmPush {
@@ -141,37 +286,70 @@ struct GemmPush {
 }
 
 impl Gemm {
-    /// Adds the GEMM to the graph.
+    /// Adds the GEMM to the graph in the device's kernel tier ([`Device::kernel_tier`]).
     pub fn record(&self, g: &mut Graph, name: &str, a: &Tensor, b: &Tensor, c: &Tensor) -> Result<()> {
-        let path = GemmPath::for_device(g.device());
-        self.record_with(g, name, a, b, c, path)
+        let tier = g.device().kernel_tier();
+        self.record_tier(g, name, a, b, c, tier)
     }
 
-    /// Adds the GEMM with an explicit path (benchmarks and variant tests).
-    pub fn record_with(&self, g: &mut Graph, name: &str, a: &Tensor, b: &Tensor, c: &Tensor, path: GemmPath) -> Result<()> {
+    /// Adds the GEMM in an explicit tier (tests, benchmarks; `tiled` with the device's
+    /// [`TileCfg`]).
+    pub fn record_tier(&self, g: &mut Graph, name: &str, a: &Tensor, b: &Tensor, c: &Tensor, tier: KernelTier) -> Result<()> {
+        match tier {
+            KernelTier::Portable => {
+                let path = GemmPath::for_device(g.device());
+                self.record_with(g, name, a, b, c, path)
+            }
+            _ => {
+                let cfg = TileCfg::for_device(g.device());
+                self.record_tiles(g, name, a, b, c, tier, cfg)
+            }
+        }
+    }
+
+    /// Adds the GEMM in the `tiled` tier with an explicit tile, or in the `coopmat` tier
+    /// (`cfg` unused there: its tile is fixed).
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_tiles(
+        &self,
+        g: &mut Graph,
+        name: &str,
+        a: &Tensor,
+        b: &Tensor,
+        c: &Tensor,
+        tier: KernelTier,
+        cfg: TileCfg,
+    ) -> Result<()> {
+        self.validate(g.device(), a, b, c)?;
+        let dev = g.device().clone();
+        let plan = tile_plan(&dev, "core/gemm", a, tier, cfg)?;
+        let mut spec = plan.spec.clone();
+        spec.push(("TRANS_A", Spec::Bool(self.trans_a)));
+        spec.push(("TRANS_B", Spec::Bool(self.trans_b)));
+        let k = dev.kernel_with("core/gemm", plan.variant, &spec, plan.subgroup)?;
+        let gx = self.n.div_ceil(plan.tile.1 as usize) as u32;
+        let gy = self.m.div_ceil(plan.tile.0 as usize) as u32;
+        g.dispatch(name, &k, [gx, gy, self.batch as u32], &self.push(), &[("a", a.read()), ("b", b.read()), ("c", c.write())])
+    }
+
+    fn validate(&self, dev: &Device, a: &Tensor, b: &Tensor, c: &Tensor) -> Result<()> {
         same_dtype(&[a, b, c])?;
         let (ar, ac) = if self.trans_a { (self.k, self.m) } else { (self.m, self.k) };
         let (br, bcn) = if self.trans_b { (self.n, self.k) } else { (self.k, self.n) };
         self.check(a, ar, ac, self.lda, self.stride_a, "A")?;
         self.check(b, br, bcn, self.ldb, self.stride_b, "B")?;
         self.check(c, self.m, self.n, self.ldc, self.stride_c, "C")?;
-        let dev = g.device().clone();
         if self.batch > dev.info().max_workgroup_count[2] as usize {
             return Err(EngineError::Tensor {
                 tensor: c.name().into(),
                 reason: format!("batch {} exceeds the device's z workgroup limit", self.batch),
             });
         }
-        let spec = [
-            ("SG", Spec::U32(path.sg)),
-            ("NSUB", Spec::U32(path.nsub)),
-            ("TN", Spec::U32(path.tn)),
-            ("TRANS_A", Spec::Bool(self.trans_a)),
-            ("TRANS_B", Spec::Bool(self.trans_b)),
-            ("local_size_x", Spec::U32(path.sg * path.nsub)),
-        ];
-        let k = dev.kernel_with("core/gemm", variant_for(&dev, a)?, &spec, Some(path.sg))?;
-        let push = GemmPush {
+        Ok(())
+    }
+
+    fn push(&self) -> GemmPush {
+        GemmPush {
             m: self.m as u32,
             n: self.n as u32,
             k: self.k as u32,
@@ -183,7 +361,24 @@ impl Gemm {
             stride_c: self.stride_c as u32,
             alpha: self.alpha,
             beta: self.beta,
-        };
+        }
+    }
+
+    /// Adds the GEMM in the portable tier with an explicit register tiling (benchmarks
+    /// and variant tests).
+    pub fn record_with(&self, g: &mut Graph, name: &str, a: &Tensor, b: &Tensor, c: &Tensor, path: GemmPath) -> Result<()> {
+        self.validate(g.device(), a, b, c)?;
+        let dev = g.device().clone();
+        let spec = [
+            ("SG", Spec::U32(path.sg)),
+            ("NSUB", Spec::U32(path.nsub)),
+            ("TN", Spec::U32(path.tn)),
+            ("TRANS_A", Spec::Bool(self.trans_a)),
+            ("TRANS_B", Spec::Bool(self.trans_b)),
+            ("local_size_x", Spec::U32(path.sg * path.nsub)),
+        ];
+        let k = dev.kernel_with("core/gemm", variant_for(&dev, a)?, &spec, Some(path.sg))?;
+        let push = self.push();
         let gx = self.n.div_ceil((path.sg * path.tn) as usize) as u32;
         let gy = self.m.div_ceil((path.sg * path.nsub) as usize) as u32;
         g.dispatch(name, &k, [gx, gy, self.batch as u32], &push, &[("a", a.read()), ("b", b.read()), ("c", c.write())])

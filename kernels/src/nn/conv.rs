@@ -1,11 +1,36 @@
 //! 2-D convolution (`glsl/nn/conv2d{,_bwd}.comp`): forward with bias and the gradient
-//! with respect to the input, both implicit GEMMs in the register-tiled style of
-//! `core/gemm` (no im2col buffer, which at 512² would be 9× the activation).
+//! with respect to the input, both implicit GEMMs (no im2col buffer, which at 512² would
+//! be 9× the activation) in every kernel tier: `portable` in the register-tiled style of
+//! `core/gemm`, `tiled` and `coopmat` on the shared tile multiply of
+//! `glsl/include/tile_mma.glsl`.
 use super::{bound, chunks, dims4, expect_shape, max_elems};
-use crate::gemm::GemmPath;
+use crate::gemm::{tile_plan, GemmPath, TileCfg};
 use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
-use dstyle_engine::{Access, EngineError, Graph, Result, Spec, Tensor};
+use dstyle_engine::{Access, Device, EngineError, Graph, Kernel, KernelTier, Result, Spec, Tensor};
+use std::sync::Arc;
+
+/// Which kernel a convolution runs: the portable register tiling or a tile_mma tier.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ConvPlan {
+    /// Portable tier with this register tiling.
+    Portable(GemmPath),
+    /// `tiled` tier with this tile.
+    Tiled(TileCfg),
+    /// `coopmat` tier (hardware or emulated backend, fixed 64 × 64 tile).
+    Coopmat,
+}
+
+impl ConvPlan {
+    /// The plan of a tier on a device (its default register tiling or tile).
+    pub fn for_tier(device: &Device, tier: KernelTier) -> ConvPlan {
+        match tier {
+            KernelTier::Portable => ConvPlan::Portable(GemmPath::for_device(device)),
+            KernelTier::Tiled => ConvPlan::Tiled(TileCfg::for_device(device)),
+            KernelTier::Coopmat => ConvPlan::Coopmat,
+        }
+    }
+}
 
 /// A convolution's fixed shape facts (weights `[cout, cin, kh, kw]`, NCHW activations).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -73,16 +98,40 @@ impl Conv2d {
         }
         Ok(self.out_hw(h, w))
     }
-    fn spec(&self, path: GemmPath) -> [(&'static str, Spec); 7] {
-        [
-            ("SG", Spec::U32(path.sg)),
-            ("NSUB", Spec::U32(path.nsub)),
-            ("TN", Spec::U32(path.tn)),
-            ("KH", Spec::U32(self.k[0] as u32)),
-            ("KW", Spec::U32(self.k[1] as u32)),
-            ("S", Spec::U32(self.stride as u32)),
-            ("local_size_x", Spec::U32(path.sg * path.nsub)),
-        ]
+    /// The kernel of `shader` for `plan` and the pixels × channels each workgroup covers.
+    fn kernel(&self, dev: &Device, shader: &str, t: &Tensor, plan: ConvPlan) -> Result<(Arc<Kernel>, (usize, usize))> {
+        let shape = [("KH", Spec::U32(self.k[0] as u32)), ("KW", Spec::U32(self.k[1] as u32)), ("S", Spec::U32(self.stride as u32))];
+        match plan {
+            ConvPlan::Portable(path) => {
+                let mut spec = vec![
+                    ("SG", Spec::U32(path.sg)),
+                    ("NSUB", Spec::U32(path.nsub)),
+                    ("TN", Spec::U32(path.tn)),
+                    ("local_size_x", Spec::U32(path.sg * path.nsub)),
+                ];
+                spec.extend(shape);
+                let k = dev.kernel_with(shader, variant_for(dev, t)?, &spec, Some(path.sg))?;
+                Ok((k, ((path.sg * path.tn) as usize, (path.sg * path.nsub) as usize)))
+            }
+            ConvPlan::Tiled(cfg) => self.tile_kernel(dev, shader, t, KernelTier::Tiled, cfg, shape),
+            ConvPlan::Coopmat => self.tile_kernel(dev, shader, t, KernelTier::Coopmat, TileCfg::SMALL, shape),
+        }
+    }
+
+    fn tile_kernel(
+        &self,
+        dev: &Device,
+        shader: &str,
+        t: &Tensor,
+        tier: KernelTier,
+        cfg: TileCfg,
+        shape: [(&'static str, Spec); 3],
+    ) -> Result<(Arc<Kernel>, (usize, usize))> {
+        let plan = tile_plan(dev, shader, t, tier, cfg)?;
+        let mut spec = plan.spec.clone();
+        spec.extend(shape);
+        let k = dev.kernel_with(shader, plan.variant, &spec, plan.subgroup)?;
+        Ok((k, (plan.tile.1 as usize, plan.tile.0 as usize)))
     }
 
     /// `y = conv(x, w) + bias` (+ the previous `y` when `accumulate`, which fuses a
@@ -97,11 +146,12 @@ impl Conv2d {
         y: &Tensor,
         accumulate: bool,
     ) -> Result<()> {
-        let path = GemmPath::for_device(g.device());
-        self.forward_with(g, name, x, w, bias, y, accumulate, path)
+        let plan = ConvPlan::for_tier(g.device(), g.device().kernel_tier());
+        self.forward_plan(g, name, x, w, bias, y, accumulate, plan)
     }
 
     /// [`Conv2d::forward`] with an explicit register tiling (benchmarks and variant tests).
+    #[allow(clippy::too_many_arguments)]
     pub fn forward_with(
         &self,
         g: &mut Graph,
@@ -113,6 +163,22 @@ impl Conv2d {
         accumulate: bool,
         path: GemmPath,
     ) -> Result<()> {
+        self.forward_plan(g, name, x, w, bias, y, accumulate, ConvPlan::Portable(path))
+    }
+
+    /// [`Conv2d::forward`] with an explicit plan (tier tests and benchmarks).
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_plan(
+        &self,
+        g: &mut Graph,
+        name: &str,
+        x: &Tensor,
+        w: &Tensor,
+        bias: Option<&Tensor>,
+        y: &Tensor,
+        accumulate: bool,
+        plan: ConvPlan,
+    ) -> Result<()> {
         let xs = dims4(x, "conv2d input")?;
         let (ho, wo) = self.check(xs, x, w)?;
         let [n, _, h, wd] = xs;
@@ -123,7 +189,7 @@ impl Conv2d {
             same_dtype(&[x, b])?;
         }
         let dev = g.device().clone();
-        let k = dev.kernel_with("nn/conv2d", variant_for(&dev, x)?, &self.spec(path), Some(path.sg))?;
+        let (k, (tile_n, tile_m)) = self.kernel(&dev, "nn/conv2d", x, plan)?;
         let max = max_elems(&dev, x);
         let parts = chunks(n, self.cin, h * wd, self.cout, ho * wo, max, x.name())?;
         for (i, c) in parts.iter().enumerate() {
@@ -147,11 +213,7 @@ impl Conv2d {
             };
             let xr = bound_chunk(x, c.n0, c.nb, self.cin, c.i0, c.ic, h * wd, Access::Read)?;
             let yr = bound_chunk(y, c.n0, c.nb, self.cout, c.o0, c.oc, ho * wo, Access::Write)?;
-            let groups = [
-                ((ho * wo).div_ceil((path.sg * path.tn) as usize)) as u32,
-                c.oc.div_ceil((path.sg * path.nsub) as usize) as u32,
-                c.nb as u32,
-            ];
+            let groups = [(ho * wo).div_ceil(tile_n) as u32, c.oc.div_ceil(tile_m) as u32, c.nb as u32];
             let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
             g.dispatch(&nm, &k, groups, &push, &[("x", xr), ("w", w.read()), ("bias", bias.unwrap_or(w).read()), ("y", yr)])?;
         }
@@ -161,14 +223,29 @@ impl Conv2d {
     /// `dx = conv_transpose(dy, w)`: the gradient of [`Conv2d::forward`] with respect to
     /// its input (`dx += ...` when `accumulate`). `dy: [n, cout, ho, wo]`, `dx` the shape of x.
     pub fn backward_input(&self, g: &mut Graph, name: &str, dy: &Tensor, w: &Tensor, dx: &Tensor, accumulate: bool) -> Result<()> {
+        let plan = ConvPlan::for_tier(g.device(), g.device().kernel_tier());
+        self.backward_input_plan(g, name, dy, w, dx, accumulate, plan)
+    }
+
+    /// [`Conv2d::backward_input`] with an explicit plan (tier tests and benchmarks).
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward_input_plan(
+        &self,
+        g: &mut Graph,
+        name: &str,
+        dy: &Tensor,
+        w: &Tensor,
+        dx: &Tensor,
+        accumulate: bool,
+        plan: ConvPlan,
+    ) -> Result<()> {
         let xs = dims4(dx, "conv2d input gradient")?;
         let (ho, wo) = self.check(xs, dx, w)?;
         let [n, _, h, wd] = xs;
         expect_shape(dy, &[n, self.cout, ho, wo], "conv2d output gradient")?;
         same_dtype(&[dy, w, dx])?;
         let dev = g.device().clone();
-        let path = GemmPath::for_device(&dev);
-        let k = dev.kernel_with("nn/conv2d_bwd", variant_for(&dev, dy)?, &self.spec(path), Some(path.sg))?;
+        let (k, (tile_n, tile_m)) = self.kernel(&dev, "nn/conv2d_bwd", dy, plan)?;
         let max = max_elems(&dev, dy);
         // Here the reduction runs over output channels and dx is written.
         let parts = chunks(n, self.cout, ho * wo, self.cin, h * wd, max, dy.name())?;
@@ -202,11 +279,7 @@ impl Conv2d {
                     let push = ConvBwdPush { py: py as u32, px: px as u32, hc: hc as u32, wc: wc as u32, ..push };
                     let dyr = bound_chunk(dy, c.n0, c.nb, self.cout, c.i0, c.ic, ho * wo, Access::Read)?;
                     let dxr = bound_chunk(dx, c.n0, c.nb, self.cin, c.o0, c.oc, h * wd, Access::Write)?;
-                    let groups = [
-                        ((hc * wc).div_ceil((path.sg * path.tn) as usize)) as u32,
-                        c.oc.div_ceil((path.sg * path.nsub) as usize) as u32,
-                        c.nb as u32,
-                    ];
+                    let groups = [(hc * wc).div_ceil(tile_n) as u32, c.oc.div_ceil(tile_m) as u32, c.nb as u32];
                     let mut nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
                     if st > 1 {
                         nm = format!("{nm}.phase{py}{px}");

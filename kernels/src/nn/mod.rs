@@ -33,7 +33,7 @@ pub mod timestep;
 
 pub use act::Activation;
 pub use concat::ChannelConcat;
-pub use conv::Conv2d;
+pub use conv::{Conv2d, ConvPlan};
 pub use linear::Linear;
 pub use norm::{GroupNorm, LayerNorm};
 pub use sample::Resize;
