@@ -1,9 +1,12 @@
-//! GEMM GFLOPS on the current device for 1024³ and 4096×320×2880 (f32 and f16 storage),
-//! next to numpy / PyTorch on the CPU for the same shapes in the same run; plus the
-//! submit and per-dispatch overheads of the engine.
+//! GEMM GFLOPS on the current device for 1024³ and 4096×320×2880 (f32 and f16 storage)
+//! in every kernel tier (portable / tiled / coopmat, emulated where the device has no
+//! cooperative matrices), as a share of the device's peak, next to numpy / PyTorch on the
+//! CPU for the same shapes in the same run; plus the submit and per-dispatch overheads of
+//! the engine.
 //!
-//! `cargo bench -p dstyle-bench --bench gemm`
-use dstyle_bench::{device, peer, peer_value, time_exec};
+//! `cargo bench -p dstyle-bench --bench gemm`; `DSTYLE_BENCH_GEMM=MxNxK` runs one shape,
+//! `DSTYLE_BENCH_TIERS=portable,tiled` some tiers, `DSTYLE_PEAK_GFLOPS` sets the peak.
+use dstyle_bench::{bench_tiers, device, peak_gflops, peer, peer_value, time_exec};
 use dstyle_engine::{DType, Graph, Tensor};
 use dstyle_kernels::core::fill;
 use dstyle_kernels::gemm::Gemm;
@@ -11,43 +14,65 @@ use std::time::Instant;
 
 fn main() {
     let dev = device();
-    println!("device: {} ({})", dev.info().name, dev.info().driver);
-    let shapes = [(1024usize, 1024usize, 1024usize), (4096, 320, 2880)];
+    println!("device: {} ({}), default tier {}", dev.info().name, dev.info().driver, dev.kernel_tier());
+    let peak = peak_gflops(&dev);
+    match &peak {
+        Some((p, how)) => println!("peak: {p:.0} GFLOPS f32 ({how})"),
+        None => println!("peak: unknown (set DSTYLE_PEAK_GFLOPS)"),
+    }
+    let shapes: Vec<(usize, usize, usize)> = match std::env::var("DSTYLE_BENCH_GEMM") {
+        Ok(v) => {
+            let d: Vec<usize> = v.split('x').map(|s| s.trim().parse().expect("DSTYLE_BENCH_GEMM=MxNxK")).collect();
+            assert!(d.len() == 3, "DSTYLE_BENCH_GEMM=MxNxK");
+            vec![(d[0], d[1], d[2])]
+        }
+        Err(_) => vec![(1024, 1024, 1024), (4096, 320, 2880)],
+    };
+    let tiers = bench_tiers(&dev);
     println!(
-        "{:<22} {:>6} {:>10} {:>10} {:>12} {:>12} {:>9}",
-        "gemm m×n×k", "dtype", "ms", "GFLOPS", "numpy GFLOPS", "torch GFLOPS", "vs best"
+        "{:<22} {:>6} {:>9} {:>10} {:>10} {:>7} {:>12} {:>12} {:>9}",
+        "gemm m×n×k", "dtype", "tier", "ms", "GFLOPS", "% peak", "numpy GFLOPS", "torch GFLOPS", "vs best"
     );
     for &(m, n, k) in &shapes {
         let args = vec![m.to_string(), n.to_string(), k.to_string()];
         let p = peer("gemm.py", &args);
         for dtype in [DType::F32, DType::F16] {
-            let a = Tensor::new(&dev, "a", &[m, k], dtype).unwrap();
-            let b = Tensor::new(&dev, "b", &[k, n], dtype).unwrap();
-            let c = Tensor::new(&dev, "c", &[m, n], dtype).unwrap();
-            let mut g = Graph::new(&dev, "bench.gemm");
-            fill(&mut g, "fill.a", &a, 0.5).unwrap();
-            fill(&mut g, "fill.b", &b, 0.25).unwrap();
-            let gemm = Gemm::new(m, n, k);
-            gemm.record(&mut g, "gemm", &a, &b, &c).unwrap();
-            let exec = g.build().unwrap();
-            let t = time_exec(&exec, 1, 3);
-            let ms = exec.profile().unwrap().sum_prefix("gemm");
-            let gf = gemm.flops() / (ms * 1e-3) / 1e9;
-            let np = peer_value(&p, "numpy_ms").map(|v| gemm.flops() / (v * 1e-3) / 1e9);
-            let th = peer_value(&p, "torch_ms").map(|v| gemm.flops() / (v * 1e-3) / 1e9);
-            let best = np.into_iter().chain(th).fold(f64::NAN, f64::max);
-            let f = |v: Option<f64>| v.map(|x| format!("{x:.1}")).unwrap_or_else(|| "-".into());
-            println!(
-                "{:<22} {:>6} {:>10.2} {:>10.1} {:>12} {:>12} {:>8.2}x",
-                format!("{m}×{n}×{k}"),
-                format!("{dtype:?}"),
-                ms,
-                gf,
-                f(np),
-                f(th),
-                gf / best
-            );
-            let _ = t;
+            for &tier in &tiers {
+                let a = Tensor::new(&dev, "a", &[m, k], dtype).unwrap();
+                let b = Tensor::new(&dev, "b", &[k, n], dtype).unwrap();
+                let c = Tensor::new(&dev, "c", &[m, n], dtype).unwrap();
+                let mut g = Graph::new(&dev, "bench.gemm");
+                fill(&mut g, "fill.a", &a, 0.5).unwrap();
+                fill(&mut g, "fill.b", &b, 0.25).unwrap();
+                let gemm = Gemm::new(m, n, k);
+                gemm.record_tier(&mut g, "gemm", &a, &b, &c, tier).unwrap();
+                let exec = g.build().unwrap();
+                time_exec(&exec, 1, 3);
+                let ms = exec.profile().unwrap().sum_prefix("gemm");
+                let gf = gemm.flops() / (ms * 1e-3) / 1e9;
+                let np = peer_value(&p, "numpy_ms").map(|v| gemm.flops() / (v * 1e-3) / 1e9);
+                let th = peer_value(&p, "torch_ms").map(|v| gemm.flops() / (v * 1e-3) / 1e9);
+                let best = np.into_iter().chain(th).fold(f64::NAN, f64::max);
+                let f = |v: Option<f64>| v.map(|x| format!("{x:.1}")).unwrap_or_else(|| "-".into());
+                let pct = peak.as_ref().map(|(pk, _)| format!("{:.1}", 100.0 * gf / pk)).unwrap_or_else(|| "-".into());
+                let tname = if tier == dstyle_engine::KernelTier::Coopmat && !dev.coopmat_native() {
+                    "coop-emu".to_string()
+                } else {
+                    tier.to_string()
+                };
+                println!(
+                    "{:<22} {:>6} {:>9} {:>10.2} {:>10.1} {:>7} {:>12} {:>12} {:>8.2}x",
+                    format!("{m}×{n}×{k}"),
+                    format!("{dtype:?}"),
+                    tname,
+                    ms,
+                    gf,
+                    pct,
+                    f(np),
+                    f(th),
+                    gf / best
+                );
+            }
         }
     }
 

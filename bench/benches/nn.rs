@@ -1,24 +1,52 @@
 //! nn kernels on the current device next to PyTorch on the CPU (same shapes, same run):
 //! 3×3 convolution 320→320 at 64×64 (forward and input gradient, f32 and f16 storage)
-//! in GFLOPS (and the stride-2 input gradient, counting useful flops), and GroupNorm(32) over [4, 320, 64, 64] as effective bandwidth (one read of
+//! in GFLOPS per kernel tier (portable / tiled / coopmat, emulated without cooperative
+//! matrices) with the share of the device's peak (and the stride-2 input gradient,
+//! counting useful flops), and GroupNorm(32) over [4, 320, 64, 64] as effective bandwidth (one read of
 //! x and one write of y for the forward; reads of x, dy and one write of dx for the backward).
 //!
-//! `cargo bench -p dstyle-bench --bench nn` (set DSTYLE_PYTHON to a Python with torch).
-use dstyle_bench::{device, peer, peer_value, time_exec};
-use dstyle_engine::{DType, Graph, Tensor};
+//! `cargo bench -p dstyle-bench --bench nn` (set DSTYLE_PYTHON to a Python with torch);
+//! `DSTYLE_BENCH_CONV=CxHxW` changes the conv case, `DSTYLE_BENCH_TIERS` the tiers.
+use dstyle_bench::{bench_tiers, device, peak_gflops, peer, peer_value, time_exec};
+use dstyle_engine::{DType, Graph, KernelTier, Tensor};
 use dstyle_kernels::core::fill;
-use dstyle_kernels::nn::{Conv2d, GroupNorm};
+use dstyle_kernels::nn::{Conv2d, ConvPlan, GroupNorm};
 
 fn main() {
     let dev = device();
-    println!("device: {} ({})", dev.info().name, dev.info().driver);
-    let (n, c, h, w) = (1usize, 320usize, 64usize, 64usize);
+    println!("device: {} ({}), default tier {}", dev.info().name, dev.info().driver, dev.kernel_tier());
+    let peak = peak_gflops(&dev);
+    match &peak {
+        Some((p, how)) => println!("peak: {p:.0} GFLOPS f32 ({how})"),
+        None => println!("peak: unknown (set DSTYLE_PEAK_GFLOPS)"),
+    }
+    let (c, h, w) = match std::env::var("DSTYLE_BENCH_CONV") {
+        Ok(v) => {
+            let d: Vec<usize> = v.split('x').map(|s| s.trim().parse().expect("DSTYLE_BENCH_CONV=CxHxW")).collect();
+            assert!(d.len() == 3, "DSTYLE_BENCH_CONV=CxHxW");
+            (d[0], d[1], d[2])
+        }
+        Err(_) => (320, 64, 64),
+    };
+    let n = 1usize;
     let p = peer("nn.py", &[n, c, h, w].map(|v| v.to_string()));
     let conv = Conv2d::k3(c, c);
     let flops = conv.flops(n, h, w);
     let f = |v: Option<f64>| v.map(|x| format!("{x:.1}")).unwrap_or_else(|| "-".into());
-    println!("{:<34} {:>6} {:>9} {:>9} {:>13} {:>8}", "conv 3x3 320->320 64x64 (n=1)", "dtype", "ms", "GFLOPS", "torch GFLOPS", "ratio");
-    for dtype in [DType::F32, DType::F16] {
+    println!(
+        "{:<34} {:>6} {:>9} {:>9} {:>9} {:>7} {:>13} {:>8}",
+        format!("conv 3x3 {c}->{c} {h}x{w} (n=1)"),
+        "dtype",
+        "tier",
+        "ms",
+        "GFLOPS",
+        "% peak",
+        "torch GFLOPS",
+        "ratio"
+    );
+    for (dtype, tier) in [DType::F32, DType::F16].into_iter().flat_map(|d| bench_tiers(&dev).into_iter().map(move |t| (d, t))) {
+        let plan = ConvPlan::for_tier(&dev, tier);
+        let tname = if tier == KernelTier::Coopmat && !dev.coopmat_native() { "coop-emu".to_string() } else { tier.to_string() };
         let x = Tensor::new(&dev, "x", &[n, c, h, w], dtype).unwrap();
         let wt = Tensor::new(&dev, "w", &[c, c, 3, 3], dtype).unwrap();
         let b = Tensor::new(&dev, "b", &[c], dtype).unwrap();
@@ -28,13 +56,13 @@ fn main() {
         fill(&mut g, "fill.x", &x, 0.5).unwrap();
         fill(&mut g, "fill.w", &wt, 0.01).unwrap();
         fill(&mut g, "fill.b", &b, 0.1).unwrap();
-        conv.forward(&mut g, "conv.fwd", &x, &wt, Some(&b), &y, false).unwrap();
-        conv.backward_input(&mut g, "conv.bwd", &y, &wt, &dx, false).unwrap();
+        conv.forward_plan(&mut g, "conv.fwd", &x, &wt, Some(&b), &y, false, plan).unwrap();
+        conv.backward_input_plan(&mut g, "conv.bwd", &y, &wt, &dx, false, plan).unwrap();
         let down = Conv2d::new(c, c, 3, 2, 1);
         let (ho2, wo2) = down.out_hw(h, w);
         let dy2 = Tensor::new(&dev, "dy2", &[n, c, ho2, wo2], dtype).unwrap();
         fill(&mut g, "fill.dy2", &dy2, 0.5).unwrap();
-        down.backward_input(&mut g, "conv_s2.bwd", &dy2, &wt, &dx, false).unwrap();
+        down.backward_input_plan(&mut g, "conv_s2.bwd", &dy2, &wt, &dx, false, plan).unwrap();
         let exec = g.build().unwrap();
         time_exec(&exec, 1, 3);
         let prof = exec.profile().unwrap();
@@ -48,7 +76,8 @@ fn main() {
             let gf = flops / (ms * 1e-3) / 1e9;
             let th = peer_value(&p, peer_key).map(|v| flops / (v * 1e-3) / 1e9);
             let ratio = th.map(|t| format!("{:.2}x", gf / t)).unwrap_or_else(|| "-".into());
-            println!("{:<34} {:>6} {:>9.2} {:>9.1} {:>13} {:>8}", key, format!("{dtype:?}"), ms, gf, f(th), ratio);
+            let pct = peak.as_ref().map(|(pk, _)| format!("{:.1}", 100.0 * gf / pk)).unwrap_or_else(|| "-".into());
+            println!("{:<34} {:>6} {:>9} {:>9.2} {:>9.1} {:>7} {:>13} {:>8}", key, format!("{dtype:?}"), tname, ms, gf, pct, f(th), ratio);
         }
     }
 
@@ -74,7 +103,7 @@ fn main() {
     let fwd = prof.sum_prefix("gn.fwd");
     let bwd = prof.sum_prefix("gn.bwd");
     let gbs = |b: f64, ms: f64| b / (ms * 1e-3) / 1e9;
-    println!("{:<34} {:>9} {:>9} {:>13} {:>8}", "groupnorm(32) [4,320,64,64] f32", "ms", "GB/s", "torch GB/s", "ratio");
+    println!("{:<34} {:>9} {:>9} {:>13} {:>8}", format!("groupnorm(32) [4,{c},{h},{w}] f32"), "ms", "GB/s", "torch GB/s", "ratio");
     let tf = peer_value(&pg, "gn_fwd_ms");
     let ours = gbs(2.0 * bytes, fwd);
     let th = tf.map(|v| gbs(2.0 * bytes, v));

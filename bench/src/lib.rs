@@ -2,7 +2,7 @@
 //! CPU peer (PyTorch / numpy) script from `bench/peers/` in the same run.
 //!
 //! Figures are reported as ratios measured side by side; nothing here asserts a time.
-use dstyle_engine::{Device, DeviceOptions, Exec};
+use dstyle_engine::{Device, DeviceOptions, Exec, KernelTier};
 use std::path::PathBuf;
 use std::process::Command;
 use std::time::Instant;
@@ -78,4 +78,47 @@ pub fn peer(script: &str, args: &[String]) -> Option<Vec<(String, f64)>> {
 /// Looks a key up in a peer's output.
 pub fn peer_value(p: &Option<Vec<(String, f64)>>, key: &str) -> Option<f64> {
     p.as_ref()?.iter().find(|(k, _)| k == key).map(|(_, v)| *v)
+}
+
+/// The tiers a benchmark measures: `DSTYLE_BENCH_TIERS` (comma-separated names), else
+/// every tier the device runs.
+pub fn bench_tiers(dev: &Device) -> Vec<KernelTier> {
+    match std::env::var("DSTYLE_BENCH_TIERS") {
+        Ok(v) if !v.trim().is_empty() => {
+            v.split(',').map(|s| s.parse::<KernelTier>().unwrap_or_else(|e| panic!("DSTYLE_BENCH_TIERS: {e}"))).collect()
+        }
+        _ => dev.supported_tiers(),
+    }
+}
+
+/// The device's f32 FMA peak in GFLOPS and how it was obtained: `DSTYLE_PEAK_GFLOPS`
+/// when set (the only source for GPUs: Vulkan reports no clock or core count); for
+/// lavapipe an estimate from its SIMD width (in the device name), the worker threads
+/// (`LP_NUM_THREADS`, else the CPUs) and the fastest `cpu MHz` in /proc/cpuinfo, assuming
+/// two FMA pipes per core (x86 since Haswell).
+pub fn peak_gflops(dev: &Device) -> Option<(f64, String)> {
+    if let Some(v) = std::env::var("DSTYLE_PEAK_GFLOPS").ok().and_then(|v| v.parse::<f64>().ok()) {
+        return Some((v, "DSTYLE_PEAK_GFLOPS".into()));
+    }
+    if dev.info().device_type != dstyle_engine::vk::PhysicalDeviceType::CPU {
+        return None;
+    }
+    let name = &dev.info().name;
+    let bits: f64 = name.split(", ").nth(1)?.split(' ').next()?.parse().ok()?;
+    let threads = std::env::var("LP_NUM_THREADS")
+        .ok()
+        .and_then(|v| v.parse::<f64>().ok())
+        .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get() as f64).unwrap_or(1.0));
+    let mhz = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()?
+        .lines()
+        .filter(|l| l.starts_with("cpu MHz"))
+        .filter_map(|l| l.split(':').nth(1)?.trim().parse::<f64>().ok())
+        .fold(f64::NAN, f64::max);
+    if !mhz.is_finite() {
+        return None;
+    }
+    let lanes = bits / 32.0;
+    let peak = threads * lanes * 2.0 * 2.0 * mhz / 1e3;
+    Some((peak, format!("{threads} threads × {lanes} lanes × 2 FMA pipes × 2 flops × {:.2} GHz (estimate)", mhz / 1e3)))
 }
