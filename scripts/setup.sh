@@ -12,6 +12,12 @@ if [ "$(id -u)" -ne 0 ]; then SUDO="sudo"; fi
 
 need_pkgs=(libvulkan-dev vulkan-validationlayers libshaderc-dev glslang-dev spirv-tools
            pkg-config cmake)
+# DSTYLE_COOPMAT_HW=1: also what building shaderc from source needs (the `coopmat-hw`
+# feature: glslang 15 for GL_KHR_cooperative_matrix, which Debian 12's glslang 12 lacks
+# and bookworm-backports does not carry; see README "Kernel tiers and the shader compiler").
+if [ "${DSTYLE_COOPMAT_HW:-0}" = "1" ]; then
+  need_pkgs+=(g++ python3)
+fi
 backport_pkgs=(mesa-vulkan-drivers)
 
 missing=()
