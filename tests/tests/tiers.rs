@@ -326,3 +326,47 @@ fn conv2d_input_gradient_tiers() {
     }
     assert_no_validation_errors();
 }
+
+/// A device opened with `DeviceOptions::kernels` runs the ops' default entry points
+/// (`Gemm::record`, `Conv2d::forward`) in that tier. Coopmat is visible in the numbers:
+/// its result matches the f16-rounded operands to f32 accuracy and the exact ones only
+/// to f16 accuracy, which the portable path would not.
+#[test]
+fn device_option_selects_the_tier_of_default_entry_points() {
+    let opts = dstyle_engine::DeviceOptions { validation: Some(true), kernels: Some(KernelTier::Coopmat), ..Default::default() };
+    let d = dstyle_engine::Device::new(&opts).unwrap();
+    assert_eq!(d.kernel_tier(), KernelTier::Coopmat);
+    let (m, n, k) = (37usize, 29usize, 41usize);
+    let mut rng = Rng::new(7);
+    let a = rng.vec(m * k, -1.0, 1.0);
+    let b = rng.vec(k * n, -1.0, 1.0);
+    let up = |name: &str, v: &[f32]| {
+        let t = dstyle_engine::Tensor::new(&d, name, &[v.len()], DType::F32).unwrap();
+        t.upload_f32(&d, v).unwrap();
+        t
+    };
+    let (ta, tb) = (up("gemm.a", &a), up("gemm.b", &b));
+    let tc = dstyle_engine::Tensor::new(&d, "gemm.c", &[m * n], DType::F32).unwrap();
+    let cv = Conv2d::k3(3, 5);
+    let (h, w) = (6usize, 7usize);
+    let xv = rng.vec(3 * h * w, -1.0, 1.0);
+    let wv = rng.vec(5 * 3 * 9, -0.5, 0.5);
+    let tx = dstyle_engine::Tensor::new(&d, "conv.x", &[1, 3, h, w], DType::F32).unwrap();
+    tx.upload_f32(&d, &xv).unwrap();
+    let tw = dstyle_engine::Tensor::new(&d, "conv.w", &[5, 3, 3, 3], DType::F32).unwrap();
+    tw.upload_f32(&d, &wv).unwrap();
+    let ty = dstyle_engine::Tensor::new(&d, "conv.y", &[1, 5, h, w], DType::F32).unwrap();
+    let mut g = Graph::new(&d, "tier.option");
+    Gemm::new(m, n, k).record(&mut g, "gemm", &ta, &tb, &tc).unwrap();
+    cv.forward(&mut g, "conv", &tx, &tw, None, &ty, false).unwrap();
+    g.build().unwrap().run().unwrap();
+    let got = tc.download_f32(&d).unwrap();
+    let p = Gemm::new(m, n, k);
+    // f32 accumulation of rounded operands: NMSE ≪ 1e-10; against the exact operands the
+    // f16 rounding (relative 2^-12 rms per operand) leaves NMSE ~1e-7, far above 1e-10.
+    assert_nmse("gemm coopmat via the device option", &got, &gemm_ref(&p, &round_f16(&a), &round_f16(&b), &[0.0; 37 * 29]), 1e-10);
+    assert!(dstyle_tests::nmse(&got, &gemm_ref(&p, &a, &b, &[0.0; 37 * 29])) > 1e-9, "gemm did not run in the coopmat tier");
+    let want = conv_ref(&cv, 1, h, w, &f64s(&round_f16(&xv)), &f64s(&round_f16(&wv)), None);
+    assert_nmse("conv coopmat via the device option", &ty.download_f32(&d).unwrap(), &want, 1e-10);
+    assert_eq!(d.validation().error_count(), 0, "validation errors: {:#?}", d.validation().messages());
+}
