@@ -176,8 +176,8 @@ impl TileCfg {
         let ok = self.tm > 0
             && self.tn > 0
             && self.bk > 0
-            && self.bm % self.tm == 0
-            && self.bn % self.tn == 0
+            && self.bm / self.tm * self.tm == self.bm
+            && self.bn / self.tn * self.tn == self.bn
             && self.threads() <= info.max_workgroup_invocations
             && self.shared_bytes() <= info.max_shared_memory;
         if ok {
