@@ -37,7 +37,7 @@ pub mod timestep;
 
 pub use act::Activation;
 pub use concat::ChannelConcat;
-pub use conv::{Conv2d, ConvW};
+pub use conv::{Conv2d, ConvPlan, ConvW};
 pub use linear::{Linear, LinearW};
 pub use norm::{GroupNorm, GroupNormW, LayerNorm, LayerNormW};
 pub use sample::Resize;

@@ -11,7 +11,7 @@ use dstyle_engine::{DType, Graph, Tensor};
 use dstyle_kernels::core;
 use dstyle_kernels::loss::AttentionLoss;
 use dstyle_kernels::splat::Splat;
-use dstyle_kernels::tape::Grads;
+use dstyle_kernels::autodiff::Grads;
 
 /// Inputs of [`record_backward`].
 #[derive(Debug)]
@@ -39,7 +39,7 @@ pub fn record_backward(g: &mut Graph, x: BackwardIn<'_>) -> Result<Option<Tensor
             let tap = &x.taps[t.layer].out;
             let d_tap = Tensor::transient(&dev, &format!("loss.{}.d_tap", t.layer), tap.shape(), DType::F32);
             x.loss.backward(&mut g, &format!("loss.{}", t.layer), li, layer_inputs(x.taps, t), &d_tap, 1.0)?;
-            grads.seed(tap, d_tap);
+            grads.seed(&mut g, tap, d_tap)?;
         }
     }
     let Tapes { image, vae, unet } = x.tapes;

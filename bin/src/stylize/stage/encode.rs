@@ -3,7 +3,7 @@
 //! the t = 1 noise, and run the UNet (with geometry-guided self-attention when given),
 //! keeping every self-attention tap.
 use super::{Cond, Tapes};
-use crate::sd::layers::Net;
+use dstyle_kernels::autodiff::Net;
 use crate::sd::unet::{Guidance, Tap};
 use crate::sd::{Result, Sd15};
 use crate::stylize::config::ALPHA_BAR_1;

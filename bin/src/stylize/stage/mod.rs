@@ -18,7 +18,7 @@ pub mod targets;
 pub mod update;
 
 use dstyle_engine::Tensor;
-use dstyle_kernels::tape::Tape;
+use dstyle_kernels::autodiff::Tape;
 
 /// What every UNet pass is conditioned on: the empty prompt's text embedding
 /// `[77, D]` and the timestep t = 1 (`[1]`).
