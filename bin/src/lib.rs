@@ -1,6 +1,7 @@
 //! `dstyle-vk` as a library: scene and camera I/O, the SD1.5 models and the
 //! stylisation pipeline, on the `dstyle-engine` runtime. The CLI (`src/main.rs`) is a
 //! thin layer over this.
+pub mod bench;
 pub mod eval;
 pub mod render;
 pub mod report;

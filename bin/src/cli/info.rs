@@ -1,14 +1,10 @@
-//! `dstyle-vk info` and `dstyle-vk selfcheck`.
+//! `dstyle-vk info`.
 use super::Global;
 use dstyle_vk::engine::{enumerate_devices, vk};
 
 /// Options of `info`.
 #[derive(Debug, clap::Args)]
 pub struct InfoArgs {}
-
-/// Options of `selfcheck`.
-#[derive(Debug, clap::Args)]
-pub struct SelfcheckArgs {}
 
 fn mib(b: u64) -> String {
     format!("{:.0} MiB", b as f64 / (1u64 << 20) as f64)
@@ -51,21 +47,5 @@ pub fn info(_g: &Global, _a: &InfoArgs) -> anyhow::Result<()> {
             yn(f.timestamps)
         );
     }
-    Ok(())
-}
-
-pub fn selfcheck(g: &Global, _a: &SelfcheckArgs) -> anyhow::Result<()> {
-    let dev = g.open_device()?;
-    println!("self-check on {} ({})", dev.info().name, dev.info().driver);
-    let report = dstyle_vk::selfcheck::run(&dev)?;
-    let mut failed = 0;
-    for r in &report {
-        println!("  {:<40} {:<4} {}", r.name, if r.ok { "ok" } else { "FAIL" }, r.detail);
-        failed += usize::from(!r.ok);
-    }
-    if failed > 0 {
-        anyhow::bail!("{failed} of {} checks failed", report.len());
-    }
-    println!("all {} checks passed", report.len());
     Ok(())
 }

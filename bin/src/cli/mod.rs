@@ -9,6 +9,7 @@ mod probe;
 mod probe_mv;
 mod render;
 mod run;
+mod selfcheck;
 
 /// Global options shared by every subcommand.
 #[derive(Debug, clap::Args, Clone)]
@@ -22,14 +23,13 @@ pub struct Global {
 }
 
 impl Global {
+    /// The device options these flags select.
+    pub fn device_options(&self) -> dstyle_vk::engine::DeviceOptions {
+        dstyle_vk::engine::DeviceOptions { selector: self.device.clone(), validation: self.validate.then_some(true), ..Default::default() }
+    }
     /// Opens the device these options select.
     pub fn open_device(&self) -> anyhow::Result<dstyle_vk::engine::Device> {
-        let opts = dstyle_vk::engine::DeviceOptions {
-            selector: self.device.clone(),
-            validation: self.validate.then_some(true),
-            ..Default::default()
-        };
-        Ok(dstyle_vk::engine::Device::new(&opts)?)
+        Ok(dstyle_vk::engine::Device::new(&self.device_options())?)
     }
 }
 
@@ -51,7 +51,7 @@ enum Cmd {
     /// List Vulkan devices, drivers, and the features and limits that matter here.
     Info(info::InfoArgs),
     /// Run every kernel family on the device against CPU references and report.
-    Selfcheck(info::SelfcheckArgs),
+    Selfcheck(selfcheck::SelfcheckArgs),
     /// Render a scene's cameras: colour PNGs, depth EXRs, a contact sheet.
     Render(render::RenderArgs),
     /// Write the procedural demo scene (PLY + cameras.json).
@@ -70,7 +70,7 @@ pub fn main() -> ExitCode {
     let cli = Cli::parse();
     let res = match &cli.cmd {
         Cmd::Info(a) => info::info(&cli.global, a),
-        Cmd::Selfcheck(a) => info::selfcheck(&cli.global, a),
+        Cmd::Selfcheck(a) => selfcheck::selfcheck(&cli.global, a),
         Cmd::Render(a) => render::render(&cli.global, a),
         Cmd::DemoScene(a) => demo_scene::demo_scene_cmd(&cli.global, a),
         Cmd::Probe(a) => probe::probe(&cli.global, a),
