@@ -2,6 +2,7 @@
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
 
+mod bench;
 mod demo_scene;
 mod eval;
 mod info;
@@ -50,6 +51,8 @@ struct Cli {
 enum Cmd {
     /// List Vulkan devices, drivers, and the features and limits that matter here.
     Info(info::InfoArgs),
+    /// Time GEMM, convolution and attention per kernel tier and one whole iteration, with % of peak.
+    Bench(Box<bench::BenchArgs>),
     /// Run every kernel family on the device against CPU references and report.
     Selfcheck(selfcheck::SelfcheckArgs),
     /// Render a scene's cameras: colour PNGs, depth EXRs, a contact sheet.
@@ -70,6 +73,7 @@ pub fn main() -> ExitCode {
     let cli = Cli::parse();
     let res = match &cli.cmd {
         Cmd::Info(a) => info::info(&cli.global, a),
+        Cmd::Bench(a) => bench::bench(&cli.global, a),
         Cmd::Selfcheck(a) => selfcheck::selfcheck(&cli.global, a),
         Cmd::Render(a) => render::render(&cli.global, a),
         Cmd::DemoScene(a) => demo_scene::demo_scene_cmd(&cli.global, a),
