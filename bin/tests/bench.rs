@@ -34,7 +34,7 @@ fn quick_kernels_report_every_op_with_flops_and_no_invented_peak() {
 
 #[test]
 fn quick_iteration_is_split_by_stage_with_memory_and_projection() {
-    let args = ["--quick", "--what", "iteration", "--f32", "--size", "32", "--gaussians", "500", "--warmup", "0", "--iters", "1", "--json"];
+    let args = ["--quick", "--what", "iteration", "--f32", "--size", "64", "--gaussians", "500", "--warmup", "0", "--iters", "1", "--json"];
     let out = bench(&args);
     assert!(out.status.success());
     let r: Value = serde_json::from_slice(&out.stdout).unwrap();
@@ -58,7 +58,7 @@ fn quick_iteration_is_split_by_stage_with_memory_and_projection() {
 fn bad_bench_arguments_are_clear_errors() {
     let out = bench(&["--what", "iteration", "--size", "30"]);
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("multiple of 8"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("multiple of 64"));
     let out = bench(&["--what", "iteration", "--quick", "--model", "/nonexistent/sd15.safetensors"]);
     assert!(!out.status.success());
     let out = bench(&["--tier", "nope"]);

@@ -45,6 +45,8 @@ pub struct Spec {
     pub warmup: usize,
     /// Timed replays.
     pub iters: usize,
+    /// Write the PyTorch peer's inputs here (`bench::peer`).
+    pub peer_dir: Option<PathBuf>,
 }
 
 /// One stage of the iteration.
@@ -142,6 +144,9 @@ pub fn run(dev: &Device, spec: &Spec, peak: Option<Peak>) -> Result<Report> {
         }
     }
     st.splat.check_overflow(dev)?;
+    if let Some(dir) = &spec.peer_dir {
+        super::peer::write_inputs(dev, &st, &sd.clip.config, &sd.vae.config, &sd.unet.config, st.scene.sh.shape()[1], dir)?;
+    }
     let kf = k as f64;
     let vae = vae_encoder(&sd.vae.config, spec.views, spec.size);
     let un = unet(&sd.unet.config, spec.views, spec.size / 8);

@@ -7,6 +7,7 @@ pub mod flops;
 pub mod iteration;
 pub mod kernels;
 pub mod peaks;
+pub mod peer;
 pub mod tiers;
 
 use dstyle_engine::{Exec, Result};

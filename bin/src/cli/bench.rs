@@ -34,7 +34,7 @@ pub struct BenchArgs {
     /// Timed replays per kernel (median reported).
     #[arg(long, default_value_t = 5)]
     pub reps: usize,
-    /// Iteration working size (default 512).
+    /// Iteration working size, a multiple of 64 (default 512).
     #[arg(long)]
     pub size: Option<usize>,
     /// Iteration views N (default 4).
@@ -58,6 +58,10 @@ pub struct BenchArgs {
     /// Timed iterations.
     #[arg(long, default_value_t = 3)]
     pub iters: usize,
+    /// Write the inputs of the PyTorch peer of the iteration (`bench/peers/iteration.py`)
+    /// into this folder.
+    #[arg(long, value_name = "DIR")]
+    pub peer_dir: Option<PathBuf>,
     /// Print the report as JSON on stdout instead of the tables.
     #[arg(long)]
     pub json: bool,
@@ -71,8 +75,8 @@ fn gib(b: u64) -> f64 {
 }
 
 pub fn bench(g: &Global, a: &BenchArgs) -> anyhow::Result<()> {
-    if a.size.is_some_and(|s| s < 16 || s % 8 != 0) || a.views == Some(0) || a.gaussians == Some(0) || a.iters == 0 {
-        anyhow::bail!("bench: --size must be a multiple of 8 and at least 16; --views, --gaussians and --iters must be positive");
+    if a.size.is_some_and(|s| s == 0 || s % 64 != 0) || a.views == Some(0) || a.gaussians == Some(0) || a.iters == 0 {
+        anyhow::bail!("bench: --size must be a positive multiple of 64; --views, --gaussians and --iters must be positive");
     }
     let base = g.device_options();
     let probe = dstyle_vk::engine::Device::new(&base)?;
@@ -98,6 +102,7 @@ pub fn bench(g: &Global, a: &BenchArgs) -> anyhow::Result<()> {
         f16,
         warmup: a.warmup,
         iters: a.iters,
+        peer_dir: a.peer_dir.clone(),
     };
     let say = |s: String| {
         if !a.json {
