@@ -1,29 +1,36 @@
 //! Kernel tiers as the self-check and the benchmarks loop over them: the one place that
-//! knows how a tier is named, which tiers a device offers and how a device is opened on
-//! one. Until the engine grows selectable tiers every device runs its single portable
-//! path, reported as `portable`.
-use dstyle_engine::{Device, DeviceOptions, Result};
+//! knows how a tier is named, which tiers a device offers, how a device is opened on one
+//! and which op families depend on the tier (the engine's [`KernelTier`]: today the GEMM
+//! and the convolution; the others run the same kernels on every tier, so they are
+//! checked and timed once, on the first tier).
+use dstyle_engine::{Device, DeviceOptions, KernelTier, Result};
 
 /// Every tier name this build knows, slowest first.
 pub fn known() -> Vec<String> {
-    vec!["portable".to_string()]
+    KernelTier::ALL.iter().map(|t| t.name().to_string()).collect()
 }
 
-/// The tiers `device` can run (a subset of [`known`]).
-pub fn supported(_device: &Device) -> Vec<String> {
-    known()
+/// The tiers `device` can run (a subset of [`known`]; `coopmat` runs emulated where the
+/// device has no cooperative matrices).
+pub fn supported(device: &Device) -> Vec<String> {
+    device.supported_tiers().iter().map(|t| t.name().to_string()).collect()
 }
 
 /// The tier `device` runs.
-pub fn current(_device: &Device) -> String {
-    "portable".to_string()
+pub fn current(device: &Device) -> String {
+    device.kernel_tier().name().to_string()
+}
+
+/// Whether an op family's kernels differ between tiers.
+pub fn tiered(family: &str) -> bool {
+    family.starts_with("gemm") || family.starts_with("conv")
 }
 
 /// Opens a device like `base` whose kernels run `tier` (one of [`known`]).
 pub fn open(base: &DeviceOptions, tier: &str) -> Result<Device> {
-    let dev = Device::new(base)?;
-    debug_assert_eq!(current(&dev), tier);
-    Ok(dev)
+    let kernels =
+        tier.parse::<KernelTier>().map_err(|e| dstyle_engine::EngineError::BadOption { option: "--tier".into(), reason: e.to_string() })?;
+    Device::new(&DeviceOptions { kernels: Some(kernels), ..base.clone() })
 }
 
 /// Resolves a user's tier list: empty or `all` means every tier the device supports;

@@ -121,10 +121,13 @@ pub fn bench(g: &Global, a: &BenchArgs) -> anyhow::Result<()> {
         ))
     ));
     let (mut krows, mut iters) = (vec![], vec![]);
-    for tier in &run {
+    for (i, tier) in run.iter().enumerate() {
         let dev = tiers::open(&base, tier)?;
+        let tier = &tiers::current(&dev);
         if a.what != What::Iteration {
-            let rows = kernels::run(&dev, tier, a.quick, a.reps, peak).with_context(|| format!("kernel benchmarks on tier {tier}"))?;
+            // Attention kernels do not depend on the tier: timed on the first one only.
+            let rows =
+                kernels::run(&dev, tier, a.quick, a.reps, peak, i > 0).with_context(|| format!("kernel benchmarks on tier {tier}"))?;
             say(format!(
                 "\n{:<18} {:<8} {:<4} {:<26} {:>9} {:>10} {:>8} {:>7} {:>8}",
                 "kernel", "tier", "type", "shape", "GFLOP", "ms", "TFLOPS", "%f32pk", "%f16mx"

@@ -50,7 +50,7 @@ pub fn selfcheck(g: &Global, a: &SelfcheckArgs) -> anyhow::Result<()> {
     if let Some(i) = &inject {
         eprintln!("warning: {INJECT_ENV} is set ({i:?}): the self-check is deliberately broken (a test hook)");
     }
-    let opts = Options { quick: a.quick, families: a.families.clone(), inject };
+    let opts = Options { quick: a.quick, families: a.families.clone(), inject, tiered_only: false };
     opts.validate()?;
     let base = g.device_options();
     let probe = dstyle_vk::engine::Device::new(&base)?;
@@ -67,9 +67,11 @@ pub fn selfcheck(g: &Global, a: &SelfcheckArgs) -> anyhow::Result<()> {
         );
     }
     let mut checks = vec![];
-    for tier in &run {
+    for (i, tier) in run.iter().enumerate() {
         let dev = tiers::open(&base, tier)?;
-        let rows = selfcheck::run(&dev, tier, &opts).with_context(|| format!("self-check on tier {tier}"))?;
+        // Families whose kernels do not depend on the tier run on the first one only.
+        let o = Options { tiered_only: i > 0, ..opts.clone() };
+        let rows = selfcheck::run(&dev, &tiers::current(&dev), &o).with_context(|| format!("self-check on tier {tier}"))?;
         if !a.json {
             for r in &rows {
                 println!("{}", line(r));

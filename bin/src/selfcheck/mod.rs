@@ -82,6 +82,9 @@ pub struct Options {
     pub families: Vec<String>,
     /// The test hook.
     pub inject: Option<Inject>,
+    /// Only the families whose kernels depend on the tier (`bench::tiers::tiered`): for
+    /// the second and later tiers, where the others would repeat the first tier's run.
+    pub tiered_only: bool,
 }
 
 impl Options {
@@ -93,7 +96,8 @@ impl Options {
         }
     }
     fn wants(&self, family: &str) -> bool {
-        self.families.is_empty() || self.families.iter().any(|f| f == family)
+        (self.families.is_empty() || self.families.iter().any(|f| f == family))
+            && (!self.tiered_only || family == "validation" || crate::bench::tiers::tiered(family))
     }
 }
 
