@@ -67,6 +67,13 @@ fn quick_selfcheck_passes_every_family_validation_clean() {
         assert!(e <= tol, "{c}");
         assert!(!c["tier"].as_str().unwrap().is_empty() && !c["shape"].as_str().unwrap().is_empty(), "{c}");
     }
+    // The tier-dependent families ran on every tier the device supports.
+    let tiers: Vec<&str> = r["tiers"].as_array().unwrap().iter().map(|t| t.as_str().unwrap()).collect();
+    assert!(!tiers.is_empty());
+    for t in &tiers {
+        assert!(checks.iter().any(|c| c["family"] == "gemm" && c["tier"] == *t), "no gemm row for tier {t}");
+        assert!(checks.iter().any(|c| c["family"] == "conv3x3s2.bwd" && c["tier"] == *t), "no conv row for tier {t}");
+    }
     // Real comparisons, not vacuous ones: the f32 GEMM's rounding error is > 0.
     let gemm = checks.iter().find(|c| c["family"] == "gemm" && c["dtype"] == "f32").unwrap();
     assert!(gemm["error"].as_f64().unwrap() > 0.0, "{gemm}");

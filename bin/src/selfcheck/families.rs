@@ -495,15 +495,24 @@ pub(super) fn splat(c: &mut Ctx) -> Result<()> {
     match run() {
         Ok((ms_f, image, final_t, ms_b, d_sh)) => {
             let (mut wi, mut wt, mut wg) = (vec![], vec![], vec![0f64; scene.sh.len()]);
+            let mut tie = vec![false; scene.len()];
             for (slot, &v) in views.iter().enumerate() {
                 let r = splat_ref::render(&scene, &cams[v as usize], &weights[slot * 3 * hw..(slot + 1) * 3 * hw]);
                 wi.extend(r.image);
                 wt.extend(r.final_t);
                 wg.iter_mut().zip(r.d_sh).for_each(|(a, b)| *a += b);
+                tie.iter_mut().zip(r.depth_tie).for_each(|(a, b)| *a |= b);
             }
+            // Gaussians in a depth tie may be composited in either order (see
+            // `SplatRef::depth_tie`): their gradients are left out of the comparison.
+            let per = scene.sh.len() / scene.len();
+            let keep: Vec<usize> = (0..scene.sh.len()).filter(|&j| !tie[j / per]).collect();
+            let ties = tie.iter().filter(|&&t| t).count();
+            let (d_sh, wg): (Vec<f32>, Vec<f64>) = keep.iter().map(|&j| (d_sh[j], wg[j])).unzip();
             // f32 against f64: the rare pixel where a threshold (α < 1/255, T < 1e-4) falls
             // the other way moves by a few percent locally.
             c.nmse("splat.fwd", "f32", shape.clone(), vec![("colour", image, wi), ("final T", final_t, wt)], 1e-5, ms_f);
+            let shape = format!("{shape} ({ties} Gaussians in depth ties not compared)");
             c.nmse("splat.bwd", "f32", shape, vec![("dL/dsh", d_sh, wg)], 1e-5, ms_b);
         }
         Err(e) => {

@@ -160,7 +160,16 @@ pub struct SplatRef {
     pub final_t: Vec<f64>,
     /// SH gradient.
     pub d_sh: Vec<f64>,
+    /// Per Gaussian: its depth is within [`TIE`] of the next or previous one on screen,
+    /// so the device (which sorts by its own f32 depth) may composite the pair in the
+    /// other order. Colour hardly notices, but the two Gaussians' gradients each change by
+    /// their mutual occlusion; a swap of neighbours changes no other Gaussian's.
+    pub depth_tie: Vec<bool>,
 }
+
+/// Relative depth difference below which two Gaussians count as tied: a few f32 ulps,
+/// the disagreement between the device's f32 view-space depth and this f64 one.
+pub const TIE: f64 = 4e-7;
 
 /// Renders `cam` (at its own size) and back-propagates `weights` (`[3, H, W]`).
 pub fn render(s: &GaussianScene, cam: &Camera, weights: &[f32]) -> SplatRef {
@@ -214,7 +223,14 @@ pub fn render(s: &GaussianScene, cam: &Camera, weights: &[f32]) -> SplatRef {
         }
         out
     });
-    let mut r = SplatRef { image: vec![0.0; 3 * w * h], final_t: vec![0.0; w * h], d_sh: vec![0.0; s.sh.len()] };
+    let mut r =
+        SplatRef { image: vec![0.0; 3 * w * h], final_t: vec![0.0; w * h], d_sh: vec![0.0; s.sh.len()], depth_tie: vec![false; s.len()] };
+    for pair in proj.windows(2) {
+        if (pair[1].depth - pair[0].depth).abs() <= TIE * pair[0].depth.abs() {
+            r.depth_tie[pair[0].index] = true;
+            r.depth_tie[pair[1].index] = true;
+        }
+    }
     let mut d_rgb = vec![[0f64; 3]; proj.len()];
     for (py, (c, t, contrib)) in rows.into_iter().enumerate() {
         for (px, (cp, tp)) in c.iter().zip(&t).enumerate() {
