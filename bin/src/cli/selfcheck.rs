@@ -71,12 +71,12 @@ pub fn selfcheck(g: &Global, a: &SelfcheckArgs) -> anyhow::Result<()> {
         let dev = tiers::open(&base, tier)?;
         // Families whose kernels do not depend on the tier run on the first one only.
         let o = Options { tiered_only: i > 0, ..opts.clone() };
-        let rows = selfcheck::run(&dev, &tiers::current(&dev), &o).with_context(|| format!("self-check on tier {tier}"))?;
-        if !a.json {
-            for r in &rows {
+        let mut show = |r: &Check| {
+            if !a.json {
                 println!("{}", line(r));
             }
-        }
+        };
+        let rows = selfcheck::run_with(&dev, &tiers::current(&dev), &o, &mut show).with_context(|| format!("self-check on tier {tier}"))?;
         checks.extend(rows);
     }
     let failed: Vec<&Check> = checks.iter().filter(|c| !c.pass).collect();

@@ -136,6 +136,8 @@ pub(crate) struct Ctx<'a> {
     pub quick: bool,
     pub inject: Option<&'a Inject>,
     pub out: Vec<Check>,
+    /// Called with each row as it is decided (progress on slow devices).
+    pub on_row: &'a mut dyn FnMut(&Check),
 }
 
 /// One compared output of an op: its name, the device values and the reference.
@@ -235,6 +237,7 @@ impl Ctx<'_> {
     }
 
     fn push(&mut self, c: Check) {
+        (self.on_row)(&c);
         self.out.push(c);
     }
 }
@@ -251,8 +254,13 @@ pub(crate) fn timed(exec: &Exec) -> dstyle_engine::Result<f64> {
 /// Runs the selected families on `dev`, which runs kernel tier `tier` (the name goes
 /// into every row; the caller opens one device per tier).
 pub fn run(dev: &Device, tier: &str, opts: &Options) -> Result<Vec<Check>, SelfcheckError> {
+    run_with(dev, tier, opts, &mut |_| {})
+}
+
+/// [`run`], handing each row to `on_row` as soon as it is decided.
+pub fn run_with(dev: &Device, tier: &str, opts: &Options, on_row: &mut dyn FnMut(&Check)) -> Result<Vec<Check>, SelfcheckError> {
     opts.validate()?;
-    let mut c = Ctx { dev, tier, quick: opts.quick, inject: opts.inject.as_ref(), out: vec![] };
+    let mut c = Ctx { dev, tier, quick: opts.quick, inject: opts.inject.as_ref(), out: vec![], on_row };
     type Family = fn(&mut Ctx) -> dstyle_engine::Result<()>;
     let fams: [(&str, Family); 7] = [
         ("gemm", families::gemm),
@@ -271,10 +279,25 @@ pub fn run(dev: &Device, tier: &str, opts: &Options) -> Result<Vec<Check>, Selfc
     if opts.wants("validation") && dev.validation_enabled() {
         let errors = dev.validation().error_count();
         let mut want = vec![0u64];
-        c.exact("validation", "layer messages at error severity".into(), &[errors as u64], &mut want, 0.0);
         if errors > 0 {
-            let msgs = dev.validation().messages();
-            c.out.last_mut().expect("just pushed").note = msgs.into_iter().next().unwrap_or_default().chars().take(300).collect();
+            // The first message says what the driver or we did wrong.
+            let first: String = dev.validation().messages().into_iter().next().unwrap_or_default().chars().take(300).collect();
+            let tol = c.tol(0.0);
+            c.push(Check {
+                family: "validation".into(),
+                tier: tier.into(),
+                dtype: "u32".into(),
+                shape: "layer messages at error severity".into(),
+                metric: "mismatches".into(),
+                error: errors as f64,
+                max_abs: errors as f64,
+                tol,
+                ms: 0.0,
+                pass: false,
+                note: first,
+            });
+        } else {
+            c.exact("validation", "layer messages at error severity".into(), &[0], &mut want, 0.0);
         }
     }
     Ok(c.out)
