@@ -17,7 +17,11 @@
 #
 # Environment (run): OUT (report folder), GPU_CHECK_ALLOW_CPU=1 (accept a CPU Vulkan device
 # such as lavapipe and use --quick shapes: for testing this script without a GPU),
-# GPU_CHECK_QUICK=1 (--quick shapes on a GPU too), GPU_CHECK_PYTHON (default python3).
+# GPU_CHECK_QUICK=1 (--quick shapes on a GPU too), GPU_CHECK_PYTHON (default python3),
+# GPU_CHECK_LIMITS="info selfcheck kernels iteration peer" seconds per step (default
+# "15 100 60 160 60": 395 s in all, so that a 400 s device-tool timeout leaves room for a
+# rerun in a 15-minute device budget; a step over its limit is killed and reported as
+# failed with exit 124, and the report so far is kept).
 # Exit status: 0 when every step passed, 1 when any failed (the report says which), 2 on
 # bad usage or a missing .gpu/.
 set -uo pipefail
@@ -80,20 +84,27 @@ unpack_deb() {
 # Step bookkeeping: name, exit status and seconds of each step, for the report.
 STEPS=()
 FAILED=0
-# step NAME LOG CMD...: runs CMD, its output shown and kept in LOG; records the result.
+read -r LIM_INFO LIM_SELFCHECK LIM_KERNELS LIM_ITER LIM_PEER <<<"${GPU_CHECK_LIMITS:-15 100 60 160 60}"
+# step NAME LIMIT LOG CMD...: runs CMD for at most LIMIT seconds, its output shown and kept
+# in LOG; records the result and rewrites the report (a killed run keeps what it had).
 step() {
-    local name="$1" log="$2"
-    shift 2
+    local name="$1" limit="$2" log="$3"
+    shift 3
     local t0=$SECONDS rc
     echo
-    echo "== $name: $*"
-    "$@" 2>&1 | tee "$log"
+    echo "== $name (limit ${limit} s): $*"
+    if command -v timeout >/dev/null; then
+        timeout --signal=INT --kill-after=10 "$limit" "$@" 2>&1 | tee "$log"
+    else
+        "$@" 2>&1 | tee "$log"
+    fi
     rc=${PIPESTATUS[0]}
     STEPS+=("{\"step\": \"$name\", \"rc\": $rc, \"seconds\": $((SECONDS - t0))}")
     if [ "$rc" -ne 0 ]; then
         FAILED=1
-        echo "== $name FAILED (exit $rc)"
+        echo "== $name FAILED (exit $rc$([ "$rc" -eq 124 ] && echo ": over its ${limit} s limit"))"
     fi
+    write_report
     return "$rc"
 }
 
@@ -132,7 +143,7 @@ run_check() {
     } >"$OUT/environment.txt" 2>&1
     cat "$OUT/environment.txt"
 
-    if ! step info "$OUT/info.txt" "$bin" info; then
+    if ! step info "$LIM_INFO" "$OUT/info.txt" "$bin" info; then
         echo "gpu-check: no usable Vulkan device (see $OUT/info.txt)" >&2
         write_report
         exit 1
@@ -145,15 +156,17 @@ run_check() {
             exit 1
         fi
         quick=(--quick)
+        # lavapipe JIT-compiles every pipeline on first use: minutes, not seconds, when cold.
+        [ -z "${GPU_CHECK_LIMITS:-}" ] && read -r LIM_INFO LIM_SELFCHECK LIM_KERNELS LIM_ITER LIM_PEER <<<"60 1800 600 1200 60"
     fi
     [ "${GPU_CHECK_QUICK:-0}" = 1 ] && quick=(--quick)
 
-    step selfcheck "$OUT/selfcheck.txt" "$bin" --validate selfcheck "${quick[@]}" --tier all --report "$OUT/selfcheck.json"
-    step bench-kernels "$OUT/bench-kernels.txt" "$bin" bench --what kernels "${quick[@]}" --tier all --report "$OUT/bench-kernels.json"
-    local iter=(--size 512 --views 4 --model sd15-random --warmup 1 --iters 3)
+    step selfcheck "$LIM_SELFCHECK" "$OUT/selfcheck.txt" "$bin" --validate selfcheck "${quick[@]}" --tier all --report "$OUT/selfcheck.json"
+    step bench-kernels "$LIM_KERNELS" "$OUT/bench-kernels.txt" "$bin" bench --what kernels "${quick[@]}" --tier all --report "$OUT/bench-kernels.json"
+    local iter=(--size 512 --views 4 --model sd15-random --warmup 1 --iters 2)
     # CPU devices: the small model at 64², 500 Gaussians, one iteration without warm-up.
     [ ${#quick[@]} -gt 0 ] && iter=(--quick --f32 --size 64 --gaussians 500 --warmup 0 --iters 1)
-    step bench-iteration "$OUT/bench-iteration.txt" "$bin" bench --what iteration "${iter[@]}" --tier all \
+    step bench-iteration "$LIM_ITER" "$OUT/bench-iteration.txt" "$bin" bench --what iteration "${iter[@]}" --tier all \
         --peer-dir "$OUT/peer-inputs" --report "$OUT/bench-iteration.json"
     peer
     write_report
@@ -174,7 +187,7 @@ peer() {
     else
         # bench/peers/iteration.py builds its models and tensors on the default device and
         # loads the inputs with safetensors; both are pointed at CUDA here.
-        step peer-iteration "$OUT/peer-iteration.txt" "$py" -c '
+        step peer-iteration "$LIM_PEER" "$OUT/peer-iteration.txt" "$py" -c '
 import runpy, sys, time, torch, safetensors.torch as st
 torch.set_default_device("cuda")
 # The peer reads time.perf_counter between stages; CUDA runs asynchronously, so each
@@ -185,7 +198,7 @@ orig = st.load_file
 st.load_file = lambda p, device="cuda": orig(p, device=device)
 sys.argv = [sys.argv[1], sys.argv[2], sys.argv[3]]
 runpy.run_path(sys.argv[0], run_name="__main__")
-' "$ROOT/bench/peers/iteration.py" "$OUT/peer-inputs" 3 && PEER_STATUS="ran" || PEER_STATUS="failed"
+' "$ROOT/bench/peers/iteration.py" "$OUT/peer-inputs" 2 && PEER_STATUS="ran" || PEER_STATUS="failed"
     fi
     echo "== PyTorch peer: $PEER_STATUS"
 }
