@@ -122,6 +122,10 @@ fn demo_run_outputs_loss_and_geometry() {
         assert!(!rj[key].is_null(), "run.json lacks '{key}': {rj:#}");
     }
     assert_eq!(rj["iterations"], ITERS);
+    // The kernel tier in use is recorded (lavapipe's default is portable, unless the
+    // environment chose another).
+    let want_tier = std::env::var("DSTYLE_KERNELS").ok().filter(|v| !v.trim().is_empty()).unwrap_or("portable".into());
+    assert_eq!(rj["device"]["kernels"], want_tier.trim(), "{:#}", rj["device"]);
     assert_eq!(rj["config"]["size"], 64);
     assert_eq!(rj["config"]["iters"], ITERS);
     // One command buffer, recorded once and replayed every iteration.

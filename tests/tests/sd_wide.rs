@@ -13,9 +13,9 @@ use dstyle_tests::{assert_nmse, assert_no_validation_errors, device};
 use dstyle_vk::sd::clip::ClipTextEncoder;
 use dstyle_vk::sd::config::{ClipConfig, UNetConfig, VaeConfig};
 use dstyle_vk::sd::probe::build_probe;
-use dstyle_vk::sd::Sd15;
 use dstyle_vk::sd::unet::UNet;
 use dstyle_vk::sd::vae::VaeEncoder;
+use dstyle_vk::sd::Sd15;
 use dstyle_vk::weights::{VarBuilder, WeightFiles};
 use std::path::PathBuf;
 

@@ -3,8 +3,8 @@
 //! time is compared), `meta.json`, and `inputs.safetensors` with the renders, SH and
 //! correspondences of the last timed iteration. The layout is the one
 //! `bench/benches/iteration.rs` writes for the CPU comparison.
-use crate::sd::config::{ClipConfig, UNetConfig, VaeConfig};
 use crate::io::write_safetensors;
+use crate::sd::config::{ClipConfig, UNetConfig, VaeConfig};
 use crate::sd::{Result, SdError};
 use crate::stylize::Stylizer;
 use dstyle_engine::Device;

@@ -10,7 +10,7 @@ fn mib(b: u64) -> String {
     format!("{:.0} MiB", b as f64 / (1u64 << 20) as f64)
 }
 
-pub fn info(_g: &Global, _a: &InfoArgs) -> anyhow::Result<()> {
+pub fn info(g: &Global, _a: &InfoArgs) -> anyhow::Result<()> {
     let devices = enumerate_devices()?;
     if devices.is_empty() {
         anyhow::bail!("no Vulkan 1.3 device with timeline semaphores and synchronization2 (install mesa-vulkan-drivers from bookworm-backports for lavapipe: scripts/setup.sh)");
@@ -57,8 +57,9 @@ pub fn info(_g: &Global, _a: &InfoArgs) -> anyhow::Result<()> {
         // What the device would run: an override (DSTYLE_KERNELS, --kernels) applies when
         // the device is opened, so it is shown here as well.
         let default = tier::default_tier(i, f);
-        let chosen = match std::env::var(tier::KERNELS_ENV) {
-            Ok(v) if !v.trim().is_empty() => v.parse::<KernelTier>()?,
+        let chosen = match (g.kernels, std::env::var(tier::KERNELS_ENV)) {
+            (Some(t), _) => t,
+            (None, Ok(v)) if !v.trim().is_empty() => v.parse::<KernelTier>()?,
             _ => default,
         };
         let tiers: Vec<String> = tier::supported_tiers(i, f)

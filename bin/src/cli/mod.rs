@@ -22,12 +22,21 @@ pub struct Global {
     /// Turn on the Khronos validation layer.
     #[arg(long, global = true)]
     pub validate: bool,
+    /// Kernel tier for GEMM and convolution: portable, tiled or coopmat (default:
+    /// DSTYLE_KERNELS, else the fastest the device supports; coopmat is opt-in).
+    #[arg(long, global = true, value_name = "TIER")]
+    pub kernels: Option<dstyle_vk::engine::KernelTier>,
 }
 
 impl Global {
     /// The device options these flags select.
     pub fn device_options(&self) -> dstyle_vk::engine::DeviceOptions {
-        dstyle_vk::engine::DeviceOptions { selector: self.device.clone(), validation: self.validate.then_some(true), ..Default::default() }
+        dstyle_vk::engine::DeviceOptions {
+            selector: self.device.clone(),
+            validation: self.validate.then_some(true),
+            kernels: self.kernels,
+            ..Default::default()
+        }
     }
     /// Opens the device these options select.
     pub fn open_device(&self) -> anyhow::Result<dstyle_vk::engine::Device> {

@@ -444,7 +444,7 @@ pub fn run(g: &Global, a: &RunArgs) -> anyhow::Result<()> {
         "inputs": r.inputs,
         "model": match &r.model { Some(p) => p.display().to_string(), None => "random small SD1.5-layout model (demo)".into() },
         "config": config,
-        "device": {"name": dev.info().name, "driver": dev.info().driver},
+        "device": {"name": dev.info().name, "driver": dev.info().driver, "kernels": dev.kernel_tier().to_string()},
         "scene": {"gaussians": r.scene.len(), "sh_degree": r.scene.sh_degree, "cameras": r.cameras.len(), "render_size": [r.cameras[0].width, r.cameras[0].height]},
         "content_targets": {"mode": content_mode, "cache_bytes": content_cache_bytes},
         "memory": {"peak_device_bytes": mem.peak_bytes(), "persistent_bytes": mem.persistent_bytes, "arena_bytes": mem.arena_bytes, "transient_bytes": mem.transient_bytes},

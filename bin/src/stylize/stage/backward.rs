@@ -8,10 +8,10 @@ use crate::sd::unet::Tap;
 use crate::sd::Result;
 use crate::stylize::stages;
 use dstyle_engine::{DType, Graph, Tensor};
+use dstyle_kernels::autodiff::Grads;
 use dstyle_kernels::core;
 use dstyle_kernels::loss::AttentionLoss;
 use dstyle_kernels::splat::Splat;
-use dstyle_kernels::autodiff::Grads;
 
 /// Inputs of [`record_backward`].
 #[derive(Debug)]

@@ -3,12 +3,12 @@
 //! the t = 1 noise, and run the UNet (with geometry-guided self-attention when given),
 //! keeping every self-attention tap.
 use super::{Cond, Tapes};
-use dstyle_kernels::autodiff::Net;
 use crate::sd::unet::{Guidance, Tap};
 use crate::sd::{Result, Sd15};
 use crate::stylize::config::ALPHA_BAR_1;
 use crate::stylize::stages;
 use dstyle_engine::{DType, Tensor};
+use dstyle_kernels::autodiff::Net;
 use dstyle_kernels::nn::sample::{resize, resize_bilinear_backward, Resize};
 use dstyle_kernels::style::noise;
 

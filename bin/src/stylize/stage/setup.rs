@@ -4,13 +4,13 @@
 use super::Cond;
 use crate::sd::clip::empty_prompt_tokens;
 use crate::sd::images::Rgb;
-use dstyle_kernels::autodiff::Net;
 use crate::sd::{Result, Sd15};
 use crate::stylize::stages;
 use dstyle_engine::{DType, Graph, Tensor};
+use dstyle_kernels::autodiff::Net;
+use dstyle_kernels::autodiff::Tape;
 use dstyle_kernels::core;
 use dstyle_kernels::nn::sample::{resize, Resize};
-use dstyle_kernels::autodiff::Tape;
 
 /// Records the text encoder on the empty prompt and uploads t = 1. `keep`: the text
 /// embedding is a persistent tensor (used by later graphs), else a transient of `g`.

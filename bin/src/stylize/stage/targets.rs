@@ -3,17 +3,17 @@
 //! V_s of the rendered queries on the style's keys, and the loss mask of each layer.
 use super::setup::StyleKv;
 use super::Cond;
-use dstyle_kernels::autodiff::Net;
 use crate::sd::unet::Tap;
 use crate::sd::{Result, Sd15};
 use crate::stylize::stages;
 use dstyle_engine::{DType, EngineError, Graph, Tensor};
 use dstyle_kernels::attention::Attention;
+use dstyle_kernels::autodiff::Net;
+use dstyle_kernels::autodiff::Tape;
 use dstyle_kernels::core;
 use dstyle_kernels::gga::Correspondences;
 use dstyle_kernels::splat::{Splat, SplatConfig, SplatScene};
 use dstyle_kernels::style::{gather_rows, schedule_views};
-use dstyle_kernels::autodiff::Tape;
 
 /// Where content images come from.
 pub enum ContentSource {
