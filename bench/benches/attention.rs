@@ -3,7 +3,7 @@
 //! `scaled_dot_product_attention` on the CPU (forward, and its backward via autograd) for
 //! the same shapes in the same run.
 //!
-//! Then the fused geometry-guided attention (SPEC.md §5, [`GgaAttention`]) next to its
+//! Then the fused geometry-guided attention (docs/method.md §5, [`Keys::Guided`]) next to its
 //! materialised equivalent, both forward and backward in the same run (see [`gga`]).
 //!
 //! `cargo bench -p dstyle-bench --bench attention` (DSTYLE_PYTHON picks the interpreter)
@@ -12,8 +12,7 @@
 //! 32² and 64² tokens, head dims 40 and 80, 1 head).
 use dstyle_bench::{device, peer, peer_value};
 use dstyle_engine::{DType, Device, Exec, Graph, Tensor};
-use dstyle_kernels::attention::{Attention, AttentionGrads};
-use dstyle_kernels::attention_gga::GgaAttention;
+use dstyle_kernels::attention::{Attention, AttentionGrads, AttentionIo, Keys};
 use dstyle_kernels::core::{copy_strided, fill, Strided4};
 use dstyle_kernels::nn::sample::{grid_sample, grid_sample_backward};
 
@@ -55,9 +54,10 @@ fn plain(dev: &Device, args: &[usize]) {
         for (x, val) in [(&q, 0.5), (&k, 0.25), (&v, 1.0), (&dout, 0.125)] {
             fill(&mut g, &format!("fill.{}", x.name()), x, val).unwrap();
         }
-        a.forward(&mut g, "attn.fwd", &q, &k, &v, None, &o, &lse).unwrap();
+        let io = AttentionIo { q: &q, k: &k, v: &v, keys: Keys::Plain { bias: None }, o: &o, lse: &lse };
+        a.forward(&mut g, "attn.fwd", &io).unwrap();
         let grads = AttentionGrads { dout: &dout, delta: &delta, dq: &dq, dk: &dk, dv: &dv };
-        a.backward(&mut g, "attn.bwd", &q, &k, &v, None, &o, &lse, grads).unwrap();
+        a.backward(&mut g, "attn.bwd", &io, grads).unwrap();
         let exec = g.build().unwrap();
         exec.run().unwrap(); // warm-up: pipeline JIT
                              // The slower of 2 replays (per-node device times), after a warm-up replay: each
@@ -183,16 +183,16 @@ fn gga(dev: &Device, shapes: &[[usize; 4]]) {
         "N×h×res²×d", "path", "forward", "backward", "peak MiB", "work MiB", "fwd ×", "bwd ×", "peak ×", "vis keys"
     );
     for &[n, res, d, h] in shapes {
-        let a = GgaAttention::new(n, h, res, d);
-        let nq = a.nq();
+        let a = Attention::guided(n, h, res, d);
+        let nq = a.nq;
         let (grid_h, vis_h, bias_h) = gga_geometry(n, res);
         let reps = if nq >= 4096 { 1 } else { 3 };
         let t = |nm: &str, s: &[usize]| Tensor::new(dev, nm, s, DType::F32).unwrap();
         let qs = a.qshape();
         let (q, k, v, dout) = (t("q", &qs), t("k", &qs), t("v", &qs), t("dout", &qs));
         let (o, dq, dk, dv) = (t("o", &qs), t("dq", &qs), t("dk", &qs), t("dv", &qs));
-        let grid = t("grid", &a.grid_shape());
-        let vis = t("vis", &a.visible_shape());
+        let grid = t("grid", &[n, n, res, res, 2]);
+        let vis = t("vis", &[n, n, res, res]);
         grid.upload_f32(dev, &grid_h).unwrap();
         vis.upload_f32(dev, &vis_h).unwrap();
         // Random inputs (uploaded once), so that the two paths' outputs can be compared.
@@ -214,9 +214,10 @@ fn gga(dev: &Device, shapes: &[[usize; 4]]) {
         // Fused.
         let mut g = Graph::new(dev, "bench.gga.fused");
         let (lse, delta) = (tr("lse", &a.row_shape()), tr("delta", &a.row_shape()));
-        a.forward(&mut g, "fused.fwd", &q, &k, &v, &grid, &vis, &o, &lse).unwrap();
+        let io = AttentionIo { q: &q, k: &k, v: &v, keys: Keys::Guided { grid: &grid, visible: &vis }, o: &o, lse: &lse };
+        a.forward(&mut g, "fused.fwd", &io).unwrap();
         let grads = AttentionGrads { dout: &dout, delta: &delta, dq: &dq, dk: &dk, dv: &dv };
-        a.backward(&mut g, "fused.bwd", &q, &k, &v, &grid, &vis, &o, &lse, grads).unwrap();
+        a.backward(&mut g, "fused.bwd", &io, grads).unwrap();
         let fused = time_gga(&g.build().unwrap(), reps, "fused.fwd", "fused.bwd");
         let fused_out = outs();
 
@@ -264,10 +265,11 @@ fn gga(dev: &Device, shapes: &[[usize; 4]]) {
                 copy_strided(&mut g, &format!("mat.fwd.{nm}.keys.{b}"), &warped, xp, &to_keys(b)).unwrap();
             }
         }
-        pa.forward(&mut g, "mat.fwd.attention", &q, &kp, &vp, Some(&bias), &o, &lse).unwrap();
+        let io = AttentionIo { q: &q, k: &kp, v: &vp, keys: Keys::Plain { bias: Some(&bias) }, o: &o, lse: &lse };
+        pa.forward(&mut g, "mat.fwd.attention", &io).unwrap();
         let (dkp, dvp) = (tr("dkp", &[n, h, nk, d]), tr("dvp", &[n, h, nk, d]));
         let grads = AttentionGrads { dout: &dout, delta: &delta, dq: &dq, dk: &dkp, dv: &dvp };
-        pa.backward(&mut g, "mat.bwd.attention", &q, &kp, &vp, Some(&bias), &o, &lse, grads).unwrap();
+        pa.backward(&mut g, "mat.bwd.attention", &io, grads).unwrap();
         for (dxp, dx, nm) in [(&dkp, &dk, "dk"), (&dvp, &dv, "dv")] {
             let warped = tr(&format!("{nm}.warped"), &[n, n, hd, nq]);
             let cf = tr(&format!("{nm}.cf"), &[n, h, d, nq]);

@@ -3,36 +3,40 @@
 //
 // ## Why this is an include
 // Plain attention reads K and V rows from (batch, heads, keys, head_dim) tensors. The
-// geometry-guided attention of SPEC.md §5 (issue 6) uses the same kernels, but its key
-// j of reference view b is the key of source view v = j / tokens at the bilinear sample
-// g_{b←v}(p), p = j % tokens, with bias −∞ where v_{b←v}(p) = 0; its dK/dV are scattered
-// back into every source view through the same bilinear weights (float atomics, because
-// several keys and several reference views touch one source texel). Nothing of that
+// geometry-guided attention of docs/method.md §5 uses the same kernels, but its key j of
+// reference view b is the key of source view src = j / tokens bilinearly sampled at
+// grid[b][src][j % tokens], masked where that view does not see the token; its dK/dV are
+// scattered back into every source view through the same bilinear weights. Nothing of that
 // needs to change in the kernels: they only ever
 //   1. resolve a key once        AttnKey key = attn_key(b, h, j);
 //   2. read its elements         attn_k(key, d), attn_v(key, d)   (d < HEAD_DIM)
 //   3. read its bias             key.masked / key.bias
 //   4. hand back its gradient    attn_store_dk(key, d, g), attn_store_dv(key, d, g)
-// and every K/V-side binding and push-constant field is declared here. A GGA variant is
-// a second include (attention_kv_gga.glsl) selected by `#ifdef ATTN_KV_GGA` below, i.e.
-// a `// @variant gga: ATTN_KV_GGA` line in each kernel's header, with its own AttnKey
-// (four source rows and bilinear weights instead of one row), its own bindings (source
-// K/V of all views, grids, visibility) and its own push fields.
+// The guided key side is a second include (attention_kv_guided.glsl) selected by
+// `#ifdef ATTN_KEYS_GUIDED`, i.e. a `// @variant guided: ATTN_KEYS_GUIDED` line in each
+// kernel's header, with its own AttnKey (four source rows and bilinear weights instead of
+// one row), its own bindings and its own push-constant tail.
+//
+// ## Push constants and bindings
+// Every kernel's push block `p` is the common header declared here (sizes, scale, causal
+// flag: `AttnPushHeader` in kernels/src/attention/mod.rs) followed by the key side's tail.
+// No field and no binding changes meaning between variants: each binding name and number
+// belongs to one tensor, and a binding a variant does not use is absent from it (the op
+// binds by name). Numbers: kernel side 0..15; K and V 16 and 17 in both variants; plain
+// bias, dK, dV 18..20; guided grid, visibility and dK/dV accumulators 21..24.
 //
 // ## Tiles
 // The kernels hold keys in registers as subgroup-wide tiles: lane c of a subgroup holds
-// key `key0 + c` of the tile (attn_load_k_tile / attn_load_v_tile below), and every lane
+// key `key0 + c` of the tile (attn_load_k_row / attn_load_v_row below), and every lane
 // gets element (c, d) by subgroupBroadcast. Each lane resolves only its own key, so the
-// bilinear sampling of GGA is done once per key and element, vectorised over the lanes,
-// and never materialised in memory.
+// bilinear sampling of the guided keys is done once per key and element, vectorised over
+// the lanes, and never materialised in memory.
 //
 // ## Contract with the including kernel
-// Before including: `STORE_T` (common.glsl), `HEAD_DIM` (spec constant), and
-// `ATTN_PUSH_FIELDS`, the kernel's own push-constant fields; this file declares the
-// push-constant block `p` as ATTN_PUSH_FIELDS followed by the K/V fields.
-// Define ATTN_KV_GRAD to get the dK/dV bindings (the key-side backward kernel).
+// Before including: `STORE_T` (common.glsl) and `HEAD_DIM` (spec constant). Define
+// ATTN_KV_GRAD to get the dK/dV bindings (the key-side backward kernel).
 //
-// ## Layout (plain variant)
+// ## Layout (plain keys)
 // K, V, dK, dV: (batch, heads, keys, head_dim), contiguous. Bias: f32, element
 // b·bias_batch_stride + j (stride 0 broadcasts one row over the batch); a bias ≤ −1e30
 // (−∞ included) masks the key; −1e4 is an ordinary large negative logit.
@@ -45,21 +49,32 @@ const float ATTN_NEG = -1.0e30;
 // Anything at or below this is "no key seen yet" / "masked".
 const float ATTN_NEG_HALF = -5.0e29;
 
-#ifdef ATTN_KV_GGA
-#include "attention_kv_gga.glsl"
+// The common push-constant header (kernels/src/attention/mod.rs: AttnPushHeader).
+// causal: key j visible to query i iff j ≤ i (top-left aligned, as PyTorch). Masking
+// options are push constants, not specialization constants: one pipeline per head_dim
+// and dtype (llvmpipe JIT-compiles each pipeline for seconds).
+#define ATTN_PUSH_HEADER \
+    uint heads;  /* heads per batch */ \
+    uint nq;     /* queries per (batch, head) */ \
+    uint nk;     /* keys per (batch, head) */ \
+    float scale; /* logit scale */ \
+    uint causal; /* 1: key j hidden from query i when j > i */
+#define CAUSAL (p.causal != 0u)
+
+#ifdef ATTN_KEYS_GUIDED
+#include "attention_kv_guided.glsl"
 #else
 
 layout(push_constant) uniform Push {
-    ATTN_PUSH_FIELDS
-    uint nk;                // keys per (batch, head)
+    ATTN_PUSH_HEADER
     uint bias_batch_stride; // elements between the bias rows of consecutive batches
-    uint has_bias;          // 0: no bias tensor (the binding is not read)
+    uint has_bias;          // 0: no bias tensor (the binding is bound to a stand-in, never read)
 } p;
 #define HAS_BIAS (p.has_bias != 0u)
 
 layout(binding = 16) readonly buffer K { STORE_T v[]; } k;
 layout(binding = 17) readonly buffer V { STORE_T v[]; } v;
-// Bound to any buffer when has_bias is 0 (never read then).
+// Bound to a stand-in buffer when has_bias is 0 (never read then).
 layout(binding = 18) readonly buffer Bias { float v[]; } bias;
 #ifdef ATTN_KV_GRAD
 layout(binding = 19) buffer DK { STORE_T v[]; } dk;
@@ -92,27 +107,20 @@ float attn_v(AttnKey key, uint d) { return float(v.v[key.row + d]); }
 
 #ifdef ATTN_KV_GRAD
 // The complete gradient of this key's element (each key is owned by one lane of the
-// key-side backward kernel, so a plain store suffices here; GGA accumulates atomically).
+// key-side backward kernel, so a plain store suffices here; the guided side accumulates atomically).
 void attn_store_dk(AttnKey key, uint d, float g) { if (key.in_range) dk.v[key.row + d] = TO_STORE(g); }
 void attn_store_dv(AttnKey key, uint d, float g) { if (key.in_range) dv.v[key.row + d] = TO_STORE(g); }
 #endif
 
-#endif // ATTN_KV_GGA
+#endif // ATTN_KEYS_GUIDED
 
-// Loads this lane's key of the tile key0 .. key0+SG−1 (key key0 + lane): its row in
-// `kt`, its value row in `vt`. Out-of-range keys read as zero rows and are masked. The
+// Loads this lane's resolved key of a tile (key key0 + lane): its key row into `kt`, its
+// value row into `vt`. Out-of-range keys are masked and their values never count. The
 // kernels then read element (c, d) of the tile with subgroupBroadcast(kt[d], c).
-AttnKey attn_load_k_tile(uint b, uint h, uint heads, uint key0, uint lane, out float kt[HEAD_DIM]) {
-    AttnKey key = attn_key(b, h, heads, key0 + lane);
-    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) kt[d] = attn_k(key, d);
-    return key;
-}
-// The same for a key already resolved (the kernels resolve first, to skip tiles whose
-// every key is masked before loading anything).
 void attn_load_k_row(AttnKey key, out float kt[HEAD_DIM]) {
     [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) kt[d] = attn_k(key, d);
 }
-void attn_load_v_tile(AttnKey key, out float vt[HEAD_DIM]) {
+void attn_load_v_row(AttnKey key, out float vt[HEAD_DIM]) {
     [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) vt[d] = attn_v(key, d);
 }
 

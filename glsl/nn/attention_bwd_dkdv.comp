@@ -3,11 +3,11 @@
 // P_ij = exp(S_ij − lse_i) over query tiles from Q, K and the saved logsumexp, and
 //   dV_j = Σ_i P_ij dO_i,   dS_ij = P_ij (dO_i·V_j − D_i),   dK_j = scale · Σ_i dS_ij Q_i.
 // One key per lane (resolved once through attention_kv.glsl, which also takes the finished
-// gradient: a plain store here, a bilinear atomic scatter in the GGA variant); queries
+// gradient: a plain store here, a bilinear atomic scatter in the guided variant); queries
 // come in subgroup tiles, lane c holding query c, read by broadcast. Queries with
 // lse = −∞ (every key masked) contribute nothing.
 // @variant f16: STORAGE_F16
-// @variant gga: ATTN_KV_GGA
+// @variant guided: ATTN_KEYS_GUIDED
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_KHR_shader_subgroup_vote : require
@@ -19,13 +19,8 @@ layout(constant_id = 1) const uint NSUB = 4;
 layout(constant_id = 2) const uint HEAD_DIM = 40;
 layout(local_size_x_id = 5) in;
 
-// causal: key j visible to query i iff j ≤ i (top-left aligned, as PyTorch). Masking
-// options are push constants, not specialization constants: one pipeline per head_dim
-// and dtype (llvmpipe JIT-compiles each unrolled pipeline for seconds).
-#define ATTN_PUSH_FIELDS uint heads; uint nq; float scale; uint causal;
 #define ATTN_KV_GRAD
-#include "attention_kv.glsl"
-#define CAUSAL (p.causal != 0u)
+#include "attention_kv.glsl" // push block p, K/V side, CAUSAL
 
 layout(binding = 0) readonly buffer Q { STORE_T v[]; } q;
 layout(binding = 1) readonly buffer DOut { STORE_T v[]; } dout;

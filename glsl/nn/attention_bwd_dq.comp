@@ -5,11 +5,11 @@
 // Nothing of size queries × keys is stored. Same work split and tiles as
 // attention_fwd.comp (TQ queries per lane, keys in subgroup tiles from attention_kv.glsl,
 // tiles whose every key is masked skipped). Rows with lse = −∞ (every key masked) get
-// dQ = 0. TQ > 1 makes each K/V element load and broadcast feed TQ queries: the gga
+// dQ = 0. TQ > 1 makes each K/V element load and broadcast feed TQ queries: the guided
 // variant uses it (each of its key elements is a 4-tap bilinear gather, 3× slower than
 // the forward at TQ = 1 on llvmpipe); the plain path keeps the default 1.
 // @variant f16: STORAGE_F16
-// @variant gga: ATTN_KV_GGA
+// @variant guided: ATTN_KEYS_GUIDED
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_KHR_shader_subgroup_vote : require
@@ -22,12 +22,7 @@ layout(constant_id = 2) const uint HEAD_DIM = 40;
 layout(local_size_x_id = 5) in;
 layout(constant_id = 6) const uint TQ = 1;        // queries per lane
 
-// causal: key j visible to query i iff j ≤ i (top-left aligned, as PyTorch). Masking
-// options are push constants, not specialization constants: one pipeline per head_dim
-// and dtype (llvmpipe JIT-compiles each unrolled pipeline for seconds).
-#define ATTN_PUSH_FIELDS uint heads; uint nq; float scale; uint causal;
-#include "attention_kv.glsl"
-#define CAUSAL (p.causal != 0u)
+#include "attention_kv.glsl" // push block p, K/V side, CAUSAL
 
 layout(binding = 0) readonly buffer Q { STORE_T v[]; } q;
 layout(binding = 1) readonly buffer DOut { STORE_T v[]; } dout;
@@ -71,7 +66,7 @@ void main() {
         float kt[HEAD_DIM];
         float vt[HEAD_DIM];
         attn_load_k_row(key, kt);
-        attn_load_v_tile(key, vt);
+        attn_load_v_row(key, vt);
         float kbias = key.masked ? ATTN_NEG : key.bias;
         [[unroll]] for (uint c = 0u; c < SG; ++c) {
             float s[TQ];

@@ -24,7 +24,7 @@
 // so TQ shrinks at larger head dims (kernels/src/attention.rs). Next: the same for the
 // backward kernels, then a shared-memory / cooperative-matrix variant for real GPUs.
 // @variant f16: STORAGE_F16
-// @variant gga: ATTN_KV_GGA
+// @variant guided: ATTN_KEYS_GUIDED
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_KHR_shader_subgroup_vote : require
@@ -37,12 +37,7 @@ layout(constant_id = 2) const uint HEAD_DIM = 40;
 layout(local_size_x_id = 5) in;                   // = SG * NSUB
 layout(constant_id = 6) const uint TQ = 1;        // queries per lane: one broadcast feeds TQ FMAs
 
-// causal: key j visible to query i iff j ≤ i (top-left aligned, as PyTorch). Masking
-// options are push constants, not specialization constants: one pipeline per head_dim
-// and dtype (llvmpipe JIT-compiles each unrolled pipeline for seconds).
-#define ATTN_PUSH_FIELDS uint heads; uint nq; float scale; uint causal;
-#include "attention_kv.glsl"
-#define CAUSAL (p.causal != 0u)
+#include "attention_kv.glsl" // push block p, K/V side, CAUSAL
 
 layout(binding = 0) readonly buffer Q { STORE_T v[]; } q;
 layout(binding = 1) buffer O { STORE_T v[]; } o;
@@ -76,14 +71,14 @@ void main() {
     // Subgroup-uniform bound: causal tiles entirely right of the last query are skipped.
     uint kend = CAUSAL ? min(p.nk, q_first + SG * TQ) : p.nk;
     for (uint key0 = 0u; key0 < kend; key0 += SG) {
-        // A tile whose every key is masked changes nothing (exact skip; GGA: keys of
+        // A tile whose every key is masked changes nothing (exact skip; guided: keys of
         // views that do not see this region).
         AttnKey key = attn_key(b, h, p.heads, key0 + lane);
         if (subgroupAll(key.masked)) continue;
         float kt[HEAD_DIM];
         float vt[HEAD_DIM];
         attn_load_k_row(key, kt);
-        attn_load_v_tile(key, vt);
+        attn_load_v_row(key, vt);
         float kbias = key.masked ? ATTN_NEG : key.bias;
         float bcs[SG];
         float s[TQ][SG];

@@ -6,7 +6,6 @@
 //! dispatches. Push constants are `#[repr(C)]` structs whose size the engine checks
 //! against the shader's reflected block.
 pub mod attention;
-pub mod attention_gga;
 pub mod core;
 pub mod embed;
 pub mod gemm;

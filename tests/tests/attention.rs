@@ -5,9 +5,11 @@
 //! shapes that are not multiples of the tiles, masks and causal mode.
 // The references index rows and head_dim elements explicitly, as the formulas do.
 #![allow(clippy::needless_range_loop)]
+mod attention_common;
+use attention_common::{bare, check_gpu_finite_differences, check_lse, forward_error, run_gpu, GpuOut, HostIo, HostKeys};
 use dstyle_engine::{DType, Graph};
-use dstyle_kernels::attention::{Attention, AttentionGrads};
-use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, input, round_f16, Guarded, Rng};
+use dstyle_kernels::attention::{Attention, AttentionIo, Keys};
+use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, round_f16, Rng};
 
 // ---------------------------------------------------------------- CPU reference (f64)
 
@@ -133,49 +135,14 @@ impl Inputs {
         let f = |x: &Vec<f32>| if dtype == DType::F16 { round_f16(x) } else { x.clone() };
         Inputs { q: f(&self.q), k: f(&self.k), v: f(&self.v), dout: f(&self.dout), bias: self.bias.clone() }
     }
-}
-
-struct GpuOut {
-    o: Vec<f32>,
-    lse: Vec<f32>,
-    dq: Vec<f32>,
-    dk: Vec<f32>,
-    dv: Vec<f32>,
-}
-
-/// Forward and backward in one graph; every output is guarded and poisoned.
-fn run_gpu(a: &Attention, dtype: DType, x: &Inputs, name: &str) -> GpuOut {
-    let dev = device();
-    let qs = [a.batch, a.heads, a.nq, a.head_dim];
-    let ks = [a.batch, a.heads, a.nk, a.head_dim];
-    let q = input(&format!("{name}.q"), &qs, dtype, &x.q);
-    let k = input(&format!("{name}.k"), &ks, dtype, &x.k);
-    let v = input(&format!("{name}.v"), &ks, dtype, &x.v);
-    let dout = input(&format!("{name}.dout"), &qs, dtype, &x.dout);
-    let bias = x.bias.as_ref().map(|b| input(&format!("{name}.bias"), &[a.batch, a.nk], DType::F32, b));
-    let o = Guarded::new(&format!("{name}.o"), &qs, dtype);
-    let lse = Guarded::new(&format!("{name}.lse"), &a.row_shape(), DType::F32);
-    let delta = Guarded::new(&format!("{name}.delta"), &a.row_shape(), DType::F32);
-    let dq = Guarded::new(&format!("{name}.dq"), &qs, dtype);
-    let dk = Guarded::new(&format!("{name}.dk"), &ks, dtype);
-    let dv = Guarded::new(&format!("{name}.dv"), &ks, dtype);
-    let mut g = Graph::new(dev, name);
-    a.forward(&mut g, &format!("{name}.fwd"), &q, &k, &v, bias.as_ref(), &o.t, &lse.t).unwrap();
-    let grads = AttentionGrads { dout: &dout, delta: &delta.t, dq: &dq.t, dk: &dk.t, dv: &dv.t };
-    a.backward(&mut g, &format!("{name}.bwd"), &q, &k, &v, bias.as_ref(), &o.t, &lse.t, grads).unwrap();
-    g.build().unwrap().run().unwrap();
-    delta.check_guards();
-    GpuOut { o: o.get(), lse: lse.get(), dq: dq.get(), dk: dk.get(), dv: dv.get() }
-}
-
-fn check_lse(case: &str, got: &[f32], want: &[f64]) {
-    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
-        if w == f64::NEG_INFINITY {
-            assert_eq!(g, f32::NEG_INFINITY, "{case}: lse[{i}] of a fully masked row");
-        } else {
-            assert!((g as f64 - w).abs() <= 1e-4 * w.abs().max(1.0), "{case}: lse[{i}] = {g}, want {w}");
-        }
+    fn io(&self) -> HostIo<'_> {
+        HostIo { q: &self.q, k: &self.k, v: &self.v, dout: &self.dout, keys: HostKeys::Plain(self.bias.as_deref()) }
     }
+}
+
+/// Forward and backward in one graph, every output guarded and poisoned.
+fn run(a: &Attention, dtype: DType, x: &Inputs, name: &str) -> GpuOut {
+    run_gpu(a, dtype, &x.io(), name)
 }
 
 /// NMSE tolerances. f32: the GPU sums in f32 in another order (online softmax, fma), so
@@ -194,7 +161,7 @@ fn check_case(a: Attention, dtype: DType, with_bias: bool, seed: u64) {
     let case = format!("{a:?} {dtype:?} bias={with_bias}");
     let raw = Inputs::random(&a, seed, with_bias);
     let x = raw.rounded(dtype);
-    let got = run_gpu(&a, dtype, &raw, &format!("attn.case{seed}"));
+    let got = run(&a, dtype, &raw, &format!("attn.case{seed}"));
     let want = ref_forward(&a, &x.q, &x.k, &x.v, x.bias.as_deref());
     assert_nmse(&format!("{case}: O"), &got.o, &want.o, tol(dtype));
     check_lse(&case, &got.lse, &want.lse);
@@ -247,7 +214,7 @@ fn causal_attention_with_77_tokens() {
 fn attention_with_one_key() {
     let a = Attention::new(2, 2, 19, 1, 8);
     let x = Inputs::random(&a, 31, false);
-    let got = run_gpu(&a, DType::F32, &x, "attn.onekey");
+    let got = run(&a, DType::F32, &x, "attn.onekey");
     for bh in 0..4 {
         for i in 0..19 {
             for e in 0..8 {
@@ -275,7 +242,7 @@ fn masked_key_blocks_and_fully_masked_rows() {
         bias[40 + j] = if j % 3 == 0 { -1e4 } else { f32::NEG_INFINITY }; // batch 1
         bias[80 + j] = f32::NEG_INFINITY; // batch 2: every key masked
     }
-    let got = run_gpu(&a, DType::F32, &x, "attn.masked");
+    let got = run(&a, DType::F32, &x, "attn.masked");
     let want = ref_forward(&a, &x.q, &x.k, &x.v, x.bias.as_deref());
     check_lse("masked", &got.lse, &want.lse);
     let [dq, dk, dv] = ref_backward(&a, &x.q, &x.k, &x.v, x.bias.as_deref(), &x.dout);
@@ -356,7 +323,7 @@ fn matches_pytorch_golden_values() {
         let a = Attention::new(qs[0], qs[1], qs[2], ks[2], qs[3]).causal(causal == "1");
         let bias = st.tensor(&format!("{name}.bias")).is_ok().then(|| get(&format!("{name}.bias")).1);
         let x = Inputs { q, k, v: get(&format!("{name}.v")).1, dout: get(&format!("{name}.dout")).1, bias };
-        let got = run_gpu(&a, DType::F32, &x, &format!("attn.golden.{name}"));
+        let got = run(&a, DType::F32, &x, &format!("attn.golden.{name}"));
         let want = |key: &str| get(&format!("{name}.{key}")).1.iter().map(|&v| v as f64).collect::<Vec<f64>>();
         // The golden values are f64 results rounded to f32 (relative 6e-8): the f32
         // tolerance applies, except for the case with −1e4 logits (see the masked test).
@@ -372,52 +339,13 @@ fn matches_pytorch_golden_values() {
     assert_no_validation_errors();
 }
 
-/// The GPU backward agrees with central differences of the GPU forward (L = Σ O ∘ dO)
-/// for sampled elements of Q, K and V, with a bias and in causal mode. h = 1e-2 on
-/// N(0, 1) inputs: the truncation error (h²/6 · L‴ ≈ 1e-4) and the f32 rounding of L
-/// (≈ 1e-6 / 2h ≈ 5e-5) both stay well under the 2e-3 + 1% tolerance, while a wrong
-/// factor such as a missing 1/√d is off by tens of percent.
+/// The GPU backward agrees with central differences of the GPU forward (L = Σ O ∘ dO,
+/// attention_common), with a bias and in causal mode.
 #[test]
 fn gpu_backward_matches_finite_differences_of_the_gpu_forward() {
-    let dev = device();
     for (a, with_bias) in [(Attention::new(1, 2, 11, 13, 8), true), (Attention::new(1, 1, 10, 10, 8).causal(true), false)] {
         let x = Inputs::random(&a, 61, with_bias);
-        let grads = run_gpu(&a, DType::F32, &x, "attn.fd.grads");
-        let qs = [a.batch, a.heads, a.nq, a.head_dim];
-        let ks = [a.batch, a.heads, a.nk, a.head_dim];
-        let q = input("attn.fd.q", &qs, DType::F32, &x.q);
-        let k = input("attn.fd.k", &ks, DType::F32, &x.k);
-        let v = input("attn.fd.v", &ks, DType::F32, &x.v);
-        let bias = x.bias.as_ref().map(|b| input("attn.fd.bias", &[a.batch, a.nk], DType::F32, b));
-        let o = Guarded::new("attn.fd.o", &qs, DType::F32);
-        let lse = Guarded::new("attn.fd.lse", &a.row_shape(), DType::F32);
-        let mut g = Graph::new(dev, "attn.fd");
-        a.forward(&mut g, "attn.fd.fwd", &q, &k, &v, bias.as_ref(), &o.t, &lse.t).unwrap();
-        let exec = g.build().unwrap();
-        let inputs = [(&q, &x.q), (&k, &x.k), (&v, &x.v)];
-        let loss = |ti: usize, e: usize, delta: f32| -> f64 {
-            let mut vals = inputs[ti].1.clone();
-            vals[e] += delta;
-            inputs[ti].0.upload_f32(dev, &vals).unwrap();
-            exec.run().unwrap();
-            inputs[ti].0.upload_f32(dev, inputs[ti].1).unwrap();
-            o.get().iter().zip(&x.dout).map(|(&o, &w)| o as f64 * w as f64).sum()
-        };
-        let analytic = [&grads.dq, &grads.dk, &grads.dv];
-        let mut rng = Rng::new(62);
-        let h = 1e-2f32;
-        for ti in 0..3 {
-            for _ in 0..6 {
-                let e = (rng.next_u64() % inputs[ti].1.len() as u64) as usize;
-                let fd = (loss(ti, e, h) - loss(ti, e, -h)) / (2.0 * h as f64);
-                let an = analytic[ti][e] as f64;
-                assert!(
-                    (fd - an).abs() <= 2e-3 + 1e-2 * an.abs(),
-                    "{a:?}: d{} [{e}]: finite difference {fd:.6} vs backward {an:.6}",
-                    ["Q", "K", "V"][ti]
-                );
-            }
-        }
+        check_gpu_finite_differences(&a, &x.io(), "attn.fd");
     }
     assert_no_validation_errors();
 }
@@ -432,7 +360,7 @@ fn gpu_backward_matches_finite_differences_of_the_gpu_forward() {
 fn long_sequences_4096_by_16384() {
     let a = Attention::new(1, 1, 4096, 16384, 40);
     let x = Inputs::random(&a, 71, true);
-    let got = run_gpu(&a, DType::F32, &x, "attn.long");
+    let got = run(&a, DType::F32, &x, "attn.long");
     let d = a.head_dim;
     let o_row = |p: &[f64]| -> Vec<f64> {
         let mut o = vec![0.0; d];
@@ -515,30 +443,36 @@ fn long_sequences_4096_by_16384() {
 /// Shape and dtype errors name the tensor and both shapes; nothing is recorded.
 #[test]
 fn wrong_shapes_and_dtypes_are_errors_naming_the_tensor() {
-    let dev = device();
     let a = Attention::new(1, 2, 9, 7, 8);
-    let t = |n: &str, s: &[usize], dt| dstyle_engine::Tensor::new(dev, n, s, dt).unwrap();
+    let t = bare;
     let q = t("err.q", &[1, 2, 9, 8], DType::F32);
     let k = t("err.k", &[1, 2, 7, 8], DType::F32);
     let v_bad = t("err.v", &[1, 2, 8, 8], DType::F32);
     let v = t("err.v", &[1, 2, 7, 8], DType::F32);
     let o = t("err.o", &[1, 2, 9, 8], DType::F32);
     let lse = t("err.lse", &[1, 2, 9], DType::F32);
-    let mut g = Graph::new(dev, "attn.errors");
-    let e = a.forward(&mut g, "n", &q, &k, &v_bad, None, &o, &lse).unwrap_err().to_string();
+    let plain = Keys::Plain { bias: None };
+    let io = AttentionIo { q: &q, k: &k, v: &v, keys: plain, o: &o, lse: &lse };
+    let mut g = Graph::new(device(), "attn.errors");
+    let e = forward_error(&a, &mut g, AttentionIo { v: &v_bad, ..io });
     assert!(e.contains("err.v") && e.contains("[1, 2, 7, 8]") && e.contains("[1, 2, 8, 8]"), "{e}");
     let bias16 = t("err.bias", &[1, 7], DType::F16);
-    let e = a.forward(&mut g, "n", &q, &k, &v, Some(&bias16), &o, &lse).unwrap_err().to_string();
+    let e = forward_error(&a, &mut g, AttentionIo { keys: Keys::Plain { bias: Some(&bias16) }, ..io });
     assert!(e.contains("err.bias") && e.contains("f32"), "{e}");
     let bias_bad = t("err.bias2", &[2, 7], DType::F32);
-    let e = a.forward(&mut g, "n", &q, &k, &v, Some(&bias_bad), &o, &lse).unwrap_err().to_string();
+    let e = forward_error(&a, &mut g, AttentionIo { keys: Keys::Plain { bias: Some(&bias_bad) }, ..io });
     assert!(e.contains("err.bias2") && e.contains("[2, 7]"), "{e}");
     let k16 = t("err.k16", &[1, 2, 7, 8], DType::F16);
-    let e = a.forward(&mut g, "n", &q, &k16, &v, None, &o, &lse).unwrap_err().to_string();
+    let e = forward_error(&a, &mut g, AttentionIo { k: &k16, ..io });
     assert!(e.contains("err.k16"), "{e}");
     let lse_bad = t("err.lse2", &[1, 2, 8], DType::F32);
-    let e = a.forward(&mut g, "n", &q, &k, &v, None, &o, &lse_bad).unwrap_err().to_string();
+    let e = forward_error(&a, &mut g, AttentionIo { lse: &lse_bad, ..io });
     assert!(e.contains("err.lse2"), "{e}");
+    // Geometry on a plain shape (nk ≠ batch·nq) is an error naming K.
+    let grid = t("err.grid", &[1, 1, 3, 3, 2], DType::F32);
+    let vis = t("err.vis", &[1, 1, 3, 3], DType::F32);
+    let e = forward_error(&a, &mut g, AttentionIo { keys: Keys::Guided { grid: &grid, visible: &vis }, ..io });
+    assert!(e.contains("err.k") && e.contains("nk = 7"), "{e}");
     assert!(g.is_empty(), "failed ops add no node");
     assert_no_validation_errors();
 }

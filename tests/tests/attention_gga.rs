@@ -1,14 +1,16 @@
-//! Geometry-guided flash attention (`dstyle_kernels::attention_gga`, SPEC.md §5), forward
+//! Geometry-guided flash attention (`dstyle_kernels::attention`, guided keys,
+//! docs/method.md §5), forward
 //! and backward, against an explicit materialised CPU reference written from the math in
 //! f64 (warped K'/V' built by bilinear sampling, masked softmax, the gradient of every
 //! warped key scattered back through the bilinear weights), against the plain flash
 //! attention where no other view is visible, and against finite differences.
 // The references index rows and head_dim elements explicitly, as the formulas do.
 #![allow(clippy::needless_range_loop)]
-use dstyle_engine::{DType, Graph, Tensor};
-use dstyle_kernels::attention::{Attention, AttentionGrads};
-use dstyle_kernels::attention_gga::GgaAttention;
-use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, input, Guarded, Rng};
+mod attention_common;
+use attention_common::{bare, check_gpu_finite_differences, check_lse, res_of, run_gpu, GpuOut, HostIo, HostKeys};
+use dstyle_engine::{DType, Graph};
+use dstyle_kernels::attention::{Attention, AttentionGrads, AttentionIo, Keys};
+use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, Rng};
 
 // ---------------------------------------------------------------- CPU reference (f64)
 
@@ -26,11 +28,11 @@ struct Inputs {
 
 /// The 4 bilinear taps (token of the source view, weight) of key (j, t) of view b, or
 /// `None` where it is masked. The own view is token t itself, always visible.
-fn taps(a: &GgaAttention, x: &Inputs, b: usize, j: usize, t: usize) -> Option<[(usize, f64); 4]> {
+fn taps(a: &Attention, x: &Inputs, b: usize, j: usize, t: usize) -> Option<[(usize, f64); 4]> {
     if j == b {
         return Some([(t, 1.0), (t, 0.0), (t, 0.0), (t, 0.0)]);
     }
-    let (n, res) = (a.views, a.res);
+    let (n, res) = (a.batch, res_of(a));
     let gi = (b * n + j) * res * res + t;
     if x.vis[gi] <= 0.5 {
         return None;
@@ -50,9 +52,9 @@ fn taps(a: &GgaAttention, x: &Inputs, b: usize, j: usize, t: usize) -> Option<[(
 }
 
 /// Row `tok` of view `view`, head `h` of a `[N, heads, nq, d]` tensor.
-fn row<'a>(a: &GgaAttention, t: &'a [f32], view: usize, h: usize, tok: usize) -> &'a [f32] {
+fn row<'a>(a: &Attention, t: &'a [f32], view: usize, h: usize, tok: usize) -> &'a [f32] {
     let d = a.head_dim;
-    &t[((view * a.heads + h) * a.nq() + tok) * d..][..d]
+    &t[((view * a.heads + h) * a.nq + tok) * d..][..d]
 }
 
 /// The materialised keys of view b, head h: K' and V' `[N·nq][d]` and the taps of each
@@ -63,10 +65,10 @@ struct Warped {
     taps: Vec<Option<[(usize, f64); 4]>>,
 }
 
-fn warp(a: &GgaAttention, x: &Inputs, b: usize, h: usize) -> Warped {
-    let (d, nq) = (a.head_dim, a.nq());
+fn warp(a: &Attention, x: &Inputs, b: usize, h: usize) -> Warped {
+    let (d, nq) = (a.head_dim, a.nq);
     let mut w = Warped { k: vec![], v: vec![], taps: vec![] };
-    for j in 0..a.views {
+    for j in 0..a.batch {
         for t in 0..nq {
             let tp = taps(a, x, b, j, t);
             let mut kr = vec![0.0; d];
@@ -86,11 +88,10 @@ fn warp(a: &GgaAttention, x: &Inputs, b: usize, h: usize) -> Warped {
 }
 
 /// Row i of P over the warped keys (0 where masked) and its logsumexp.
-fn probs(a: &GgaAttention, x: &Inputs, w: &Warped, b: usize, h: usize, i: usize) -> (Vec<f64>, f64) {
+fn probs(a: &Attention, x: &Inputs, w: &Warped, b: usize, h: usize, i: usize) -> (Vec<f64>, f64) {
     let qr = row(a, &x.q, b, h, i);
-    let s: Vec<Option<f64>> = (0..a.nk())
-        .map(|kj| w.taps[kj].map(|_| a.scale as f64 * qr.iter().zip(&w.k[kj]).map(|(&q, k)| q as f64 * k).sum::<f64>()))
-        .collect();
+    let s: Vec<Option<f64>> =
+        (0..a.nk).map(|kj| w.taps[kj].map(|_| a.scale as f64 * qr.iter().zip(&w.k[kj]).map(|(&q, k)| q as f64 * k).sum::<f64>())).collect();
     let m = s.iter().flatten().fold(f64::NEG_INFINITY, |m, &v| m.max(v));
     let l: f64 = s.iter().flatten().map(|v| (v - m).exp()).sum();
     let lse = m + l.ln();
@@ -106,16 +107,16 @@ struct Reference {
 }
 
 /// O, LSE and the gradients of L = Σ O ∘ dO, from the definitions.
-fn reference(a: &GgaAttention, x: &Inputs) -> Reference {
-    let (d, nq) = (a.head_dim, a.nq());
+fn reference(a: &Attention, x: &Inputs) -> Reference {
+    let (d, nq) = (a.head_dim, a.nq);
     let len = x.q.len();
     let mut r = Reference { o: vec![0.0; len], lse: vec![0.0; len / d], dq: vec![0.0; len], dk: vec![0.0; len], dv: vec![0.0; len] };
     let sc = a.scale as f64;
-    for b in 0..a.views {
+    for b in 0..a.batch {
         for h in 0..a.heads {
             let w = warp(a, x, b, h);
-            let mut dkw = vec![vec![0.0; d]; a.nk()];
-            let mut dvw = vec![vec![0.0; d]; a.nk()];
+            let mut dkw = vec![vec![0.0; d]; a.nk];
+            let mut dvw = vec![vec![0.0; d]; a.nk];
             for i in 0..nq {
                 let ri = (b * a.heads + h) * nq + i;
                 let (p, lse) = probs(a, x, &w, b, h, i);
@@ -124,7 +125,7 @@ fn reference(a: &GgaAttention, x: &Inputs) -> Reference {
                 let qr = row(a, &x.q, b, h, i);
                 let dp: Vec<f64> = w.v.iter().map(|vr| vr.iter().zip(dor).map(|(v, &g)| v * g as f64).sum()).collect();
                 let delta: f64 = p.iter().zip(&dp).map(|(p, dp)| p * dp).sum();
-                for kj in 0..a.nk() {
+                for kj in 0..a.nk {
                     if p[kj] == 0.0 {
                         continue;
                     }
@@ -138,7 +139,7 @@ fn reference(a: &GgaAttention, x: &Inputs) -> Reference {
                 }
             }
             // Scatter the warped keys' gradients into their source views' tokens.
-            for kj in 0..a.nk() {
+            for kj in 0..a.nk {
                 let j = kj / nq;
                 for &(tok, wt) in w.taps[kj].iter().flatten() {
                     let base = ((j * a.heads + h) * nq + tok) * d;
@@ -174,12 +175,12 @@ enum Geometry {
     Border,
 }
 
-fn inputs(a: &GgaAttention, geom: Geometry, seed: u64) -> Inputs {
+fn inputs(a: &Attention, geom: Geometry, seed: u64) -> Inputs {
     let mut r = Rng::new(seed);
-    let len = a.views * a.heads * a.nq() * a.head_dim;
+    let len = a.batch * a.heads * a.nq * a.head_dim;
     let mut n = |len: usize| (0..len).map(|_| r.normal()).collect::<Vec<f32>>();
     let (q, k, v, dout) = (n(len), n(len), n(len), n(len));
-    let (nv, nq) = (a.views, a.nq());
+    let (nv, nq) = (a.batch, a.nq);
     let mut grid = vec![0.0f32; nv * nv * nq * 2];
     let mut vis = vec![0.0f32; nv * nv * nq];
     for b in 0..nv {
@@ -187,14 +188,14 @@ fn inputs(a: &GgaAttention, geom: Geometry, seed: u64) -> Inputs {
             for t in 0..nq {
                 let gi = (b * nv + j) * nq + t;
                 let (g, seen) = if b == j {
-                    (identity(a.res, t), true)
+                    (identity(res_of(a), t), true)
                 } else {
                     match geom {
                         Geometry::Disjoint => ([f32::NAN, f32::NAN], false),
                         Geometry::AllVisible => ([r.uniform(-1.0, 1.0), r.uniform(-1.0, 1.0)], true),
                         Geometry::Partial => {
                             let g = [r.uniform(-1.0, 1.0), r.uniform(-1.0, 1.0)];
-                            (g, t >= a.res && r.uniform(0.0, 1.0) < 0.6)
+                            (g, t >= res_of(a) && r.uniform(0.0, 1.0) < 0.6)
                         }
                         Geometry::Border => {
                             let mut edge = || match r.next_u64() % 4 {
@@ -224,68 +225,24 @@ fn inputs(a: &GgaAttention, geom: Geometry, seed: u64) -> Inputs {
 
 // ---------------------------------------------------------------- GPU runs
 
-struct GpuOut {
-    o: Vec<f32>,
-    lse: Vec<f32>,
-    dq: Vec<f32>,
-    dk: Vec<f32>,
-    dv: Vec<f32>,
+impl Inputs {
+    fn io(&self) -> HostIo<'_> {
+        HostIo { q: &self.q, k: &self.k, v: &self.v, dout: &self.dout, keys: HostKeys::Guided { grid: &self.grid, vis: &self.vis } }
+    }
 }
 
-/// GGA forward and backward in one graph; every output is guarded and poisoned (dK and
-/// dV too: the op must zero them itself).
-fn run_gga(a: &GgaAttention, x: &Inputs, name: &str) -> GpuOut {
-    let dev = device();
-    let qs = a.qshape();
-    let f = DType::F32;
-    let q = input(&format!("{name}.q"), &qs, f, &x.q);
-    let k = input(&format!("{name}.k"), &qs, f, &x.k);
-    let v = input(&format!("{name}.v"), &qs, f, &x.v);
-    let dout = input(&format!("{name}.dout"), &qs, f, &x.dout);
-    let grid = input(&format!("{name}.grid"), &a.grid_shape(), f, &x.grid);
-    let vis = input(&format!("{name}.vis"), &a.visible_shape(), f, &x.vis);
-    let o = Guarded::new(&format!("{name}.o"), &qs, f);
-    let lse = Guarded::new(&format!("{name}.lse"), &a.row_shape(), f);
-    let delta = Guarded::new(&format!("{name}.delta"), &a.row_shape(), f);
-    let dq = Guarded::new(&format!("{name}.dq"), &qs, f);
-    let dk = Guarded::new(&format!("{name}.dk"), &qs, f);
-    let dv = Guarded::new(&format!("{name}.dv"), &qs, f);
-    let mut g = Graph::new(dev, name);
-    a.forward(&mut g, &format!("{name}.fwd"), &q, &k, &v, &grid, &vis, &o.t, &lse.t).unwrap();
-    let grads = AttentionGrads { dout: &dout, delta: &delta.t, dq: &dq.t, dk: &dk.t, dv: &dv.t };
-    a.backward(&mut g, &format!("{name}.bwd"), &q, &k, &v, &grid, &vis, &o.t, &lse.t, grads).unwrap();
-    g.build().unwrap().run().unwrap();
-    delta.check_guards();
-    GpuOut { o: o.get(), lse: lse.get(), dq: dq.get(), dk: dk.get(), dv: dv.get() }
+/// Guided forward and backward in one graph, every output guarded and poisoned (dK and
+/// dV too: the op must zero its accumulators itself).
+fn run_gga(a: &Attention, x: &Inputs, name: &str) -> GpuOut {
+    run_gpu(a, DType::F32, &x.io(), name)
 }
 
 /// The plain flash attention with batch = N on the same Q, K, V (each view attends to
 /// its own tokens only).
-fn run_plain(a: &GgaAttention, x: &Inputs, name: &str) -> GpuOut {
-    let dev = device();
-    let pa = Attention::new(a.views, a.heads, a.nq(), a.nq(), a.head_dim);
-    let qs = a.qshape();
-    let f = DType::F32;
-    let q = input(&format!("{name}.q"), &qs, f, &x.q);
-    let k = input(&format!("{name}.k"), &qs, f, &x.k);
-    let v = input(&format!("{name}.v"), &qs, f, &x.v);
-    let dout = input(&format!("{name}.dout"), &qs, f, &x.dout);
-    let t = |n: &str, s: &[usize]| Tensor::new(dev, &format!("{name}.{n}"), s, f).unwrap();
-    let (o, lse, delta, dq, dk, dv) =
-        (t("o", &qs), t("lse", &pa.row_shape()), t("delta", &pa.row_shape()), t("dq", &qs), t("dk", &qs), t("dv", &qs));
-    let mut g = Graph::new(dev, name);
-    pa.forward(&mut g, &format!("{name}.fwd"), &q, &k, &v, None, &o, &lse).unwrap();
-    let grads = AttentionGrads { dout: &dout, delta: &delta, dq: &dq, dk: &dk, dv: &dv };
-    pa.backward(&mut g, &format!("{name}.bwd"), &q, &k, &v, None, &o, &lse, grads).unwrap();
-    g.build().unwrap().run().unwrap();
-    let get = |t: &Tensor| t.download_f32(dev).unwrap();
-    GpuOut { o: get(&o), lse: get(&lse), dq: get(&dq), dk: get(&dk), dv: get(&dv) }
-}
-
-fn check_lse(case: &str, got: &[f32], want: &[f64]) {
-    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
-        assert!((g as f64 - w).abs() <= 1e-4 * w.abs().max(1.0), "{case}: lse[{i}] = {g}, want {w}");
-    }
+fn run_plain(a: &Attention, x: &Inputs, name: &str) -> GpuOut {
+    let pa = Attention::new(a.batch, a.heads, a.nq, a.nq, a.head_dim);
+    let io = HostIo { keys: HostKeys::Plain(None), ..x.io() };
+    run_gpu(&pa, DType::F32, &io, name)
 }
 
 /// NMSE tolerance against the f64 reference. The GPU sums in f32 in another order (online
@@ -294,7 +251,7 @@ fn check_lse(case: &str, got: &[f32], want: &[f64]) {
 /// of the backward without hiding a wrong term, tap or weight (NMSE ≳ 1e-4).
 const TOL: f64 = 1e-9;
 
-fn check_case(a: GgaAttention, geom: Geometry, seed: u64) -> (Inputs, GpuOut) {
+fn check_case(a: Attention, geom: Geometry, seed: u64) -> (Inputs, GpuOut) {
     let case = format!("{a:?} {geom:?}");
     let x = inputs(&a, geom, seed);
     let got = run_gga(&a, &x, &format!("gga.case{seed}"));
@@ -309,7 +266,7 @@ fn check_case(a: GgaAttention, geom: Geometry, seed: u64) -> (Inputs, GpuOut) {
 
 /// Same computation, same f32 arithmetic up to the key-tile order and the ×1 / ×0 of the
 /// own view's taps: the two kernels agree to a few ulps (NMSE ≲ 1e-13).
-fn check_equals_plain(case: &str, a: &GgaAttention, x: &Inputs, got: &GpuOut, seed: u64) {
+fn check_equals_plain(case: &str, a: &Attention, x: &Inputs, got: &GpuOut, seed: u64) {
     let plain = run_plain(a, x, &format!("gga.plain{seed}"));
     let t = 1e-11;
     assert_nmse(&format!("{case} vs plain: O"), &got.o, &plain.o.iter().map(|&v| v as f64).collect::<Vec<_>>(), t);
@@ -326,7 +283,7 @@ fn check_equals_plain(case: &str, a: &GgaAttention, x: &Inputs, got: &GpuOut, se
 /// res 5 gives 25 tokens per view, so key tiles of 8 straddle two views.
 #[test]
 fn disjoint_views_match_the_reference_and_plain_attention() {
-    for (a, seed) in [(GgaAttention::new(3, 2, 4, 8), 1), (GgaAttention::new(2, 2, 5, 12), 2)] {
+    for (a, seed) in [(Attention::guided(3, 2, 4, 8), 1), (Attention::guided(2, 2, 5, 12), 2)] {
         let (x, got) = check_case(a, Geometry::Disjoint, seed);
         check_equals_plain(&format!("{a:?} disjoint"), &a, &x, &got, seed);
     }
@@ -336,7 +293,7 @@ fn disjoint_views_match_the_reference_and_plain_attention() {
 /// One view: the keys are the view's own tokens, the plain self-attention.
 #[test]
 fn one_view_matches_plain_attention() {
-    for (a, seed) in [(GgaAttention::new(1, 2, 6, 12), 11), (GgaAttention::new(1, 3, 3, 8), 12)] {
+    for (a, seed) in [(Attention::guided(1, 2, 6, 12), 11), (Attention::guided(1, 3, 3, 8), 12)] {
         let (x, got) = check_case(a, Geometry::AllVisible, seed);
         check_equals_plain(&format!("{a:?} one view"), &a, &x, &got, seed);
     }
@@ -347,8 +304,8 @@ fn one_view_matches_plain_attention() {
 /// positions (4 taps each, dK/dV gathered from every reference view by atomics).
 #[test]
 fn fully_overlapping_views_with_fractional_grids() {
-    check_case(GgaAttention::new(4, 2, 4, 8), Geometry::AllVisible, 21);
-    check_case(GgaAttention::new(2, 1, 5, 12), Geometry::AllVisible, 22);
+    check_case(Attention::guided(4, 2, 4, 8), Geometry::AllVisible, 21);
+    check_case(Attention::guided(2, 1, 5, 12), Geometry::AllVisible, 22);
     assert_no_validation_errors();
 }
 
@@ -356,8 +313,8 @@ fn fully_overlapping_views_with_fractional_grids() {
 /// are all invisible: only the own view's key survives at those pixels.
 #[test]
 fn partial_visibility_and_tokens_seen_by_no_other_view() {
-    check_case(GgaAttention::new(3, 2, 5, 8), Geometry::Partial, 31);
-    check_case(GgaAttention::new(4, 1, 4, 12), Geometry::Partial, 32);
+    check_case(Attention::guided(3, 2, 5, 8), Geometry::Partial, 31);
+    check_case(Attention::guided(4, 1, 4, 12), Geometry::Partial, 32);
     assert_no_validation_errors();
 }
 
@@ -365,8 +322,8 @@ fn partial_visibility_and_tokens_seen_by_no_other_view() {
 /// clamped to the last token, zero-weight taps).
 #[test]
 fn grids_near_the_borders() {
-    check_case(GgaAttention::new(4, 1, 4, 12), Geometry::Border, 41);
-    check_case(GgaAttention::new(3, 2, 7, 8), Geometry::Border, 42);
+    check_case(Attention::guided(4, 1, 4, 12), Geometry::Border, 41);
+    check_case(Attention::guided(3, 2, 7, 8), Geometry::Border, 42);
     assert_no_validation_errors();
 }
 
@@ -375,7 +332,7 @@ fn grids_near_the_borders() {
 /// is right).
 #[test]
 fn reference_backward_matches_finite_differences() {
-    let a = GgaAttention::new(2, 1, 3, 3);
+    let a = Attention::guided(2, 1, 3, 3);
     let x = inputs(&a, Geometry::Partial, 51);
     let want = reference(&a, &x);
     let loss = |y: &Inputs| -> f64 { reference(&a, y).o.iter().zip(&x.dout).map(|(o, &w)| o * w as f64).sum() };
@@ -393,53 +350,13 @@ fn reference_backward_matches_finite_differences() {
     }
 }
 
-/// The GPU backward agrees with central differences of the GPU forward of
-/// L = Σ w ∘ O (w = dO) for sampled elements of Q, K and V, on fractional grids with
-/// partial visibility. h = 1e-2 on N(0, 1) inputs: truncation (h²/6 · L‴ ≈ 1e-4) and the
-/// f32 rounding of L (≈ 1e-6 / 2h ≈ 5e-5) stay well under 2e-3 + 1%, while a wrong
-/// weight or a missing scatter is off by tens of percent.
+/// The GPU backward agrees with central differences of the GPU forward (L = Σ O ∘ dO,
+/// attention_common) on fractional grids seen by every view.
 #[test]
 fn gpu_backward_matches_finite_differences_of_the_gpu_forward() {
-    let dev = device();
-    let a = GgaAttention::new(3, 1, 3, 8);
+    let a = Attention::guided(3, 1, 3, 8);
     let x = inputs(&a, Geometry::AllVisible, 61);
-    let grads = run_gga(&a, &x, "gga.fd.grads");
-    let qs = a.qshape();
-    let f = DType::F32;
-    let q = input("gga.fd.q", &qs, f, &x.q);
-    let k = input("gga.fd.k", &qs, f, &x.k);
-    let v = input("gga.fd.v", &qs, f, &x.v);
-    let grid = input("gga.fd.grid", &a.grid_shape(), f, &x.grid);
-    let vis = input("gga.fd.vis", &a.visible_shape(), f, &x.vis);
-    let o = Guarded::new("gga.fd.o", &qs, f);
-    let lse = Guarded::new("gga.fd.lse", &a.row_shape(), f);
-    let mut g = Graph::new(dev, "gga.fd");
-    a.forward(&mut g, "gga.fd.fwd", &q, &k, &v, &grid, &vis, &o.t, &lse.t).unwrap();
-    let exec = g.build().unwrap();
-    let ins = [(&q, &x.q), (&k, &x.k), (&v, &x.v)];
-    let loss = |ti: usize, e: usize, delta: f32| -> f64 {
-        let mut vals = ins[ti].1.clone();
-        vals[e] += delta;
-        ins[ti].0.upload_f32(dev, &vals).unwrap();
-        exec.run().unwrap();
-        ins[ti].0.upload_f32(dev, ins[ti].1).unwrap();
-        o.get().iter().zip(&x.dout).map(|(&o, &w)| o as f64 * w as f64).sum()
-    };
-    let analytic = [&grads.dq, &grads.dk, &grads.dv];
-    let mut rng = Rng::new(62);
-    let h = 1e-2f32;
-    for ti in 0..3 {
-        for _ in 0..6 {
-            let e = (rng.next_u64() % ins[ti].1.len() as u64) as usize;
-            let fd = (loss(ti, e, h) - loss(ti, e, -h)) / (2.0 * h as f64);
-            let an = analytic[ti][e] as f64;
-            assert!(
-                (fd - an).abs() <= 2e-3 + 1e-2 * an.abs(),
-                "d{} [{e}]: finite difference {fd:.6} vs backward {an:.6}",
-                ["Q", "K", "V"][ti]
-            );
-        }
-    }
+    check_gpu_finite_differences(&a, &x.io(), "gga.fd");
     assert_no_validation_errors();
 }
 
@@ -447,33 +364,40 @@ fn gpu_backward_matches_finite_differences_of_the_gpu_forward() {
 #[test]
 fn wrong_shapes_and_dtypes_are_errors_naming_the_tensor() {
     let dev = device();
-    let a = GgaAttention::new(2, 2, 3, 8);
-    let t = |n: &str, s: &[usize], dt| Tensor::new(dev, n, s, dt).unwrap();
+    let a = Attention::guided(2, 2, 3, 8);
+    let t = bare;
     let qs = a.qshape();
     let (q, k, v, o) = (t("err.q", &qs, DType::F32), t("err.k", &qs, DType::F32), t("err.v", &qs, DType::F32), t("err.o", &qs, DType::F32));
     let lse = t("err.lse", &a.row_shape(), DType::F32);
-    let grid = t("err.grid", &a.grid_shape(), DType::F32);
-    let vis = t("err.vis", &a.visible_shape(), DType::F32);
+    let grid = t("err.grid", &[2, 2, 3, 3, 2], DType::F32);
+    let vis = t("err.vis", &[2, 2, 3, 3], DType::F32);
+    let io = AttentionIo { q: &q, k: &k, v: &v, keys: Keys::Guided { grid: &grid, visible: &vis }, o: &o, lse: &lse };
     let mut g = Graph::new(dev, "gga.errors");
+    let err = |g: &mut Graph, io: AttentionIo<'_>| a.forward(g, "n", &io).unwrap_err().to_string();
     let bad_grid = t("err.grid2", &[2, 2, 3, 3], DType::F32);
-    let e = a.forward(&mut g, "n", &q, &k, &v, &bad_grid, &vis, &o, &lse).unwrap_err().to_string();
+    let e = err(&mut g, AttentionIo { keys: Keys::Guided { grid: &bad_grid, visible: &vis }, ..io });
     assert!(e.contains("err.grid2") && e.contains("[2, 2, 3, 3, 2]") && e.contains("[2, 2, 3, 3]"), "{e}");
     let bad_vis = t("err.vis2", &[2, 3, 3], DType::F32);
-    let e = a.forward(&mut g, "n", &q, &k, &v, &grid, &bad_vis, &o, &lse).unwrap_err().to_string();
+    let e = err(&mut g, AttentionIo { keys: Keys::Guided { grid: &grid, visible: &bad_vis }, ..io });
     assert!(e.contains("err.vis2"), "{e}");
     let k16 = t("err.k16", &qs, DType::F16);
-    let e = a.forward(&mut g, "n", &q, &k16, &v, &grid, &vis, &o, &lse).unwrap_err().to_string();
+    let e = err(&mut g, AttentionIo { k: &k16, ..io });
     assert!(e.contains("err.k16") && e.contains("f32"), "{e}");
     let v_bad = t("err.v2", &[2, 2, 8, 8], DType::F32);
-    let e = a.forward(&mut g, "n", &q, &k, &v_bad, &grid, &vis, &o, &lse).unwrap_err().to_string();
+    let e = err(&mut g, AttentionIo { v: &v_bad, ..io });
     assert!(e.contains("err.v2") && e.contains("[2, 2, 9, 8]"), "{e}");
     let lse_bad = t("err.lse2", &[2, 2, 8], DType::F32);
-    let e = a.forward(&mut g, "n", &q, &k, &v, &grid, &vis, &o, &lse_bad).unwrap_err().to_string();
+    let e = err(&mut g, AttentionIo { lse: &lse_bad, ..io });
     assert!(e.contains("err.lse2"), "{e}");
+    // No causal mode, and a token count that is not a square, are errors too.
+    let e = a.causal(true).forward(&mut g, "n", &io).unwrap_err().to_string();
+    assert!(e.contains("causal"), "{e}");
+    let e = Attention { nq: 8, nk: 16, ..a }.forward(&mut g, "n", &io).unwrap_err().to_string();
+    assert!(e.contains("err.q") && e.contains("square"), "{e}");
     let delta = t("err.delta", &a.row_shape(), DType::F32);
     let dk_bad = t("err.dk", &[2, 2, 18, 8], DType::F32);
     let grads = AttentionGrads { dout: &o, delta: &delta, dq: &q, dk: &dk_bad, dv: &v };
-    let e = a.backward(&mut g, "n", &q, &k, &v, &grid, &vis, &o, &lse, grads).unwrap_err().to_string();
+    let e = a.backward(&mut g, "n", &io, grads).unwrap_err().to_string();
     assert!(e.contains("err.dk") && e.contains("[2, 2, 18, 8]"), "{e}");
     assert!(g.is_empty(), "failed ops add no node");
     assert_no_validation_errors();
@@ -486,8 +410,8 @@ fn wrong_shapes_and_dtypes_are_errors_naming_the_tensor() {
 #[test]
 #[ignore]
 fn sd_head_dim_40() {
-    check_case(GgaAttention::new(4, 1, 4, 40), Geometry::Partial, 51);
-    let (x, got) = check_case(GgaAttention::new(2, 2, 5, 40), Geometry::Disjoint, 52);
-    check_equals_plain("disjoint d40", &GgaAttention::new(2, 2, 5, 40), &x, &got, 52);
+    check_case(Attention::guided(4, 1, 4, 40), Geometry::Partial, 51);
+    let (x, got) = check_case(Attention::guided(2, 2, 5, 40), Geometry::Disjoint, 52);
+    check_equals_plain("disjoint d40", &Attention::guided(2, 2, 5, 40), &x, &got, 52);
     assert_no_validation_errors();
 }

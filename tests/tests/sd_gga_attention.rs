@@ -1,15 +1,14 @@
 //! `Net::gga_attention` (the tape wrapper of the geometry-guided attention): its forward
-//! and its tape backward equal the `GgaAttention` op's (which `attention_gga.rs` checks
+//! and its tape backward equal the attention op's with guided keys (which `attention_gga.rs` checks
 //! against the math), and gradients of a tensor used twice (K = V) accumulate.
 use dstyle_engine::{DType, Graph, Tensor};
-use dstyle_kernels::attention::AttentionGrads;
-use dstyle_kernels::attention_gga::GgaAttention;
+use dstyle_kernels::attention::{Attention, AttentionGrads, AttentionIo, Keys};
 use dstyle_kernels::tape::{Grads, Tape};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, input, Rng};
 use dstyle_vk::sd::layers::Net;
 
 struct Case {
-    a: GgaAttention,
+    a: Attention,
     q: Tensor,
     k: Tensor,
     v: Tensor,
@@ -19,21 +18,21 @@ struct Case {
 }
 
 fn case(seed: u64) -> Case {
-    let a = GgaAttention::new(3, 2, 4, 8);
+    let a = Attention::guided(3, 2, 4, 8);
     let mut r = Rng::new(seed);
     let len = a.qshape().iter().product();
     let f = DType::F32;
     let mut t = |n: &str| input(n, &a.qshape(), f, &(0..len).map(|_| r.normal()).collect::<Vec<_>>());
     let (q, k, v, dout) = (t("net.q"), t("net.k"), t("net.v"), t("net.dout"));
-    let nq = a.nq();
+    let nq = a.nq;
     let mut grid = vec![0.0f32; 3 * 3 * nq * 2];
     let mut vis = vec![0.0f32; 3 * 3 * nq];
     for (i, g) in grid.iter_mut().enumerate() {
         *g = r.uniform(-1.0, 1.0);
         vis[i / 2] = if r.uniform(0.0, 1.0) < 0.7 { 1.0 } else { 0.0 };
     }
-    let grid = input("net.grid", &a.grid_shape(), f, &grid);
-    let vis = input("net.vis", &a.visible_shape(), f, &vis);
+    let grid = input("net.grid", &[3, 3, 4, 4, 2], f, &grid);
+    let vis = input("net.vis", &[3, 3, 4, 4], f, &vis);
     Case { a, q, k, v, dout, grid, vis }
 }
 
@@ -74,9 +73,10 @@ fn via_op(c: &Case) -> Vec<Vec<f32>> {
     let (o, lse, delta) = (t("op.o", &qs), t("op.lse", &c.a.row_shape()), t("op.delta", &c.a.row_shape()));
     let (dq, dk, dv) = (t("op.dq", &qs), t("op.dk", &qs), t("op.dv", &qs));
     let mut g = Graph::new(d, "op.gga");
-    c.a.forward(&mut g, "op.fwd", &c.q, &c.k, &c.v, &c.grid, &c.vis, &o, &lse).unwrap();
+    let io = AttentionIo { q: &c.q, k: &c.k, v: &c.v, keys: Keys::Guided { grid: &c.grid, visible: &c.vis }, o: &o, lse: &lse };
+    c.a.forward(&mut g, "op.fwd", &io).unwrap();
     let gr = AttentionGrads { dout: &c.dout, delta: &delta, dq: &dq, dk: &dk, dv: &dv };
-    c.a.backward(&mut g, "op.bwd", &c.q, &c.k, &c.v, &c.grid, &c.vis, &o, &lse, gr).unwrap();
+    c.a.backward(&mut g, "op.bwd", &io, gr).unwrap();
     g.build().unwrap().run().unwrap();
     [o, dq, dk, dv].iter().map(|t| t.download_f32(d).unwrap()).collect()
 }

@@ -10,7 +10,7 @@ use super::layers::{LayerNormW, LinearW, Net};
 use super::Result;
 use crate::weights::VarBuilder;
 use dstyle_engine::{DType, Graph, Tensor};
-use dstyle_kernels::attention::Attention;
+use dstyle_kernels::attention::{Attention, AttentionIo, Keys};
 use dstyle_kernels::core;
 use dstyle_kernels::embed::embedding;
 use dstyle_kernels::nn::act::Activation;
@@ -112,7 +112,8 @@ impl ClipTextEncoder {
             let att = Attention::new(1, heads, t, t, d).causal(true);
             let o = net.tensor(&format!("{p}.self_attn.attention"), &[1, heads, t, d]);
             let lse = net.tensor_f32(&format!("{p}.self_attn.lse"), &att.row_shape());
-            att.forward(net.g, &format!("{p}.self_attn.attention"), &qkv[0], &qkv[1], &qkv[2], None, &o, &lse)?;
+            let io = AttentionIo { q: &qkv[0], k: &qkv[1], v: &qkv[2], keys: Keys::Plain { bias: None }, o: &o, lse: &lse };
+            att.forward(net.g, &format!("{p}.self_attn.attention"), &io)?;
             let merged = net.merge_heads(&format!("{p}.self_attn.merge"), &o)?;
             let proj = net.linear(&format!("{p}.self_attn.out_proj"), &l.out, &merged)?;
             let x1 = net.add(&format!("{p}.residual1"), &x, &proj)?;

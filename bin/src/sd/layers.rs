@@ -5,8 +5,7 @@
 use super::Result;
 use crate::weights::VarBuilder;
 use dstyle_engine::{DType, Graph, Tensor};
-use dstyle_kernels::attention::{Attention, AttentionGrads};
-use dstyle_kernels::attention_gga::GgaAttention;
+use dstyle_kernels::attention::{Attention, AttentionGrads, AttentionIo, Keys};
 use dstyle_kernels::core::{self, copy_strided, Strided4};
 use dstyle_kernels::core::{binary, BinaryOp, Broadcast};
 use dstyle_kernels::embed::{clamp, clamp_backward};
@@ -376,7 +375,7 @@ impl Net<'_> {
         let att = Attention::new(b, h, nq, k.shape()[2], d);
         let o = self.tensor(name, q.shape());
         let lse = self.tensor_f32(&format!("{name}.lse"), &att.row_shape());
-        att.forward(self.g, name, q, k, v, None, &o, &lse)?;
+        att.forward(self.g, name, &AttentionIo { q, k, v, keys: Keys::Plain { bias: None }, o: &o, lse: &lse })?;
         if self.differentiate {
             let (q, k, v, o2, nm) = (q.clone(), k.clone(), v.clone(), o.clone(), name.to_string());
             self.tape.push(name, move |g, grads| {
@@ -388,7 +387,8 @@ impl Net<'_> {
                 let dk = Tensor::transient(&dev, &format!("{nm}.dk"), k.shape(), dt);
                 let dv = Tensor::transient(&dev, &format!("{nm}.dv"), v.shape(), dt);
                 let gr = AttentionGrads { dout: &dout, delta: &delta, dq: &dq, dk: &dk, dv: &dv };
-                att.backward(g, &format!("{nm}.backward"), &q, &k, &v, None, &o2, &lse, gr)?;
+                let io = AttentionIo { q: &q, k: &k, v: &v, keys: Keys::Plain { bias: None }, o: &o2, lse: &lse };
+                att.backward(g, &format!("{nm}.backward"), &io, gr)?;
                 grads.accumulate(g, &format!("{nm}.dq.sum"), &q, dq)?;
                 grads.accumulate(g, &format!("{nm}.dk.sum"), &k, dk)?;
                 grads.accumulate(g, &format!("{nm}.dv.sum"), &v, dv)
@@ -400,7 +400,7 @@ impl Net<'_> {
     /// Geometry-guided attention (SPEC.md §5) of N views on `[N, H, res², D]` f32
     /// tensors: view b attends to every view's K/V bilinearly sampled at `grid`
     /// (`[N, N, res, res, 2]`), keys masked where `visible` (`[N, N, res, res]`) is 0; see
-    /// [`GgaAttention`]. Fused flash kernels (warped K/V never stored); the backward
+    /// [`Keys::Guided`]. Fused flash kernels (warped K/V never stored); the backward
     /// recomputes probabilities from the saved logsumexp and scatters dK/dV through the
     /// bilinear weights. The grid and visibility get no gradient (frozen geometry). f32
     /// activations only (the dK/dV scatter accumulates with f32 atomics).
@@ -408,10 +408,10 @@ impl Net<'_> {
         let [n, h, d] = [q.shape()[0], q.shape()[1], q.shape()[3]];
         // res from the grid; a Q of another token count is then a shape error naming Q.
         let res = grid.shape().get(2).copied().unwrap_or(0);
-        let att = GgaAttention::new(n, h, res, d);
+        let att = Attention::guided(n, h, res, d);
         let o = self.tensor(name, q.shape());
         let lse = self.tensor_f32(&format!("{name}.lse"), &att.row_shape());
-        att.forward(self.g, name, q, k, v, grid, visible, &o, &lse)?;
+        att.forward(self.g, name, &AttentionIo { q, k, v, keys: Keys::Guided { grid, visible }, o: &o, lse: &lse })?;
         if self.differentiate {
             let (q, k, v, grid, vis, o2, nm) =
                 (q.clone(), k.clone(), v.clone(), grid.clone(), visible.clone(), o.clone(), name.to_string());
@@ -424,7 +424,9 @@ impl Net<'_> {
                 let dk = Tensor::transient(&dev, &format!("{nm}.dk"), k.shape(), dt);
                 let dv = Tensor::transient(&dev, &format!("{nm}.dv"), v.shape(), dt);
                 let gr = AttentionGrads { dout: &dout, delta: &delta, dq: &dq, dk: &dk, dv: &dv };
-                att.backward(g, &format!("{nm}.backward"), &q, &k, &v, &grid, &vis, &o2, &lse, gr)?;
+                let keys = Keys::Guided { grid: &grid, visible: &vis };
+                let io = AttentionIo { q: &q, k: &k, v: &v, keys, o: &o2, lse: &lse };
+                att.backward(g, &format!("{nm}.backward"), &io, gr)?;
                 grads.accumulate(g, &format!("{nm}.dq.sum"), &q, dq)?;
                 grads.accumulate(g, &format!("{nm}.dk.sum"), &k, dk)?;
                 grads.accumulate(g, &format!("{nm}.dv.sum"), &v, dv)

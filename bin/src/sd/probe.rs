@@ -10,7 +10,7 @@ use super::vae::VaeEncoder;
 use super::{Result, SdError};
 use crate::weights::{VarBuilder, WeightFiles};
 use dstyle_engine::{DType, Device, Graph, Tensor};
-use dstyle_kernels::attention::Attention;
+use dstyle_kernels::attention::{Attention, AttentionIo, Keys};
 use dstyle_kernels::core;
 use dstyle_kernels::loss::{AttentionLoss, LayerInputs};
 use dstyle_kernels::tape::{Grads, Tape};
@@ -177,7 +177,8 @@ pub fn build_probe(
         let att = Attention::new(b, h, nq, st.shape()[2], d);
         let target = Tensor::transient(&dev, &format!("loss.{l}.style_target"), t.q.shape(), DType::F32);
         let lse = Tensor::transient(&dev, &format!("loss.{l}.style_target.lse"), &att.row_shape(), DType::F32);
-        att.forward(g, &format!("loss.{l}.style_target"), &t.q, &st, &sv, None, &target, &lse)?;
+        let io = AttentionIo { q: &t.q, k: &st, v: &sv, keys: Keys::Plain { bias: None }, o: &target, lse: &lse };
+        att.forward(g, &format!("loss.{l}.style_target"), &io)?;
         let mask = Tensor::transient(&dev, &format!("loss.{l}.mask"), &[b, nq], DType::F32);
         core::fill(g, &format!("loss.{l}.mask"), &mask, 1.0)?;
         let x = LayerInputs { taps: &t.out, style: &target, content: &content_taps[l].out, mask: &mask };

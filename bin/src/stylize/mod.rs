@@ -25,7 +25,7 @@ use crate::sd::probe::Sd15;
 use crate::sd::unet::{Guidance, Tap};
 use crate::sd::{Result, SdError};
 use dstyle_engine::{DType, Device, EngineError, Exec, Graph, Tensor};
-use dstyle_kernels::attention::Attention;
+use dstyle_kernels::attention::{Attention, AttentionIo, Keys};
 use dstyle_kernels::core;
 use dstyle_kernels::gga::Correspondences;
 use dstyle_kernels::loss::{AttentionLoss, LayerInputs};
@@ -676,7 +676,8 @@ impl Stylizer {
                 let qb = t.q.view(&format!("{}.view{b}", t.q.name()), b * per, &[1, h, nq, d])?;
                 let ob = target.view(&format!("loss.{l}.style_target.view{b}"), b * per, &[1, h, nq, d])?;
                 let lb = lse.view(&format!("loss.{l}.style_target.lse.view{b}"), b * h * nq, &[1, h, nq])?;
-                att.forward(&mut g, &format!("loss.{l}.style_target.{b}"), &qb, sk, sv, None, &ob, &lb)?;
+                let io = AttentionIo { q: &qb, k: sk, v: sv, keys: Keys::Plain { bias: None }, o: &ob, lse: &lb };
+                att.forward(&mut g, &format!("loss.{l}.style_target.{b}"), &io)?;
             }
             let content = match &content_taps {
                 Some(ct) => ct[l].out.clone(),

@@ -1,8 +1,8 @@
-// Key/value side of the geometry-guided attention (SPEC.md §5): the `gga` variant of the
-// flash-attention kernels (glsl/nn/attention_*.comp), included by attention_kv.glsl when
-// ATTN_KV_GGA is defined. It provides the same interface as the plain side (AttnKey,
-// attn_key, attn_k, attn_v, attn_store_dk, attn_store_dv, the push block `p` with `nk`),
-// so the kernels themselves do not change.
+// Key/value side of the geometry-guided attention (docs/method.md §5): the `guided`
+// variant of the flash-attention kernels (glsl/nn/attention_*.comp), included by
+// attention_kv.glsl when ATTN_KEYS_GUIDED is defined. It provides the same interface as
+// the plain side (AttnKey, attn_key, attn_k, attn_v, attn_store_dk, attn_store_dv, the
+// push block `p` = common header + this side's tail), so the kernels do not change.
 //
 // ## Semantics
 // N views (the kernels' batch index b is the reference view), `heads` heads, nq = res²
@@ -31,31 +31,31 @@
 // gradients are bit-identical from run to run; the Rust op zeroes them first and
 // converts them to f32 afterwards (core/fixed_to_f32). Masked keys and zero-weight taps
 // add nothing. f32 storage only.
-#ifndef DSTYLE_ATTENTION_KV_GGA_GLSL
-#define DSTYLE_ATTENTION_KV_GGA_GLSL
+#ifndef DSTYLE_ATTENTION_KV_GUIDED_GLSL
+#define DSTYLE_ATTENTION_KV_GUIDED_GLSL
 
 #ifdef STORAGE_F16
-#error "the gga variant is f32 only"
+#error "the guided variant is f32 only"
 #endif
 #ifdef ATTN_KV_GRAD
 #include "fixed_accum.glsl"
 #endif
 
+// Header nk = views · nq (keys per reference view); causal is always 0 here.
 layout(push_constant) uniform Push {
-    ATTN_PUSH_FIELDS
-    uint nk;    // keys per (view, head) = views · nq
+    ATTN_PUSH_HEADER
     uint views; // N
     uint res;   // tokens per side (nq = res²)
 } p;
 
 layout(binding = 16) readonly buffer K { float v[]; } k;
 layout(binding = 17) readonly buffer V { float v[]; } v;
-layout(binding = 18) readonly buffer Grid { float v[]; } grid;
-layout(binding = 19) readonly buffer Vis { float v[]; } vis;
+layout(binding = 21) readonly buffer Grid { float v[]; } grid;
+layout(binding = 22) readonly buffer Vis { float v[]; } vis;
 #ifdef ATTN_KV_GRAD
-// Fixed-point accumulators: element e is words (2e, 2e + 1).
-layout(binding = 20) buffer DK { uint v[]; } dk;
-layout(binding = 21) buffer DV { uint v[]; } dv;
+// Fixed-point accumulators of dK and dV: element e is words (2e, 2e + 1).
+layout(binding = 23) buffer DKFixed { uint v[]; } dk_fixed;
+layout(binding = 24) buffer DVFixed { uint v[]; } dv_fixed;
 #endif
 
 // One resolved key: the element offsets of its 4 bilinear taps in K / V / dK / dV (rows
@@ -118,17 +118,17 @@ float attn_v(AttnKey key, uint d) {
 // Scatters the gradient of this sampled key's element into the source view's taps.
 void attn_store_dk(AttnKey key, uint d, float g) {
     if (key.masked) return;
-    if (key.w.x != 0.0) FIXED_ADD(dk, 2u * (key.r00 + d), key.w.x * g);
-    if (key.w.y != 0.0) FIXED_ADD(dk, 2u * (key.r01 + d), key.w.y * g);
-    if (key.w.z != 0.0) FIXED_ADD(dk, 2u * (key.r10 + d), key.w.z * g);
-    if (key.w.w != 0.0) FIXED_ADD(dk, 2u * (key.r11 + d), key.w.w * g);
+    if (key.w.x != 0.0) FIXED_ADD(dk_fixed, 2u * (key.r00 + d), key.w.x * g);
+    if (key.w.y != 0.0) FIXED_ADD(dk_fixed, 2u * (key.r01 + d), key.w.y * g);
+    if (key.w.z != 0.0) FIXED_ADD(dk_fixed, 2u * (key.r10 + d), key.w.z * g);
+    if (key.w.w != 0.0) FIXED_ADD(dk_fixed, 2u * (key.r11 + d), key.w.w * g);
 }
 void attn_store_dv(AttnKey key, uint d, float g) {
     if (key.masked) return;
-    if (key.w.x != 0.0) FIXED_ADD(dv, 2u * (key.r00 + d), key.w.x * g);
-    if (key.w.y != 0.0) FIXED_ADD(dv, 2u * (key.r01 + d), key.w.y * g);
-    if (key.w.z != 0.0) FIXED_ADD(dv, 2u * (key.r10 + d), key.w.z * g);
-    if (key.w.w != 0.0) FIXED_ADD(dv, 2u * (key.r11 + d), key.w.w * g);
+    if (key.w.x != 0.0) FIXED_ADD(dv_fixed, 2u * (key.r00 + d), key.w.x * g);
+    if (key.w.y != 0.0) FIXED_ADD(dv_fixed, 2u * (key.r01 + d), key.w.y * g);
+    if (key.w.z != 0.0) FIXED_ADD(dv_fixed, 2u * (key.r10 + d), key.w.z * g);
+    if (key.w.w != 0.0) FIXED_ADD(dv_fixed, 2u * (key.r11 + d), key.w.w * g);
 }
 #endif
 

@@ -1,0 +1,126 @@
+//! The geometry-guided key side of [`Attention`] (docs/method.md §5; module doc of
+//! [`super`]): its checks, push tail and bindings (`glsl/include/attention_kv_guided.glsl`),
+//! and the deterministic dK/dV scatter.
+//!
+//! ## Why fixed point
+//! Several sampled keys of one view, and every reference view, touch one source texel, so
+//! dK/dV are sums scattered from many lanes. The scatter adds into fixed-point
+//! accumulators with 32-bit integer atomics (`glsl/include/fixed_accum.glsl`: 2^-44
+//! resolution, exact order-independent sums), zeroed first and converted to f32 after
+//! (`core/fixed_to_f32`), so dK/dV are bit-identical from run to run: resumed runs and
+//! farm jobs reproduce (float atomics would not). Needs `shaderInt64`.
+use super::{expect, terr, Attention, AttentionGrads, AttentionIo, AttnPushHeader};
+use bytemuck::{Pod, Zeroable};
+use dstyle_engine::{groups_1d, Bound, DType, Device, EngineError, Graph, Result, Tensor};
+
+/// The shader variant of the guided key side (`// @variant guided: ATTN_KEYS_GUIDED`).
+pub(super) const VARIANT: &str = "guided";
+
+/// Push constants with guided keys: the common header (its nk = views·nq) and the view
+/// geometry.
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+pub(super) struct GuidedPush {
+    header: AttnPushHeader,
+    views: u32,
+    res: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct FixedPush {
+    n: u32,
+}
+
+/// A checked guided key side: the geometry tensors and the view layout.
+pub(super) struct Geometry<'a> {
+    grid: &'a Tensor,
+    visible: &'a Tensor,
+    views: usize,
+    res: usize,
+}
+
+impl<'a> Geometry<'a> {
+    /// Checks what only guided keys require of `a` and `io`: f32 storage, a square token
+    /// grid, nk = batch·nq, no causal mask, 32-bit key indices and the geometry's shapes.
+    pub(super) fn check(a: &Attention, io: &AttentionIo<'a>, grid: &'a Tensor, visible: &'a Tensor) -> Result<Geometry<'a>> {
+        for (t, what) in [(io.q, "Q"), (io.k, "K"), (io.v, "V")] {
+            if t.dtype() != DType::F32 {
+                return Err(terr(t, format!("geometry-guided attention takes f32 tensors only; {what} is {:?}", t.dtype())));
+            }
+        }
+        let res = (a.nq as f64).sqrt().round() as usize;
+        if res * res != a.nq {
+            return Err(terr(io.q, format!("geometry-guided attention needs res² queries per view, {} is not a square", a.nq)));
+        }
+        if a.nk != a.batch * a.nq {
+            return Err(terr(
+                io.k,
+                format!("geometry-guided attention sees views·nq = {} keys per view, the shape says nk = {}", a.batch * a.nq, a.nk),
+            ));
+        }
+        if a.causal {
+            return Err(terr(io.q, "geometry-guided attention has no causal mode".into()));
+        }
+        if a.nk > u32::MAX as usize / 2 {
+            return Err(terr(io.q, format!("{} keys per view do not fit 32-bit indices", a.nk)));
+        }
+        let views = a.batch;
+        expect(grid, "grid", &[views, views, res, res, 2], DType::F32)?;
+        expect(visible, "visibility", &[views, views, res, res], DType::F32)?;
+        Ok(Geometry { grid, visible, views, res })
+    }
+
+    /// Fails where the device cannot run the deterministic scatter.
+    pub(super) fn check_backward(&self, dev: &Device, grads: &AttentionGrads<'_>) -> Result<()> {
+        if dev.features().shader_int64 {
+            return Ok(());
+        }
+        Err(EngineError::MissingFeature {
+            device: dev.info().name.clone(),
+            what: format!(
+                "64-bit integers in shaders, which the geometry-guided attention backward needs for its deterministic dK/dV \
+                 scatter ('{}', '{}')",
+                grads.dk.name(),
+                grads.dv.name()
+            ),
+        })
+    }
+
+    /// The push block for a header.
+    pub(super) fn push(&self, header: AttnPushHeader) -> GuidedPush {
+        GuidedPush { header, views: self.views as u32, res: self.res as u32 }
+    }
+
+    /// The key-side bindings besides K and V.
+    pub(super) fn bindings(&self) -> [(&'static str, Bound); 2] {
+        [("grid", self.grid.read()), ("vis", self.visible.read())]
+    }
+
+    /// Zeroed fixed-point accumulators for dK and dV (two u32 words per element).
+    pub(super) fn accumulators(&self, g: &mut Graph, dev: &Device, name: &str, dk: &Tensor) -> Result<[Tensor; 2]> {
+        let mut shape = dk.shape().to_vec();
+        shape.push(2);
+        let acc = ["dk", "dv"].map(|w| Tensor::transient(dev, &format!("{name}.{w}.fixed"), &shape, DType::U32));
+        for (a, w) in acc.iter().zip(["dk", "dv"]) {
+            g.fill(&format!("{name}.{w}.zero"), a.range(), 0)?;
+        }
+        Ok(acc)
+    }
+}
+
+/// Converts the filled accumulators into the f32 gradients.
+pub(super) fn convert(g: &mut Graph, dev: &Device, name: &str, acc: &[Tensor; 2], dk: &Tensor, dv: &Tensor) -> Result<()> {
+    let kc = dev.kernel("core/fixed_to_f32", "", &[])?;
+    let n = dk.len();
+    for (acc, out, what) in [(&acc[0], dk, "dk"), (&acc[1], dv, "dv")] {
+        g.dispatch(
+            &format!("{name}.{what}.convert"),
+            &kc,
+            groups_1d(n.div_ceil(256) as u64),
+            &FixedPush { n: n as u32 },
+            &[("acc", acc.read()), ("out_", out.write())],
+        )?;
+    }
+    Ok(())
+}
