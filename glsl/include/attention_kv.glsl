@@ -11,7 +11,7 @@
 //   1. resolve a key once        AttnKey key = attn_key(b, h, j);
 //   2. read its elements         attn_k(key, d), attn_v(key, d)   (d < HEAD_DIM)
 //   3. read its bias             key.masked / key.bias
-//   4. hand back its gradient    attn_store_dk(key, d, g), attn_store_dv(key, d, g)
+//   4. hand back its gradients   attn_store_grads(key, dk_row, dv_row)
 // The guided key side is a second include (attention_kv_guided.glsl) selected by
 // `#ifdef ATTN_KEYS_GUIDED`, i.e. a `// @variant guided: ATTN_KEYS_GUIDED` line in each
 // kernel's header, with its own AttnKey (four source rows and bilinear weights instead of
@@ -106,10 +106,16 @@ float attn_k(AttnKey key, uint d) { return float(k.v[key.row + d]); }
 float attn_v(AttnKey key, uint d) { return float(v.v[key.row + d]); }
 
 #ifdef ATTN_KV_GRAD
-// The complete gradient of this key's element (each key is owned by one lane of the
-// key-side backward kernel, so a plain store suffices here; the guided side accumulates atomically).
-void attn_store_dk(AttnKey key, uint d, float g) { if (key.in_range) dk.v[key.row + d] = TO_STORE(g); }
-void attn_store_dv(AttnKey key, uint d, float g) { if (key.in_range) dv.v[key.row + d] = TO_STORE(g); }
+// The complete gradients of this key's row (each key is owned by one lane of the
+// key-side backward kernel, so a plain store suffices here; the guided side accumulates
+// atomically).
+void attn_store_grads(AttnKey key, float gk[HEAD_DIM], float gv[HEAD_DIM]) {
+    if (!key.in_range) return;
+    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
+        dk.v[key.row + d] = TO_STORE(gk[d]);
+        dv.v[key.row + d] = TO_STORE(gv[d]);
+    }
+}
 #endif
 
 #endif // ATTN_KEYS_GUIDED

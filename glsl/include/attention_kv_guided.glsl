@@ -1,7 +1,7 @@
 // Key/value side of the geometry-guided attention (docs/method.md §5): the `guided`
 // variant of the flash-attention kernels (glsl/nn/attention_*.comp), included by
 // attention_kv.glsl when ATTN_KEYS_GUIDED is defined. It provides the same interface as
-// the plain side (AttnKey, attn_key, attn_k, attn_v, attn_store_dk, attn_store_dv, the
+// the plain side (AttnKey, attn_key, attn_k, attn_v, attn_store_grads, the
 // push block `p` = common header + this side's tail), so the kernels do not change.
 //
 // ## Semantics
@@ -115,20 +115,32 @@ float attn_v(AttnKey key, uint d) {
 }
 
 #ifdef ATTN_KV_GRAD
-// Scatters the gradient of this sampled key's element into the source view's taps.
-void attn_store_dk(AttnKey key, uint d, float g) {
+// Scatters the gradients of this sampled key's row into the source view's taps. The loop
+// over head_dim stays rolled: each element is 4 taps × 2 fixed-point atomic adds with
+// branches, and unrolled over head_dim that made this kernel lavapipe's slowest JIT of
+// all (minutes at head_dim 160). Indexing gk / gv dynamically puts these copies of the
+// rows in scratch memory, read once per key, while the kernel's register rows stay put.
+void attn_store_grads(AttnKey key, float gk[HEAD_DIM], float gv[HEAD_DIM]) {
     if (key.masked) return;
-    if (key.w.x != 0.0) FIXED_ADD(dk_fixed, 2u * (key.r00 + d), key.w.x * g);
-    if (key.w.y != 0.0) FIXED_ADD(dk_fixed, 2u * (key.r01 + d), key.w.y * g);
-    if (key.w.z != 0.0) FIXED_ADD(dk_fixed, 2u * (key.r10 + d), key.w.z * g);
-    if (key.w.w != 0.0) FIXED_ADD(dk_fixed, 2u * (key.r11 + d), key.w.w * g);
-}
-void attn_store_dv(AttnKey key, uint d, float g) {
-    if (key.masked) return;
-    if (key.w.x != 0.0) FIXED_ADD(dv_fixed, 2u * (key.r00 + d), key.w.x * g);
-    if (key.w.y != 0.0) FIXED_ADD(dv_fixed, 2u * (key.r01 + d), key.w.y * g);
-    if (key.w.z != 0.0) FIXED_ADD(dv_fixed, 2u * (key.r10 + d), key.w.z * g);
-    if (key.w.w != 0.0) FIXED_ADD(dv_fixed, 2u * (key.r11 + d), key.w.w * g);
+    [[dont_unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
+        float a = gk[d], b = gv[d];
+        if (key.w.x != 0.0) {
+            FIXED_ADD(dk_fixed, 2u * (key.r00 + d), key.w.x * a);
+            FIXED_ADD(dv_fixed, 2u * (key.r00 + d), key.w.x * b);
+        }
+        if (key.w.y != 0.0) {
+            FIXED_ADD(dk_fixed, 2u * (key.r01 + d), key.w.y * a);
+            FIXED_ADD(dv_fixed, 2u * (key.r01 + d), key.w.y * b);
+        }
+        if (key.w.z != 0.0) {
+            FIXED_ADD(dk_fixed, 2u * (key.r10 + d), key.w.z * a);
+            FIXED_ADD(dv_fixed, 2u * (key.r10 + d), key.w.z * b);
+        }
+        if (key.w.w != 0.0) {
+            FIXED_ADD(dk_fixed, 2u * (key.r11 + d), key.w.w * a);
+            FIXED_ADD(dv_fixed, 2u * (key.r11 + d), key.w.w * b);
+        }
+    }
 }
 #endif
 

@@ -58,12 +58,19 @@ void main() {
         float qt[HEAD_DIM];
         float dot_[HEAD_DIM];
         [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
-            qt[d] = q_ok ? float(q.v[qrow + d]) : 0.0;
-            dot_[d] = q_ok ? float(dout.v[qrow + d]) : 0.0;
+            // Loads of a valid row, then selects (no branch per element: JIT time, see
+            // attention_fwd.comp).
+            float x = float(q.v[qrow + d]), g = float(dout.v[qrow + d]);
+            qt[d] = q_ok ? x : 0.0;
+            dot_[d] = q_ok ? g : 0.0;
         }
-        float lse_c = q_ok ? lse.v[bh * p.nq + qi] : ATTN_NEG;
-        float delta_c = q_ok ? delta.v[bh * p.nq + qi] : 0.0;
-        [[unroll]] for (uint c = 0u; c < SG; ++c) {
+        uint ri = bh * p.nq + (q_ok ? qi : 0u);
+        float lse_v = lse.v[ri], delta_v = delta.v[ri];
+        float lse_c = q_ok ? lse_v : ATTN_NEG;
+        float delta_c = q_ok ? delta_v : 0.0;
+        // Rolled over the tile's queries (dynamic, subgroup-uniform broadcast lane),
+        // unrolled over head_dim: the same JIT-size trade as attention_fwd.comp.
+        [[dont_unroll]] for (uint c = 0u; c < SG; ++c) {
             float s = 0.0, dp = 0.0;
             [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
                 s = fma(kr[d], subgroupBroadcast(qt[d], c), s);
@@ -72,7 +79,8 @@ void main() {
             float lc = subgroupBroadcast(lse_c, c);
             float dc = subgroupBroadcast(delta_c, c);
             bool dead = !(lc > ATTN_NEG_HALF) || kbias <= ATTN_NEG_HALF || (CAUSAL && kj > q0 + c);
-            float pc = dead ? 0.0 : exp(s + kbias - lc);
+            float e = exp(s + kbias - lc);
+            float pc = dead ? 0.0 : e;
             float ds = pc * (dp - dc);
             [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
                 dv_acc[d] = fma(pc, subgroupBroadcast(dot_[d], c), dv_acc[d]);
@@ -80,8 +88,6 @@ void main() {
             }
         }
     }
-    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
-        attn_store_dk(key, d, dk_acc[d] * p.scale);
-        attn_store_dv(key, d, dv_acc[d]);
-    }
+    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) dk_acc[d] *= p.scale;
+    attn_store_grads(key, dk_acc, dv_acc);
 }

@@ -50,13 +50,18 @@ void main() {
         q_ok[t] = qi[t] < p.nq;
         qrow[t] = (bh * p.nq + (q_ok[t] ? qi[t] : 0u)) * HEAD_DIM;
         [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
-            qr[t][d] = q_ok[t] ? float(q.v[qrow[t] + d]) * p.scale : 0.0;
-            dor[t][d] = q_ok[t] ? float(dout.v[qrow[t] + d]) : 0.0;
+            // Loads of a valid row, then selects (no branch per element: JIT time, see
+            // attention_fwd.comp).
+            float x = float(q.v[qrow[t] + d]) * p.scale, g = float(dout.v[qrow[t] + d]);
+            qr[t][d] = q_ok[t] ? x : 0.0;
+            dor[t][d] = q_ok[t] ? g : 0.0;
             acc[t][d] = 0.0;
         }
-        lse_i[t] = q_ok[t] ? lse.v[bh * p.nq + qi[t]] : ATTN_NEG;
+        uint ri = bh * p.nq + (q_ok[t] ? qi[t] : 0u);
+        float lse_v = lse.v[ri], delta_v = delta.v[ri];
+        lse_i[t] = q_ok[t] ? lse_v : ATTN_NEG;
         row_dead[t] = !(lse_i[t] > ATTN_NEG_HALF); // also catches −∞ and NaN
-        delta_i[t] = q_ok[t] ? delta.v[bh * p.nq + qi[t]] : 0.0;
+        delta_i[t] = q_ok[t] ? delta_v : 0.0;
     }
 
     uint kend = CAUSAL ? min(p.nk, q_first + SG * TQ) : p.nk;
@@ -68,7 +73,9 @@ void main() {
         attn_load_k_row(key, kt);
         attn_load_v_row(key, vt);
         float kbias = key.masked ? ATTN_NEG : key.bias;
-        [[unroll]] for (uint c = 0u; c < SG; ++c) {
+        // Rolled over the tile's keys (dynamic, subgroup-uniform broadcast lane), unrolled
+        // over head_dim and TQ: the same JIT-size trade as attention_fwd.comp.
+        [[dont_unroll]] for (uint c = 0u; c < SG; ++c) {
             float s[TQ];
             float dp[TQ];
             [[unroll]] for (uint t = 0u; t < TQ; ++t) {
@@ -87,7 +94,8 @@ void main() {
             float ds[TQ];
             [[unroll]] for (uint t = 0u; t < TQ; ++t) {
                 bool dead = row_dead[t] || bc <= ATTN_NEG_HALF || (CAUSAL && key0 + c > qi[t]);
-                float pc = dead ? 0.0 : exp(s[t] + bc - lse_i[t]);
+                float e = exp(s[t] + bc - lse_i[t]);
+                float pc = dead ? 0.0 : e;
                 ds[t] = pc * (dp[t] - delta_i[t]);
             }
             [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {

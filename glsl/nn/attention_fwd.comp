@@ -11,18 +11,20 @@
 // workgroup (no shared memory: on llvmpipe a subgroup is one SIMD register and shared
 // tiles are scalarised, while subgroupBroadcast is a register shuffle). Keys come in
 // tiles of SG, lane c holding key c (attention_kv.glsl); every lane reads element (c, d)
-// by broadcast. The online softmax rescales once per tile. The attention matrix only
-// ever exists as one SG-wide row of logits per lane.
+// by broadcast, one key c of the tile after the other. The online softmax rescales when
+// a row's maximum grows. The attention matrix only ever exists as one logit per lane and
+// query.
 //
-// Measured on llvmpipe (2 cores, 1×8×4096×4096×40): every loop over head_dim and the
-// tile must be [[unroll]]ed, so that the per-lane arrays stay in registers: rolled d
-// loops index them dynamically, which was 5–8× slower (0.5 GFLOPS). Reading K/V rows
+// Measured on llvmpipe (2 cores, 1×8×4096×4096×40): every loop over head_dim must be
+// [[unroll]]ed, so that the per-lane arrays stay in registers: rolled d loops index them
+// dynamically, which was 5–8× slower (0.5 GFLOPS). The loop over a tile's keys is not
+// unrolled (JIT time, see below). Reading K/V rows
 // with uniform (same-address) loads instead of broadcasts was 6× slower (llvmpipe
 // presumably gathers them). With one query per lane every FMA needs its own broadcast
 // (~4 GFLOPS, 0.05× PyTorch's CPU SDPA); TQ = 4 queries per lane share each broadcast
 // and were 4× faster at head_dim 40. Unrolling costs JIT time (seconds per pipeline),
-// so TQ shrinks at larger head dims (kernels/src/attention.rs). Next: the same for the
-// backward kernels, then a shared-memory / cooperative-matrix variant for real GPUs.
+// so TQ shrinks at larger head dims (kernels/src/attention/mod.rs) and the tile loop stays
+// rolled. Next: a shared-memory / cooperative-matrix variant for real GPUs.
 // @variant f16: STORAGE_F16
 // @variant guided: ATTN_KEYS_GUIDED
 #extension GL_KHR_shader_subgroup_basic : require
@@ -59,9 +61,13 @@ void main() {
         qi[t] = q_first + t * SG + lane;
         bool ok = qi[t] < p.nq;
         qrow[t] = (bh * p.nq + (ok ? qi[t] : 0u)) * HEAD_DIM;
-        // The scale is folded into the query once instead of into every logit.
+        // The scale is folded into the query once instead of into every logit. Rows past
+        // nq load row 0 (a valid address) and select 0: a select, where a conditional load
+        // would be one branch per element, and lavapipe's JIT time grows with the square
+        // of the basic blocks (LLVM's coroutine split of every compute shader).
         [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
-            qr[t][d] = ok ? float(q.v[qrow[t] + d]) * p.scale : 0.0;
+            float x = float(q.v[qrow[t] + d]) * p.scale;
+            qr[t][d] = ok ? x : 0.0;
             acc[t][d] = 0.0;
         }
         m[t] = ATTN_NEG;
@@ -80,39 +86,47 @@ void main() {
         attn_load_k_row(key, kt);
         attn_load_v_row(key, vt);
         float kbias = key.masked ? ATTN_NEG : key.bias;
-        float bcs[SG];
-        float s[TQ][SG];
-        [[unroll]] for (uint c = 0u; c < SG; ++c) {
-            bcs[c] = subgroupBroadcast(kbias, c);
-            [[unroll]] for (uint t = 0u; t < TQ; ++t) s[t][c] = 0.0;
-        }
-        [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
-            [[unroll]] for (uint c = 0u; c < SG; ++c) {
+        // One key of the tile per iteration, the loop kept rolled: the broadcast lane c is
+        // subgroup-uniform (SPIR-V 1.5 allows a dynamic id), and only the loops over
+        // head_dim and TQ, which index the per-lane register rows, are unrolled. That
+        // keeps the pipeline SG× smaller than a fully unrolled tile (lavapipe's cold JIT
+        // of the head-dim 160 kernels took minutes) at the same arithmetic per key.
+        [[dont_unroll]] for (uint c = 0u; c < SG; ++c) {
+            float bc = subgroupBroadcast(kbias, c);
+            float s[TQ];
+            [[unroll]] for (uint t = 0u; t < TQ; ++t) s[t] = 0.0;
+            [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
                 float kc = subgroupBroadcast(kt[d], c);
-                [[unroll]] for (uint t = 0u; t < TQ; ++t) s[t][c] = fma(qr[t][d], kc, s[t][c]);
+                [[unroll]] for (uint t = 0u; t < TQ; ++t) s[t] = fma(qr[t][d], kc, s[t]);
             }
-        }
-        [[unroll]] for (uint t = 0u; t < TQ; ++t) {
-            float mt = m[t];
-            [[unroll]] for (uint c = 0u; c < SG; ++c) {
-                bool dead = bcs[c] <= ATTN_NEG_HALF || (CAUSAL && key0 + c > qi[t]);
-                s[t][c] = dead ? ATTN_NEG : s[t][c] + bcs[c];
-                mt = max(mt, s[t][c]);
+            bool grows = false;
+            [[unroll]] for (uint t = 0u; t < TQ; ++t) {
+                bool dead = bc <= ATTN_NEG_HALF || (CAUSAL && key0 + c > qi[t]);
+                float sv = s[t] + bc;
+                s[t] = dead ? ATTN_NEG : sv;
+                grows = grows || s[t] > m[t];
             }
-            // m = ATTN_NEG and mt finite: alpha = exp(−1e30 − mt) = 0 (acc and l are 0 anyway).
-            float alpha = exp(m[t] - mt);
-            l[t] *= alpha;
-            [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) acc[t][d] *= alpha;
-            [[unroll]] for (uint c = 0u; c < SG; ++c) {
-                s[t][c] = s[t][c] <= ATTN_NEG_HALF ? 0.0 : exp(s[t][c] - mt);
-                l[t] += s[t][c];
+            // Online softmax, rescaling only when some row's running max grows (a
+            // subgroup-uniform branch: after the first keys of a row it rarely does).
+            // m = ATTN_NEG and s finite: alpha = exp(−1e30 − s) = 0 (acc and l are 0 anyway).
+            if (subgroupAny(grows)) {
+                [[unroll]] for (uint t = 0u; t < TQ; ++t) {
+                    float mt = max(m[t], s[t]);
+                    float alpha = exp(m[t] - mt);
+                    l[t] *= alpha;
+                    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) acc[t][d] *= alpha;
+                    m[t] = mt;
+                }
             }
-            m[t] = mt;
-        }
-        [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
-            [[unroll]] for (uint c = 0u; c < SG; ++c) {
+            float pr[TQ];
+            [[unroll]] for (uint t = 0u; t < TQ; ++t) {
+                float e = exp(s[t] - m[t]);
+                pr[t] = s[t] <= ATTN_NEG_HALF ? 0.0 : e;
+                l[t] += pr[t];
+            }
+            [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
                 float vc = subgroupBroadcast(vt[d], c);
-                [[unroll]] for (uint t = 0u; t < TQ; ++t) acc[t][d] = fma(s[t][c], vc, acc[t][d]);
+                [[unroll]] for (uint t = 0u; t < TQ; ++t) acc[t][d] = fma(pr[t], vc, acc[t][d]);
             }
         }
     }

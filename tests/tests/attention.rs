@@ -184,14 +184,14 @@ fn forward_and_backward_match_the_reference() {
     assert_no_validation_errors();
 }
 
-/// SD1.5's larger head dimensions (80, 160). Heavy on lavapipe: their unrolled
-/// pipelines take minutes to JIT-compile on a cold shader cache; run with `--ignored` or
-/// `DSTYLE_HEAVY=1 scripts/test.sh` (the heavy full-size SD probe uses them too).
+/// SD1.5's head dimensions 40, 80 and 160 (its three UNet levels), each with the
+/// queries per lane its path selects (TQ 4, 2, 1 on 8- and 16-wide subgroups), at small
+/// token counts that end inside a query block and a key tile.
 #[test]
-#[ignore]
-fn large_head_dims_match_the_reference() {
-    check_case(Attention::new(2, 2, 50, 19, 80), DType::F32, true, 3);
-    check_case(Attention::new(1, 1, 33, 45, 160), DType::F32, true, 4);
+fn sd_head_dims_match_the_reference() {
+    check_case(Attention::new(1, 2, 37, 27, 40), DType::F32, true, 3);
+    check_case(Attention::new(2, 1, 19, 21, 80), DType::F32, true, 4);
+    check_case(Attention::new(1, 1, 13, 17, 160), DType::F32, false, 6);
     assert_no_validation_errors();
 }
 

@@ -403,15 +403,25 @@ fn wrong_shapes_and_dtypes_are_errors_naming_the_tensor() {
     assert_no_validation_errors();
 }
 
-/// SD1.5's head dimension 40 (its first level). Heavy on lavapipe: the unrolled
-/// head_dim-40 pipelines take minutes to JIT-compile on a cold shader cache, so the
-/// default suite uses head dims 8 and 12 (same code, smaller register rows); run with
+/// SD1.5's head dimension 40 (its 64² level) with the 4 queries per lane its path
+/// selects, partial visibility against the reference.
+#[test]
+fn sd_head_dim_40() {
+    check_case(Attention::guided(3, 1, 4, 40), Geometry::Partial, 51);
+    assert_no_validation_errors();
+}
+
+/// SD1.5's head dimensions 80 and 160 (TQ 2 and 1): disjoint views against the plain
+/// attention, partial visibility against the reference. Heavy on lavapipe: with the tile
+/// loops rolled the guided head-dim-80 pipelines still took over 4 CPU-minutes of cold
+/// JIT on the loaded 2-core machine (LLVM's coroutine frame building); run with
 /// `--ignored` or `DSTYLE_HEAVY=1 scripts/test.sh`.
 #[test]
 #[ignore]
-fn sd_head_dim_40() {
-    check_case(Attention::guided(4, 1, 4, 40), Geometry::Partial, 51);
-    let (x, got) = check_case(Attention::guided(2, 2, 5, 40), Geometry::Disjoint, 52);
-    check_equals_plain("disjoint d40", &Attention::guided(2, 2, 5, 40), &x, &got, 52);
+fn sd_head_dims_80_and_160() {
+    let a = Attention::guided(2, 1, 3, 80);
+    let (x, got) = check_case(a, Geometry::Disjoint, 52);
+    check_equals_plain("disjoint d80", &a, &x, &got, 52);
+    check_case(Attention::guided(2, 1, 3, 160), Geometry::Partial, 53);
     assert_no_validation_errors();
 }

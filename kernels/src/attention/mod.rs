@@ -48,8 +48,10 @@
 //!
 //! ## Tiles
 //! TQ queries (forward, dQ) or one key (dK/dV) per lane; keys (resp. queries) come in
-//! tiles of one subgroup, read by `subgroupBroadcast` (the register-tiling style of
-//! `core/gemm`). Subgroup size, subgroups per workgroup and TQ are specialization
+//! tiles of one subgroup, read one after the other by `subgroupBroadcast` (the
+//! register-tiling style of `core/gemm`). The loops over head_dim and TQ are unrolled
+//! (they index per-lane register rows), the loop over a tile is not: that keeps each
+//! pipeline small enough for lavapipe to JIT-compile head dims up to 160 in seconds. Subgroup size, subgroups per workgroup and TQ are specialization
 //! constants ([`AttentionPath`]), head_dim too (it sizes the per-lane register rows); the
 //! bias, causal and geometry sizes are push constants, so one pipeline serves every mask
 //! and view count of a head_dim and dtype.
