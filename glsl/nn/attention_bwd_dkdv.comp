@@ -3,11 +3,11 @@
 // P_ij = exp(S_ij − lse_i) over query tiles from Q, K and the saved logsumexp, and
 //   dV_j = Σ_i P_ij dO_i,   dS_ij = P_ij (dO_i·V_j − D_i),   dK_j = scale · Σ_i dS_ij Q_i.
 // One key per lane (resolved once through attention_kv.glsl, which also takes the finished
-// gradient: a plain store here, a bilinear atomic scatter in the GGA variant); queries
+// gradient: a plain store here, a bilinear atomic scatter in the guided variant); queries
 // come in subgroup tiles, lane c holding query c, read by broadcast. Queries with
 // lse = −∞ (every key masked) contribute nothing.
 // @variant f16: STORAGE_F16
-// @variant gga: ATTN_KV_GGA
+// @variant guided: ATTN_KEYS_GUIDED
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_KHR_shader_subgroup_vote : require
@@ -19,13 +19,8 @@ layout(constant_id = 1) const uint NSUB = 4;
 layout(constant_id = 2) const uint HEAD_DIM = 40;
 layout(local_size_x_id = 5) in;
 
-// causal: key j visible to query i iff j ≤ i (top-left aligned, as PyTorch). Masking
-// options are push constants, not specialization constants: one pipeline per head_dim
-// and dtype (llvmpipe JIT-compiles each unrolled pipeline for seconds).
-#define ATTN_PUSH_FIELDS uint heads; uint nq; float scale; uint causal;
 #define ATTN_KV_GRAD
-#include "attention_kv.glsl"
-#define CAUSAL (p.causal != 0u)
+#include "attention_kv.glsl" // push block p, K/V side, CAUSAL
 
 layout(binding = 0) readonly buffer Q { STORE_T v[]; } q;
 layout(binding = 1) readonly buffer DOut { STORE_T v[]; } dout;
@@ -63,12 +58,19 @@ void main() {
         float qt[HEAD_DIM];
         float dot_[HEAD_DIM];
         [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
-            qt[d] = q_ok ? float(q.v[qrow + d]) : 0.0;
-            dot_[d] = q_ok ? float(dout.v[qrow + d]) : 0.0;
+            // Loads of a valid row, then selects (no branch per element: JIT time, see
+            // attention_fwd.comp).
+            float x = float(q.v[qrow + d]), g = float(dout.v[qrow + d]);
+            qt[d] = q_ok ? x : 0.0;
+            dot_[d] = q_ok ? g : 0.0;
         }
-        float lse_c = q_ok ? lse.v[bh * p.nq + qi] : ATTN_NEG;
-        float delta_c = q_ok ? delta.v[bh * p.nq + qi] : 0.0;
-        [[unroll]] for (uint c = 0u; c < SG; ++c) {
+        uint ri = bh * p.nq + (q_ok ? qi : 0u);
+        float lse_v = lse.v[ri], delta_v = delta.v[ri];
+        float lse_c = q_ok ? lse_v : ATTN_NEG;
+        float delta_c = q_ok ? delta_v : 0.0;
+        // Rolled over the tile's queries (dynamic, subgroup-uniform broadcast lane),
+        // unrolled over head_dim: the same JIT-size trade as attention_fwd.comp.
+        [[dont_unroll]] for (uint c = 0u; c < SG; ++c) {
             float s = 0.0, dp = 0.0;
             [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
                 s = fma(kr[d], subgroupBroadcast(qt[d], c), s);
@@ -77,7 +79,8 @@ void main() {
             float lc = subgroupBroadcast(lse_c, c);
             float dc = subgroupBroadcast(delta_c, c);
             bool dead = !(lc > ATTN_NEG_HALF) || kbias <= ATTN_NEG_HALF || (CAUSAL && kj > q0 + c);
-            float pc = dead ? 0.0 : exp(s + kbias - lc);
+            float e = exp(s + kbias - lc);
+            float pc = dead ? 0.0 : e;
             float ds = pc * (dp - dc);
             [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
                 dv_acc[d] = fma(pc, subgroupBroadcast(dot_[d], c), dv_acc[d]);
@@ -85,8 +88,6 @@ void main() {
             }
         }
     }
-    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
-        attn_store_dk(key, d, dk_acc[d] * p.scale);
-        attn_store_dv(key, d, dv_acc[d]);
-    }
+    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) dk_acc[d] *= p.scale;
+    attn_store_grads(key, dk_acc, dv_acc);
 }

@@ -5,11 +5,11 @@
 // Nothing of size queries × keys is stored. Same work split and tiles as
 // attention_fwd.comp (TQ queries per lane, keys in subgroup tiles from attention_kv.glsl,
 // tiles whose every key is masked skipped). Rows with lse = −∞ (every key masked) get
-// dQ = 0. TQ > 1 makes each K/V element load and broadcast feed TQ queries: the gga
+// dQ = 0. TQ > 1 makes each K/V element load and broadcast feed TQ queries: the guided
 // variant uses it (each of its key elements is a 4-tap bilinear gather, 3× slower than
 // the forward at TQ = 1 on llvmpipe); the plain path keeps the default 1.
 // @variant f16: STORAGE_F16
-// @variant gga: ATTN_KV_GGA
+// @variant guided: ATTN_KEYS_GUIDED
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_KHR_shader_subgroup_vote : require
@@ -22,12 +22,7 @@ layout(constant_id = 2) const uint HEAD_DIM = 40;
 layout(local_size_x_id = 5) in;
 layout(constant_id = 6) const uint TQ = 1;        // queries per lane
 
-// causal: key j visible to query i iff j ≤ i (top-left aligned, as PyTorch). Masking
-// options are push constants, not specialization constants: one pipeline per head_dim
-// and dtype (llvmpipe JIT-compiles each unrolled pipeline for seconds).
-#define ATTN_PUSH_FIELDS uint heads; uint nq; float scale; uint causal;
-#include "attention_kv.glsl"
-#define CAUSAL (p.causal != 0u)
+#include "attention_kv.glsl" // push block p, K/V side, CAUSAL
 
 layout(binding = 0) readonly buffer Q { STORE_T v[]; } q;
 layout(binding = 1) readonly buffer DOut { STORE_T v[]; } dout;
@@ -55,13 +50,18 @@ void main() {
         q_ok[t] = qi[t] < p.nq;
         qrow[t] = (bh * p.nq + (q_ok[t] ? qi[t] : 0u)) * HEAD_DIM;
         [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
-            qr[t][d] = q_ok[t] ? float(q.v[qrow[t] + d]) * p.scale : 0.0;
-            dor[t][d] = q_ok[t] ? float(dout.v[qrow[t] + d]) : 0.0;
+            // Loads of a valid row, then selects (no branch per element: JIT time, see
+            // attention_fwd.comp).
+            float x = float(q.v[qrow[t] + d]) * p.scale, g = float(dout.v[qrow[t] + d]);
+            qr[t][d] = q_ok[t] ? x : 0.0;
+            dor[t][d] = q_ok[t] ? g : 0.0;
             acc[t][d] = 0.0;
         }
-        lse_i[t] = q_ok[t] ? lse.v[bh * p.nq + qi[t]] : ATTN_NEG;
+        uint ri = bh * p.nq + (q_ok[t] ? qi[t] : 0u);
+        float lse_v = lse.v[ri], delta_v = delta.v[ri];
+        lse_i[t] = q_ok[t] ? lse_v : ATTN_NEG;
         row_dead[t] = !(lse_i[t] > ATTN_NEG_HALF); // also catches −∞ and NaN
-        delta_i[t] = q_ok[t] ? delta.v[bh * p.nq + qi[t]] : 0.0;
+        delta_i[t] = q_ok[t] ? delta_v : 0.0;
     }
 
     uint kend = CAUSAL ? min(p.nk, q_first + SG * TQ) : p.nk;
@@ -71,9 +71,11 @@ void main() {
         float kt[HEAD_DIM];
         float vt[HEAD_DIM];
         attn_load_k_row(key, kt);
-        attn_load_v_tile(key, vt);
+        attn_load_v_row(key, vt);
         float kbias = key.masked ? ATTN_NEG : key.bias;
-        [[unroll]] for (uint c = 0u; c < SG; ++c) {
+        // Rolled over the tile's keys (dynamic, subgroup-uniform broadcast lane), unrolled
+        // over head_dim and TQ: the same JIT-size trade as attention_fwd.comp.
+        [[dont_unroll]] for (uint c = 0u; c < SG; ++c) {
             float s[TQ];
             float dp[TQ];
             [[unroll]] for (uint t = 0u; t < TQ; ++t) {
@@ -92,7 +94,8 @@ void main() {
             float ds[TQ];
             [[unroll]] for (uint t = 0u; t < TQ; ++t) {
                 bool dead = row_dead[t] || bc <= ATTN_NEG_HALF || (CAUSAL && key0 + c > qi[t]);
-                float pc = dead ? 0.0 : exp(s[t] + bc - lse_i[t]);
+                float e = exp(s[t] + bc - lse_i[t]);
+                float pc = dead ? 0.0 : e;
                 ds[t] = pc * (dp[t] - delta_i[t]);
             }
             [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {

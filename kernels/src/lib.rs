@@ -10,7 +10,6 @@
 //! the input-gradient rule of each op on a [`autodiff::Tape`]; each rule is defined beside
 //! its op.
 pub mod attention;
-pub mod attention_gga;
 pub mod autodiff;
 pub mod core;
 pub mod embed;

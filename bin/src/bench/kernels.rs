@@ -5,8 +5,7 @@ use super::peaks::{percent, Peak};
 use super::{median_ms, KernelRow};
 use crate::selfcheck::cpu_ref::Lcg;
 use dstyle_engine::{DType, Device, Graph, Result, Tensor};
-use dstyle_kernels::attention::{Attention, AttentionGrads};
-use dstyle_kernels::attention_gga::GgaAttention;
+use dstyle_kernels::attention::{Attention, AttentionGrads, AttentionIo, Keys};
 use dstyle_kernels::gemm::Gemm;
 use dstyle_kernels::nn::Conv2d;
 
@@ -109,35 +108,53 @@ pub fn run(dev: &Device, tier: &str, quick: bool, reps: usize, peak: Option<Peak
             let (lse, delta) = (mk("bench.attn.lse", &att.row_shape(), DType::F32)?, mk("bench.attn.delta", &att.row_shape(), DType::F32)?);
             let shape = format!("{n}x{heads}x{t}x{d}");
             let mut g = Graph::new(dev, "bench.attn.fwd");
-            att.forward(&mut g, "bench.attn.fwd", &q, &k, &v, None, &o, &lse)?;
+            att.forward(
+                &mut g,
+                "bench.attn.fwd",
+                &AttentionIo { q: &q, k: &k, v: &v, keys: Keys::Plain { bias: None }, o: &o, lse: &lse },
+            )?;
             c.time("attention.fwd", dt, shape.clone(), att.flops_forward(), g)?;
             let mut g = Graph::new(dev, "bench.attn.bwd");
             let grads = AttentionGrads { dout: &dout, delta: &delta, dq: &dq, dk: &dk, dv: &dv };
-            att.backward(&mut g, "bench.attn.bwd", &q, &k, &v, None, &o, &lse, grads)?;
+            att.backward(
+                &mut g,
+                "bench.attn.bwd",
+                &AttentionIo { q: &q, k: &k, v: &v, keys: Keys::Plain { bias: None }, o: &o, lse: &lse },
+                grads,
+            )?;
             c.time("attention.bwd", dt, shape, att.flops_backward(), g)?;
         }
     }
     // Geometry-guided attention at the first level: N views × 64² tokens, N·4096 keys.
     let (views, res, d) = if quick { (2, 6, 8) } else { (4, 64, 40) };
-    let att = GgaAttention::new(views, heads, res, d);
+    let att = Attention::guided(views, heads, res, d);
     let sh = att.qshape();
     let q = filled(dev, "bench.gga.q", &sh, DType::F32, &mut rng)?;
     let k = filled(dev, "bench.gga.k", &sh, DType::F32, &mut rng)?;
     let v = filled(dev, "bench.gga.v", &sh, DType::F32, &mut rng)?;
     let dout = filled(dev, "bench.gga.dout", &sh, DType::F32, &mut rng)?;
-    let grid = filled(dev, "bench.gga.grid", &att.grid_shape(), DType::F32, &mut rng)?;
-    let vis = Tensor::new(dev, "bench.gga.visible", &att.visible_shape(), DType::F32)?;
+    let grid = filled(dev, "bench.gga.grid", &[views, views, res, res, 2], DType::F32, &mut rng)?;
+    let vis = Tensor::new(dev, "bench.gga.visible", &[views, views, res, res], DType::F32)?;
     vis.upload_f32(dev, &vec![1.0; vis.len()])?;
     let mk = |name: &str, s: &[usize]| Tensor::new(dev, name, s, DType::F32);
     let (o, dq, dk, dv) = (mk("bench.gga.o", &sh)?, mk("bench.gga.dq", &sh)?, mk("bench.gga.dk", &sh)?, mk("bench.gga.dv", &sh)?);
     let (lse, delta) = (mk("bench.gga.lse", &att.row_shape())?, mk("bench.gga.delta", &att.row_shape())?);
     let shape = format!("{views} views x{heads}x{res}²x{d}");
     let mut g = Graph::new(dev, "bench.gga.fwd");
-    att.forward(&mut g, "bench.gga.fwd", &q, &k, &v, &grid, &vis, &o, &lse)?;
+    att.forward(
+        &mut g,
+        "bench.gga.fwd",
+        &AttentionIo { q: &q, k: &k, v: &v, keys: Keys::Guided { grid: &grid, visible: &vis }, o: &o, lse: &lse },
+    )?;
     c.time("attention_gga.fwd", DType::F32, shape.clone(), att.flops_forward(), g)?;
     let mut g = Graph::new(dev, "bench.gga.bwd");
     let grads = AttentionGrads { dout: &dout, delta: &delta, dq: &dq, dk: &dk, dv: &dv };
-    att.backward(&mut g, "bench.gga.bwd", &q, &k, &v, &grid, &vis, &o, &lse, grads)?;
+    att.backward(
+        &mut g,
+        "bench.gga.bwd",
+        &AttentionIo { q: &q, k: &k, v: &v, keys: Keys::Guided { grid: &grid, visible: &vis }, o: &o, lse: &lse },
+        grads,
+    )?;
     c.time("attention_gga.bwd", DType::F32, shape, att.flops_backward(), g)?;
     Ok(c.rows)
 }

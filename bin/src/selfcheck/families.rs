@@ -13,8 +13,7 @@ use super::{splat_ref, timed, Ctx};
 use crate::render::{camera_table_row, upload_scene};
 use crate::scene::demo::{demo_cameras, demo_scene};
 use dstyle_engine::{DType, Device, Graph, Result, Tensor};
-use dstyle_kernels::attention::{Attention, AttentionGrads};
-use dstyle_kernels::attention_gga::GgaAttention;
+use dstyle_kernels::attention::{Attention, AttentionGrads, AttentionIo, Keys};
 use dstyle_kernels::gemm::Gemm;
 use dstyle_kernels::nn::{Conv2d, GroupNorm};
 use dstyle_kernels::sort::sort_pairs;
@@ -260,11 +259,20 @@ pub(super) fn attention(c: &mut Ctx) -> Result<()> {
                 let (lse, delta) =
                     (mk("selfcheck.attn.lse", &att.row_shape(), DType::F32)?, mk("selfcheck.attn.delta", &att.row_shape(), DType::F32)?);
                 let mut g = Graph::new(&dev, "selfcheck.attn.fwd");
-                att.forward(&mut g, "selfcheck.attn.fwd", &tq, &tk, &tv, None, &to, &lse)?;
+                att.forward(
+                    &mut g,
+                    "selfcheck.attn.fwd",
+                    &AttentionIo { q: &tq, k: &tk, v: &tv, keys: Keys::Plain { bias: None }, o: &to, lse: &lse },
+                )?;
                 let ms_f = timed(&g.build()?)?;
                 let mut g = Graph::new(&dev, "selfcheck.attn.bwd");
                 let grads = AttentionGrads { dout: &tdo, delta: &delta, dq: &tdq, dk: &tdk, dv: &tdv };
-                att.backward(&mut g, "selfcheck.attn.bwd", &tq, &tk, &tv, None, &to, &lse, grads)?;
+                att.backward(
+                    &mut g,
+                    "selfcheck.attn.bwd",
+                    &AttentionIo { q: &tq, k: &tk, v: &tv, keys: Keys::Plain { bias: None }, o: &to, lse: &lse },
+                    grads,
+                )?;
                 let ms_b = timed(&g.build()?)?;
                 Ok([
                     (ms_f, to.download_f32(&dev)?),
@@ -315,8 +323,8 @@ pub(super) fn attention_gga(c: &mut Ctx) -> Result<()> {
     let mut rng = Lcg(5);
     let dev = c.dev.clone();
     for &(d, res) in cases {
-        let att = GgaAttention::new(views, heads, res, d);
-        let nq = att.nq();
+        let att = Attention::guided(views, heads, res, d);
+        let nq = att.nq;
         let len = views * heads * nq * d;
         let q: Vec<f32> = rng.vec(len).iter().map(|v| 2.0 * v).collect();
         let (k, v, dout) = (rng.vec(len), rng.vec(len), rng.vec(len));
@@ -329,18 +337,27 @@ pub(super) fn attention_gga(c: &mut Ctx) -> Result<()> {
             let tk = input(&dev, "selfcheck.gga.k", &sh, DType::F32, &k)?;
             let tv = input(&dev, "selfcheck.gga.v", &sh, DType::F32, &v)?;
             let tdo = input(&dev, "selfcheck.gga.dout", &sh, DType::F32, &dout)?;
-            let tg = input(&dev, "selfcheck.gga.grid", &att.grid_shape(), DType::F32, &grid)?;
-            let tvis = input(&dev, "selfcheck.gga.visible", &att.visible_shape(), DType::F32, &visible)?;
+            let tg = input(&dev, "selfcheck.gga.grid", &[views, views, res, res, 2], DType::F32, &grid)?;
+            let tvis = input(&dev, "selfcheck.gga.visible", &[views, views, res, res], DType::F32, &visible)?;
             let mk = |n: &str, s: &[usize]| Tensor::new(&dev, n, s, DType::F32);
             let (to, tdq, tdk, tdv) =
                 (mk("selfcheck.gga.o", &sh)?, mk("selfcheck.gga.dq", &sh)?, mk("selfcheck.gga.dk", &sh)?, mk("selfcheck.gga.dv", &sh)?);
             let (lse, delta) = (mk("selfcheck.gga.lse", &att.row_shape())?, mk("selfcheck.gga.delta", &att.row_shape())?);
             let mut g = Graph::new(&dev, "selfcheck.gga.fwd");
-            att.forward(&mut g, "selfcheck.gga.fwd", &tq, &tk, &tv, &tg, &tvis, &to, &lse)?;
+            att.forward(
+                &mut g,
+                "selfcheck.gga.fwd",
+                &AttentionIo { q: &tq, k: &tk, v: &tv, keys: Keys::Guided { grid: &tg, visible: &tvis }, o: &to, lse: &lse },
+            )?;
             let ms_f = timed(&g.build()?)?;
             let mut g = Graph::new(&dev, "selfcheck.gga.bwd");
             let grads = AttentionGrads { dout: &tdo, delta: &delta, dq: &tdq, dk: &tdk, dv: &tdv };
-            att.backward(&mut g, "selfcheck.gga.bwd", &tq, &tk, &tv, &tg, &tvis, &to, &lse, grads)?;
+            att.backward(
+                &mut g,
+                "selfcheck.gga.bwd",
+                &AttentionIo { q: &tq, k: &tk, v: &tv, keys: Keys::Guided { grid: &tg, visible: &tvis }, o: &to, lse: &lse },
+                grads,
+            )?;
             let ms_b = timed(&g.build()?)?;
             Ok([
                 (ms_f, to.download_f32(&dev)?),

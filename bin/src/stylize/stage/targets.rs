@@ -7,7 +7,7 @@ use crate::sd::unet::Tap;
 use crate::sd::{Result, Sd15};
 use crate::stylize::stages;
 use dstyle_engine::{DType, EngineError, Graph, Tensor};
-use dstyle_kernels::attention::Attention;
+use dstyle_kernels::attention::{Attention, AttentionIo, Keys};
 use dstyle_kernels::autodiff::Net;
 use dstyle_kernels::autodiff::Tape;
 use dstyle_kernels::core;
@@ -154,7 +154,8 @@ pub fn record_targets(g: &mut Graph, x: TargetsIn<'_>) -> Result<Vec<LayerTarget
             let qb = t.q.view(&format!("{}.view{b}", t.q.name()), b * per, &[1, h, nq, d])?;
             let ob = style.view(&format!("loss.{l}.style_target.view{b}"), b * per, &[1, h, nq, d])?;
             let lb = lse.view(&format!("loss.{l}.style_target.lse.view{b}"), b * h * nq, &[1, h, nq])?;
-            att.forward(&mut g, &format!("loss.{l}.style_target.{b}"), &qb, sk, sv, None, &ob, &lb)?;
+            let io = AttentionIo { q: &qb, k: sk, v: sv, keys: Keys::Plain { bias: None }, o: &ob, lse: &lb };
+            att.forward(&mut g, &format!("loss.{l}.style_target.{b}"), &io)?;
         }
         let content = match x.content {
             ContentTargets::Taps(ct) => ct[l].out.clone(),
