@@ -12,8 +12,8 @@
 //! 32² and 64² tokens, head dims 40 and 80, 1 head).
 use dstyle_bench::{device, peer, peer_value};
 use dstyle_engine::{DType, Device, Exec, Graph, Tensor};
-use dstyle_kernels::attention::{Attention, AttentionGrads, AttentionIo, Keys};
 use dstyle_kernels::core::{copy_strided, fill, Strided4};
+use dstyle_kernels::nn::attention::{Attention, AttentionGrads, AttentionIo, Keys};
 use dstyle_kernels::nn::sample::{grid_sample, grid_sample_backward};
 
 fn main() {

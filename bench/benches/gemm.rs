@@ -9,7 +9,7 @@
 use dstyle_bench::{bench_tiers, device, peak_gflops, peer, peer_value, time_exec};
 use dstyle_engine::{DType, Graph, Tensor};
 use dstyle_kernels::core::fill;
-use dstyle_kernels::gemm::Gemm;
+use dstyle_kernels::core::gemm::Gemm;
 use std::time::Instant;
 
 fn main() {

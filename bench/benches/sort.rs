@@ -6,7 +6,7 @@
 //! `cargo bench -p dstyle-bench --bench sort` (DSTYLE_BENCH_MAX=N caps the size).
 use dstyle_bench::{device, time_exec};
 use dstyle_engine::{DType, Graph, Tensor};
-use dstyle_kernels::sort::RadixSort;
+use dstyle_kernels::render::sort::RadixSort;
 use std::time::Instant;
 
 fn keys(n: usize, bits: u32, seed: u64) -> Vec<u64> {

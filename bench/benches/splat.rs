@@ -7,7 +7,7 @@
 //! count; lavapipe on 2 cores manages 3·10^6 but takes minutes).
 use dstyle_bench::{device, time_exec};
 use dstyle_engine::{DType, Graph, Tensor};
-use dstyle_kernels::splat::{Splat, SplatConfig};
+use dstyle_kernels::render::splat::{Splat, SplatConfig};
 use dstyle_vk::render::{camera_table_row, upload_scene};
 use dstyle_vk::scene::demo::{demo_cameras, demo_scene};
 

@@ -2,7 +2,7 @@
 use dstyle_bench::{device, time_exec};
 use dstyle_engine::{DType, Graph, Tensor};
 use dstyle_kernels::core::fill;
-use dstyle_kernels::gemm::{Gemm, GemmPath};
+use dstyle_kernels::core::gemm::{Gemm, GemmPath};
 
 fn main() {
     let dev = device();

@@ -3,7 +3,7 @@
 //! written to the graph's view tensor between replays, never re-recorded), and writes
 //! colour PNGs, depth EXRs and a contact sheet.
 use crate::engine::{DType, Device, DeviceInfo, Exec, Graph, Tensor};
-use crate::kernels::splat::{CameraRow, Splat, SplatConfig, SplatScene, CAMERA_STRIDE};
+use crate::kernels::render::splat::{CameraRow, Splat, SplatConfig, SplatScene, CAMERA_STRIDE};
 use crate::scene::{write_atomic, Camera, GaussianScene, SceneError};
 use std::path::Path;
 

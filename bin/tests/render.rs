@@ -2,7 +2,7 @@
 //! a small render, and a camera too large for the device refused before any GPU work
 //! (exit 2, the size and a size that fits named, nothing written; `eval` likewise); and
 //! the fit check itself against made-up device limits.
-use dstyle_vk::kernels::splat::SplatConfig;
+use dstyle_vk::kernels::render::splat::SplatConfig;
 use dstyle_vk::render::{check_render_fits, fits_heap, DeviceLimits};
 use dstyle_vk::scene::demo::{demo_cameras, demo_scene};
 use dstyle_vk::scene::{read_cameras_json, write_cameras_json, Camera, GaussianScene};

@@ -19,7 +19,7 @@
 //
 // ## Push constants and bindings
 // Every kernel's push block `p` is the common header declared here (sizes, scale, causal
-// flag: `AttnPushHeader` in kernels/src/attention/mod.rs) followed by the key side's tail.
+// flag: `AttnPushHeader` in kernels/src/nn/attention/mod.rs) followed by the key side's tail.
 // No field and no binding changes meaning between variants: each binding name and number
 // belongs to one tensor, and a binding a variant does not use is absent from it (the op
 // binds by name). Numbers: kernel side 0..15; K and V 16 and 17 in both variants; plain
@@ -49,7 +49,7 @@ const float ATTN_NEG = -1.0e30;
 // Anything at or below this is "no key seen yet" / "masked".
 const float ATTN_NEG_HALF = -5.0e29;
 
-// The common push-constant header (kernels/src/attention/mod.rs: AttnPushHeader).
+// The common push-constant header (kernels/src/nn/attention/mod.rs: AttnPushHeader).
 // causal: key j visible to query i iff j ≤ i (top-left aligned, as PyTorch). Masking
 // options are push constants, not specialization constants: one pipeline per head_dim
 // and dtype (llvmpipe JIT-compiles each pipeline for seconds).

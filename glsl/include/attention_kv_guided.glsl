@@ -19,7 +19,7 @@
 // addressable). A key is masked (logit ATTN_NEG, exactly like a −∞ bias) where
 // visible[b][j][t] ≤ 0.5. The own view j = b is read directly: key (b, t) is token t of
 // K_b itself and always visible, grid[b][b] and visible[b][b] are not read (the producer,
-// kernels/src/gga.rs, writes the identity and 1 there; reading them would only add the
+// kernels/src/method/gga.rs, writes the identity and 1 there; reading them would only add the
 // rounding of the identity grid).
 //
 // ## Gradients

@@ -23,7 +23,7 @@
 // presumably gathers them). With one query per lane every FMA needs its own broadcast
 // (~4 GFLOPS, 0.05× PyTorch's CPU SDPA); TQ = 4 queries per lane share each broadcast
 // and were 4× faster at head_dim 40. Unrolling costs JIT time (seconds per pipeline),
-// so TQ shrinks at larger head dims (kernels/src/attention/mod.rs) and the tile loop stays
+// so TQ shrinks at larger head dims (kernels/src/nn/attention/mod.rs) and the tile loop stays
 // rolled. Next: a shared-memory / cooperative-matrix variant for real GPUs.
 // @variant f16: STORAGE_F16
 // @variant guided: ATTN_KEYS_GUIDED

@@ -9,20 +9,18 @@
 //! The [`autodiff`] layer sits on top: [`autodiff::Net`] records a model's forward and
 //! the input-gradient rule of each op on a [`autodiff::Tape`]; each rule is defined beside
 //! its op.
-pub mod attention;
+//!
+//! Layout: general ops in [`core`] (elementwise, copies, reductions, clamp, GEMM), [`nn`]
+//! (network layers and attention), [`autodiff`] and [`optim`]; the Gaussian-splatting
+//! renderer in [`render`] (rasteriser and radix sort); the DiffStyle3D method's own ops in
+//! [`method`] (loss, geometry-guided correspondences, the iteration's schedule/guard/history
+//! ops). Shader folders under `glsl/` have the same names.
 pub mod autodiff;
 pub mod core;
-pub mod embed;
-pub mod gemm;
-pub mod gga;
-pub mod loss;
+pub mod method;
 pub mod nn;
 pub mod optim;
-pub mod reduce;
-pub mod softmax;
-pub mod sort;
-pub mod splat;
-pub mod style;
+pub mod render;
 
 pub use dstyle_engine as engine;
 use dstyle_engine::{DType, Device, EngineError, Result, Tensor};

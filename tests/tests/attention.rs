@@ -1,4 +1,4 @@
-//! Flash attention (`dstyle_kernels::attention`), forward and backward: against a CPU
+//! Flash attention (`dstyle_kernels::nn::attention`), forward and backward: against a CPU
 //! reference written from the math (f64), against finite differences of the GPU forward,
 //! against PyTorch golden values (`tests/golden/gen_attention.py` →
 //! `tests/fixtures/attention/golden.safetensors`), with guard regions, poisoned outputs,
@@ -8,7 +8,7 @@
 mod attention_common;
 use attention_common::{bare, check_gpu_finite_differences, check_lse, forward_error, run_gpu, GpuOut, HostIo, HostKeys};
 use dstyle_engine::{DType, Graph};
-use dstyle_kernels::attention::{Attention, AttentionIo, Keys};
+use dstyle_kernels::nn::attention::{Attention, AttentionIo, Keys};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, round_f16, Rng};
 
 // ---------------------------------------------------------------- CPU reference (f64)

@@ -1,4 +1,4 @@
-//! Geometry-guided flash attention (`dstyle_kernels::attention`, guided keys,
+//! Geometry-guided flash attention (`dstyle_kernels::nn::attention`, guided keys,
 //! docs/method.md §5), forward
 //! and backward, against an explicit materialised CPU reference written from the math in
 //! f64 (warped K'/V' built by bilinear sampling, masked softmax, the gradient of every
@@ -9,7 +9,7 @@
 mod attention_common;
 use attention_common::{bare, check_gpu_finite_differences, check_lse, res_of, run_gpu, GpuOut, HostIo, HostKeys};
 use dstyle_engine::{DType, Graph};
-use dstyle_kernels::attention::{Attention, AttentionGrads, AttentionIo, Keys};
+use dstyle_kernels::nn::attention::{Attention, AttentionGrads, AttentionIo, Keys};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, Rng};
 
 // ---------------------------------------------------------------- CPU reference (f64)

@@ -1,9 +1,9 @@
 //! The first kernel families (fill, copy, elementwise, reductions, GEMM) against CPU
 //! references written from the math, with guard regions, poisoned outputs and odd shapes.
 use dstyle_engine::{DType, Graph, Tensor};
+use dstyle_kernels::core::gemm::Gemm;
+use dstyle_kernels::core::reduce::{reduce_all, reduce_axis, ReduceOp};
 use dstyle_kernels::core::{self, BinaryOp, Broadcast, Strided4};
-use dstyle_kernels::gemm::Gemm;
-use dstyle_kernels::reduce::{reduce_all, reduce_axis, ReduceOp};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, input, round_f16, Guarded, Rng};
 
 fn run(g: Graph) {

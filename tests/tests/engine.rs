@@ -310,7 +310,7 @@ fn slow_graph(d: &Device, name: &str, nodes: usize, n: usize) -> dstyle_engine::
     a.upload_f32(d, &vec![0.5; n * n]).unwrap();
     let mut g = Graph::new(d, name);
     for i in 0..nodes {
-        dstyle_kernels::gemm::Gemm::new(n, n, n).record(&mut g, &format!("{name}.gemm.{i}"), &a, &a, &c).unwrap();
+        dstyle_kernels::core::gemm::Gemm::new(n, n, n).record(&mut g, &format!("{name}.gemm.{i}"), &a, &a, &c).unwrap();
     }
     g.build().unwrap()
 }

@@ -4,7 +4,7 @@
 //! end to end on a procedural plane and on the demo scene.
 use dstyle_tests::{assert_no_validation_errors, device, Rng};
 use dstyle_vk::eval::{consistency, load_inputs, pair, require_visible, warp, ConsistencyReport, EvalError};
-use dstyle_vk::kernels::splat::SplatConfig;
+use dstyle_vk::kernels::render::splat::SplatConfig;
 use dstyle_vk::render::{render_all, RenderedView};
 use dstyle_vk::scene::demo::{demo_cameras, demo_scene};
 use dstyle_vk::scene::{write_cameras_json, Camera, GaussianScene};

@@ -1,8 +1,8 @@
 //! Geometry-guided correspondences (grids, visibility, M_G) against a CPU reference
 //! written from docs/method.md §5, on analytically rendered depth (a unit sphere).
 use dstyle_engine::{DType, Graph, Tensor};
-use dstyle_kernels::gga::Correspondences;
-use dstyle_kernels::splat::{CameraRow, CAMERA_STRIDE};
+use dstyle_kernels::method::gga::Correspondences;
+use dstyle_kernels::render::splat::{CameraRow, CAMERA_STRIDE};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device};
 
 type V3 = [f64; 3];

@@ -1,7 +1,7 @@
 //! The Attention-Aware Loss (SPEC.md §4) against a CPU reference from the math, and its
 //! gradient against central finite differences of that reference.
 use dstyle_engine::{DType, Graph, Tensor};
-use dstyle_kernels::loss::{AttentionLoss, LayerInputs};
+use dstyle_kernels::method::loss::{AttentionLoss, LayerInputs};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, input, Guarded, Rng};
 
 const LAMBDA: f64 = 0.1;

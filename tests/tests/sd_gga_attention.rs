@@ -2,8 +2,8 @@
 //! and its tape backward equal the attention op's with guided keys (which `attention_gga.rs` checks
 //! against the math), and gradients of a tensor used twice (K = V) accumulate.
 use dstyle_engine::{DType, Graph, Tensor};
-use dstyle_kernels::attention::{Attention, AttentionGrads, AttentionIo, Keys};
 use dstyle_kernels::autodiff::{Grads, Net, Tape};
+use dstyle_kernels::nn::attention::{Attention, AttentionGrads, AttentionIo, Keys};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, input, Rng};
 
 struct Case {

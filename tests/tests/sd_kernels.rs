@@ -1,7 +1,8 @@
 //! The small SD kernels on their own: token + position embedding (including a table
 //! larger than one binding range, bound as two row ranges) and clamp with its gradient.
 use dstyle_engine::{DType, Graph, Tensor};
-use dstyle_kernels::embed::{clamp, clamp_backward, embedding};
+use dstyle_kernels::core::clamp::{clamp, clamp_backward};
+use dstyle_kernels::nn::embed::embedding;
 use dstyle_tests::{assert_no_validation_errors, device, input, Guarded, Rng};
 
 #[test]

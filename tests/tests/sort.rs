@@ -1,7 +1,7 @@
 //! Prefix sums and the radix sort against CPU references: `sort_unstable` on
 //! (key, original index) pairs, which is what a stable sort of (key, index) must equal.
 use dstyle_engine::{DType, Graph, Tensor};
-use dstyle_kernels::sort::{scan_u32, sort_pairs, RadixSort, ScatterVariant};
+use dstyle_kernels::render::sort::{scan_u32, sort_pairs, RadixSort, ScatterVariant};
 use dstyle_tests::{assert_no_validation_errors, device, Rng};
 
 /// Uploads 64-bit keys as lo/hi tensors (poisoned slack after `n` when `extra` > 0).

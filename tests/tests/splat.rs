@@ -4,7 +4,7 @@
 //! and the renderer's properties (determinism, occlusion, replays, overflow).
 use dstyle_engine::{DType, Graph, Tensor};
 use dstyle_kernels::optim::{adam_step, AdamConfig};
-use dstyle_kernels::splat::{Splat, SplatConfig};
+use dstyle_kernels::render::splat::{Splat, SplatConfig};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, Guarded, Rng};
 use dstyle_vk::render::{camera_table_row, upload_scene};
 use dstyle_vk::scene::demo::demo_cameras;

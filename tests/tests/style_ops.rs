@@ -2,7 +2,7 @@
 //! their definitions: the view schedule, history rows, the brightness guard (SPEC.md §6),
 //! cached-row gathers and the latent noise; and the host-side schedule orders.
 use dstyle_engine::{DType, Graph, Tensor};
-use dstyle_kernels::style::{brightness_guard, gather_rows, noise, record_row, schedule_views, GuardConfig, BRIGHTNESS_BINS};
+use dstyle_kernels::method::style::{brightness_guard, gather_rows, noise, record_row, schedule_views, GuardConfig, BRIGHTNESS_BINS};
 use dstyle_tests::{assert_no_validation_errors, device, Guarded, Rng};
 use dstyle_vk::scene::demo::demo_cameras;
 use dstyle_vk::stylize::{make_schedule, ViewOrder};

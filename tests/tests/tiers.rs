@@ -6,7 +6,7 @@
 //! its emulated backend: the same staging, fragment layout and epilogue as on hardware.
 mod nn_common;
 use dstyle_engine::{DType, Graph, KernelTier};
-use dstyle_kernels::gemm::{Gemm, TileCfg};
+use dstyle_kernels::core::gemm::{Gemm, TileCfg};
 use dstyle_kernels::nn::{Conv2d, ConvPlan};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, input, round_f16, Guarded, Rng};
 use nn_common::{f64s, fd_grad_at, inp, out, run, spread};

@@ -5,8 +5,8 @@ use super::peaks::{percent, Peak};
 use super::{median_ms, KernelRow};
 use crate::selfcheck::cpu_ref::Lcg;
 use dstyle_engine::{DType, Device, Graph, Result, Tensor};
-use dstyle_kernels::attention::{Attention, AttentionGrads, AttentionIo, Keys};
-use dstyle_kernels::gemm::Gemm;
+use dstyle_kernels::core::gemm::Gemm;
+use dstyle_kernels::nn::attention::{Attention, AttentionGrads, AttentionIo, Keys};
 use dstyle_kernels::nn::Conv2d;
 
 /// A tensor of small pseudo-random values (the timings do not depend on them, but

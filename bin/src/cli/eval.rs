@@ -4,7 +4,7 @@
 use super::Global;
 use anyhow::Context;
 use dstyle_vk::eval::{consistency, load_inputs, require_visible, ConsistencyReport, EvalError};
-use dstyle_vk::kernels::splat::SplatConfig;
+use dstyle_vk::kernels::render::splat::SplatConfig;
 use dstyle_vk::render::{check_render_fits, render_all, DeviceLimits};
 use dstyle_vk::scene::{write_atomic, SceneError};
 use serde::Serialize;

@@ -1,7 +1,7 @@
 //! `dstyle-vk render`: colour PNGs, depth EXRs and a contact sheet of a scene's cameras.
 use super::Global;
 use anyhow::{bail, Context};
-use dstyle_vk::kernels::splat::SplatConfig;
+use dstyle_vk::kernels::render::splat::SplatConfig;
 use dstyle_vk::render::{check_render_fits, contact_sheet, render_all, to_rgb8, write_depth_exr, write_png, DeviceLimits, RenderTooLarge};
 use dstyle_vk::scene::{load_cameras, read_ply, resolve_scene, select_cameras, SceneError};
 use std::path::{Path, PathBuf};

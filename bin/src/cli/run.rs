@@ -4,7 +4,7 @@
 use super::Global;
 use anyhow::{bail, Context};
 use dstyle_vk::engine::DType;
-use dstyle_vk::kernels::splat::SplatConfig;
+use dstyle_vk::kernels::render::splat::SplatConfig;
 use dstyle_vk::render::{render_all, to_rgb8, write_png, RenderedView};
 use dstyle_vk::report::{write_before_after_sheet, write_loss_csv, write_loss_png, LossRow};
 use dstyle_vk::scene::{write_atomic, Camera, GaussianScene};

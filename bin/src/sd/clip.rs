@@ -10,11 +10,11 @@ use super::load::LoadLayers;
 use super::Result;
 use crate::weights::VarBuilder;
 use dstyle_engine::{DType, Graph, Tensor};
-use dstyle_kernels::attention::{Attention, AttentionIo, Keys};
 use dstyle_kernels::autodiff::{LayerNormW, LinearW, Net, Tape};
 use dstyle_kernels::core;
-use dstyle_kernels::embed::embedding;
 use dstyle_kernels::nn::act::Activation;
+use dstyle_kernels::nn::attention::{Attention, AttentionIo, Keys};
+use dstyle_kernels::nn::embed::embedding;
 
 /// The token ids of the empty prompt: start, then end ×76 (the end token pads).
 pub fn empty_prompt_tokens() -> Vec<u32> {

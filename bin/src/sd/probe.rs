@@ -11,7 +11,7 @@ use crate::stylize::stage::targets::{record_content_taps, record_targets, Conten
 use crate::stylize::stage::{backward, Tapes};
 use dstyle_engine::{DType, Graph, Tensor};
 use dstyle_kernels::core;
-use dstyle_kernels::loss::AttentionLoss;
+use dstyle_kernels::method::loss::AttentionLoss;
 
 /// What the probe writes: persistent tensors the host reads after a replay.
 #[derive(Debug)]

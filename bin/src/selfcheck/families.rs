@@ -13,11 +13,11 @@ use super::{splat_ref, timed, Ctx};
 use crate::render::{camera_table_row, upload_scene};
 use crate::scene::demo::{demo_cameras, demo_scene};
 use dstyle_engine::{DType, Device, Graph, Result, Tensor};
-use dstyle_kernels::attention::{Attention, AttentionGrads, AttentionIo, Keys};
-use dstyle_kernels::gemm::Gemm;
+use dstyle_kernels::core::gemm::Gemm;
+use dstyle_kernels::nn::attention::{Attention, AttentionGrads, AttentionIo, Keys};
 use dstyle_kernels::nn::{Conv2d, GroupNorm};
-use dstyle_kernels::sort::sort_pairs;
-use dstyle_kernels::splat::{Splat, SplatConfig};
+use dstyle_kernels::render::sort::sort_pairs;
+use dstyle_kernels::render::splat::{Splat, SplatConfig};
 
 /// Outputs compared per op at full size where the reference is per-entry.
 const SAMPLES: usize = 4096;

@@ -10,7 +10,7 @@ use crate::stylize::stage::targets::{record_content_images, record_content_taps,
 use crate::stylize::stage::Cond;
 use dstyle_engine::{DType, Device, Graph, Tensor};
 use dstyle_kernels::core;
-use dstyle_kernels::splat::{Splat, SplatConfig, SplatScene};
+use dstyle_kernels::render::splat::{Splat, SplatConfig, SplatScene};
 
 /// Colours turned grey (docs/method.md §6): Y = 0.299 R + 0.587 G + 0.114 B applied to every SH
 /// coefficient (`sh: [n, K, 3]`).

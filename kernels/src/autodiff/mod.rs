@@ -16,14 +16,13 @@
 //! | `act`, `geglu`, `upsample2x` | [`crate::nn::act`] |
 //! | `resize_bilinear` | [`crate::nn::sample`] |
 //! | `concat_channels` | [`crate::nn::concat`] |
-//! | `clamp` | [`crate::embed`] |
+//! | `clamp` | [`crate::nn::embed`] |
 //! | `add`, `add_channel_bias`, `affine`, `permute`, `to_tokens`, `to_nchw`, `split_heads`, `merge_heads` | [`core_ops`] (rules of [`crate::core`]) |
 //! | `attention`, `attention_materialised`, `gga_attention` | [`attention`] |
 //!
 //! The weight-holding structs ([`ConvW`], [`GroupNormW`], [`LinearW`], [`LayerNormW`]) are
 //! plain data: a layer's shape plus its frozen weight tensors. Loading them from a weight
 //! file is the application's business (its weight format and naming), not this crate's.
-pub mod attention;
 pub mod core_ops;
 pub mod net;
 pub mod tape;

@@ -5,7 +5,7 @@
 //! `glsl/include/tile_mma.glsl`.
 use super::{bound, chunks, dims4, expect_shape, max_elems};
 use crate::autodiff::Net;
-use crate::gemm::{tile_plan, GemmPath, TileCfg};
+use crate::core::gemm::{tile_plan, GemmPath, TileCfg};
 use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{Access, Device, EngineError, Graph, Kernel, KernelTier, Result, Spec, Tensor};

@@ -3,8 +3,8 @@
 //! register-tiled GEMM), the bias a broadcast add. Weights are frozen: no dW, no db.
 use super::expect_shape;
 use crate::autodiff::Net;
+use crate::core::gemm::Gemm;
 use crate::core::{binary, BinaryOp, Broadcast};
-use crate::gemm::Gemm;
 use crate::same_dtype;
 use dstyle_engine::{EngineError, Graph, Result, Tensor};
 

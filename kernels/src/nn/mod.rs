@@ -28,11 +28,14 @@
 //! Most backward ops take `accumulate` so that gradients of a tensor used twice (residual
 //! branches) are summed in place rather than by extra add nodes.
 pub mod act;
+pub mod attention;
 pub mod concat;
 pub mod conv;
+pub mod embed;
 pub mod linear;
 pub mod norm;
 pub mod sample;
+pub mod softmax;
 pub mod timestep;
 
 pub use act::Activation;

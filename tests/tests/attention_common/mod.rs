@@ -3,7 +3,7 @@
 //! differences of the GPU forward, and the shape-error checks of one op.
 #![allow(dead_code)]
 use dstyle_engine::{DType, Graph, Tensor};
-use dstyle_kernels::attention::{Attention, AttentionGrads, AttentionIo, Keys};
+use dstyle_kernels::nn::attention::{Attention, AttentionGrads, AttentionIo, Keys};
 use dstyle_tests::{device, input, Guarded, Rng};
 
 /// Host data of one case: Q, dO `(batch, heads, nq, d)`, K, V per the key kind.

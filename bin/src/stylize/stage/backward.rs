@@ -10,8 +10,8 @@ use crate::stylize::stages;
 use dstyle_engine::{DType, Graph, Tensor};
 use dstyle_kernels::autodiff::Grads;
 use dstyle_kernels::core;
-use dstyle_kernels::loss::AttentionLoss;
-use dstyle_kernels::splat::Splat;
+use dstyle_kernels::method::loss::AttentionLoss;
+use dstyle_kernels::render::splat::Splat;
 
 /// Inputs of [`record_backward`].
 #[derive(Debug)]

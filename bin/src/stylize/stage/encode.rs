@@ -9,8 +9,8 @@ use crate::stylize::config::ALPHA_BAR_1;
 use crate::stylize::stages;
 use dstyle_engine::{DType, Tensor};
 use dstyle_kernels::autodiff::Net;
+use dstyle_kernels::method::style::noise;
 use dstyle_kernels::nn::sample::{resize, resize_bilinear_backward, Resize};
-use dstyle_kernels::style::noise;
 
 /// The noise of `add_noise`: √ᾱ₁ z + √(1−ᾱ₁) ε with ε drawn per iteration.
 #[derive(Debug, Clone, Copy)]

@@ -5,8 +5,8 @@ use crate::sd::unet::Tap;
 use crate::sd::Result;
 use crate::stylize::stages;
 use dstyle_engine::{Graph, Tensor};
-use dstyle_kernels::loss::{AttentionLoss, LayerInputs};
-use dstyle_kernels::style::record_row;
+use dstyle_kernels::method::loss::{AttentionLoss, LayerInputs};
+use dstyle_kernels::method::style::record_row;
 
 /// Inputs of [`record_loss`].
 #[derive(Debug, Clone, Copy)]

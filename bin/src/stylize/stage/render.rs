@@ -5,9 +5,9 @@ use crate::sd::unet::Guidance;
 use crate::sd::Result;
 use crate::stylize::stages;
 use dstyle_engine::{Graph, Tensor};
-use dstyle_kernels::gga::Correspondences;
-use dstyle_kernels::splat::Splat;
-use dstyle_kernels::style::schedule_views;
+use dstyle_kernels::method::gga::Correspondences;
+use dstyle_kernels::method::style::schedule_views;
+use dstyle_kernels::render::splat::Splat;
 
 /// Inputs of [`record_render`].
 #[derive(Debug, Clone, Copy)]

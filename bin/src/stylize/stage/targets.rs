@@ -7,13 +7,13 @@ use crate::sd::unet::Tap;
 use crate::sd::{Result, Sd15};
 use crate::stylize::stages;
 use dstyle_engine::{DType, EngineError, Graph, Tensor};
-use dstyle_kernels::attention::{Attention, AttentionIo, Keys};
 use dstyle_kernels::autodiff::Net;
 use dstyle_kernels::autodiff::Tape;
 use dstyle_kernels::core;
-use dstyle_kernels::gga::Correspondences;
-use dstyle_kernels::splat::{Splat, SplatConfig, SplatScene};
-use dstyle_kernels::style::{gather_rows, schedule_views};
+use dstyle_kernels::method::gga::Correspondences;
+use dstyle_kernels::method::style::{gather_rows, schedule_views};
+use dstyle_kernels::nn::attention::{Attention, AttentionIo, Keys};
+use dstyle_kernels::render::splat::{Splat, SplatConfig, SplatScene};
 
 /// Where content images come from.
 pub enum ContentSource {

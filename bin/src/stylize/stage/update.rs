@@ -3,8 +3,8 @@
 use crate::sd::Result;
 use crate::stylize::stages;
 use dstyle_engine::{DType, Graph, Tensor};
+use dstyle_kernels::method::style::{brightness_guard, record_row, GuardConfig, BRIGHTNESS_BINS};
 use dstyle_kernels::optim::{adam_step, AdamConfig};
-use dstyle_kernels::style::{brightness_guard, record_row, GuardConfig, BRIGHTNESS_BINS};
 
 /// Inputs of [`record_update`].
 #[derive(Debug, Clone, Copy)]

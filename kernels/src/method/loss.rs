@@ -1,9 +1,9 @@
-//! The Attention-Aware Loss of SPEC.md §4 (`glsl/loss/attention_loss*.comp`):
+//! The Attention-Aware Loss of SPEC.md §4 (`glsl/method/loss/attention_loss*.comp`):
 //! per layer l, L_s = masked_mean(‖n(A_N) − n(A^s)‖²), L_c likewise with the content
 //! target, and L = Σ_l (L_s + λ L_c); and its gradient with respect to the taps A_N
 //! (the targets are detached).
 use crate::core;
-use crate::reduce::{reduce_all, reduce_axis, ReduceOp};
+use crate::core::reduce::{reduce_all, reduce_axis, ReduceOp};
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{groups_1d, DType, EngineError, Graph, Result, Tensor};
 
@@ -129,7 +129,7 @@ impl AttentionLoss {
         let dev = g.device().clone();
         let rows = v * h * t;
         let part = Tensor::transient(&dev, &format!("{name}.rows"), &[rows, 2], DType::F32);
-        let k = dev.kernel("loss/attention_loss", "", &[])?;
+        let k = dev.kernel("method/loss/attention_loss", "", &[])?;
         let push = RowPush { rows: rows as u32, heads: h as u32, tokens: t as u32, d: dd as u32 };
         g.dispatch(
             &format!("{name}.rows"),
@@ -143,7 +143,7 @@ impl AttentionLoss {
         let msum = Tensor::transient(&dev, &format!("{name}.mask_sum"), &[1], DType::F32);
         reduce_all(g, &format!("{name}.mask_sum"), ReduceOp::Sum, x.mask, &msum)?;
         let den = Tensor::transient(&dev, &format!("{name}.den"), &[1], DType::F32);
-        let kf = dev.kernel("loss/attention_loss_finish", "", &[])?;
+        let kf = dev.kernel("method/loss/attention_loss_finish", "", &[])?;
         let fp = FinishPush {
             layer: layer as u32,
             heads: h as u32,
@@ -182,7 +182,7 @@ impl AttentionLoss {
         }
         let dev = g.device().clone();
         let rows = v * h * t;
-        let k = dev.kernel("loss/attention_loss_bwd", "", &[])?;
+        let k = dev.kernel("method/loss/attention_loss_bwd", "", &[])?;
         let push = BackPush {
             rows: rows as u32,
             heads: h as u32,

@@ -1,4 +1,4 @@
-//! Small device-side ops of the stylisation iteration (`glsl/style/*.comp`): the view
+//! Small device-side ops of the stylisation iteration (`glsl/method/style/*.comp`): the view
 //! schedule, per-iteration history rows, the brightness guard, cached-row gathers and
 //! latent noise. Each reads the iteration index from a device counter (the Adam step
 //! count), so one recorded command buffer serves every iteration.
@@ -40,7 +40,7 @@ pub fn schedule_views(g: &mut Graph, name: &str, schedule: &Tensor, step: &Tenso
     if slots == 0 || schedule.len() % slots != 0 || schedule.is_empty() {
         return Err(EngineError::Tensor { tensor: schedule.name().into(), reason: format!("must hold whole rows of {slots} views") });
     }
-    let k = g.device().kernel("style/schedule", "", &[])?;
+    let k = g.device().kernel("method/style/schedule", "", &[])?;
     let push = SchedulePush { slots: slots as u32, rows: (schedule.len() / slots) as u32 };
     g.dispatch(
         name,
@@ -77,7 +77,7 @@ pub fn record_row(g: &mut Graph, name: &str, src: &Tensor, step: &Tensor, hist: 
             reason: format!("columns {col}..{} exceed the history's {stride}", col + src.len()),
         });
     }
-    let k = g.device().kernel("style/record", "", &[])?;
+    let k = g.device().kernel("method/style/record", "", &[])?;
     let push = RecordPush { k: src.len() as u32, col: col as u32, stride: stride as u32, rows: rows as u32, step_offset };
     g.dispatch(
         name,
@@ -164,7 +164,7 @@ pub fn brightness_guard(
     let dev = g.device().clone();
     let bins = [("BINS", Spec::U32(BRIGHTNESS_BINS as u32))];
     g.fill(&format!("{name}.hist.clear"), hist.range(), 0)?;
-    let kh = dev.kernel("style/brightness_hist", "", &bins)?;
+    let kh = dev.kernel("method/style/brightness_hist", "", &bins)?;
     let mut groups = groups_1d(pixels.div_ceil(256) as u64);
     groups[2] = n as u32;
     g.dispatch(
@@ -174,7 +174,7 @@ pub fn brightness_guard(
         &HistPush { pixels: pixels as u32 },
         &[("img", image.read()), ("hist", hist.write())],
     )?;
-    let kg = dev.kernel("style/brightness_guard", "", &bins)?;
+    let kg = dev.kernel("method/style/brightness_guard", "", &bins)?;
     let push = GuardPush {
         views: n as u32,
         first: cfg.first,
@@ -185,7 +185,7 @@ pub fn brightness_guard(
         enabled: u32::from(cfg.enabled),
     };
     g.dispatch(&format!("{name}.decide"), &kg, [1, 1, 1], &push, &[("hist", hist.read()), ("step_", step.read()), ("out_", out.write())])?;
-    let ks = dev.kernel("style/scale_by", "", &[])?;
+    let ks = dev.kernel("method/style/scale_by", "", &[])?;
     for (i, p) in params.iter().enumerate() {
         want(p, DType::F32, None, "guarded parameter")?;
         let max = crate::max_binding_elems(&dev, DType::F32, 1);
@@ -222,7 +222,7 @@ pub fn gather_rows(g: &mut Graph, name: &str, chunks: &[(usize, Tensor)], views:
         return Err(EngineError::Tensor { tensor: out.name().into(), reason: format!("must hold {slots} rows") });
     }
     let len = out.len() / slots;
-    let k = g.device().kernel("style/gather_rows", "", &[])?;
+    let k = g.device().kernel("method/style/gather_rows", "", &[])?;
     for (ci, (first, t)) in chunks.iter().enumerate() {
         want(t, DType::F32, None, "cache chunk")?;
         if t.len() % len != 0 {
@@ -248,7 +248,7 @@ struct NoisePush {
 pub fn noise(g: &mut Graph, name: &str, step: &Tensor, out: &Tensor, seed: u32, sigma: f32) -> Result<()> {
     want(step, DType::U32, Some(1), "step")?;
     want(out, DType::F32, None, "noise")?;
-    let k = g.device().kernel("style/noise", "", &[])?;
+    let k = g.device().kernel("method/style/noise", "", &[])?;
     let push = NoisePush { n: out.len() as u32, seed, sigma };
     g.dispatch(name, &k, groups_1d(out.len().div_ceil(256) as u64), &push, &[("step_", step.read()), ("out_", out.write())])
 }

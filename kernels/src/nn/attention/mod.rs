@@ -26,7 +26,7 @@
 //! their gradients: f32 `(N, heads, nq, head_dim)`. `grid`: f32 `[N, N, res, res, 2]`,
 //! grid[b][j][t] the align-corners normalised (gx, gy) ∈ [−1, 1]² position in view j of
 //! view b's token t; `visible`: f32 `[N, N, res, res]`, 0/1 (> 0.5 is visible). Both come
-//! from [`crate::gga::Correspondences`].
+//! from [`crate::method::gga::Correspondences`].
 //!
 //! For view b the keys are the N·nq pairs (j, t), j-major (key index j·nq + t): K'(j, t)
 //! is K_j's `[res, res, d]` map of the head bilinearly sampled at grid[b][j][t]
@@ -64,6 +64,7 @@
 //! Guided keys: f32 storage only (the accumulators take f32), and the backward needs
 //! `shaderInt64` ([`EngineError::MissingFeature`] otherwise).
 mod guided;
+mod rules;
 
 use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};

@@ -2,7 +2,7 @@
 #ifndef DSTYLE_SPLAT_COMMON
 #define DSTYLE_SPLAT_COMMON
 
-// Camera table row: 32 floats per camera, defined once in kernels/src/splat/camera.rs
+// Camera table row: 32 floats per camera, defined once in kernels/src/render/splat/camera.rs
 // (CameraRow; its test checks these offsets against the Rust ones). Float offsets:
 //   CAM_VIEW     0..11  world-to-view rows with the translation as 4th column [r0 t0 r1 t1 r2 t2]
 //   CAM_CENTRE  12..14  camera centre in world coordinates

@@ -1,4 +1,4 @@
-//! Prefix sums and the LSD radix sort (`glsl/sort/`).
+//! Prefix sums and the LSD radix sort (`glsl/render/sort/`).
 //!
 //! Both are reduce-then-scan: a pass of per-block reductions, a scan of the (much
 //! shorter) partials, and a pass that re-reads each block with its offset. No workgroup
@@ -101,8 +101,8 @@ impl ScanPlan {
         if self.n == 0 {
             return Ok(());
         }
-        let reduce = dev.kernel("sort/scan_reduce", "", &[])?;
-        let block = dev.kernel("sort/scan_block", "", &[])?;
+        let reduce = dev.kernel("render/sort/scan_reduce", "", &[])?;
+        let block = dev.kernel("render/sort/scan_block", "", &[])?;
         // Down the levels: reduce each level into its partials.
         let mut src = x.clone();
         let mut len = self.n;
@@ -230,10 +230,10 @@ impl RadixSort {
         }
         let dev = g.device().clone();
         let spec = [("CHUNKS", Spec::U32(SORT_CHUNKS))];
-        let khist = dev.kernel("sort/histogram", "", &spec)?;
+        let khist = dev.kernel("render/sort/histogram", "", &spec)?;
         let scatter_name = match self.variant {
-            ScatterVariant::Subgroup => "sort/scatter",
-            ScatterVariant::Serial => "sort/scatter_serial",
+            ScatterVariant::Subgroup => "render/sort/scatter",
+            ScatterVariant::Serial => "render/sort/scatter_serial",
         };
         let kscatter = dev.kernel(scatter_name, "", &spec)?;
         let cap = self.capacity;

@@ -1,19 +1,19 @@
-//! Rules of the attention ops ([`crate::attention`], [`crate::attention_gga`]): flash
+//! Rules of the attention ops ([`crate::nn::attention`], [`crate::attention_gga`]): flash
 //! attention and geometry-guided attention, whose backwards recompute the probabilities
 //! from the saved logsumexp, and the materialised path for head dims the flash kernels do
 //! not take. Each has three inputs (Q, K, V), so they are written out rather than with
 //! [`Net::unary`].
-use super::Net;
-use crate::attention::{Attention, AttentionGrads, AttentionIo, Keys};
-use crate::gemm::Gemm;
-use crate::softmax::{softmax, softmax_backward};
+use super::{Attention, AttentionGrads, AttentionIo, Keys};
+use crate::autodiff::Net;
+use crate::core::gemm::Gemm;
+use crate::nn::softmax::{softmax, softmax_backward};
 use dstyle_engine::{DType, Result, Tensor};
 
 impl Net<'_> {
     /// Softmax attention `o = softmax(q kᵀ/√d) v` on `[B, H, T, D]` tensors (flash
     /// kernels; the backward recomputes probabilities from the saved logsumexp).
     pub fn attention(&mut self, name: &str, q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
-        if q.shape()[3] > crate::attention::MAX_HEAD_DIM {
+        if q.shape()[3] > crate::nn::attention::MAX_HEAD_DIM {
             return self.attention_materialised(name, q, k, v);
         }
         let [b, h, nq, d] = [q.shape()[0], q.shape()[1], q.shape()[2], q.shape()[3]];

@@ -1,9 +1,9 @@
 //! Geometry-guided correspondences between the views of a batch (docs/method.md §5):
 //! sampling grids g_{b←j}, visibility v_{b←j} and the geometry-aware mask M_G at one
-//! attention resolution (`glsl/gga/{geometry,mask}.comp`). Cameras come from the
-//! rasteriser's camera table (rows of [`crate::splat::CameraRow`]), so one table serves
+//! attention resolution (`glsl/method/gga/{geometry,mask}.comp`). Cameras come from the
+//! rasteriser's camera table (rows of [`crate::render::splat::CameraRow`]), so one table serves
 //! the renderer and the correspondences.
-use crate::splat::CAMERA_STRIDE;
+use crate::render::splat::CAMERA_STRIDE;
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{groups_1d, DType, EngineError, Graph, Result, Tensor};
 
@@ -99,7 +99,7 @@ impl Correspondences {
         check(&self.visible, &[n, n, res, res], DType::F32)?;
         check(&self.mask, &[n, res, res], DType::F32)?;
         let (h, w) = (depth.shape()[1], depth.shape()[2]);
-        let k = dev.kernel("gga/geometry", "", &[])?;
+        let k = dev.kernel("method/gga/geometry", "", &[])?;
         let push = GeometryPush { n_views: n as u32, res: res as u32, height: h as u32, width: w as u32, occlusion: u32::from(occlusion) };
         let total = (n * n * res * res) as u64;
         g.dispatch(
@@ -115,7 +115,7 @@ impl Correspondences {
                 ("vis", self.visible.write()),
             ],
         )?;
-        let km = dev.kernel("gga/mask", "", &[])?;
+        let km = dev.kernel("method/gga/mask", "", &[])?;
         let mp = MaskPush { n_views: n as u32, res: res as u32 };
         g.dispatch(
             &format!("{name}.mask"),

@@ -1,4 +1,8 @@
 //! Fill, copy and elementwise ops (`glsl/core/{fill,copy,unary,binary}.comp`).
+pub mod clamp;
+pub mod gemm;
+pub mod reduce;
+
 use crate::{max_binding_elems, same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{groups_1d, EngineError, Graph, Result, Spec, Tensor};

@@ -9,13 +9,13 @@
 //   vis    = D valid ∧ z_j > 1e-4 ∧ grid ∈ [−1, 1]²   [∧ |z_j − D_j(u, v)| ≤ 1% z_j]
 // and for j = b the identity grid with vis = 1.
 //
-// Cameras come from the rasteriser's table (rows of kernels/src/splat/camera.rs CameraRow;
+// Cameras come from the rasteriser's table (rows of kernels/src/render/splat/camera.rs CameraRow;
 // the offsets CAM_* are declared once in splat_common.glsl) indexed by the per-view index
 // tensor, so a replayed graph renders a new schedule every iteration.
 // Invalid depth is encoded as a value ≤ 0 (the rasteriser's invalid marker), never NaN:
 // llvmpipe may compile with fast-math, where NaN tests are not reliable.
 #include "common.glsl"
-#include "../splat/splat_common.glsl"
+#include "../../render/splat/splat_common.glsl"
 layout(local_size_x = 64) in;
 
 layout(binding = 0) readonly buffer Cameras { float v[]; } cams;

@@ -22,7 +22,7 @@ mod camera;
 
 pub use camera::{CameraRow, CAMERA_STRIDE, CAM_CENTRE, CAM_FOCAL, CAM_SIZE, CAM_TAN_FOV, CAM_VIEW};
 
-use crate::sort::{RadixSort, ScanPlan};
+use crate::render::sort::{RadixSort, ScanPlan};
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{groups_1d, DType, Device, EngineError, Graph, Result, Tensor};
 
@@ -355,10 +355,10 @@ impl Splat {
     /// Records the forward pass of every slot.
     pub fn record_forward(&self, g: &mut Graph) -> Result<()> {
         let dev = g.device().clone();
-        let pre = dev.kernel("splat/preprocess", "", &[])?;
-        let dup = dev.kernel("splat/duplicate", "", &[])?;
-        let rng = dev.kernel("splat/ranges", "", &[])?;
-        let ras = dev.kernel("splat/raster", "", &[])?;
+        let pre = dev.kernel("render/splat/preprocess", "", &[])?;
+        let dup = dev.kernel("render/splat/duplicate", "", &[])?;
+        let rng = dev.kernel("render/splat/ranges", "", &[])?;
+        let ras = dev.kernel("render/splat/raster", "", &[])?;
         let n = self.n as u32;
         let tiles = self.tiles_x * self.tiles_y;
         let tile_bits = 32 - (tiles.max(2) as u32 - 1).leading_zeros();
@@ -500,8 +500,8 @@ impl Splat {
         } else {
             ""
         };
-        let rb = dev.kernel("splat/raster_backward", variant, &[])?;
-        let shb = dev.kernel("splat/sh_backward", if self.cfg.deterministic { "fixed" } else { "" }, &[])?;
+        let rb = dev.kernel("render/splat/raster_backward", variant, &[])?;
+        let shb = dev.kernel("render/splat/sh_backward", if self.cfg.deterministic { "fixed" } else { "" }, &[])?;
         let n = self.n as u32;
         g.fill(&format!("{}.backward.d_rgb.clear", self.name), self.d_rgb.range(), 0)?;
         for slot in 0..self.cfg.slots {

@@ -1,8 +1,8 @@
 //! The camera table row: the one definition of the 32 floats per camera that the
-//! rasteriser (`glsl/splat/preprocess.comp`, `sh_backward.comp`) and the geometry-guided
-//! correspondences (`glsl/gga/geometry.comp`) read.
+//! rasteriser (`glsl/render/splat/preprocess.comp`, `sh_backward.comp`) and the geometry-guided
+//! correspondences (`glsl/method/gga/geometry.comp`) read.
 //!
-//! Layout (float offsets; the GLSL names are in `glsl/splat/splat_common.glsl`, and a test
+//! Layout (float offsets; the GLSL names are in `glsl/render/splat/splat_common.glsl`, and a test
 //! below checks that both sides agree):
 //!
 //! | floats | field | GLSL constant |
@@ -121,7 +121,7 @@ mod tests {
     /// so a change on one side without the other fails here instead of misreading cameras.
     #[test]
     fn glsl_offsets_agree() {
-        let src = include_str!("../../../glsl/splat/splat_common.glsl");
+        let src = include_str!("../../../../glsl/render/splat/splat_common.glsl");
         let glsl = |name: &str| -> usize {
             let decl = format!("const uint {name} = ");
             let at = src.find(&decl).unwrap_or_else(|| panic!("splat_common.glsl does not declare {name}"));
