@@ -1,4 +1,4 @@
-"""CPU peer of bench/benches/iteration.rs: one DiffStyle3D iteration (SPEC.md §3–§6) in
+"""CPU peer of bench/benches/iteration.rs: one DiffStyle3D iteration (docs/method.md §3–§6) in
 PyTorch/diffusers on the CPU, at the configuration the Rust side wrote into DIR.
 
 DIR holds `unet/`, `vae/`, `text_encoder/` `config.json` files (the same architecture as

@@ -1,4 +1,4 @@
-//! Pictures and tables of a run (SPEC.md §7): the loss curve as CSV and as a PNG line
+//! Pictures and tables of a run (docs/method.md §7): the loss curve as CSV and as a PNG line
 //! plot, and a before/after contact sheet with one row per camera. Everything is drawn
 //! with the `image` crate and a small built-in 5×7 bitmap font (upper case, digits and
 //! common punctuation), and written atomically ([`write_atomic`]).

@@ -1,4 +1,4 @@
-//! Adam for the SH parameters (`glsl/optim/adam.comp`), SPEC.md §6: β = (0.9, 0.999),
+//! Adam for the SH parameters (`glsl/optim/adam.comp`), docs/method.md §6: β = (0.9, 0.999),
 //! ε = 1e-15, a learning rate per parameter group, the step count on the device.
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{groups_1d, DType, EngineError, Graph, Result, Tensor};
@@ -23,7 +23,7 @@ pub struct AdamConfig {
 }
 
 impl AdamConfig {
-    /// SPEC.md §6 for SH `[n, coeffs, 3]`: DC at lr 0.02, the rest at 0.02 / 120.
+    /// docs/method.md §6 for SH `[n, coeffs, 3]`: DC at lr 0.02, the rest at 0.02 / 120.
     pub fn sh(coeffs: usize) -> AdamConfig {
         AdamConfig { lr0: 0.02, lr1: 0.02 / 120.0, beta1: 0.9, beta2: 0.999, eps: 1e-15, period: 3 * coeffs as u32, first_len: 3 }
     }

@@ -1,4 +1,4 @@
-//! The Attention-Aware Loss (SPEC.md §4) against a CPU reference from the math, and its
+//! The Attention-Aware Loss (docs/method.md §4) against a CPU reference from the math, and its
 //! gradient against central finite differences of that reference.
 use dstyle_engine::{DType, Graph, Tensor};
 use dstyle_kernels::method::loss::{AttentionLoss, LayerInputs};
@@ -21,7 +21,7 @@ fn normalise(x: &[f64]) -> Vec<f64> {
     c.iter().map(|v| v / r).collect()
 }
 
-/// (L_s, L_c) of one layer from SPEC.md §4, with `a` in f64 so it can be perturbed.
+/// (L_s, L_c) of one layer from docs/method.md §4, with `a` in f64 so it can be perturbed.
 fn layer_loss(l: &Layer, a: &[f64]) -> (f64, f64) {
     let [v, h, t, d] = l.dims;
     let (mut es, mut ec, mut msum) = (0.0, 0.0, 0.0);

@@ -23,7 +23,7 @@ fn whole_probe_gradient_matches_finite_differences() {
     cfg.grey_init = false;
     cfg.iters = 1;
     // The style target softmax(Q_N K_sᵀ)V_s depends on the rendered queries but is
-    // detached (SPEC.md §4), so the method's gradient is not the derivative of its loss;
+    // detached (docs/method.md §4), so the method's gradient is not the derivative of its loss;
     // the content term's targets are constants: L = λ Σ L_c is a function of the SH and
     // its gradient runs through the whole chain (render, resize, VAE, UNet with
     // geometry-guided attention, masked loss).

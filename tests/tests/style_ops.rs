@@ -1,5 +1,5 @@
 //! The small device-side ops of the stylisation iteration (`kernels::style`) against
-//! their definitions: the view schedule, history rows, the brightness guard (SPEC.md §6),
+//! their definitions: the view schedule, history rows, the brightness guard (docs/method.md §6),
 //! cached-row gathers and the latent noise; and the host-side schedule orders.
 use dstyle_engine::{DType, Graph, Tensor};
 use dstyle_kernels::method::style::{brightness_guard, gather_rows, noise, record_row, schedule_views, GuardConfig, BRIGHTNESS_BINS};

@@ -1,5 +1,5 @@
 #version 450
-// Geometry-aware mask M_G (SPEC.md §5, fix): on view b's own r×r grid,
+// Geometry-aware mask M_G (docs/method.md §5, fix): on view b's own r×r grid,
 //   M_G[b](p) = 1 if v_{b←j}(p) = 0 for every j < b, else 0   (view 0 keeps every pixel).
 layout(local_size_x = 64) in;
 #include "common.glsl"

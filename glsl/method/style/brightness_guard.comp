@@ -1,5 +1,5 @@
 #version 450
-// Brightness guard, pass 2 (SPEC.md §6): q_v = the 85th percentile of view v's
+// Brightness guard, pass 2 (docs/method.md §6): q_v = the 85th percentile of view v's
 // non-black brightness (from the histogram: the bin holding rank 0.85·(n−1), linearly
 // placed inside it, so within 1/BINS of torch.quantile), then Q = the 85th percentile
 // of the q_v over the views (linear interpolation, torch.quantile's default). When the

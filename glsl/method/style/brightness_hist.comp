@@ -1,5 +1,5 @@
 #version 450
-// Brightness guard, pass 1 (SPEC.md §6): per view, a histogram of the brightness
+// Brightness guard, pass 1 (docs/method.md §6): per view, a histogram of the brightness
 // (mean of R, G, B of the clamped working-size image) of its non-black pixels
 // (brightness > 0). BINS bins over [0, 1]; the histogram is zeroed by an earlier node.
 #include "common.glsl"

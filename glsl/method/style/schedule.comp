@@ -1,5 +1,5 @@
 #version 450
-// The view schedule of a run (SPEC.md §5): views[s] = schedule[t·slots + s] with t the
+// The view schedule of a run (docs/method.md §5): views[s] = schedule[t·slots + s] with t the
 // iteration index read from the device (the Adam step count), clamped to the last row.
 // The host writes the whole schedule once; a replayed graph picks its own row.
 #include "common.glsl"

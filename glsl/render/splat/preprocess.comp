@@ -1,5 +1,5 @@
 #version 450
-// Splatting, step 1, per Gaussian and view slot (SPEC.md §2): cull view z <= 0.2;
+// Splatting, step 1, per Gaussian and view slot (docs/method.md §2): cull view z <= 0.2;
 // Σ = R diag(exp(s))² Rᵀ from the normalised quaternion; EWA 2D covariance with the
 // Jacobian at the mean clamped to ±1.3·tan(fov/2), +0.3 on the diagonal (optionally
 // the Mip-Splatting opacity compensation); conic; radius ceil(3·sqrt(λmax)); the tile

@@ -1,6 +1,6 @@
 #version 450
 // Splatting, step 6: one 16×16 workgroup per tile, front to back over the tile's sorted
-// Gaussians, loaded 256 at a time into shared memory (SPEC.md §2, Inria's renderCUDA):
+// Gaussians, loaded 256 at a time into shared memory (docs/method.md §2, Inria's renderCUDA):
 // power = −½(a dx² + c dy²) − b dx dy (skip > 0), α = min(0.99, o·e^power), skip
 // α < 1/255, stop before T(1−α) < 1e-4, C += c α T. Outputs per pixel: colour +
 // background·T (planar [views, 3, H, W]), final T, last contributor, and expected

@@ -1,5 +1,5 @@
 #version 450
-// Backward of raster.comp with respect to the Gaussians' colours only (SPEC.md §2):
+// Backward of raster.comp with respect to the Gaussians' colours only (docs/method.md §2):
 // per pixel, back to front from its last contributor, T recovered by division,
 // dL/dc_i += α_i T_i dL/dC. Batches are loaded from the end of the tile's range, as in
 // Inria's renderCUDA backward. Accumulation over pixels is, by default, a deterministic

@@ -1,4 +1,4 @@
-//! The Attention-Aware Loss of SPEC.md §4 (`glsl/method/loss/attention_loss*.comp`):
+//! The Attention-Aware Loss of docs/method.md §4 (`glsl/method/loss/attention_loss*.comp`):
 //! per layer l, L_s = masked_mean(‖n(A_N) − n(A^s)‖²), L_c likewise with the content
 //! target, and L = Σ_l (L_s + λ L_c); and its gradient with respect to the taps A_N
 //! (the targets are detached).

@@ -88,7 +88,7 @@ pub fn record_row(g: &mut Graph, name: &str, src: &Tensor, step: &Tensor, hist: 
     )
 }
 
-/// Options of [`brightness_guard`] (SPEC.md §6).
+/// Options of [`brightness_guard`] (docs/method.md §6).
 #[derive(Debug, Clone, Copy)]
 pub struct GuardConfig {
     /// Off: the factor is always 1.
