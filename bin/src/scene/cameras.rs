@@ -111,27 +111,6 @@ pub fn write_cameras_json(path: &Path, cams: &[Camera]) -> Result<()> {
     write_atomic(path, s.as_bytes())
 }
 
-/// Loads cameras from a `cameras.json`, a COLMAP sparse model folder (`sparse/0` or a
-/// folder holding `cameras.{bin,txt}` and `images.{bin,txt}`), or a dataset folder with
-/// `sparse/0` inside.
-pub fn load_cameras(path: &Path) -> Result<Vec<Camera>> {
-    if path.is_dir() {
-        for d in [path.to_path_buf(), path.join("sparse/0"), path.join("sparse")] {
-            if d.join("cameras.bin").is_file() || d.join("cameras.txt").is_file() {
-                return super::colmap::read_colmap(&d);
-            }
-        }
-        if path.join("cameras.json").is_file() {
-            return read_cameras_json(&path.join("cameras.json"));
-        }
-        return Err(SceneError::bad(path, "no cameras.json and no COLMAP model (cameras.bin/.txt) in this folder"));
-    }
-    if !path.exists() {
-        return Err(SceneError::bad(path, "no such file"));
-    }
-    read_cameras_json(path)
-}
-
 /// Picks cameras by a comma-separated list of indices, `a..b` index ranges, or image
 /// names (`"0,3,10..12,_DSC8679"`), in the order given.
 pub fn select_cameras(cams: &[Camera], spec: &str) -> std::result::Result<Vec<Camera>, String> {

@@ -8,7 +8,7 @@ pub mod colmap;
 pub mod demo;
 pub mod ply;
 
-pub use cameras::{load_cameras, read_cameras_json, select_cameras, write_cameras_json, Camera};
+pub use cameras::{read_cameras_json, select_cameras, write_cameras_json, Camera};
 pub use ply::{read_ply, GaussianScene};
 
 use std::path::{Path, PathBuf};
@@ -112,4 +112,25 @@ pub fn resolve_scene(path: &Path) -> Result<ScenePaths> {
         Some((_, ply)) => Ok(ScenePaths { ply, cameras }),
         None => Err(SceneError::bad(&pc, "no iteration_<N>/point_cloud.ply inside")),
     }
+}
+
+/// Loads cameras (here, above both readers, so neither imports the other) from a `cameras.json`, a COLMAP sparse model folder (`sparse/0` or a
+/// folder holding `cameras.{bin,txt}` and `images.{bin,txt}`), or a dataset folder with
+/// `sparse/0` inside.
+pub fn load_cameras(path: &Path) -> Result<Vec<Camera>> {
+    if path.is_dir() {
+        for d in [path.to_path_buf(), path.join("sparse/0"), path.join("sparse")] {
+            if d.join("cameras.bin").is_file() || d.join("cameras.txt").is_file() {
+                return colmap::read_colmap(&d);
+            }
+        }
+        if path.join("cameras.json").is_file() {
+            return read_cameras_json(&path.join("cameras.json"));
+        }
+        return Err(SceneError::bad(path, "no cameras.json and no COLMAP model (cameras.bin/.txt) in this folder"));
+    }
+    if !path.exists() {
+        return Err(SceneError::bad(path, "no such file"));
+    }
+    read_cameras_json(path)
 }

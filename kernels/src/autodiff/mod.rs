@@ -16,9 +16,9 @@
 //! | `act`, `geglu`, `upsample2x` | [`crate::nn::act`] |
 //! | `resize_bilinear` | [`crate::nn::sample`] |
 //! | `concat_channels` | [`crate::nn::concat`] |
-//! | `clamp` | [`crate::nn::embed`] |
+//! | `clamp` | [`crate::core::clamp`] |
 //! | `add`, `add_channel_bias`, `affine`, `permute`, `to_tokens`, `to_nchw`, `split_heads`, `merge_heads` | [`core_ops`] (rules of [`crate::core`]) |
-//! | `attention`, `attention_materialised`, `gga_attention` | [`attention`] |
+//! | `attention`, `attention_materialised`, `gga_attention` | [`crate::nn::attention`] |
 //!
 //! The weight-holding structs ([`ConvW`], [`GroupNormW`], [`LinearW`], [`LayerNormW`]) are
 //! plain data: a layer's shape plus its frozen weight tensors. Loading them from a weight

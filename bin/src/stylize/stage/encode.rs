@@ -10,7 +10,6 @@ use crate::stylize::stages;
 use dstyle_engine::{DType, Tensor};
 use dstyle_kernels::autodiff::Net;
 use dstyle_kernels::method::style::noise;
-use dstyle_kernels::nn::sample::{resize, resize_bilinear_backward, Resize};
 
 /// The noise of `add_noise`: √ᾱ₁ z + √(1−ᾱ₁) ε with ε drawn per iteration.
 #[derive(Debug, Clone, Copy)]
@@ -58,7 +57,7 @@ pub fn record_encode(g: &mut dstyle_engine::Graph, tapes: &mut Tapes, x: EncodeI
         let mut g = g.staged(stages::CLAMP_RESIZE);
         let mut net = Net { g: &mut g, tape: &mut tapes.image, dtype: DType::F32, differentiate: true };
         let img = net.clamp("render.clamp", x.image, 0.0, 1.0)?;
-        resize_net(&mut net, "render.resize", &img, x.size)?
+        net.resize_bilinear("render.resize", &img, x.size, x.size)?
     } else {
         x.image.clone()
     };
@@ -84,24 +83,4 @@ pub fn record_encode(g: &mut dstyle_engine::Graph, tapes: &mut Tapes, x: EncodeI
     let mut net = Net { g: &mut g, tape: &mut tapes.unet, dtype: DType::F32, differentiate: true };
     let taps = x.sd.unet.forward_guided(&mut net, "unet", &z, &x.cond.timestep, &x.cond.text, x.guidance)?;
     Ok(Encoded { image, latent, taps })
-}
-
-/// A differentiable bilinear resize (align-corners) on the tape.
-pub fn resize_net(net: &mut Net<'_>, name: &str, x: &Tensor, size: usize) -> Result<Tensor> {
-    let s = x.shape().to_vec();
-    if s[2] == size && s[3] == size {
-        return Ok(x.clone());
-    }
-    let y = net.tensor_f32(name, &[s[0], s[1], size, size]);
-    resize(net.g, name, Resize::Bilinear, x, &y)?;
-    if net.differentiate {
-        let (x2, y2, nm) = (x.clone(), y.clone(), name.to_string());
-        net.tape.push(name, move |g, grads| {
-            let Some(dy) = grads.get(&y2) else { return Ok(()) };
-            let dx = Tensor::transient(g.device(), &format!("{nm}.dx"), x2.shape(), DType::F32);
-            resize_bilinear_backward(g, &format!("{nm}.backward"), &dy, &dx)?;
-            grads.accumulate(g, &format!("{nm}.dx.sum"), &x2, dx)
-        });
-    }
-    Ok(y)
 }

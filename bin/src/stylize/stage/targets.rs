@@ -65,7 +65,7 @@ pub fn record_content_images(g: &mut Graph, src: &ContentSource, views: &Tensor,
         ContentSource::Render(splat) => {
             splat.record_forward(net.g)?;
             let img = net.clamp("content.clamp", &splat.image, 0.0, 1.0)?;
-            super::encode::resize_net(&mut net, "content.resize", &img, size)
+            Ok(net.resize_bilinear("content.resize", &img, size, size)?)
         }
         ContentSource::Photos(chunks) => {
             let out = net.tensor_f32("content.photos", &[views.len(), 3, size, size]);
