@@ -34,7 +34,7 @@ fn embedding_reads_both_row_ranges_of_a_large_table() {
 /// The derivative of `clamp(x, lo, hi)`, written from the definition: 1 on (lo, hi), 0
 /// outside [lo, hi]; at x == lo and x == hi, where the derivative does not exist, the
 /// subgradient 1 that torch.clamp's backward picks (`where(lo <= x && x <= hi, dy, 0)`,
-/// checked on torch 2.8: `tests/golden/check_clamp.py`).
+/// checked on torch 2.8: `tests/golden/gen_sd.py`'s `check_clamp_rule`).
 fn clamp_slope(x: f32, lo: f32, hi: f32) -> f32 {
     let inside = x > lo && x < hi;
     // No derivative at the bounds: torch's subgradient there is 1.

@@ -4,7 +4,7 @@
 //! down-block resnets have `conv_shortcut`s where the width grows, down samplers and
 //! the mid block run at the new width, and up blocks concatenate skips of three widths
 //! (the `sd/` fixture is 32 wide everywhere); 64×64 images. The fixture shares `sd/`'s
-//! text encoder (whose embedding tests/sd_clip.rs checks).
+//! text encoder (whose embedding tests/tests/sd_clip.rs checks).
 //! Checked: the VAE latent and input gradient on their own, then the whole single-view
 //! probe (latent, the 16 taps, the loss and its per-layer terms, dL/d image).
 use dstyle_engine::{DType, Graph, Tensor};
@@ -68,7 +68,7 @@ fn wide_vae_latent_and_input_gradient_match_diffusers() {
     dstyle_kernels::core::copy(&mut g, "wide.vae.grad.copy", &dimage, &grad_out).unwrap();
     let exec = g.build().unwrap();
     exec.run().unwrap();
-    // As for the 32-wide VAE (tests/sd_vae.rs): f32 on both sides with fp16-exact
+    // As for the 32-wide VAE (tests/tests/sd_vae.rs): f32 on both sides with fp16-exact
     // weights, ~30 layers deep, so summation order only.
     assert_nmse("wide VAE latent mean × 0.18215", &latent_out.download_f32(d).unwrap(), &f64s(&golden("vae.latent", &[4, l, l])), 1e-8);
     assert_nmse("wide VAE input gradient", &grad_out.download_f32(d).unwrap(), &f64s(&golden("vae.grad_image", &[3, S, S])), 1e-7);
@@ -102,7 +102,7 @@ fn wide_probe_matches_diffusers_taps_loss_and_image_gradient() {
     exec.run().unwrap();
 
     let l = S / 8;
-    // The same bounds as the 32-wide fixture (tests/sd_probe.rs): f32 everywhere with
+    // The same bounds as the 32-wide fixture (tests/tests/sd_probe.rs): f32 everywhere with
     // bf16/fp16-exact weights, differences from summation order only.
     assert_nmse("latent", &out.latent.download_f32(d).unwrap(), &f64s(&golden("latent", &[4, l, l])), 1e-8);
     // Taps at all three widths: 2 heads of 4, 8 and 12 channels.
