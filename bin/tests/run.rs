@@ -223,6 +223,11 @@ fn resume_equals_uninterrupted() {
     assert!(!out.join("point_cloud.ply").exists(), "an unfinished run must not write the result");
     let o = dstyle(&["run", "--resume", p(&out), "--out", p(&out)]);
     assert!(o.status.success());
+    // stderr is a pipe here, not a terminal: progress comes as plain lines a log can
+    // read (setup phases, then iterations, the last one always), not as a bar.
+    let log = String::from_utf8_lossy(&o.stderr);
+    assert!(log.lines().any(|l| l.starts_with("setup: ")), "no setup progress lines in: {log}");
+    assert!(log.lines().any(|l| l.starts_with(&format!("iteration {ITERS}/{ITERS}  loss "))), "no final iteration line in: {log}");
     let want = read_ply(&reference.join("point_cloud.ply")).unwrap();
     let got = read_ply(&out.join("point_cloud.ply")).unwrap();
     // Gradient sums are deterministic (fixed-point accumulation), so the resumed run

@@ -186,15 +186,28 @@ fn config_from(a: &RunArgs) -> anyhow::Result<StyleConfig> {
     Ok(c)
 }
 
-/// Progress output: a bar, or JSON lines.
+/// Seconds between plain progress lines when stderr is not a terminal.
+const PLAIN_EVERY_S: f64 = 5.0;
+
+/// Progress output: a bar on a terminal, plain lines every few seconds when stderr is a
+/// log (CI, a farm's job log, `> log`), where a bar would print nothing; or JSON lines.
 struct Progress {
     json: bool,
     bar: Option<indicatif::ProgressBar>,
+    /// When the last plain line was printed (`None` on a terminal or with JSON).
+    plain: Option<std::sync::Mutex<Option<Instant>>>,
+}
+
+/// Whether stderr is a terminal (a progress bar can draw there).
+fn stderr_is_terminal() -> bool {
+    use std::io::IsTerminal;
+    std::io::stderr().is_terminal()
 }
 
 impl Progress {
     fn new(json: bool, total: usize, start: usize) -> Progress {
-        let bar = (!json).then(|| {
+        let plain = (!json && !stderr_is_terminal()).then(|| std::sync::Mutex::new(None));
+        let bar = (!json && plain.is_none()).then(|| {
             let b = indicatif::ProgressBar::new(total as u64);
             b.set_style(
                 indicatif::ProgressStyle::with_template("{bar:32} {pos}/{len} it  {msg}  {elapsed} (eta {eta})").expect("valid template"),
@@ -202,7 +215,7 @@ impl Progress {
             b.set_position(start as u64);
             b
         });
-        Progress { json, bar }
+        Progress { json, bar, plain }
     }
     fn update(&self, it: usize, total: usize, row: &HistoryRow, its: f64, eta: f64) {
         if self.json {
@@ -214,6 +227,13 @@ impl Progress {
         } else if let Some(b) = &self.bar {
             b.set_position(it as u64);
             b.set_message(format!("loss {:.5}  {:.2} it/s", row.loss, its));
+        } else if let Some(last) = &self.plain {
+            let mut last = last.lock().unwrap();
+            let due = last.map_or(true, |t| t.elapsed().as_secs_f64() >= PLAIN_EVERY_S) || it == total;
+            if due {
+                *last = Some(Instant::now());
+                eprintln!("iteration {it}/{total}  loss {:.5}  {its:.2} it/s  eta {eta:.0} s", row.loss);
+            }
         }
     }
     fn event(&self, what: &str, detail: serde_json::Value) {
@@ -273,7 +293,9 @@ pub fn run(g: &Global, a: &RunArgs) -> anyhow::Result<()> {
             dstyle_vk::stylize::demo::demo_model(&dev, config.seed)?
         }
     };
-    let setup_bar = (!progress_json).then(|| {
+    let setup_plain = !progress_json && !stderr_is_terminal();
+    let last_stage = std::cell::RefCell::new((String::new(), Instant::now()));
+    let setup_bar = (!progress_json && !setup_plain).then(|| {
         let b = indicatif::ProgressBar::new(1);
         b.set_style(indicatif::ProgressStyle::with_template("setup: {msg} {bar:24} {pos}/{len}").expect("valid template"));
         b
@@ -296,6 +318,13 @@ pub fn run(g: &Global, a: &RunArgs) -> anyhow::Result<()> {
                 b.set_message(stage.to_string());
                 b.set_length(total as u64);
                 b.set_position(done as u64);
+            } else if setup_plain {
+                // A line per phase, and every few seconds within a long one.
+                let mut last = last_stage.borrow_mut();
+                if last.0 != stage || last.1.elapsed().as_secs_f64() >= PLAIN_EVERY_S || done == total {
+                    *last = (stage.to_string(), Instant::now());
+                    eprintln!("setup: {stage} {done}/{total}");
+                }
             } else {
                 println!("{}", serde_json::json!({"event": "setup", "stage": stage, "done": done, "total": total}));
             }
