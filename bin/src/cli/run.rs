@@ -229,7 +229,7 @@ impl Progress {
             b.set_message(format!("loss {:.5}  {:.2} it/s", row.loss, its));
         } else if let Some(last) = &self.plain {
             let mut last = last.lock().unwrap();
-            let due = last.map_or(true, |t| t.elapsed().as_secs_f64() >= PLAIN_EVERY_S) || it == total;
+            let due = it == total || !matches!(*last, Some(t) if t.elapsed().as_secs_f64() < PLAIN_EVERY_S);
             if due {
                 *last = Some(Instant::now());
                 eprintln!("iteration {it}/{total}  loss {:.5}  {its:.2} it/s  eta {eta:.0} s", row.loss);
