@@ -1,5 +1,5 @@
-//! Rules of the attention ops ([`crate::nn::attention`], [`crate::attention_gga`]): flash
-//! attention and geometry-guided attention, whose backwards recompute the probabilities
+//! Rules of the attention op ([`crate::nn::attention`]): flash attention with plain or
+//! geometry-guided keys (one rule, [`Net::flash`]), whose backwards recompute the probabilities
 //! from the saved logsumexp, and the materialised path for head dims the flash kernels do
 //! not take. Each has three inputs (Q, K, V), so they are written out rather than with
 //! [`Net::unary`].
@@ -9,6 +9,14 @@ use crate::core::gemm::Gemm;
 use crate::nn::softmax::{softmax, softmax_backward};
 use dstyle_engine::{DType, Result, Tensor};
 
+/// Plain keys without a bias, or guided keys sampled at `grid` where `visible`.
+fn keys_of<'a>(guided: Option<(&'a Tensor, &'a Tensor)>) -> Keys<'a> {
+    match guided {
+        None => Keys::Plain { bias: None },
+        Some((grid, visible)) => Keys::Guided { grid, visible },
+    }
+}
+
 impl Net<'_> {
     /// Softmax attention `o = softmax(q kᵀ/√d) v` on `[B, H, T, D]` tensors (flash
     /// kernels; the backward recomputes probabilities from the saved logsumexp).
@@ -17,29 +25,7 @@ impl Net<'_> {
             return self.attention_materialised(name, q, k, v);
         }
         let [b, h, nq, d] = [q.shape()[0], q.shape()[1], q.shape()[2], q.shape()[3]];
-        let att = Attention::new(b, h, nq, k.shape()[2], d);
-        let o = self.tensor(name, q.shape());
-        let lse = self.tensor_f32(&format!("{name}.lse"), &att.row_shape());
-        att.forward(self.g, name, &AttentionIo { q, k, v, keys: Keys::Plain { bias: None }, o: &o, lse: &lse })?;
-        if self.differentiate {
-            let (q, k, v, o2, nm) = (q.clone(), k.clone(), v.clone(), o.clone(), name.to_string());
-            self.tape.push(name, move |g, grads| {
-                let Some(dout) = grads.get(&o2) else { return Ok(()) };
-                let dev = g.device().clone();
-                let dt = dout.dtype();
-                let delta = Tensor::transient(&dev, &format!("{nm}.delta"), &att.row_shape(), DType::F32);
-                let dq = Tensor::transient(&dev, &format!("{nm}.dq"), q.shape(), dt);
-                let dk = Tensor::transient(&dev, &format!("{nm}.dk"), k.shape(), dt);
-                let dv = Tensor::transient(&dev, &format!("{nm}.dv"), v.shape(), dt);
-                let gr = AttentionGrads { dout: &dout, delta: &delta, dq: &dq, dk: &dk, dv: &dv };
-                let io = AttentionIo { q: &q, k: &k, v: &v, keys: Keys::Plain { bias: None }, o: &o2, lse: &lse };
-                att.backward(g, &format!("{nm}.backward"), &io, gr)?;
-                grads.accumulate(g, &format!("{nm}.dq.sum"), &q, dq)?;
-                grads.accumulate(g, &format!("{nm}.dk.sum"), &k, dk)?;
-                grads.accumulate(g, &format!("{nm}.dv.sum"), &v, dv)
-            });
-        }
-        Ok(o)
+        self.flash(name, Attention::new(b, h, nq, k.shape()[2], d), q, k, v, None)
     }
 
     /// Geometry-guided attention (docs/method.md §5) of N views on `[N, H, res², D]` f32
@@ -53,13 +39,26 @@ impl Net<'_> {
         let [n, h, d] = [q.shape()[0], q.shape()[1], q.shape()[3]];
         // res from the grid; a Q of another token count is then a shape error naming Q.
         let res = grid.shape().get(2).copied().unwrap_or(0);
-        let att = Attention::guided(n, h, res, d);
+        self.flash(name, Attention::guided(n, h, res, d), q, k, v, Some((grid, visible)))
+    }
+
+    /// The flash kernels' forward node and input-gradient rule, for plain keys (`guided`
+    /// None) or geometry-guided ones (`Some((grid, visible))`, which get no gradient).
+    fn flash(
+        &mut self,
+        name: &str,
+        att: Attention,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        guided: Option<(&Tensor, &Tensor)>,
+    ) -> Result<Tensor> {
         let o = self.tensor(name, q.shape());
         let lse = self.tensor_f32(&format!("{name}.lse"), &att.row_shape());
-        att.forward(self.g, name, &AttentionIo { q, k, v, keys: Keys::Guided { grid, visible }, o: &o, lse: &lse })?;
+        att.forward(self.g, name, &AttentionIo { q, k, v, keys: keys_of(guided), o: &o, lse: &lse })?;
         if self.differentiate {
-            let (q, k, v, grid, vis, o2, nm) =
-                (q.clone(), k.clone(), v.clone(), grid.clone(), visible.clone(), o.clone(), name.to_string());
+            let (q, k, v, o2, nm) = (q.clone(), k.clone(), v.clone(), o.clone(), name.to_string());
+            let guided = guided.map(|(g, vis)| (g.clone(), vis.clone()));
             self.tape.push(name, move |g, grads| {
                 let Some(dout) = grads.get(&o2) else { return Ok(()) };
                 let dev = g.device().clone();
@@ -69,7 +68,7 @@ impl Net<'_> {
                 let dk = Tensor::transient(&dev, &format!("{nm}.dk"), k.shape(), dt);
                 let dv = Tensor::transient(&dev, &format!("{nm}.dv"), v.shape(), dt);
                 let gr = AttentionGrads { dout: &dout, delta: &delta, dq: &dq, dk: &dk, dv: &dv };
-                let keys = Keys::Guided { grid: &grid, visible: &vis };
+                let keys = keys_of(guided.as_ref().map(|(g, vis)| (g, vis)));
                 let io = AttentionIo { q: &q, k: &k, v: &v, keys, o: &o2, lse: &lse };
                 att.backward(g, &format!("{nm}.backward"), &io, gr)?;
                 grads.accumulate(g, &format!("{nm}.dq.sum"), &q, dq)?;
