@@ -11,4 +11,7 @@ if ! command -v cargo >/dev/null 2>&1; then
 fi
 extra=()
 if [ "${DSTYLE_HEAVY:-0}" = "1" ]; then extra=(-- --include-ignored); fi
+# The C API test links the C example against libdstyle.so, which `cargo test` does not
+# build (it builds the crate's rlib for the test only).
+cargo build -p dstyle-capi
 cargo test --workspace --no-fail-fast "${extra[@]}"

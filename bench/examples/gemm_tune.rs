@@ -1,24 +1,63 @@
-//! Tries GEMM paths (TN, NSUB) on the current device: `cargo run -p dstyle-bench --example gemm_tune --release`.
+//! Tries portable GEMM register tilings (NSUB subgroups × TN columns per lane) on the
+//! current device, with the cold cost (pipeline creation + first run, JIT included) of
+//! each: `cargo run -p dstyle-bench --example gemm_tune --release`.
+//! `DSTYLE_BENCH_GEMM=MxNxK` sets the shape (default 1024³), `DSTYLE_TUNE=8x4,4x4` the
+//! tilings (NSUBxTN), `DSTYLE_TUNE_TRANS=tn` the transposes (A, B: t or n).
 use dstyle_bench::{device, time_exec};
 use dstyle_engine::{DType, Graph, Tensor};
 use dstyle_kernels::core::fill;
 use dstyle_kernels::core::gemm::{Gemm, GemmPath};
+use std::time::Instant;
+
+fn dims(v: &str, sep: char) -> Vec<u32> {
+    v.split(sep).map(|s| s.trim().parse().expect("a number")).collect()
+}
+
+/// User + system CPU seconds of this process (Linux; 0 elsewhere).
+fn cpu_s() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let f: Vec<&str> = s.rsplit(')').next().unwrap_or("").split_whitespace().collect();
+    let t = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    (t(11) + t(12)) / 100.0
+}
 
 fn main() {
     let dev = device();
-    let (m, n, k) = (1024, 1024, 1024);
-    let a = Tensor::new(&dev, "a", &[m, k], DType::F32).unwrap();
-    let b = Tensor::new(&dev, "b", &[k, n], DType::F32).unwrap();
-    let c = Tensor::new(&dev, "c", &[m, n], DType::F32).unwrap();
-    for (tn, nsub) in [(1, 8), (2, 8), (4, 8), (1, 4), (2, 4), (1, 16), (2, 2)] {
+    let shape = std::env::var("DSTYLE_BENCH_GEMM").map(|v| dims(&v, 'x')).unwrap_or_else(|_| vec![1024, 1024, 1024]);
+    let (m, n, k) = (shape[0] as usize, shape[1] as usize, shape[2] as usize);
+    let tiles: Vec<(u32, u32)> = match std::env::var("DSTYLE_TUNE") {
+        Ok(v) => v.split(',').map(|t| dims(t, 'x')).map(|d| (d[0], d[1])).collect(),
+        Err(_) => vec![(8, 4), (4, 4), (8, 2), (2, 4)],
+    };
+    let trans = std::env::var("DSTYLE_TUNE_TRANS").unwrap_or_else(|_| "nn".into());
+    let (ta, tb) = (trans.starts_with('t'), trans.ends_with('t'));
+    let dtype = if std::env::var("DSTYLE_TUNE_F16").is_ok() { DType::F16 } else { DType::F32 };
+    let a = Tensor::new(&dev, "a", &[m, k], dtype).unwrap();
+    let b = Tensor::new(&dev, "b", &[k, n], dtype).unwrap();
+    let c = Tensor::new(&dev, "c", &[m, n], dtype).unwrap();
+    println!("{m}×{n}×{k} {dtype:?} trans {trans}, subgroup {}", dev.info().subgroup_size);
+    for (tm, tn) in tiles {
         let mut g = Graph::new(&dev, "tune");
         fill(&mut g, "fa", &a, 0.5).unwrap();
         fill(&mut g, "fb", &b, 0.5).unwrap();
-        let gemm = Gemm::new(m, n, k);
-        gemm.record_with(&mut g, "gemm", &a, &b, &c, GemmPath { sg: dev.info().subgroup_size, nsub, tn }).unwrap();
+        let gemm = Gemm::new(m, n, k).transposed(ta, tb);
+        let t0 = Instant::now();
+        gemm.record_with(&mut g, "gemm", &a, &b, &c, GemmPath { sg: dev.info().subgroup_size, nsub: tm, tn }).unwrap();
         let exec = g.build().unwrap();
-        time_exec(&exec, 1, 2);
+        exec.run().unwrap();
+        let cold = t0.elapsed().as_secs_f64();
+        let c0 = cpu_s();
+        let w0 = Instant::now();
+        time_exec(&exec, 0, 3);
+        let (cpu, wall) = (cpu_s() - c0, w0.elapsed().as_secs_f64());
         let ms = exec.profile().unwrap().sum_prefix("gemm");
-        println!("tn {tn} nsub {nsub}: {ms:.1} ms, {:.1} GFLOPS", gemm.flops() / ms / 1e6);
+        // CPU-time normalised: what the 3 runs would give with all cores to themselves.
+        let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) as f64;
+        let norm = 3.0 * gemm.flops() / (cpu / cores) / 1e9;
+        println!(
+            "nsub {tm:2} tn {tn}: {ms:8.1} ms, {:6.1} GFLOPS; {norm:6.1} GFLOPS per CPU time ({:.0}% of {cores} cores); cold build + first run {cold:.2} s",
+            gemm.flops() / ms / 1e6,
+            100.0 * cpu / wall / cores
+        );
     }
 }

@@ -282,6 +282,16 @@ pub fn render_all(
     Ok(out.into_iter().map(|v| v.expect("every camera rendered")).collect())
 }
 
+/// A file stem from a camera's image name (path separators and odd characters replaced).
+pub fn file_stem(name: &str) -> String {
+    let s: String = name.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' }).collect();
+    if s.is_empty() {
+        "view".into()
+    } else {
+        s
+    }
+}
+
 /// 8-bit sRGB-as-stored (no transfer curve, like the Inria viewer) RGB bytes of a view.
 pub fn to_rgb8(v: &RenderedView) -> Vec<u8> {
     let hw = (v.width * v.height) as usize;
@@ -299,7 +309,7 @@ pub fn write_png(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<(),
     let mut buf = std::io::Cursor::new(Vec::new());
     image::write_buffer_with_format(&mut buf, rgb, width, height, image::ExtendedColorType::Rgb8, image::ImageFormat::Png)
         .map_err(|e| SceneError::Bad { file: path.into(), problem: format!("PNG encoding: {e}") })?;
-    write_atomic(path, buf.get_ref())
+    Ok(write_atomic(path, buf.get_ref())?)
 }
 
 /// Writes a single-channel f32 EXR (channel `Z`, NaN kept), through a temporary file.
@@ -315,7 +325,7 @@ pub fn write_depth_exr(path: &Path, width: u32, height: u32, depth: &[f32]) -> R
     ));
     let mut buf = std::io::Cursor::new(Vec::new());
     img.write().to_buffered(&mut buf).map_err(|e| SceneError::Bad { file: path.into(), problem: format!("EXR encoding: {e}") })?;
-    write_atomic(path, buf.get_ref())
+    Ok(write_atomic(path, buf.get_ref())?)
 }
 
 /// A grid of all views, each scaled to `cell` pixels wide (nearest neighbour).

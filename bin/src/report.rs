@@ -43,7 +43,7 @@ pub fn loss_csv(rows: &[LossRow]) -> String {
 
 /// Writes the loss log as CSV (`iteration,loss,loss_style,loss_content,seconds`).
 pub fn write_loss_csv(path: &Path, rows: &[LossRow]) -> Result<(), SceneError> {
-    write_atomic(path, loss_csv(rows).as_bytes())
+    Ok(write_atomic(path, loss_csv(rows).as_bytes())?)
 }
 
 /// Parses the CSV [`loss_csv`] writes. `path` only names the file in errors.

@@ -128,6 +128,10 @@ fn demo_run_outputs_loss_and_geometry() {
     assert_eq!(rj["device"]["kernels"], want_tier.trim(), "{:#}", rj["device"]);
     assert_eq!(rj["config"]["size"], 64);
     assert_eq!(rj["config"]["iters"], ITERS);
+    // The precision: f32 is lavapipe's default (a CPU device), recorded in the config
+    // (and so in the checkpoint) and beside the kernel tier.
+    assert_eq!(rj["config"]["precision"], "f32", "{:#}", rj["config"]);
+    assert_eq!(rj["device"]["precision"], "f32", "{:#}", rj["device"]);
     // One command buffer, recorded once and replayed every iteration.
     assert_eq!(rj["graph"]["command_buffer_recordings"], 1, "{:#}", rj["graph"]);
     assert_eq!(rj["graph"]["replays"], ITERS);
@@ -221,6 +225,11 @@ fn resume_equals_uninterrupted() {
     assert!(o.status.success());
     assert!(out.join("checkpoint/state.safetensors").is_file(), "no checkpoint after an interrupted run");
     assert!(!out.join("point_cloud.ply").exists(), "an unfinished run must not write the result");
+    // A resumed run keeps its checkpoint's precision: another one is refused.
+    let o = dstyle(&["run", "--resume", p(&out), "--out", p(&out), "--precision", "f16"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("--precision") && err.contains("f32"), "{err}");
     let o = dstyle(&["run", "--resume", p(&out), "--out", p(&out)]);
     assert!(o.status.success());
     // stderr is a pipe here, not a terminal: progress comes as plain lines a log can

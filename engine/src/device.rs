@@ -4,12 +4,14 @@
 //! host application's ([`Device::from_external`], the render-farm embedding path), in
 //! which case it never destroys them.
 use crate::error::{EngineError, Result, VkResultExt};
+pub use crate::interop::{HostEnabled, QueueLock};
+use crate::interop::{MutexQueueLock, SemaphoreSignal, SemaphoreWait};
 use crate::kernel::KernelCache;
 use crate::tier::{self, CoopMatShape, CoopType, KernelTier, KERNELS_ENV};
 use ash::vk;
 use gpu_allocator::vulkan::{Allocator, AllocatorCreateDesc};
 use std::ffi::{c_void, CStr, CString};
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -54,6 +56,15 @@ pub struct Features {
     /// present; the coopmat kernels use it only with the f16 shape in
     /// [`DeviceInfo::coopmat_shape`]).
     pub cooperative_matrix: bool,
+    /// `VK_KHR_external_memory_fd`: results exportable as an opaque fd
+    /// ([`crate::Buffer::new_exportable`]).
+    pub external_memory_fd: bool,
+    /// `VK_KHR_external_semaphore_fd`: the engine's timeline exportable as an opaque fd
+    /// (where the driver can export timeline semaphores; [`Device::export_timeline_fd`]).
+    pub external_semaphore_fd: bool,
+    /// `VK_EXT_memory_budget`: the memory pre-check uses what is free now
+    /// ([`Device::memory_available`]) instead of the heap size.
+    pub memory_budget: bool,
 }
 
 /// Limits and facts that matter to kernels.
@@ -101,6 +112,56 @@ pub struct DeviceInfo {
     /// The shape the coopmat kernels use, when listed: f16 × f16 + f32, 16×16×16,
     /// subgroup scope ([`tier::pick_coopmat_shape`]).
     pub coopmat_shape: Option<CoopMatShape>,
+    /// `VkPhysicalDeviceIDProperties::deviceUUID` (what `--device uuid:…` matches).
+    pub device_uuid: [u8; 16],
+    /// `VkPhysicalDeviceIDProperties::driverUUID` (external memory and semaphores are
+    /// shared only between devices with equal device and driver UUIDs).
+    pub driver_uuid: [u8; 16],
+    /// PCI address from `VK_EXT_pci_bus_info`, where the device has it (what
+    /// `--device pci:…` matches).
+    pub pci: Option<PciAddress>,
+}
+
+/// A PCI address `domain:bus:device.function` (`VK_EXT_pci_bus_info`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PciAddress {
+    /// PCI domain.
+    pub domain: u32,
+    /// Bus.
+    pub bus: u32,
+    /// Device.
+    pub device: u32,
+    /// Function.
+    pub function: u32,
+}
+
+impl std::fmt::Display for PciAddress {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{:04x}:{:02x}:{:02x}.{:x}", self.domain, self.bus, self.device, self.function)
+    }
+}
+
+impl std::str::FromStr for PciAddress {
+    type Err = String;
+    /// `DDDD:BB:DD.F` or `BB:DD.F` (domain 0), hexadecimal as `lspci` and `nvidia-smi` print it.
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let bad = || format!("'{s}' is not a PCI address (want DOMAIN:BUS:DEVICE.FUNCTION in hex, e.g. 0000:65:00.0)");
+        let (rest, function) = s.trim().rsplit_once('.').ok_or_else(bad)?;
+        let parts: Vec<&str> = rest.split(':').collect();
+        let (domain, bus, device) = match parts.as_slice() {
+            [d, b, v] => (*d, *b, *v),
+            [b, v] => ("0", *b, *v),
+            _ => return Err(bad()),
+        };
+        let hex = |x: &str| u32::from_str_radix(x, 16).map_err(|_| bad());
+        Ok(PciAddress { domain: hex(domain)?, bus: hex(bus)?, device: hex(device)?, function: hex(function)? })
+    }
+}
+
+/// Formats a UUID as `8-4-4-4-12` lowercase hex (the form `nvidia-smi -L` prints after `GPU-`).
+pub fn format_uuid(u: &[u8; 16]) -> String {
+    let h: String = u.iter().map(|b| format!("{b:02x}")).collect();
+    format!("{}-{}-{}-{}-{}", &h[0..8], &h[8..12], &h[12..16], &h[16..20], &h[20..32])
 }
 
 /// Collected validation-layer messages.
@@ -161,9 +222,11 @@ unsafe extern "system" fn debug_callback(
 
 /// A host application's Vulkan objects to build an engine on (the embedding path).
 ///
-/// The host must have created the device with Vulkan 1.3 and enabled at least
-/// `timelineSemaphore` and `synchronization2`; it states what else it enabled in
-/// `features`. The engine never destroys these objects.
+/// Vulkan cannot be asked what a `VkDevice` was created with, so the host states what it
+/// enabled in [`ExternalDevice::enabled`] and [`Device::from_external`] checks that
+/// against what the engine needs ([`crate::interop::requirements`] lists it: ask before
+/// creating the device) and against what the physical device supports, failing with an
+/// error that names each missing piece. The engine never destroys these objects.
 #[derive(Clone)]
 pub struct ExternalDevice {
     /// The loader entry.
@@ -176,11 +239,43 @@ pub struct ExternalDevice {
     pub device: ash::Device,
     /// Family of `queue`; must support compute.
     pub queue_family_index: u32,
-    /// The queue the engine submits to. The host must not submit to it concurrently
-    /// with the engine (Vulkan requires external synchronisation of queues).
+    /// The queue the engine submits to. Vulkan requires external synchronisation of
+    /// queues: if the host also submits to it, it passes a [`QueueLock`] in `queue_lock`.
     pub queue: vk::Queue,
-    /// Optional features the host enabled.
-    pub features: Features,
+    /// What the host enabled (API version, extensions, features).
+    pub enabled: HostEnabled,
+    /// How the engine gets exclusive use of `queue` around each `vkQueueSubmit2`. `None`:
+    /// a lock of the engine's own (the host then must not use the queue itself).
+    pub queue_lock: Option<Arc<dyn QueueLock>>,
+    /// The host's VMA allocator (`vk-mem`): when set, the engine allocates its memory
+    /// through it instead of its own gpu-allocator.
+    #[cfg(feature = "vk-mem")]
+    pub vma: Option<Arc<vk_mem::Allocator>>,
+}
+
+impl ExternalDevice {
+    /// The host's objects with nothing declared enabled yet; fill [`ExternalDevice::enabled`].
+    pub fn new(
+        entry: ash::Entry,
+        instance: ash::Instance,
+        physical_device: vk::PhysicalDevice,
+        device: ash::Device,
+        queue_family_index: u32,
+        queue: vk::Queue,
+    ) -> ExternalDevice {
+        ExternalDevice {
+            entry,
+            instance,
+            physical_device,
+            device,
+            queue_family_index,
+            queue,
+            enabled: HostEnabled::default(),
+            queue_lock: None,
+            #[cfg(feature = "vk-mem")]
+            vma: None,
+        }
+    }
 }
 
 pub(crate) struct Timeline {
@@ -196,10 +291,17 @@ pub struct DeviceInner {
     pub(crate) physical: vk::PhysicalDevice,
     pub(crate) raw: ash::Device,
     pub(crate) queue_family: u32,
-    pub(crate) queue: Mutex<vk::Queue>,
+    pub(crate) queue: vk::Queue,
+    queue_lock: Arc<dyn QueueLock>,
     pub(crate) timeline: Mutex<Timeline>,
     pub(crate) timeline_sem: vk::Semaphore,
+    /// Whether the timeline was created exportable (opaque fd).
+    timeline_exportable: bool,
+    /// Host semaphores the next submission waits on ([`Device::wait_before_next_submit`]).
+    pending_waits: Mutex<Vec<SemaphoreWait>>,
     pub(crate) allocator: Mutex<Option<Allocator>>,
+    #[cfg(feature = "vk-mem")]
+    pub(crate) vma: Option<Arc<vk_mem::Allocator>>,
     pub(crate) debug_utils: Option<ash::ext::debug_utils::Device>,
     debug_instance: Option<(ash::ext::debug_utils::Instance, vk::DebugUtilsMessengerEXT)>,
     validation: Arc<ValidationLog>,
@@ -211,6 +313,39 @@ pub struct DeviceInner {
     pub(crate) next_id: AtomicU64,
     pub(crate) default_timeout: Duration,
     tier: KernelTier,
+    /// Set when a wait timed out or the device was lost: what is in flight may never
+    /// finish, so nothing that it may use is destroyed any more (see [`Device::faulted`]).
+    faulted: AtomicBool,
+    /// Live Vulkan objects the engine created ([`Device::live_objects`]).
+    pub(crate) live: LiveCounters,
+}
+
+/// Counters of the Vulkan objects the engine holds (tests read them to prove that a long
+/// run does not leak).
+#[derive(Debug, Default)]
+pub(crate) struct LiveCounters {
+    pub(crate) buffers: AtomicU64,
+    pub(crate) buffer_bytes: AtomicU64,
+    pub(crate) command_pools: AtomicU64,
+    pub(crate) descriptor_pools: AtomicU64,
+    pub(crate) query_pools: AtomicU64,
+}
+
+/// How many Vulkan objects the engine holds on a device right now.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct LiveObjects {
+    /// Buffers (each with its memory).
+    pub buffers: u64,
+    /// Bytes of those buffers.
+    pub buffer_bytes: u64,
+    /// Command pools (one per recorded graph, plus transfers in progress).
+    pub command_pools: u64,
+    /// Descriptor pools (one per recorded graph).
+    pub descriptor_pools: u64,
+    /// Timestamp query pools.
+    pub query_pools: u64,
+    /// Compute pipelines (cached for the device's life).
+    pub pipelines: u64,
 }
 
 /// A Vulkan device with its queue, allocator, pipeline cache and timeline semaphore.
@@ -239,6 +374,64 @@ pub struct AdapterInfo {
     pub info: DeviceInfo,
     /// Optional features it supports.
     pub features: Features,
+    /// Device-local memory free when listed (`VK_EXT_memory_budget`; `None` without it).
+    pub memory_free_now: Option<u64>,
+}
+
+impl AdapterInfo {
+    /// `index: name (uuid …, pci …)`, as device-not-found errors list it.
+    pub fn describe(&self) -> String {
+        let pci = self.info.pci.map(|p| format!(", pci {p}")).unwrap_or_default();
+        format!("{}: {} (uuid {}{pci})", self.index, self.info.name, format_uuid(&self.info.device_uuid))
+    }
+}
+
+/// What `--device` / `DSTYLE_DEVICE` / [`DeviceOptions::selector`] names.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum DeviceSelector {
+    /// `N`: the index in enumeration order.
+    Index(usize),
+    /// `uuid:…`: the device UUID (32 hex digits, dashes and a `GPU-` prefix ignored;
+    /// a unique prefix of at least 8 digits is enough).
+    Uuid(String),
+    /// `pci:DDDD:BB:DD.F` (or `pci:BB:DD.F`): the PCI address (`VK_EXT_pci_bus_info`).
+    Pci(PciAddress),
+    /// Anything else: a case-insensitive substring of the device name.
+    Name(String),
+}
+
+impl DeviceSelector {
+    /// Parses a selector; a malformed `uuid:` or `pci:` one is an error saying why.
+    pub fn parse(sel: &str) -> std::result::Result<DeviceSelector, String> {
+        let sel = sel.trim();
+        let lower = sel.to_lowercase();
+        if let Some(u) = lower.strip_prefix("uuid:") {
+            let hex: String = u.trim().trim_start_matches("gpu-").chars().filter(|c| *c != '-').collect();
+            if hex.len() < 8 || hex.len() > 32 || !hex.chars().all(|c| c.is_ascii_hexdigit()) {
+                return Err(format!(
+                    "'{sel}': a device UUID is 32 hex digits (dashes allowed; at least the first 8), as `dstyle-vk info` prints it"
+                ));
+            }
+            return Ok(DeviceSelector::Uuid(hex));
+        }
+        if let Some(p) = lower.strip_prefix("pci:") {
+            return p.parse::<PciAddress>().map(DeviceSelector::Pci);
+        }
+        Ok(match sel.parse::<usize>() {
+            Ok(i) => DeviceSelector::Index(i),
+            Err(_) => DeviceSelector::Name(lower),
+        })
+    }
+
+    /// Whether `a` is the device this selector names.
+    pub fn matches(&self, a: &AdapterInfo) -> bool {
+        match self {
+            DeviceSelector::Index(i) => a.index == *i,
+            DeviceSelector::Uuid(hex) => format_uuid(&a.info.device_uuid).replace('-', "").starts_with(hex.as_str()),
+            DeviceSelector::Pci(p) => a.info.pci == Some(*p),
+            DeviceSelector::Name(n) => a.info.name.to_lowercase().contains(n.as_str()),
+        }
+    }
 }
 
 fn load_entry() -> Result<ash::Entry> {
@@ -275,10 +468,19 @@ fn query_adapter(entry: &ash::Entry, instance: &ash::Instance, pd: vk::PhysicalD
         if props.api_version < vk::API_VERSION_1_3 {
             return None;
         }
+        let exts = instance.enumerate_device_extension_properties(pd).unwrap_or_default();
+        let has = |name: &CStr| exts.iter().any(|e| e.extension_name_as_c_str().is_ok_and(|n| n == name));
         let mut driver = vk::PhysicalDeviceDriverProperties::default();
         let mut sub = vk::PhysicalDeviceSubgroupProperties::default();
         let mut ssc = vk::PhysicalDeviceSubgroupSizeControlProperties::default();
-        let mut p2 = vk::PhysicalDeviceProperties2::default().push_next(&mut driver).push_next(&mut sub).push_next(&mut ssc);
+        let mut idp = vk::PhysicalDeviceIDProperties::default();
+        let mut pci = vk::PhysicalDevicePCIBusInfoPropertiesEXT::default();
+        let has_pci = has(ash::ext::pci_bus_info::NAME);
+        let mut p2 =
+            vk::PhysicalDeviceProperties2::default().push_next(&mut driver).push_next(&mut sub).push_next(&mut ssc).push_next(&mut idp);
+        if has_pci {
+            p2 = p2.push_next(&mut pci);
+        }
         instance.get_physical_device_properties2(pd, &mut p2);
         let props = p2.properties;
 
@@ -286,9 +488,8 @@ fn query_adapter(entry: &ash::Entry, instance: &ash::Instance, pd: vk::PhysicalD
         let mut f12 = vk::PhysicalDeviceVulkan12Features::default();
         let mut f13 = vk::PhysicalDeviceVulkan13Features::default();
         let mut fa = vk::PhysicalDeviceShaderAtomicFloatFeaturesEXT::default();
-        let exts = instance.enumerate_device_extension_properties(pd).unwrap_or_default();
-        let has_atomic_float = exts.iter().any(|e| e.extension_name_as_c_str().is_ok_and(|n| n == ash::ext::shader_atomic_float::NAME));
-        let has_coopmat = exts.iter().any(|e| e.extension_name_as_c_str().is_ok_and(|n| n == ash::khr::cooperative_matrix::NAME));
+        let has_atomic_float = has(ash::ext::shader_atomic_float::NAME);
+        let has_coopmat = has(ash::khr::cooperative_matrix::NAME);
         let mut fcm = vk::PhysicalDeviceCooperativeMatrixFeaturesKHR::default();
         let mut f2 = vk::PhysicalDeviceFeatures2::default().push_next(&mut f11).push_next(&mut f12).push_next(&mut f13);
         if has_atomic_float {
@@ -346,6 +547,14 @@ fn query_adapter(entry: &ash::Entry, instance: &ash::Instance, pd: vk::PhysicalD
             device_local_heap,
             coopmat_shapes,
             coopmat_shape,
+            device_uuid: idp.device_uuid,
+            driver_uuid: idp.driver_uuid,
+            pci: has_pci.then_some(PciAddress {
+                domain: pci.pci_domain,
+                bus: pci.pci_bus,
+                device: pci.pci_device,
+                function: pci.pci_function,
+            }),
         };
         let features = Features {
             storage_f16: f11.storage_buffer16_bit_access != 0,
@@ -357,9 +566,18 @@ fn query_adapter(entry: &ash::Entry, instance: &ash::Instance, pd: vk::PhysicalD
             compute_full_subgroups: f13.compute_full_subgroups != 0,
             timestamps: qf[family].timestamp_valid_bits > 0 && lim.timestamp_compute_and_graphics != 0,
             cooperative_matrix,
+            external_memory_fd: has(ash::khr::external_memory_fd::NAME),
+            external_semaphore_fd: has(ash::khr::external_semaphore_fd::NAME),
+            memory_budget: has(ash::ext::memory_budget::NAME),
         };
-        Some(AdapterInfo { index, info, features })
+        let memory_free_now = crate::interop::memory_available(instance, pd, features.memory_budget);
+        Some(AdapterInfo { index, info, features, memory_free_now })
     }
+}
+
+/// [`query_adapter`] for the embedding checks.
+pub(crate) fn query_adapter_pub(entry: &ash::Entry, instance: &ash::Instance, pd: vk::PhysicalDevice) -> Option<AdapterInfo> {
+    query_adapter(entry, instance, pd, 0)
 }
 
 /// The cooperative-matrix shapes a device lists (empty when the query fails: the
@@ -390,6 +608,7 @@ unsafe fn coopmat_shapes(entry: &ash::Entry, instance: &ash::Instance, pd: vk::P
 /// Lists the Vulkan devices this engine can use (Vulkan 1.3 with timeline semaphores and
 /// synchronization2).
 pub fn enumerate_devices() -> Result<Vec<AdapterInfo>> {
+    crate::cpu::choose_vector_width();
     let entry = load_entry()?;
     let (instance, _) = create_instance(&entry, false)?;
     // SAFETY: the instance is valid; it is destroyed before returning.
@@ -417,6 +636,7 @@ impl Device {
     /// Creates an instance and a device, choosing the device by `options.selector`,
     /// `DSTYLE_DEVICE`, or preference (discrete first).
     pub fn new(options: &DeviceOptions) -> Result<Device> {
+        crate::cpu::choose_vector_width();
         let validation = options.validation.or_else(|| env_flag("DSTYLE_VALIDATION")).unwrap_or(false);
         let entry = load_entry()?;
         let (instance, has_debug_utils) = create_instance(&entry, validation)?;
@@ -448,16 +668,11 @@ impl Device {
         let selector = options.selector.clone().or_else(|| std::env::var("DSTYLE_DEVICE").ok()).filter(|s| !s.is_empty());
         let (pd, adapter) = match &selector {
             Some(sel) => {
-                let by_index = sel.parse::<usize>().ok();
-                let lower = sel.to_lowercase();
-                adapters
-                    .iter()
-                    .find(|(_, a)| by_index == Some(a.index) || (by_index.is_none() && a.info.name.to_lowercase().contains(&lower)))
-                    .cloned()
-                    .ok_or_else(|| EngineError::DeviceNotFound {
-                        selector: sel.clone(),
-                        available: adapters.iter().map(|(_, a)| format!("{}: {}", a.index, a.info.name)).collect::<Vec<_>>().join(", "),
-                    })?
+                let parsed = DeviceSelector::parse(sel).map_err(|reason| EngineError::BadOption { option: "--device".into(), reason })?;
+                adapters.iter().find(|(_, a)| parsed.matches(a)).cloned().ok_or_else(|| EngineError::DeviceNotFound {
+                    selector: sel.clone(),
+                    available: adapters.iter().map(|(_, a)| a.describe()).collect::<Vec<_>>().join(", "),
+                })?
             }
             None => adapters.iter().min_by_key(|(_, a)| (type_rank(a.info.device_type), a.index)).cloned().unwrap(),
         };
@@ -492,6 +707,17 @@ impl Device {
         if f.cooperative_matrix {
             ext_names.push(ash::khr::cooperative_matrix::NAME.as_ptr());
         }
+        // Interop extensions (exportable results and timeline, the memory budget): no
+        // cost when unused.
+        for (on, name) in [
+            (f.external_memory_fd, ash::khr::external_memory_fd::NAME),
+            (f.external_semaphore_fd, ash::khr::external_semaphore_fd::NAME),
+            (f.memory_budget, ash::ext::memory_budget::NAME),
+        ] {
+            if on {
+                ext_names.push(name.as_ptr());
+            }
+        }
         let mut dci = vk::DeviceCreateInfo::default()
             .queue_create_infos(&qci)
             .enabled_extension_names(&ext_names)
@@ -515,31 +741,59 @@ impl Device {
         } else {
             None
         };
-        Self::assemble(entry.clone(), instance.clone(), pd, raw, family, queue, adapter, has_debug_utils, messenger, true, options)
+        #[cfg(feature = "vk-mem")]
+        let vma = None;
+        #[cfg(not(feature = "vk-mem"))]
+        let vma = ();
+        Self::assemble(
+            entry.clone(),
+            instance.clone(),
+            pd,
+            raw,
+            family,
+            queue,
+            adapter,
+            has_debug_utils,
+            messenger,
+            true,
+            options,
+            None,
+            vma,
+        )
     }
 
-    /// Builds an engine on a host application's instance, device and queue. The engine
-    /// never destroys them; dropping the last [`Device`] handle only frees what the engine
-    /// created (its allocator's memory, pipelines, semaphores).
+    /// Builds an engine on a host application's instance, device and queue, after
+    /// checking [`ExternalDevice::enabled`] against the engine's requirements
+    /// ([`crate::interop::requirements`]) and the device's support: the error lists
+    /// every missing piece. The engine never destroys the host's objects; dropping the
+    /// last [`Device`] handle waits for the engine's own submissions only (never
+    /// `vkDeviceWaitIdle`) and frees what the engine created.
     pub fn from_external(ext: ExternalDevice, options: &DeviceOptions) -> Result<Device> {
-        let mut adapter = query_adapter(&ext.entry, &ext.instance, ext.physical_device, 0).ok_or_else(|| EngineError::MissingFeature {
-            device: "host device".into(),
-            what: "Vulkan 1.3 with timeline semaphores and synchronization2".into(),
-        })?;
+        let mut adapter = crate::interop::check_host_device(&ext)?;
+        let on = &ext.enabled;
         // Only what the host says it enabled may be used.
         let sup = adapter.features;
-        let want = ext.features;
+        let want = on.features;
         adapter.features = Features {
             storage_f16: sup.storage_f16 && want.storage_f16,
             shader_f16: sup.shader_f16 && want.shader_f16,
             shader_int64: sup.shader_int64 && want.shader_int64,
-            atomic_float_add: sup.atomic_float_add && want.atomic_float_add,
+            atomic_float_add: sup.atomic_float_add && want.atomic_float_add && on.has_extension(ash::ext::shader_atomic_float::NAME),
             buffer_device_address: sup.buffer_device_address && want.buffer_device_address,
             subgroup_size_control: sup.subgroup_size_control && want.subgroup_size_control,
             compute_full_subgroups: sup.compute_full_subgroups && want.compute_full_subgroups,
             timestamps: sup.timestamps,
-            cooperative_matrix: sup.cooperative_matrix && want.cooperative_matrix,
+            cooperative_matrix: sup.cooperative_matrix && want.cooperative_matrix && on.has_extension(ash::khr::cooperative_matrix::NAME),
+            external_memory_fd: sup.external_memory_fd && on.has_extension(ash::khr::external_memory_fd::NAME),
+            external_semaphore_fd: sup.external_semaphore_fd && on.has_extension(ash::khr::external_semaphore_fd::NAME),
+            // A physical-device query: usable wherever the device supports it.
+            memory_budget: sup.memory_budget,
         };
+        let lock = ext.queue_lock.clone();
+        #[cfg(feature = "vk-mem")]
+        let vma = ext.vma.clone();
+        #[cfg(not(feature = "vk-mem"))]
+        let vma = ();
         Self::assemble(
             ext.entry,
             ext.instance,
@@ -552,6 +806,8 @@ impl Device {
             None,
             false,
             options,
+            lock,
+            vma,
         )
     }
 
@@ -568,6 +824,9 @@ impl Device {
         messenger_loader: Option<ash::ext::debug_utils::Instance>,
         owned: bool,
         options: &DeviceOptions,
+        queue_lock: Option<Arc<dyn QueueLock>>,
+        #[cfg(feature = "vk-mem")] vma: Option<Arc<vk_mem::Allocator>>,
+        #[cfg(not(feature = "vk-mem"))] _vma: (),
     ) -> Result<Device> {
         let validation = Arc::new(ValidationLog::default());
         let debug_instance = match messenger_loader {
@@ -597,8 +856,16 @@ impl Device {
             allocation_sizes: Default::default(),
         })
         .map_err(|e| EngineError::Alloc { name: "allocator".into(), bytes: 0, reason: e.to_string() })?;
+        // The timeline is created exportable (opaque fd) where the device can export
+        // timeline semaphores; a host waits on it by handle either way.
+        let timeline_exportable = adapter.features.external_semaphore_fd
+            && crate::interop::timeline_exportable(&instance, physical, vk::ExternalSemaphoreHandleTypeFlags::OPAQUE_FD);
         let mut tci = vk::SemaphoreTypeCreateInfo::default().semaphore_type(vk::SemaphoreType::TIMELINE).initial_value(0);
-        let sci = vk::SemaphoreCreateInfo::default().push_next(&mut tci);
+        let mut eci = vk::ExportSemaphoreCreateInfo::default().handle_types(vk::ExternalSemaphoreHandleTypeFlags::OPAQUE_FD);
+        let mut sci = vk::SemaphoreCreateInfo::default().push_next(&mut tci);
+        if timeline_exportable {
+            sci = sci.push_next(&mut eci);
+        }
         // SAFETY: valid device.
         let timeline_sem = unsafe { raw.create_semaphore(&sci, None) }.vk(|| "creating the timeline semaphore".into())?;
         let kernels = KernelCache::new(&raw, &adapter.info, options.pipeline_cache_dir.clone())?;
@@ -624,10 +891,15 @@ impl Device {
             physical,
             raw,
             queue_family,
-            queue: Mutex::new(queue),
+            queue,
+            queue_lock: queue_lock.unwrap_or_else(|| Arc::new(MutexQueueLock::default())),
             timeline: Mutex::new(Timeline { semaphore: timeline_sem, last: 0 }),
             timeline_sem,
+            timeline_exportable,
+            pending_waits: Mutex::new(Vec::new()),
             allocator: Mutex::new(Some(allocator)),
+            #[cfg(feature = "vk-mem")]
+            vma,
             debug_utils,
             debug_instance,
             validation,
@@ -639,6 +911,8 @@ impl Device {
             next_id: AtomicU64::new(1),
             default_timeout: Duration::from_secs(timeout_s),
             tier,
+            faulted: AtomicBool::new(false),
+            live: LiveCounters::default(),
         };
         let dev = Device(Arc::new(inner));
         dev.set_name(timeline_sem, "engine.timeline");
@@ -699,6 +973,32 @@ impl Device {
         self.0.default_timeout
     }
 
+    /// Whether the device has faulted: a host wait timed out or the device was lost.
+    /// Submitted work may then never finish, so from here on the engine destroys nothing
+    /// that work may use (graphs, buffers, the device itself are leaked when dropped: the
+    /// process is expected to exit or to drop the device). A retry needs a new device.
+    pub fn faulted(&self) -> bool {
+        self.0.faulted.load(Ordering::SeqCst)
+    }
+
+    /// Marks the device faulted ([`Device::faulted`]).
+    pub fn mark_faulted(&self) {
+        self.0.faulted.store(true, Ordering::SeqCst);
+    }
+
+    /// The Vulkan objects the engine holds on this device now.
+    pub fn live_objects(&self) -> LiveObjects {
+        let l = &self.0.live;
+        LiveObjects {
+            buffers: l.buffers.load(Ordering::SeqCst),
+            buffer_bytes: l.buffer_bytes.load(Ordering::SeqCst),
+            command_pools: l.command_pools.load(Ordering::SeqCst),
+            descriptor_pools: l.descriptor_pools.load(Ordering::SeqCst),
+            query_pools: l.query_pools.load(Ordering::SeqCst),
+            pipelines: self.0.kernels.len() as u64,
+        }
+    }
+
     pub(crate) fn next_id(&self) -> u64 {
         self.0.next_id.fetch_add(1, Ordering::Relaxed)
     }
@@ -723,21 +1023,69 @@ impl Device {
     /// As [`Device::submit`], the work first waiting on other timeline semaphores reaching
     /// the given values (a host's semaphores, or another queue's).
     pub(crate) fn submit_after(&self, cbs: &[vk::CommandBuffer], waits: &[(vk::Semaphore, u64)], what: &str) -> Result<u64> {
-        let queue = self.0.queue.lock().unwrap();
+        let waits: Vec<SemaphoreWait> = waits.iter().map(|&(s, v)| SemaphoreWait::timeline(s, v)).collect();
+        self.submit_sync(cbs, &waits, &[], what)
+    }
+
+    /// Submits command buffers that first wait on `waits` (host semaphores, binary or
+    /// timeline, plus any queued by [`Device::wait_before_next_submit`]) and then signal
+    /// the engine's timeline with a fresh value (returned) and `signals`. The queue is
+    /// held through the [`QueueLock`] for the `vkQueueSubmit2` call only.
+    pub(crate) fn submit_sync(
+        &self,
+        cbs: &[vk::CommandBuffer],
+        waits: &[SemaphoreWait],
+        signals: &[SemaphoreSignal],
+        what: &str,
+    ) -> Result<u64> {
         let mut tl = self.0.timeline.lock().unwrap();
+        let mut pending = self.0.pending_waits.lock().unwrap();
         let value = tl.last + 1;
         let cb_infos: Vec<_> = cbs.iter().map(|&cb| vk::CommandBufferSubmitInfo::default().command_buffer(cb)).collect();
-        let sig =
-            [vk::SemaphoreSubmitInfo::default().semaphore(tl.semaphore).value(value).stage_mask(vk::PipelineStageFlags2::ALL_COMMANDS)];
-        let wait: Vec<_> = waits
-            .iter()
-            .map(|&(sem, v)| vk::SemaphoreSubmitInfo::default().semaphore(sem).value(v).stage_mask(vk::PipelineStageFlags2::ALL_COMMANDS))
-            .collect();
+        let mut sig =
+            vec![vk::SemaphoreSubmitInfo::default().semaphore(tl.semaphore).value(value).stage_mask(vk::PipelineStageFlags2::ALL_COMMANDS)];
+        sig.extend(signals.iter().map(|s| s.info()));
+        let wait: Vec<_> = pending.iter().chain(waits).map(|w| w.info()).collect();
         let submit = [vk::SubmitInfo2::default().wait_semaphore_infos(&wait).command_buffer_infos(&cb_infos).signal_semaphore_infos(&sig)];
-        // SAFETY: queue access is serialised by the mutex; command buffers are executable.
-        unsafe { self.0.raw.queue_submit2(*queue, &submit, vk::Fence::null()) }.vk(|| format!("submitting {what}"))?;
+        let mut res = vk::Result::SUCCESS;
+        let (raw, queue) = (&self.0.raw, self.0.queue);
+        self.0.queue_lock.with_queue(&mut || {
+            // SAFETY: the queue lock gives exclusive use of the queue; command buffers are executable.
+            res = match unsafe { raw.queue_submit2(queue, &submit, vk::Fence::null()) } {
+                Ok(()) => vk::Result::SUCCESS,
+                Err(e) => e,
+            };
+        });
+        if res == vk::Result::ERROR_DEVICE_LOST {
+            self.mark_faulted();
+        }
+        if res != vk::Result::SUCCESS {
+            return Err(EngineError::Vk { what: format!("submitting {what}"), result: res });
+        }
+        pending.clear();
         tl.last = value;
         Ok(value)
+    }
+
+    /// Makes the engine's next submission (whatever it is: a replay, an upload) wait on a
+    /// host semaphore — binary (signalled by a host submit before that one) or timeline
+    /// (reaching a value). This is how a host gates a whole job on its own GPU work
+    /// without threading semaphores through the job API.
+    pub fn wait_before_next_submit(&self, wait: SemaphoreWait) {
+        self.0.pending_waits.lock().unwrap().push(wait);
+    }
+
+    /// The engine's timeline semaphore: every engine submission signals it with a fresh
+    /// value ([`Device::last_submitted`]). A host waits on it in its own submits (or with
+    /// `vkWaitSemaphores`) to consume results on the GPU.
+    pub fn timeline_semaphore(&self) -> vk::Semaphore {
+        self.0.timeline_sem
+    }
+
+    /// Whether the timeline was created exportable as an opaque fd (the device has
+    /// `VK_KHR_external_semaphore_fd`, enabled, and can export timeline semaphores).
+    pub fn timeline_exportable(&self) -> bool {
+        self.0.timeline_exportable
     }
 
     /// The timeline value most recently handed to a submission.
@@ -761,7 +1109,12 @@ impl Device {
         match unsafe { self.0.raw.wait_semaphores(&wi, ns) } {
             Ok(()) => Ok(()),
             Err(vk::Result::TIMEOUT) => Err(EngineError::Timeout { what: what.to_string(), waited_ms: timeout.as_millis() as u64 }),
-            Err(result) => Err(EngineError::Vk { what: format!("waiting for {what}"), result }),
+            Err(result) => {
+                if result == vk::Result::ERROR_DEVICE_LOST {
+                    self.mark_faulted();
+                }
+                Err(EngineError::Vk { what: format!("waiting for {what}"), result })
+            }
         }
     }
 
@@ -774,9 +1127,26 @@ impl Device {
 
 impl Drop for DeviceInner {
     fn drop(&mut self) {
+        if self.faulted.load(Ordering::SeqCst) {
+            // Work may still be queued (a hung or lost device): waiting for the device
+            // could block forever and destroying it under that work is undefined. Leak it;
+            // the driver reclaims everything when the process exits.
+            log::error!("device '{}' faulted: its Vulkan objects are leaked, not destroyed", self.info.name);
+            return;
+        }
         // SAFETY: the last handle is gone; nothing else uses these objects.
         unsafe {
-            let _ = self.raw.device_wait_idle();
+            // Only the engine's own work: a host device may be busy with the host's (never
+            // vkDeviceWaitIdle on it). Every engine submission signals the timeline.
+            let last = self.timeline.lock().map(|t| t.last).unwrap_or(0);
+            let sems = [self.timeline_sem];
+            let vals = [last];
+            let ns = u64::try_from(self.default_timeout.as_nanos()).unwrap_or(u64::MAX);
+            if let Err(e) = self.raw.wait_semaphores(&vk::SemaphoreWaitInfo::default().semaphores(&sems).values(&vals), ns) {
+                // Destroying what may still run would be undefined behaviour: leak it.
+                log::error!("engine device dropped while its work may still run ({e}); leaking its Vulkan objects");
+                return;
+            }
             self.kernels.destroy(&self.raw);
             self.raw.destroy_semaphore(self.timeline_sem, None);
             drop(self.allocator.lock().unwrap().take());

@@ -19,6 +19,10 @@ pub enum EngineError {
     /// A required device capability is missing.
     #[error("device '{device}' lacks {what}")]
     MissingFeature { device: String, what: String },
+    /// A host's device (the embedding path) lacks what the engine needs, or the host's
+    /// declaration of what it enabled does not hold.
+    #[error("the host's device '{device}' cannot run the engine: {problems}. dstyle_engine::interop::requirements lists what to enable")]
+    HostDevice { device: String, problems: String },
     /// The Khronos validation layer was requested but is not installed.
     #[error("the Khronos validation layer (VK_LAYER_KHRONOS_validation) is not installed: `apt-get install vulkan-validationlayers`")]
     NoValidationLayer,

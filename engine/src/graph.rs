@@ -8,6 +8,8 @@
 //! replay live in GPU buffers (see [`Graph::replay_counter`]).
 use crate::device::Device;
 use crate::error::{EngineError, Result, VkResultExt};
+use crate::fault::{self, FaultKind};
+use crate::interop::{SemaphoreSignal, SemaphoreWait};
 use crate::kernel::Kernel;
 use crate::memory::{Buffer, MemoryKind};
 use crate::planner::{self, MemoryReport, Use};
@@ -70,6 +72,8 @@ pub struct Graph {
     nodes: Vec<Node>,
     replay_counter: Option<Tensor>,
     stage: Option<Arc<str>>,
+    /// [`Graph::set_warmup`].
+    warmup: Option<bool>,
 }
 
 impl fmt::Debug for Graph {
@@ -95,7 +99,14 @@ pub fn groups_1d(groups: u64) -> [u32; 3] {
 impl Graph {
     /// An empty graph.
     pub fn new(device: &Device, name: &str) -> Graph {
-        Graph { device: device.clone(), name: name.to_string(), nodes: vec![], replay_counter: None, stage: None }
+        Graph { device: device.clone(), name: name.to_string(), nodes: vec![], replay_counter: None, stage: None, warmup: None }
+    }
+
+    /// Overrides `DSTYLE_WARMUP` for this graph's build: `Some(true)` warms its new kernels
+    /// at build on a CPU device ([`crate::warmup`]), `Some(false)` leaves them to the first
+    /// replay.
+    pub fn set_warmup(&mut self, on: Option<bool>) {
+        self.warmup = on;
     }
 
     /// Tags every node added from now on with `stage` (None: untagged) and returns the
@@ -334,6 +345,13 @@ impl Graph {
         }
         report.transient_count = uses.len();
         report.transient_bytes = uses.iter().map(|u| u.slot.bytes).sum();
+        if fault::alloc_fault(&self.name) {
+            return Err(EngineError::Alloc {
+                name: format!("{}.arena.0", self.name),
+                bytes: report.transient_bytes,
+                reason: format!("out of device memory (injected: {}=alloc)", fault::FAULT_ENV),
+            });
+        }
         let (arenas, arena_bytes) = planner::plan(&self.device, &self.name, &uses)?;
         report.arena_bytes = arena_bytes;
         let res = self
@@ -354,7 +372,14 @@ impl Graph {
 
     /// Allocates descriptors, records the command buffer once and returns the
     /// executable graph.
-    pub fn build(mut self) -> Result<Exec> {
+    pub fn build(self) -> Result<Exec> {
+        self.build_with(&mut |_, _| {})
+    }
+
+    /// As [`Graph::build`], reporting the kernel warm-up ([`crate::warmup`]: on CPU
+    /// drivers, every kernel new to the device is compiled here, not at the first
+    /// replay) as `progress(kernels done, kernels to compile)`.
+    pub fn build_with(mut self, progress: &mut dyn FnMut(usize, usize)) -> Result<Exec> {
         if let Some(counter) = self.replay_counter.clone() {
             // The graph's own bookkeeping belongs to no caller's stage.
             self.stage = None;
@@ -380,12 +405,14 @@ impl Graph {
             node_stages: self.nodes.iter().map(|n| n.tag.clone()).collect(),
             barrier_before: barriers.iter().map(|b| b.is_some()).collect(),
             last_submit: AtomicU64::new(0),
+            replays: AtomicU64::new(0),
             _kernels: vec![],
             _buffers: vec![],
             replay_counter: self.replay_counter.clone(),
             recordings: AtomicU64::new(0),
             memory: MemoryReport::default(),
             progress: Buffer::new(&dev, &format!("{}.progress", self.name), 4, MemoryKind::Readback)?,
+            cold_kernels: vec![],
         };
         let mut buffers: Vec<Arc<Buffer>> = arenas;
         let mut seen_buf = HashSet::new();
@@ -429,6 +456,7 @@ impl Graph {
             if !dispatches.is_empty() {
                 let dpci = vk::DescriptorPoolCreateInfo::default().max_sets(dispatches.len() as u32).pool_sizes(&sizes);
                 exec.dpool = raw.create_descriptor_pool(&dpci, None).vk(|| gerr("creating the descriptor pool"))?;
+                dev.live.descriptor_pools.fetch_add(1, Ordering::SeqCst);
                 dev.set_name(exec.dpool, &format!("{}.descriptors", self.name));
                 let layouts: Vec<_> = dispatches
                     .iter()
@@ -469,11 +497,13 @@ impl Graph {
             if timestamps {
                 let qci = vk::QueryPoolCreateInfo::default().query_type(vk::QueryType::TIMESTAMP).query_count(self.nodes.len() as u32 + 1);
                 exec.query_pool = raw.create_query_pool(&qci, None).vk(|| gerr("creating the timestamp query pool"))?;
+                dev.live.query_pools.fetch_add(1, Ordering::SeqCst);
                 dev.set_name(exec.query_pool, &format!("{}.timestamps", self.name));
             }
 
             let pci = vk::CommandPoolCreateInfo::default().queue_family_index(dev.queue_family);
             exec.pool = raw.create_command_pool(&pci, None).vk(|| gerr("creating the command pool"))?;
+            dev.live.command_pools.fetch_add(1, Ordering::SeqCst);
             exec.cb = raw
                 .allocate_command_buffers(
                     &vk::CommandBufferAllocateInfo::default()
@@ -516,6 +546,7 @@ impl Graph {
             let mut set_iter = sets.iter();
             let mut bound_pipeline = vk::Pipeline::null();
             let mut kernels: Vec<Arc<Kernel>> = vec![];
+            let mut warm: Vec<crate::warmup::WarmItem> = vec![];
             for (i, node) in self.nodes.iter().enumerate() {
                 if let Some((src_stage, src_access)) = barriers[i] {
                     let mb = [vk::MemoryBarrier2::default()
@@ -545,6 +576,9 @@ impl Graph {
                         }
                         if !kernels.iter().any(|k| Arc::ptr_eq(k, kernel)) {
                             kernels.push(kernel.clone());
+                            if !kernel.warmed.load(Ordering::SeqCst) {
+                                warm.push(crate::warmup::WarmItem { kernel: kernel.clone(), set, push: push.clone() });
+                            }
                         }
                     }
                     Op::Fill { value } => {
@@ -580,6 +614,13 @@ impl Graph {
             raw.cmd_pipeline_barrier2(cb, &vk::DependencyInfo::default().memory_barriers(&mb));
             raw.end_command_buffer(cb).vk(|| gerr("ending the command buffer"))?;
             exec._kernels = kernels;
+            let cpu = dev.info().device_type == vk::PhysicalDeviceType::CPU;
+            if self.warmup.map_or_else(|| crate::warmup::enabled(&dev), |on| on && cpu) {
+                crate::warmup::warm_up(&dev, &self.name, warm, progress)?;
+            } else if cpu && !warm.is_empty() {
+                // The first replay compiles these at their first dispatch (see `Exec::wait`).
+                exec.cold_kernels = warm.into_iter().map(|w| w.kernel).collect();
+            }
         }
         dev.recorded_command_buffers.fetch_add(1, Ordering::SeqCst);
         exec.recordings.fetch_add(1, Ordering::SeqCst);
@@ -625,6 +666,8 @@ pub struct Exec {
     node_stages: Vec<Option<Arc<str>>>,
     barrier_before: Vec<bool>,
     last_submit: AtomicU64,
+    /// Replays submitted so far (fault injection counts them).
+    replays: AtomicU64,
     _kernels: Vec<Arc<Kernel>>,
     _buffers: Vec<Arc<Buffer>>,
     replay_counter: Option<Tensor>,
@@ -632,6 +675,9 @@ pub struct Exec {
     memory: MemoryReport,
     /// Host-visible progress mark of the replay in flight (see `Exec::wait`).
     progress: Arc<Buffer>,
+    /// Kernels a CPU driver has not compiled yet: the first replay compiles them at their
+    /// first dispatch, so its watchdog allows a compile's time without progress.
+    cold_kernels: Vec<Arc<Kernel>>,
 }
 
 impl fmt::Debug for Exec {
@@ -720,17 +766,56 @@ impl Exec {
     /// Submits one replay and returns its timeline value. Several replays may be in
     /// flight; they execute in submission order.
     pub fn submit(&self) -> Result<u64> {
-        let v = self.device.submit(&[self.cb], &format!("graph '{}'", self.name)).map_err(|e| self.map_lost(e))?;
+        self.submit_after(&[])
+    }
+
+    /// Injected device faults (`DSTYLE_FAULT`, see [`crate::fault`]) for replay `n`: an
+    /// error for `device-lost@n`, an extra wait that never completes for `hang@n`.
+    fn injected_fault(&self, n: u64) -> Result<Option<vk::Semaphore>> {
+        if fault::replay_fault(FaultKind::DeviceLost, &self.name, n) {
+            self.device.mark_faulted();
+            return Err(EngineError::DeviceLost {
+                graph: self.name.clone(),
+                last_node: format!("{} (injected: {}=device-lost@{n})", self.last_completed_node(), fault::FAULT_ENV),
+            });
+        }
+        if fault::replay_fault(FaultKind::Hang, &self.name, n) {
+            // A timeline semaphore nobody signals: the replay waits on it forever. It is
+            // never destroyed (the queue waits on it until the process ends).
+            let mut tci = vk::SemaphoreTypeCreateInfo::default().semaphore_type(vk::SemaphoreType::TIMELINE).initial_value(0);
+            let sci = vk::SemaphoreCreateInfo::default().push_next(&mut tci);
+            // SAFETY: valid device.
+            let sem = unsafe { self.device.raw.create_semaphore(&sci, None) }.vk(|| "creating the hang semaphore".into())?;
+            log::warn!("{}=hang@{n}: replay {n} of graph '{}' will never complete", fault::FAULT_ENV, self.name);
+            return Ok(Some(sem));
+        }
+        Ok(None)
+    }
+
+    /// As [`Exec::submit`], the replay first waiting on host semaphores, binary or
+    /// timeline ([`SemaphoreWait`]), and also signalling `signals` (host semaphores).
+    pub fn submit_sync(&self, waits: &[SemaphoreWait], signals: &[SemaphoreSignal]) -> Result<u64> {
+        let n = self.replays.fetch_add(1, Ordering::SeqCst) + 1;
+        let mut waits = waits.to_vec();
+        if let Some(sem) = self.injected_fault(n)? {
+            waits.push(SemaphoreWait::timeline(sem, 1));
+        }
+        self.reset_progress_mark();
+        let v = self.device.submit_sync(&[self.cb], &waits, signals, &format!("graph '{}'", self.name)).map_err(|e| self.map_lost(e))?;
         self.last_submit.store(v, Ordering::SeqCst);
         Ok(v)
+    }
+
+    /// As [`Exec::submit_sync`] without signals.
+    pub fn submit_waiting(&self, waits: &[SemaphoreWait]) -> Result<u64> {
+        self.submit_sync(waits, &[])
     }
 
     /// As [`Exec::submit`], the replay first waiting on timeline semaphores (for example a
     /// host renderer's) reaching the given values.
     pub fn submit_after(&self, waits: &[(vk::Semaphore, u64)]) -> Result<u64> {
-        let v = self.device.submit_after(&[self.cb], waits, &format!("graph '{}'", self.name)).map_err(|e| self.map_lost(e))?;
-        self.last_submit.store(v, Ordering::SeqCst);
-        Ok(v)
+        let waits: Vec<SemaphoreWait> = waits.iter().map(|&(sem, v)| SemaphoreWait::timeline(sem, v)).collect();
+        self.submit_sync(&waits, &[])
     }
 
     /// Waits for the replay with timeline value `value`.
@@ -741,33 +826,69 @@ impl Exec {
     /// timeline value, so a long first run on a CPU driver that JIT-compiles pipelines at
     /// their first dispatch is not mistaken for a hang. A real hang fails with
     /// [`EngineError::Timeout`] naming the last node that completed.
+    ///
+    /// While a kernel of the graph has never run on a CPU driver (no warm-up, see
+    /// [`crate::warmup`]), one node can be a JIT compile of minutes without a progress
+    /// mark: the bound is then the compile bound ([`crate::warmup::compile_timeout`]) if
+    /// that is longer, and the error says a kernel may have been compiling.
     pub fn wait(&self, value: u64, timeout: Duration) -> Result<()> {
         let what = format!("graph '{}' (timeline value {value})", self.name);
+        let cold = self.cold_kernels.iter().any(|k| !k.warmed.load(Ordering::SeqCst));
+        let timeout = if cold { timeout.max(crate::warmup::compile_timeout(&self.device)) } else { timeout };
         // Poll in slices so progress can be observed between them.
         let slice = timeout.clamp(Duration::from_millis(1), Duration::from_millis(250));
         let mut mark = self.progress_mark();
         let mut idle_since = Instant::now();
         loop {
             match self.device.wait_value(value, slice, &what) {
-                Ok(()) => return Ok(()),
+                Ok(()) => {
+                    if cold {
+                        // Completed once: every kernel of the graph has been compiled.
+                        for k in &self.cold_kernels {
+                            k.warmed.store(true, Ordering::SeqCst);
+                        }
+                    }
+                    return Ok(());
+                }
                 Err(EngineError::Timeout { .. }) => {
                     let now = self.progress_mark();
                     if now != mark {
                         mark = now;
                         idle_since = Instant::now();
                     } else if idle_since.elapsed() >= timeout {
+                        // The device is hung (or far slower than the watchdog allows): what
+                        // is queued may never finish, so nothing it uses may be destroyed.
+                        self.device.mark_faulted();
+                        let waiting_for_start = mark.1 as usize == self.node_names.len() && mark.0 + 1 >= value;
                         let last = match mark.1 {
                             0 => "none yet".to_string(),
+                            // The marks are the previous replay's: this one never started.
+                            _ if waiting_for_start => "none yet (the replay never started)".to_string(),
                             n => self.node_names.get(n as usize - 1).cloned().unwrap_or_default(),
                         };
+                        let next = if waiting_for_start { 0 } else { mark.1 as usize };
+                        let stuck = self.node_names.get(next).map_or(String::new(), |n| format!(", stuck before node {n}"));
                         return Err(EngineError::Timeout {
-                            what: format!("{what}: no progress; last node that completed: {last}"),
+                            what: format!(
+                                "{what}: no progress; last node that completed: {last}{stuck}{}",
+                                if cold { " (its next node's kernel may have been compiling: a first run on a CPU driver)" } else { "" }
+                            ),
                             waited_ms: timeout.as_millis() as u64,
                         });
                     }
                 }
                 Err(e) => return Err(self.map_lost(e)),
             }
+        }
+    }
+
+    /// A new replay has completed no node yet: the mark the previous one left is cleared
+    /// (when no replay of this graph is in flight; the replay's own first command clears
+    /// it again on the device).
+    fn reset_progress_mark(&self) {
+        let last = self.last_submit.load(Ordering::SeqCst);
+        if self.device.completed_value().is_ok_and(|done| done >= last) {
+            let _ = self.progress.write_mapped(0, &[0; 4]);
         }
     }
 
@@ -795,6 +916,7 @@ impl Exec {
     fn map_lost(&self, e: EngineError) -> EngineError {
         match e {
             EngineError::Vk { result: vk::Result::ERROR_DEVICE_LOST, .. } => {
+                self.device.mark_faulted();
                 EngineError::DeviceLost { graph: self.name.clone(), last_node: self.last_completed_node() }
             }
             other => other,
@@ -861,6 +983,12 @@ impl Exec {
 
 impl Drop for Exec {
     fn drop(&mut self) {
+        if self.device.faulted() {
+            // A hung or lost replay may still use the command buffer, descriptors and
+            // memory: leak them (see `Device::faulted`).
+            std::mem::forget(std::mem::take(&mut self._buffers));
+            return;
+        }
         let v = self.last_submit.load(Ordering::SeqCst);
         if v > 0 {
             if let Err(e) = self.device.wait_value(v, self.device.default_timeout(), "a graph being dropped") {
@@ -874,14 +1002,18 @@ impl Drop for Exec {
         let raw = &self.device.raw;
         // SAFETY: the last replay has completed; these objects belong to this graph.
         unsafe {
+            let live = &self.device.live;
             if self.pool != vk::CommandPool::null() {
                 raw.destroy_command_pool(self.pool, None);
+                live.command_pools.fetch_sub(1, Ordering::SeqCst);
             }
             if self.dpool != vk::DescriptorPool::null() {
                 raw.destroy_descriptor_pool(self.dpool, None);
+                live.descriptor_pools.fetch_sub(1, Ordering::SeqCst);
             }
             if self.query_pool != vk::QueryPool::null() {
                 raw.destroy_query_pool(self.query_pool, None);
+                live.query_pools.fetch_sub(1, Ordering::SeqCst);
             }
         }
     }

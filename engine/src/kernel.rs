@@ -46,6 +46,14 @@ pub struct Kernel {
     pub(crate) pipeline: vk::Pipeline,
     pub(crate) layout: vk::PipelineLayout,
     pub(crate) set_layout: vk::DescriptorSetLayout,
+    /// Specialization constants and required subgroup size, as created (the warm-up
+    /// recreates the pipeline on its helper devices from these).
+    pub(crate) spec: Vec<(String, Spec)>,
+    pub(crate) subgroup: Option<u32>,
+    /// SPIR-V size in words (the warm-up compiles the biggest first).
+    pub(crate) code_words: usize,
+    /// The driver has compiled its code for dispatch (see [`crate::warmup`]).
+    pub(crate) warmed: std::sync::atomic::AtomicBool,
 }
 
 impl std::fmt::Debug for Kernel {
@@ -63,6 +71,12 @@ impl Kernel {
             format!("{}@{}", self.name, self.variant)
         }
     }
+
+    /// `name@variant spec[k=v,…] subgroup=…` for traces.
+    pub(crate) fn describe(&self) -> String {
+        let spec_txt: Vec<String> = self.spec.iter().map(|(k, v)| format!("{k}={}", v.bits())).collect();
+        format!("{} spec[{}] subgroup={}", self.label(), spec_txt.join(","), self.subgroup.map_or("default".to_string(), |s| s.to_string()))
+    }
 }
 
 type Key = (String, String, Vec<(String, Spec)>, Option<u32>);
@@ -70,7 +84,7 @@ type Key = (String, String, Vec<(String, Spec)>, Option<u32>);
 /// The device's kernels and pipeline cache.
 pub struct KernelCache {
     cache: vk::PipelineCache,
-    path: Option<PathBuf>,
+    path: Mutex<Option<PathBuf>>,
     kernels: Mutex<HashMap<Key, Arc<Kernel>>>,
 }
 
@@ -108,12 +122,12 @@ impl KernelCache {
             Err(_) => unsafe { raw.create_pipeline_cache(&vk::PipelineCacheCreateInfo::default(), None) }
                 .vk(|| "creating the pipeline cache".into())?,
         };
-        Ok(KernelCache { cache, path, kernels: Mutex::new(HashMap::new()) })
+        Ok(KernelCache { cache, path: Mutex::new(path), kernels: Mutex::new(HashMap::new()) })
     }
 
     /// Writes the pipeline cache to disk atomically (temporary file, then rename).
     pub(crate) fn save(&self, raw: &ash::Device) {
-        let Some(path) = &self.path else { return };
+        let Some(path) = self.path.lock().unwrap().clone() else { return };
         // SAFETY: valid cache.
         let Ok(data) = (unsafe { raw.get_pipeline_cache_data(self.cache) }) else {
             return;
@@ -123,8 +137,18 @@ impl KernelCache {
         }
         let tmp = path.with_extension(format!("tmp{}", std::process::id()));
         if std::fs::write(&tmp, &data).is_ok() {
-            let _ = std::fs::rename(&tmp, path);
+            let _ = std::fs::rename(&tmp, &path);
         }
+    }
+
+    /// Number of pipelines created and cached.
+    pub(crate) fn len(&self) -> usize {
+        self.kernels.lock().unwrap().len()
+    }
+
+    /// Stops persisting this cache (the warm-up's helper devices).
+    pub(crate) fn forget_path(&self) {
+        *self.path.lock().unwrap() = None;
     }
 
     pub(crate) fn destroy(&self, raw: &ash::Device) {
@@ -269,6 +293,10 @@ impl Device {
                 pipeline,
                 layout,
                 set_layout,
+                spec: key.2.clone(),
+                subgroup,
+                code_words: words.len(),
+                warmed: std::sync::atomic::AtomicBool::new(false),
             });
             self.kernels.kernels.lock().unwrap().insert(key, k.clone());
             Ok(k)

@@ -331,6 +331,48 @@ impl Tensor {
         Ok(out)
     }
 
+    /// Copies the tensor into a new exportable buffer ([`Buffer::new_exportable`]) and
+    /// exports it as an opaque fd: the way results (the stylised SH, renders) reach a host
+    /// renderer on the GPU. The copy has completed when this returns; the buffer must stay
+    /// alive while the importer uses the memory (Vulkan keeps the memory alive for an
+    /// importer that imported it, but not the contents' meaning).
+    pub fn export(&self, device: &Device) -> Result<(Arc<Buffer>, crate::memory::ExportedMemory)> {
+        let buf = Buffer::new_exportable(device, &format!("{}.export", self.name), self.bytes())?;
+        let (src, off) = self.resolved()?;
+        let n = self.bytes();
+        let dst = buf.raw;
+        one_shot(device, &format!("export of '{}'", self.name), |cb| {
+            let region = [vk::BufferCopy { src_offset: off, dst_offset: 0, size: n }];
+            // SAFETY: both buffers are alive and large enough.
+            unsafe { device.raw.cmd_copy_buffer(cb, src.raw, dst, &region) };
+        })?;
+        let exported = buf.export_fd()?;
+        Ok((buf, exported))
+    }
+
+    /// Copies the tensor into a buffer the host owns (created with `TRANSFER_DST` usage,
+    /// at least `dst_offset + self.bytes()` bytes) and returns the timeline value the
+    /// copy signals, without waiting: the host waits on the engine's timeline semaphore
+    /// for [`crate::memory::PendingCopy::value`] in its own submit (or with
+    /// [`Device::wait_value`]); dropping the [`crate::memory::PendingCopy`] waits for the copy.
+    pub fn copy_to_host_buffer(
+        &self,
+        device: &Device,
+        dst: vk::Buffer,
+        dst_offset: u64,
+        dst_size: u64,
+    ) -> Result<crate::memory::PendingCopy> {
+        if dst_offset.checked_add(self.bytes()).map_or(true, |end| end > dst_size) {
+            return Err(EngineError::Tensor {
+                tensor: self.name.to_string(),
+                reason: format!("{} bytes at offset {dst_offset} do not fit the host buffer of {dst_size} bytes", self.bytes()),
+            });
+        }
+        let (src, off) = self.resolved()?;
+        let n = self.bytes();
+        crate::memory::submit_copy(device, &format!("copy of '{}' to a host buffer", self.name), src, off, dst, dst_offset, n)
+    }
+
     /// Uploads f32 values, converting to the tensor's dtype (f16 rounds to nearest).
     pub fn upload_f32(&self, device: &Device, data: &[f32]) -> Result<()> {
         self.check_len(data.len())?;

@@ -35,8 +35,23 @@ layout(constant_id = 3) const bool TRANS_A = false;
 layout(constant_id = 4) const bool TRANS_B = false;
 layout(local_size_x_id = 5) in;                  // = SG * NSUB, or the tile's threads
 
+#if defined(TILE_SIMT) || defined(TILE_COOPMAT)
+// The tile tiers stage A and B with vec4 / f16vec4 loads where aligned (tile_mma.glsl's
+// TILE_VEC4_A/B), scalar loads at the edges: A and B are arrays of 4-vectors, element i
+// being component i % 4 of vector i / 4.
+#ifdef STORAGE_F16
+#define STORE4_T f16vec4
+#else
+#define STORE4_T vec4
+#endif
+layout(binding = 0) readonly buffer A { STORE4_T v[]; } a;
+layout(binding = 1) readonly buffer B { STORE4_T v[]; } b;
+#define LOAD_A(i_) float(a.v[(i_) >> 2u][(i_) & 3u])
+#define LOAD_B(i_) float(b.v[(i_) >> 2u][(i_) & 3u])
+#else
 layout(binding = 0) readonly buffer A { STORE_T v[]; } a;
 layout(binding = 1) readonly buffer B { STORE_T v[]; } b;
+#endif
 layout(binding = 2) buffer C { STORE_T v[]; } c;
 
 layout(push_constant) uniform Push {
@@ -51,8 +66,16 @@ uint g_base_a, g_base_b, g_base_c;
 // A stored M x K is contiguous along k, stored K x M along m; likewise B.
 const bool TILE_A_K_FAST = !TRANS_A;
 const bool TILE_B_N_FAST = !TRANS_B;
-float tile_load_a(uint m, uint k) { return float(a.v[g_base_a + (TRANS_A ? k * p.lda + m : m * p.lda + k)]); }
-float tile_load_b(uint k, uint n) { return float(b.v[g_base_b + (TRANS_B ? n * p.ldb + k : k * p.ldb + n)]); }
+uint tile_a_index(uint m, uint k) { return g_base_a + (TRANS_A ? k * p.lda + m : m * p.lda + k); }
+uint tile_b_index(uint k, uint n) { return g_base_b + (TRANS_B ? n * p.ldb + k : k * p.ldb + n); }
+float tile_load_a(uint m, uint k) { return LOAD_A(tile_a_index(m, k)); }
+float tile_load_b(uint k, uint n) { return LOAD_B(tile_b_index(k, n)); }
+#define TILE_VEC4_A
+#define TILE_VEC4_B
+bool tile_a4_ok(uint m, uint k) { return (tile_a_index(m, k) & 3u) == 0u; }
+bool tile_b4_ok(uint k, uint n) { return (tile_b_index(k, n) & 3u) == 0u; }
+vec4 tile_load_a4(uint m, uint k) { return vec4(a.v[tile_a_index(m, k) >> 2u]); }
+vec4 tile_load_b4(uint k, uint n) { return vec4(b.v[tile_b_index(k, n) >> 2u]); }
 void tile_store_c(uint m, uint n, float acc) {
     uint ci = g_base_c + m * p.ldc + n;
     float v = p.alpha * acc;

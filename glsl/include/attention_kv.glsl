@@ -34,7 +34,10 @@
 //
 // ## Contract with the including kernel
 // Before including: `STORE_T` (common.glsl) and `HEAD_DIM` (spec constant). Define
-// ATTN_KV_GRAD to get the dK/dV bindings (the key-side backward kernel).
+// ATTN_KV_GRAD to get the dK/dV bindings (the key-side backward kernel). The tile kernels
+// (attention_tile.glsl) define ATTN_PUSH_TAIL (fields appended to the push block) and
+// ATTN_HEAD_DIM_DYNAMIC (HEAD_DIM is then a push constant: the register-row helpers,
+// which need a constant size, are left out).
 //
 // ## Layout (plain keys)
 // K, V, dK, dV: (batch, heads, keys, head_dim), contiguous. Bias: f32, element
@@ -69,6 +72,9 @@ layout(push_constant) uniform Push {
     ATTN_PUSH_HEADER
     uint bias_batch_stride; // elements between the bias rows of consecutive batches
     uint has_bias;          // 0: no bias tensor (the binding is bound to a stand-in, never read)
+#ifdef ATTN_PUSH_TAIL
+    ATTN_PUSH_TAIL
+#endif
 } p;
 #define HAS_BIAS (p.has_bias != 0u)
 
@@ -105,7 +111,7 @@ AttnKey attn_key(uint b, uint h, uint heads, uint j) {
 float attn_k(AttnKey key, uint d) { return float(k.v[key.row + d]); }
 float attn_v(AttnKey key, uint d) { return float(v.v[key.row + d]); }
 
-#ifdef ATTN_KV_GRAD
+#if defined(ATTN_KV_GRAD) && !defined(ATTN_HEAD_DIM_DYNAMIC)
 // The complete gradients of this key's row (each key is owned by one lane of the
 // key-side backward kernel, so a plain store suffices here; the guided side accumulates
 // atomically).
@@ -120,6 +126,7 @@ void attn_store_grads(AttnKey key, float gk[HEAD_DIM], float gv[HEAD_DIM]) {
 
 #endif // ATTN_KEYS_GUIDED
 
+#ifndef ATTN_HEAD_DIM_DYNAMIC
 // Loads this lane's resolved key of a tile (key key0 + lane): its key row into `kt`, its
 // value row into `vt`. Out-of-range keys are masked and their values never count. The
 // kernels then read element (c, d) of the tile with subgroupBroadcast(kt[d], c).
@@ -129,5 +136,6 @@ void attn_load_k_row(AttnKey key, out float kt[HEAD_DIM]) {
 void attn_load_v_row(AttnKey key, out float vt[HEAD_DIM]) {
     [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) vt[d] = attn_v(key, d);
 }
+#endif
 
 #endif

@@ -46,6 +46,9 @@ layout(push_constant) uniform Push {
     ATTN_PUSH_HEADER
     uint views; // N
     uint res;   // tokens per side (nq = res²)
+#ifdef ATTN_PUSH_TAIL
+    ATTN_PUSH_TAIL
+#endif
 } p;
 
 layout(binding = 16) readonly buffer K { float v[]; } k;
@@ -115,6 +118,25 @@ float attn_v(AttnKey key, uint d) {
 }
 
 #ifdef ATTN_KV_GRAD
+// Adds w·(a, b) to element e of dK / dV (a zero-weight tap adds nothing). Used by the tile
+// kernels (attention_tile.glsl), which hand back one element at a time.
+void attn_scatter_tap(uint e, float w, float a, float b) {
+    if (w != 0.0) {
+        FIXED_ADD(dk_fixed, 2u * e, w * a);
+        FIXED_ADD(dv_fixed, 2u * e, w * b);
+    }
+}
+
+// Scatters element d of a sampled key's gradients (a of dK', b of dV') into its 4 taps.
+void attn_scatter_element(AttnKey key, uint d, float a, float b) {
+    attn_scatter_tap(key.r00 + d, key.w.x, a, b);
+    attn_scatter_tap(key.r01 + d, key.w.y, a, b);
+    attn_scatter_tap(key.r10 + d, key.w.z, a, b);
+    attn_scatter_tap(key.r11 + d, key.w.w, a, b);
+}
+#endif
+
+#if defined(ATTN_KV_GRAD) && !defined(ATTN_HEAD_DIM_DYNAMIC)
 // Scatters the gradients of this sampled key's row into the source view's taps. The loop
 // over head_dim stays rolled: each element is 4 taps × 2 fixed-point atomic adds with
 // branches, and unrolled over head_dim that made this kernel lavapipe's slowest JIT of
@@ -122,6 +144,8 @@ float attn_v(AttnKey key, uint d) {
 // rows in scratch memory, read once per key, while the kernel's register rows stay put.
 void attn_store_grads(AttnKey key, float gk[HEAD_DIM], float gv[HEAD_DIM]) {
     if (key.masked) return;
+    // Written out rather than through attn_scatter_element so that this kernel's SPIR-V
+    // stays as it was measured (the helper compiles to different, if equivalent, code).
     [[dont_unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
         float a = gk[d], b = gv[d];
         if (key.w.x != 0.0) {

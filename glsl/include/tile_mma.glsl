@@ -8,6 +8,13 @@
 //   const bool TILE_A_K_FAST, TILE_B_N_FAST;     // which index is contiguous in memory, so
 //                                                // that neighbouring lanes load neighbours
 // and calls tile_mma(m0, n0, M, N, K) from every invocation of the workgroup.
+// Optionally (vectorised staging), a kernel that defines TILE_VEC4_A and/or TILE_VEC4_B
+// also gives
+//   vec4 tile_load_a4(uint m, uint k);  // 4 neighbours along A's contiguous index (k when
+//   bool tile_a4_ok(uint m, uint k);    // TILE_A_K_FAST, else m), and whether that vec4
+//   vec4 tile_load_b4(uint k, uint n);  // load is aligned; likewise for B. The stager
+//   bool tile_b4_ok(uint k, uint n);    // uses one vec4 load where all four lie inside
+//                                       // M/N/K and it is aligned, else scalar loads.
 //
 // Staging (global -> shared memory), edge handling (zeros outside M/N/K, stores masked)
 // and the epilogue are written once here; the multiply of the staged tiles has backends:
@@ -46,10 +53,20 @@ const uint TILE_THREADS = (BM / TM) * (BN / TN);
 #define MMA_T float
 #define MMA_ROUND(val_) (val_)
 #elif defined(TILE_COOPMAT)
-// Fixed shape: 64 x 64 tiles, four subgroups of 32 x 32 (2 x 2 blocks of 16 x 16), BK 16.
+// Fixed shape: 64 x 64 tiles, four subgroups of 32 x 32 (2 x 2 blocks of 16 x 16), BK 16
+// (subgroups = BM/32 * BN/32).
 // Fixed rather than specialised so that the coopmat arrays have compile-time sizes.
-const uint BM = 64u;
-const uint BN = 64u;
+// A kernel may shrink the tile by defining TILE_COOP_BM / TILE_COOP_BN (multiples of 32)
+// before including this file: the flash-attention kernels use 32 x 32 (one subgroup) so
+// that their score and accumulator tiles fit beside it in 32 KiB of shared memory.
+#ifndef TILE_COOP_BM
+#define TILE_COOP_BM 64u
+#endif
+#ifndef TILE_COOP_BN
+#define TILE_COOP_BN 64u
+#endif
+const uint BM = TILE_COOP_BM;
+const uint BN = TILE_COOP_BN;
 const uint BK = 16u;
 const uint FRAG = 16u;
 const uint WSUB = 32u;                 // rows/columns of a subgroup's fragment
@@ -91,6 +108,27 @@ shared float sh_c[BM * LDC_S];
 // i, i + nthreads, ...; the linear index runs along the contiguous dimension of the
 // source so that neighbouring lanes read neighbouring addresses.
 void tile_stage(uint tid, uint nthreads, uint m0, uint n0, uint k0, uint M, uint N, uint K) {
+#ifdef TILE_VEC4_A
+    // Groups of 4 along the contiguous index (BK, BM are multiples of 4).
+    const uint GA = TILE_A_K_FAST ? BK / 4u : BM / 4u;
+    for (uint i = tid; i < BM * BK / 4u; i += nthreads) {
+        uint mm = TILE_A_K_FAST ? i / GA : (i % GA) * 4u;
+        uint kk = TILE_A_K_FAST ? (i % GA) * 4u : i / GA;
+        uint m = m0 + mm, k = k0 + kk;
+        bool whole = TILE_A_K_FAST ? (m < M && k + 3u < K) : (k < K && m + 3u < M);
+        vec4 v = vec4(0.0);
+        if (whole && tile_a4_ok(m, k)) {
+            v = tile_load_a4(m, k);
+        } else {
+            for (uint e = 0u; e < 4u; ++e) {
+                uint me = TILE_A_K_FAST ? m : m + e, ke = TILE_A_K_FAST ? k + e : k;
+                v[e] = (me < M && ke < K) ? tile_load_a(me, ke) : 0.0;
+            }
+        }
+        for (uint e = 0u; e < 4u; ++e)
+            sh_a[(TILE_A_K_FAST ? mm : mm + e) * LDA_S + (TILE_A_K_FAST ? kk + e : kk)] = MMA_ROUND(v[e]);
+    }
+#else
     for (uint i = tid; i < BM * BK; i += nthreads) {
         uint mm = TILE_A_K_FAST ? i / BK : i % BM;
         uint kk = TILE_A_K_FAST ? i % BK : i / BM;
@@ -98,6 +136,27 @@ void tile_stage(uint tid, uint nthreads, uint m0, uint n0, uint k0, uint M, uint
         float v = (m < M && k < K) ? tile_load_a(m, k) : 0.0;
         sh_a[mm * LDA_S + kk] = MMA_ROUND(v);
     }
+#endif
+#ifdef TILE_VEC4_B
+    const uint GB = TILE_B_N_FAST ? BN / 4u : BK / 4u;
+    for (uint i = tid; i < BK * BN / 4u; i += nthreads) {
+        uint kk = TILE_B_N_FAST ? i / GB : (i % GB) * 4u;
+        uint nn = TILE_B_N_FAST ? (i % GB) * 4u : i / GB;
+        uint k = k0 + kk, n = n0 + nn;
+        bool whole = TILE_B_N_FAST ? (k < K && n + 3u < N) : (n < N && k + 3u < K);
+        vec4 v = vec4(0.0);
+        if (whole && tile_b4_ok(k, n)) {
+            v = tile_load_b4(k, n);
+        } else {
+            for (uint e = 0u; e < 4u; ++e) {
+                uint ke = TILE_B_N_FAST ? k : k + e, ne = TILE_B_N_FAST ? n + e : n;
+                v[e] = (ke < K && ne < N) ? tile_load_b(ke, ne) : 0.0;
+            }
+        }
+        for (uint e = 0u; e < 4u; ++e)
+            sh_b[(TILE_B_N_FAST ? kk : kk + e) * LDB_S + (TILE_B_N_FAST ? nn + e : nn)] = MMA_ROUND(v[e]);
+    }
+#else
     for (uint i = tid; i < BK * BN; i += nthreads) {
         uint kk = TILE_B_N_FAST ? i / BN : i % BK;
         uint nn = TILE_B_N_FAST ? i % BN : i / BK;
@@ -105,6 +164,7 @@ void tile_stage(uint tid, uint nthreads, uint m0, uint n0, uint k0, uint M, uint
         float v = (k < K && n < N) ? tile_load_b(k, n) : 0.0;
         sh_b[kk * LDB_S + nn] = MMA_ROUND(v);
     }
+#endif
 }
 
 #if defined(TILE_SIMT)

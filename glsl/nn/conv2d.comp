@@ -40,7 +40,17 @@ layout(constant_id = 5) const uint S = 1;
 layout(local_size_x_id = 6) in;                  // = SG * NSUB (spec name local_size_x)
 
 layout(binding = 0) readonly buffer X { STORE_T v[]; } x;
+#if defined(TILE_SIMT) || defined(TILE_COOPMAT)
+// The tile tiers stage the weights (A, contiguous along k) with vec4 / f16vec4 loads where
+// aligned (tile_mma.glsl's TILE_VEC4_A): element i is component i % 4 of vector i / 4.
+#ifdef STORAGE_F16
+layout(binding = 1) readonly buffer Wt { f16vec4 v[]; } w;
+#else
+layout(binding = 1) readonly buffer Wt { vec4 v[]; } w;
+#endif
+#else
 layout(binding = 1) readonly buffer Wt { STORE_T v[]; } w;
+#endif
 layout(binding = 2) readonly buffer Bias { STORE_T v[]; } bias;
 layout(binding = 3) buffer Y { STORE_T v[]; } y;
 
@@ -57,7 +67,11 @@ const uint KTAPS = KH * KW;
 const bool TILE_A_K_FAST = true;
 const bool TILE_B_N_FAST = true;
 uint g_xb, g_yb;
-float tile_load_a(uint m, uint k) { return float(w.v[((p.co_base + m) * p.cin_total + p.ci_base) * KTAPS + k]); }
+uint tile_a_index(uint m, uint k) { return ((p.co_base + m) * p.cin_total + p.ci_base) * KTAPS + k; }
+float tile_load_a(uint m, uint k) { uint i = tile_a_index(m, k); return float(w.v[i >> 2u][i & 3u]); }
+#define TILE_VEC4_A
+bool tile_a4_ok(uint m, uint k) { return (tile_a_index(m, k) & 3u) == 0u; }
+vec4 tile_load_a4(uint m, uint k) { return vec4(w.v[tile_a_index(m, k) >> 2u]); }
 float tile_load_b(uint k, uint n) {
     uint ci = k / KTAPS, tap = k % KTAPS;
     int iy = int((n / p.wo) * S) - p.pad_top + int(tap / KW);

@@ -6,8 +6,11 @@
 // The references index rows and head_dim elements explicitly, as the formulas do.
 #![allow(clippy::needless_range_loop)]
 mod attention_common;
-use attention_common::{bare, check_gpu_finite_differences, check_lse, forward_error, run_gpu, GpuOut, HostIo, HostKeys};
-use dstyle_engine::{DType, Graph};
+use attention_common::{
+    bare, check_gpu_finite_differences, check_gpu_finite_differences_in, check_lse, check_lse_tol, forward_error, lse_tol, run_gpu,
+    run_gpu_in, GpuOut, HostIo, HostKeys,
+};
+use dstyle_engine::{DType, Graph, KernelTier};
 use dstyle_kernels::nn::attention::{Attention, AttentionIo, Keys};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, round_f16, Rng};
 
@@ -145,6 +148,11 @@ fn run(a: &Attention, dtype: DType, x: &Inputs, name: &str) -> GpuOut {
     run_gpu(a, dtype, &x.io(), name)
 }
 
+/// [`run`] in an explicit kernel tier.
+fn run_in(a: &Attention, dtype: DType, x: &Inputs, name: &str, tier: KernelTier) -> GpuOut {
+    run_gpu_in(a, dtype, &x.io(), name, Some(tier))
+}
+
 /// NMSE tolerances. f32: the GPU sums in f32 in another order (online softmax, fma), so
 /// each output carries a relative error of a few 1e-7 → NMSE ≲ 1e-11; 1e-9 leaves room
 /// for the long reductions of the backward (dK, dV sum over every query) without hiding
@@ -157,18 +165,36 @@ fn tol(dtype: DType) -> f64 {
     }
 }
 
+/// NMSE tolerance of a tier: the portable and tiled tiers compute in f32 ([`tol`]); the
+/// coopmat tier multiplies f16-rounded operands (Q·scale, K, V, P, dS, dO; relative 2⁻¹²
+/// each) with f32 accumulation, so its outputs carry relative errors of ~1e-3 (NMSE
+/// ≈ 1e-7 .. 1e-6); 2e-5 stays well under a wrong term (NMSE ≳ 1e-4).
+fn tier_tol(dtype: DType, tier: KernelTier) -> f64 {
+    match tier {
+        KernelTier::Coopmat => 2e-5,
+        _ => tol(dtype),
+    }
+}
+
 fn check_case(a: Attention, dtype: DType, with_bias: bool, seed: u64) {
-    let case = format!("{a:?} {dtype:?} bias={with_bias}");
+    check_case_in(a, dtype, with_bias, seed, None)
+}
+
+/// [`check_case`] in an explicit kernel tier (`None`: the device's).
+fn check_case_in(a: Attention, dtype: DType, with_bias: bool, seed: u64, tier: Option<KernelTier>) {
+    let tier = tier.unwrap_or_else(|| device().kernel_tier());
+    let case = format!("{a:?} {dtype:?} bias={with_bias} {tier}");
     let raw = Inputs::random(&a, seed, with_bias);
     let x = raw.rounded(dtype);
-    let got = run(&a, dtype, &raw, &format!("attn.case{seed}"));
+    let got = run_in(&a, dtype, &raw, &format!("attn.case{seed}"), tier);
     let want = ref_forward(&a, &x.q, &x.k, &x.v, x.bias.as_deref());
-    assert_nmse(&format!("{case}: O"), &got.o, &want.o, tol(dtype));
-    check_lse(&case, &got.lse, &want.lse);
+    let t = tier_tol(dtype, tier);
+    assert_nmse(&format!("{case}: O"), &got.o, &want.o, t);
+    check_lse_tol(&case, &got.lse, &want.lse, lse_tol(tier));
     let [dq, dk, dv] = ref_backward(&a, &x.q, &x.k, &x.v, x.bias.as_deref(), &x.dout);
-    assert_nmse(&format!("{case}: dQ"), &got.dq, &dq, tol(dtype));
-    assert_nmse(&format!("{case}: dK"), &got.dk, &dk, tol(dtype));
-    assert_nmse(&format!("{case}: dV"), &got.dv, &dv, tol(dtype));
+    assert_nmse(&format!("{case}: dQ"), &got.dq, &dq, t);
+    assert_nmse(&format!("{case}: dK"), &got.dk, &dk, t);
+    assert_nmse(&format!("{case}: dV"), &got.dv, &dv, t);
 }
 
 // ---------------------------------------------------------------- tests
@@ -232,6 +258,11 @@ fn attention_with_one_key() {
 /// never NaN.
 #[test]
 fn masked_key_blocks_and_fully_masked_rows() {
+    masked_case(device().kernel_tier());
+    assert_no_validation_errors();
+}
+
+fn masked_case(tier: KernelTier) {
     let a = Attention::new(3, 2, 21, 40, 8);
     let mut x = Inputs::random(&a, 41, true);
     let bias = x.bias.as_mut().unwrap();
@@ -242,21 +273,21 @@ fn masked_key_blocks_and_fully_masked_rows() {
         bias[40 + j] = if j % 3 == 0 { -1e4 } else { f32::NEG_INFINITY }; // batch 1
         bias[80 + j] = f32::NEG_INFINITY; // batch 2: every key masked
     }
-    let got = run(&a, DType::F32, &x, "attn.masked");
+    let got = run_in(&a, DType::F32, &x, "attn.masked", tier);
     let want = ref_forward(&a, &x.q, &x.k, &x.v, x.bias.as_deref());
-    check_lse("masked", &got.lse, &want.lse);
+    check_lse_tol(&format!("masked {tier}"), &got.lse, &want.lse, lse_tol(tier));
     let [dq, dk, dv] = ref_backward(&a, &x.q, &x.k, &x.v, x.bias.as_deref(), &x.dout);
     // Batch 1's logits are −1e4 + O(1): in f32 their spacing is 2⁻¹⁰ ≈ 1e-3, so the
     // probabilities carry a relative error of up to ~5e-4 (NMSE ≲ 3e-7) in any f32
     // implementation (PyTorch's too); batches 0 and 2 keep the f32 tolerance.
     let (qn, kn) = (2 * 21 * 8, 2 * 40 * 8);
     for b in 0..3 {
-        let t = if b == 1 { 1e-6 } else { tol(DType::F32) };
+        let t = if b == 1 { 1e-6 } else { tol(DType::F32) }.max(tier_tol(DType::F32, tier));
         let (qr, kr) = (b * qn..(b + 1) * qn, b * kn..(b + 1) * kn);
-        assert_nmse(&format!("masked b{b}: O"), &got.o[qr.clone()], &want.o[qr.clone()], t);
-        assert_nmse(&format!("masked b{b}: dQ"), &got.dq[qr.clone()], &dq[qr], t);
-        assert_nmse(&format!("masked b{b}: dK"), &got.dk[kr.clone()], &dk[kr.clone()], t);
-        assert_nmse(&format!("masked b{b}: dV"), &got.dv[kr.clone()], &dv[kr], t);
+        assert_nmse(&format!("masked {tier} b{b}: O"), &got.o[qr.clone()], &want.o[qr.clone()], t);
+        assert_nmse(&format!("masked {tier} b{b}: dQ"), &got.dq[qr.clone()], &dq[qr], t);
+        assert_nmse(&format!("masked {tier} b{b}: dK"), &got.dk[kr.clone()], &dk[kr.clone()], t);
+        assert_nmse(&format!("masked {tier} b{b}: dV"), &got.dv[kr.clone()], &dv[kr], t);
     }
     let per_batch = 2 * 21 * 8;
     let kb = 2 * 40 * 8;
@@ -271,6 +302,46 @@ fn masked_key_blocks_and_fully_masked_rows() {
         }
     }
     assert!(got.dv[kb..2 * kb].iter().any(|&v| v.abs() > 1e-3), "−1e4 keys are not masked");
+}
+
+/// The `tiled` and `coopmat` tiers (on lavapipe coopmat runs its emulated tile multiply:
+/// the same tiling, staging and masking as on hardware) against the reference: 32-query
+/// workgroups and 32-key tiles ended mid-tile (13/29, 37/77, 19/21, 45/45 tokens), head
+/// dims 3 (odd, under the SIMT K slice), 8, SD1.5's 40, 80 and 160 (160 splits over
+/// head-dim chunks on the key side), a bias, causal masking and f16 storage.
+#[test]
+fn tiers_match_the_reference() {
+    for tier in [KernelTier::Tiled, KernelTier::Coopmat] {
+        check_case_in(Attention::new(2, 3, 13, 29, 8), DType::F32, true, 1, Some(tier));
+        check_case_in(Attention::new(1, 2, 37, 77, 40), DType::F32, false, 2, Some(tier));
+        check_case_in(Attention::new(2, 1, 19, 21, 80), DType::F32, true, 4, Some(tier));
+        check_case_in(Attention::new(1, 1, 13, 17, 160), DType::F32, false, 6, Some(tier));
+        check_case_in(Attention::new(1, 2, 9, 11, 3), DType::F32, true, 7, Some(tier));
+        check_case_in(Attention::new(1, 1, 45, 45, 40).causal(true), DType::F32, true, 21, Some(tier));
+        check_case_in(Attention::new(2, 2, 41, 23, 40), DType::F16, true, 11, Some(tier));
+    }
+    assert_no_validation_errors();
+}
+
+/// Whole masked tiles, −1e4 logits and fully masked rows (O = 0, lse = −∞, zero
+/// gradients) in the `tiled` and `coopmat` tiers.
+#[test]
+fn tiers_masked_key_blocks_and_fully_masked_rows() {
+    for tier in [KernelTier::Tiled, KernelTier::Coopmat] {
+        masked_case(tier);
+    }
+    assert_no_validation_errors();
+}
+
+/// The `tiled` tier's backward agrees with central differences of its forward (plain,
+/// bias, causal; the coopmat tier shares its tiling and is checked against the
+/// reference above).
+#[test]
+fn tiled_backward_matches_finite_differences() {
+    for (a, with_bias) in [(Attention::new(1, 2, 11, 13, 8), true), (Attention::new(1, 1, 35, 35, 8).causal(true), false)] {
+        let x = Inputs::random(&a, 61, with_bias);
+        check_gpu_finite_differences_in(&a, &x.io(), "attn.tiled.fd", Some(KernelTier::Tiled));
+    }
     assert_no_validation_errors();
 }
 

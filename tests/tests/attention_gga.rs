@@ -7,8 +7,11 @@
 // The references index rows and head_dim elements explicitly, as the formulas do.
 #![allow(clippy::needless_range_loop)]
 mod attention_common;
-use attention_common::{bare, check_gpu_finite_differences, check_lse, res_of, run_gpu, GpuOut, HostIo, HostKeys};
-use dstyle_engine::{DType, Graph};
+use attention_common::{
+    bare, check_gpu_finite_differences, check_gpu_finite_differences_in, check_lse, check_lse_tol, lse_tol, res_of, run_gpu, run_gpu_in,
+    GpuOut, HostIo, HostKeys,
+};
+use dstyle_engine::{DType, Graph, KernelTier};
 use dstyle_kernels::nn::attention::{Attention, AttentionGrads, AttentionIo, Keys};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, Rng};
 
@@ -231,10 +234,10 @@ impl Inputs {
     }
 }
 
-/// Guided forward and backward in one graph, every output guarded and poisoned (dK and
-/// dV too: the op must zero its accumulators itself).
-fn run_gga(a: &Attention, x: &Inputs, name: &str) -> GpuOut {
-    run_gpu(a, DType::F32, &x.io(), name)
+/// Guided forward and backward in one graph in a kernel tier, every output guarded and
+/// poisoned (dK and dV too: the op must zero its accumulators itself).
+fn run_gga_in(a: &Attention, x: &Inputs, name: &str, tier: KernelTier) -> GpuOut {
+    run_gpu_in(a, DType::F32, &x.io(), name, Some(tier))
 }
 
 /// The plain flash attention with batch = N on the same Q, K, V (each view attends to
@@ -252,15 +255,23 @@ fn run_plain(a: &Attention, x: &Inputs, name: &str) -> GpuOut {
 const TOL: f64 = 1e-9;
 
 fn check_case(a: Attention, geom: Geometry, seed: u64) -> (Inputs, GpuOut) {
-    let case = format!("{a:?} {geom:?}");
+    check_case_in(a, geom, seed, device().kernel_tier())
+}
+
+/// [`check_case`] in a kernel tier. The coopmat tier multiplies f16-rounded operands with
+/// f32 accumulation (relative errors ~1e-3, NMSE ≈ 1e-7 .. 1e-6): tolerance 2e-5, still
+/// well under a wrong tap or weight (NMSE ≳ 1e-4).
+fn check_case_in(a: Attention, geom: Geometry, seed: u64, tier: KernelTier) -> (Inputs, GpuOut) {
+    let case = format!("{a:?} {geom:?} {tier}");
     let x = inputs(&a, geom, seed);
-    let got = run_gga(&a, &x, &format!("gga.case{seed}"));
+    let got = run_gga_in(&a, &x, &format!("gga.case{seed}"), tier);
     let want = reference(&a, &x);
-    assert_nmse(&format!("{case}: O"), &got.o, &want.o, TOL);
-    check_lse(&case, &got.lse, &want.lse);
-    assert_nmse(&format!("{case}: dQ"), &got.dq, &want.dq, TOL);
-    assert_nmse(&format!("{case}: dK"), &got.dk, &want.dk, TOL);
-    assert_nmse(&format!("{case}: dV"), &got.dv, &want.dv, TOL);
+    let t = if tier == KernelTier::Coopmat { 2e-5 } else { TOL };
+    assert_nmse(&format!("{case}: O"), &got.o, &want.o, t);
+    check_lse_tol(&case, &got.lse, &want.lse, lse_tol(tier));
+    assert_nmse(&format!("{case}: dQ"), &got.dq, &want.dq, t);
+    assert_nmse(&format!("{case}: dK"), &got.dk, &want.dk, t);
+    assert_nmse(&format!("{case}: dV"), &got.dv, &want.dv, t);
     (x, got)
 }
 
@@ -423,5 +434,29 @@ fn sd_head_dims_80_and_160() {
     let (x, got) = check_case(a, Geometry::Disjoint, 52);
     check_equals_plain("disjoint d80", &a, &x, &got, 52);
     check_case(Attention::guided(2, 1, 3, 160), Geometry::Partial, 53);
+    assert_no_validation_errors();
+}
+
+/// The `tiled` and `coopmat` tiers of the guided keys (coopmat emulated on lavapipe)
+/// against the reference: disjoint, partial and border geometry, 9- and 25-token views
+/// whose key tiles of 32 straddle views, head dims 12 and SD1.5's 40, 80 and 160 (the
+/// guided dK/dV scatter split over head-dim chunks).
+#[test]
+fn tiers_match_the_reference() {
+    for tier in [KernelTier::Tiled, KernelTier::Coopmat] {
+        check_case_in(Attention::guided(2, 2, 5, 12), Geometry::Disjoint, 2, tier);
+        check_case_in(Attention::guided(3, 1, 4, 40), Geometry::Partial, 51, tier);
+        check_case_in(Attention::guided(2, 1, 3, 80), Geometry::Border, 52, tier);
+        check_case_in(Attention::guided(2, 1, 3, 160), Geometry::Partial, 53, tier);
+    }
+    assert_no_validation_errors();
+}
+
+/// The `tiled` tier's guided backward agrees with central differences of its forward.
+#[test]
+fn tiled_backward_matches_finite_differences() {
+    let a = Attention::guided(2, 1, 3, 8);
+    let x = inputs(&a, Geometry::AllVisible, 71);
+    check_gpu_finite_differences_in(&a, &x.io(), "gga.tiled.fd", Some(KernelTier::Tiled));
     assert_no_validation_errors();
 }

@@ -1,6 +1,6 @@
 //! The engine: device, tensors, binding checks, the recorder's barriers, replays,
 //! timeline timeouts, profiling, large tensors and the embedding path.
-use dstyle_engine::{vk, DType, Device, DeviceOptions, EngineError, ExternalDevice, Features, Graph, Spec, Tensor};
+use dstyle_engine::{vk, DType, Device, DeviceOptions, EngineError, Graph, Spec, Tensor};
 use dstyle_kernels::core::{fill, scale};
 use dstyle_tests::{assert_no_validation_errors, device, Guarded};
 use std::time::Duration;
@@ -192,53 +192,7 @@ fn views_are_checked() {
     assert_eq!(t.reshape(&[2, 5]).unwrap().shape(), &[2, 5]);
 }
 
-/// The embedding path: a host creates its own instance, device and queue; the engine
-/// runs on them and, when dropped, leaves them alive for the host to destroy.
-#[test]
-fn engine_on_a_host_owned_device() {
-    // SAFETY: plain Vulkan setup by the "host"; objects are destroyed at the end.
-    unsafe {
-        let entry = ash::Entry::load().unwrap();
-        let app = vk::ApplicationInfo::default().api_version(vk::API_VERSION_1_3);
-        let instance = entry.create_instance(&vk::InstanceCreateInfo::default().application_info(&app), None).unwrap();
-        let pd = instance.enumerate_physical_devices().unwrap()[0];
-        let family = instance
-            .get_physical_device_queue_family_properties(pd)
-            .iter()
-            .position(|q| q.queue_flags.contains(vk::QueueFlags::COMPUTE))
-            .unwrap() as u32;
-        let mut f11 = vk::PhysicalDeviceVulkan11Features::default().storage_buffer16_bit_access(true);
-        let mut f12 = vk::PhysicalDeviceVulkan12Features::default().timeline_semaphore(true);
-        let mut f13 = vk::PhysicalDeviceVulkan13Features::default().synchronization2(true);
-        let prio = [1.0];
-        let qci = [vk::DeviceQueueCreateInfo::default().queue_family_index(family).queue_priorities(&prio)];
-        let dci = vk::DeviceCreateInfo::default().queue_create_infos(&qci).push_next(&mut f11).push_next(&mut f12).push_next(&mut f13);
-        let raw = instance.create_device(pd, &dci, None).unwrap();
-        let queue = raw.get_device_queue(family, 0);
-        {
-            let ext = ExternalDevice {
-                entry: entry.clone(),
-                instance: instance.clone(),
-                physical_device: pd,
-                device: raw.clone(),
-                queue_family_index: family,
-                queue,
-                features: Features { storage_f16: true, ..Default::default() },
-            };
-            let d = Device::from_external(ext, &DeviceOptions::default()).unwrap();
-            assert!(d.features().storage_f16 && !d.features().atomic_float_add, "only what the host enabled");
-            let t = Tensor::new(&d, "host.t", &[33], DType::F16).unwrap();
-            let mut g = Graph::new(&d, "host");
-            fill(&mut g, "host.fill", &t, 1.5).unwrap();
-            g.build().unwrap().run().unwrap();
-            assert_eq!(t.download_f32(&d).unwrap(), vec![1.5; 33]);
-        }
-        // The host's objects are still valid after the engine is gone.
-        raw.device_wait_idle().unwrap();
-        raw.destroy_device(None);
-        instance.destroy_instance(None);
-    }
-}
+// The embedding path (a host's instance, device and queue) is tested in `embed.rs`.
 
 #[test]
 fn guarded_tensors_catch_out_of_bounds_writes() {
@@ -344,6 +298,9 @@ fn a_replay_that_never_starts_is_a_timeout_naming_the_last_node() {
     // has failed: no node can complete, so the watchdog reports a hang.
     let d = device();
     let exec = slow_graph(d, "hang", 2, 16);
+    // Once first, so no kernel is still to be compiled: a CPU driver's first replay may
+    // spend minutes in one node's JIT, and its watchdog allows for that (`Exec::wait`).
+    exec.run().unwrap();
     let mut ti = vk::SemaphoreTypeCreateInfo::default().semaphore_type(vk::SemaphoreType::TIMELINE).initial_value(0);
     let ci = vk::SemaphoreCreateInfo::default().push_next(&mut ti);
     // SAFETY: valid device; destroyed below after the replay completed.
@@ -360,5 +317,82 @@ fn a_replay_that_never_starts_is_a_timeout_naming_the_last_node() {
     exec.wait(v, Duration::from_secs(600)).unwrap();
     // SAFETY: the only submission waiting on it has completed.
     unsafe { d.raw().destroy_semaphore(sem, None) };
+    assert_no_validation_errors();
+}
+
+/// With the warm-up on (`Graph::set_warmup`, `DSTYLE_WARMUP=on`), on CPU drivers (lavapipe
+/// JIT-compiles at a pipeline's first dispatch) every kernel new to the device is compiled
+/// at graph build, by a zero-workgroup dispatch per kernel
+/// (`dstyle_engine::warmup`), reported kernel by kernel. The warm-up writes nothing (the
+/// outputs keep their sentinel until the first replay), the replay is still right, and a
+/// second graph of the same kernels compiles nothing.
+#[test]
+fn graph_build_warms_new_kernels_once_reporting_progress() {
+    use dstyle_kernels::core::clamp::{clamp, clamp_backward};
+    let d = device();
+    if d.info().device_type != vk::PhysicalDeviceType::CPU {
+        eprintln!("skipped: '{}' is not a CPU device (GPU drivers compile at pipeline creation)", d.info().name);
+        return;
+    }
+    let n = 777;
+    let xs: Vec<f32> = (0..n).map(|i| -2.0 + 4.0 * (i as f32 + 0.5) / n as f32).collect();
+    let dys: Vec<f32> = (0..n).map(|i| 1.0 + (i % 7) as f32).collect();
+    let t = |name: &str, v: &[f32]| {
+        let t = Tensor::new(d, name, &[n], DType::F32).unwrap();
+        t.upload_f32(d, v).unwrap();
+        t
+    };
+    let (x, dy) = (t("warm.x", &xs), t("warm.dy", &dys));
+    let (y, dx) = (t("warm.y", &vec![7.0; n]), t("warm.dx", &vec![7.0; n]));
+    let build = |name: &str| {
+        let mut g = Graph::new(d, name);
+        g.set_warmup(Some(true));
+        clamp(&mut g, &format!("{name}.clamp"), &x, &y, -1.0, 1.0).unwrap();
+        clamp_backward(&mut g, &format!("{name}.clamp_bwd"), &x, &dy, &dx, -1.0, 1.0).unwrap();
+        let mut calls = vec![];
+        let exec = g.build_with(&mut |done, total| calls.push((done, total))).unwrap();
+        (exec, calls)
+    };
+    let (exec, calls) = build("warm.first");
+    assert_eq!(calls.first(), Some(&(0, 2)), "{calls:?}");
+    assert_eq!(calls.last(), Some(&(2, 2)), "{calls:?}");
+    assert!(calls.windows(2).all(|w| w[0].0 <= w[1].0 && w[0].1 == w[1].1), "{calls:?}");
+    assert!(y.download_f32(d).unwrap().iter().chain(&dx.download_f32(d).unwrap()).all(|&v| v == 7.0), "the warm-up wrote");
+    exec.run().unwrap();
+    let (yv, dxv) = (y.download_f32(d).unwrap(), dx.download_f32(d).unwrap());
+    for i in 0..n {
+        assert_eq!(yv[i], xs[i].clamp(-1.0, 1.0), "y[{i}]");
+        assert_eq!(dxv[i], if xs[i].abs() <= 1.0 { dys[i] } else { 0.0 }, "dx[{i}]");
+    }
+    let (_again, calls) = build("warm.second");
+    assert!(calls.is_empty(), "kernels compiled twice: {calls:?}");
+    assert_no_validation_errors();
+}
+
+/// A CPU driver compiles a kernel at its first dispatch, a node that can take minutes
+/// without a progress mark. The first replay of a graph whose kernels never ran is
+/// therefore not failed by a host-wait timeout shorter than that compile (here 1 ms: any
+/// node of it takes longer); the bound is then `DSTYLE_COMPILE_TIMEOUT_S` (`Exec::wait`).
+#[test]
+fn first_replay_of_never_run_kernels_outlasts_a_short_timeout() {
+    use dstyle_kernels::core::reduce::{reduce_all, ReduceOp};
+    let d = device();
+    if d.info().device_type != vk::PhysicalDeviceType::CPU {
+        eprintln!("skipped: '{}' is not a CPU device (GPU drivers compile at pipeline creation)", d.info().name);
+        return;
+    }
+    let n = 4096;
+    let x = Tensor::new(d, "cold.x", &[n], DType::F32).unwrap();
+    x.upload_f32(d, &vec![0.25; n]).unwrap();
+    let out = Tensor::new(d, "cold.sum", &[1], DType::F32).unwrap();
+    let mut g = Graph::new(d, "cold");
+    g.set_warmup(Some(false));
+    reduce_all(&mut g, "cold.sum", ReduceOp::Sum, &x, &out).unwrap();
+    let exec = g.build().unwrap();
+    let t0 = std::time::Instant::now();
+    let v = exec.submit().unwrap();
+    exec.wait(v, Duration::from_millis(1)).unwrap_or_else(|e| panic!("the compiling first replay failed: {e}"));
+    assert!(t0.elapsed() > Duration::from_millis(1), "the replay took under the timeout: the test proves nothing");
+    assert_eq!(out.download_f32(d).unwrap()[0], 0.25 * n as f32);
     assert_no_validation_errors();
 }

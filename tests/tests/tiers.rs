@@ -126,9 +126,11 @@ fn check_gemm(p: Gemm, dtype: DType, plan: ConvPlan, label: &str, seed: u64) {
 fn gemm_tiers_odd_shapes_transposes_batches() {
     for (label, plan) in plans() {
         let mut seed = 10;
-        for &(m, n, k) in &[(70usize, 45usize, 29usize), (1, 1, 1), (130, 67, 33)] {
+        // (64, 48, 40): every row of A and B starts 4-aligned, so the staging takes its
+        // vec4 loads throughout; the odd shapes mix them with the scalar edge loads.
+        for &(m, n, k) in &[(70usize, 45usize, 29usize), (1, 1, 1), (130, 67, 33), (64, 48, 40)] {
             for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
-                if (m, n, k) != (70, 45, 29) && (ta || tb) {
+                if (m, n, k) != (70, 45, 29) && (m, n, k) != (64, 48, 40) && (ta || tb) {
                     continue;
                 }
                 seed += 1;
@@ -154,6 +156,9 @@ fn gemm_tiers_odd_shapes_transposes_batches() {
         check_gemm(q, DType::F32, plan, label, 101);
         check_gemm(Gemm::new(97, 131, 67), DType::F16, plan, label, 102);
         check_gemm(Gemm::new(50, 70, 33).transposed(true, true).batched(2), DType::F16, plan, label, 103);
+        // f16vec4 staging: aligned rows, plain and transposed.
+        check_gemm(Gemm::new(64, 48, 40), DType::F16, plan, label, 104);
+        check_gemm(Gemm::new(64, 48, 40).transposed(true, true).batched(2), DType::F16, plan, label, 105);
     }
     assert_no_validation_errors();
 }

@@ -7,8 +7,8 @@ use crate::scene::demo::{demo_cameras, demo_scene};
 use crate::sd::config::{ClipConfig, UNetConfig, VaeConfig};
 use crate::sd::Result;
 use crate::sd::Sd15;
-use crate::stylize::demo::{demo_model, demo_style};
-use crate::stylize::{stages, StyleConfig, StyleInputs, Stylizer};
+use crate::stylize::demo::{demo_model_as, demo_style};
+use crate::stylize::{stages, Precision, StyleConfig, StyleInputs, Stylizer};
 use dstyle_engine::{DType, Device, Profile};
 use serde::Serialize;
 use std::path::PathBuf;
@@ -97,7 +97,7 @@ pub struct Report {
 pub fn build(dev: &Device, spec: &Spec) -> Result<(Stylizer, String, Sd15)> {
     let dtype = if spec.f16 { DType::F16 } else { DType::F32 };
     let (sd, name) = match &spec.model {
-        Model::Demo => (demo_model(dev, 0)?, "demo (SD1.5 layout, small widths, random weights)".to_string()),
+        Model::Demo => (demo_model_as(dev, 0, dtype)?, "demo (SD1.5 layout, small widths, random weights)".to_string()),
         Model::Sd15Random => (
             Sd15::random(dev, dtype, 0, ClipConfig::default(), VaeConfig::default(), UNetConfig::default())?,
             "SD1.5 layout, full size, random weights".to_string(),
@@ -109,6 +109,7 @@ pub fn build(dev: &Device, spec: &Spec) -> Result<(Stylizer, String, Sd15)> {
     let style = demo_style();
     let mut cfg = StyleConfig::defaults(spec.size, spec.views, (0..sd.unet.tap_count()).collect());
     cfg.iters = spec.warmup + spec.iters;
+    cfg.precision = if spec.f16 { Precision::F16 } else { Precision::F32 };
     let inputs = StyleInputs {
         sd: &sd,
         scene: &scene,

@@ -49,8 +49,9 @@ impl Ctx<'_> {
 }
 
 /// Runs the kernel benchmarks (`quick`: tiny shapes for CPU devices and tests;
-/// `tiered_only`: only the ops whose kernels depend on the tier, GEMM and convolution).
-pub fn run(dev: &Device, tier: &str, quick: bool, reps: usize, peak: Option<Peak>, tiered_only: bool) -> Result<Vec<KernelRow>> {
+/// `tiered_only`: only the ops whose kernels depend on the tier; today every one here:
+/// GEMM, convolution and attention).
+pub fn run(dev: &Device, tier: &str, quick: bool, reps: usize, peak: Option<Peak>, _tiered_only: bool) -> Result<Vec<KernelRow>> {
     let mut c = Ctx { tier, peak, reps: reps.max(1), rows: vec![] };
     let mut rng = Lcg(11);
     let dtypes: Vec<DType> = if dev.features().storage_f16 { vec![DType::F32, DType::F16] } else { vec![DType::F32] };
@@ -88,10 +89,7 @@ pub fn run(dev: &Device, tier: &str, quick: bool, reps: usize, peak: Option<Peak
             c.time("conv.bwd", dt, shape, cv.flops(n, hw, hw), g)?;
         }
     }
-    if tiered_only {
-        return Ok(c.rows);
-    }
-    // Attention: SD1.5's 8 heads at each level (head dim 40/80/160, 4096/1024/256 tokens).
+    // Attention (tiered too: portable, tiled and coopmat kernels): SD1.5's 8 heads at each level (head dim 40/80/160, 4096/1024/256 tokens).
     let attns: &[(usize, usize)] = if quick { &[(8, 64)] } else { &[(40, 4096), (80, 1024), (160, 256)] };
     let heads = if quick { 1 } else { 8 };
     for &dt in &dtypes {

@@ -14,7 +14,7 @@ use std::path::Path;
 fn write(path: &Path, v: &serde_json::Value) -> Result<()> {
     let io = |e: std::io::Error| SdError::Config { file: path.to_path_buf(), reason: format!("writing the peer's inputs: {e}") };
     std::fs::create_dir_all(path.parent().unwrap_or(Path::new("."))).map_err(io)?;
-    std::fs::write(path, serde_json::to_string_pretty(v).unwrap_or_default()).map_err(io)
+    Ok(crate::io::write_atomic(path, serde_json::to_string_pretty(v).unwrap_or_default().as_bytes())?)
 }
 
 /// diffusers / transformers configurations of the model.

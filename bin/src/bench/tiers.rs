@@ -1,8 +1,8 @@
 //! Kernel tiers as the self-check and the benchmarks loop over them: the one place that
 //! knows how a tier is named, which tiers a device offers, how a device is opened on one
-//! and which op families depend on the tier (the engine's [`KernelTier`]: today the GEMM
-//! and the convolution; the others run the same kernels on every tier, so they are
-//! checked and timed once, on the first tier).
+//! and which op families depend on the tier (the engine's [`KernelTier`]: today the GEMM,
+//! the convolution and the attention, plain and geometry-guided; the others run the same
+//! kernels on every tier, so they are checked and timed once, on the first tier).
 use dstyle_engine::{Device, DeviceOptions, KernelTier, Result};
 
 /// Every tier name this build knows, slowest first.
@@ -23,7 +23,7 @@ pub fn current(device: &Device) -> String {
 
 /// Whether an op family's kernels differ between tiers.
 pub fn tiered(family: &str) -> bool {
-    family.starts_with("gemm") || family.starts_with("conv")
+    family.starts_with("gemm") || family.starts_with("conv") || family.starts_with("attention")
 }
 
 /// Opens a device like `base` whose kernels run `tier` (one of [`known`]).

@@ -52,6 +52,10 @@ pub struct BenchArgs {
     /// where supported).
     #[arg(long)]
     pub f32: bool,
+    /// Storage type of the model and the kernel benchmarks, f32 or f16 (the iteration's
+    /// `--precision`; default: f16 where the device has 16-bit storage, as `--f32` says).
+    #[arg(long, value_name = "f32|f16", conflicts_with = "f32")]
+    pub precision: Option<dstyle_vk::stylize::Precision>,
     /// Untimed iterations first.
     #[arg(long, default_value_t = 1)]
     pub warmup: usize,
@@ -83,7 +87,13 @@ pub fn bench(g: &Global, a: &BenchArgs) -> anyhow::Result<()> {
     let (run, skipped) = tiers::resolve(&probe, &a.tiers).map_err(anyhow::Error::msg)?;
     let info = probe.info().clone();
     let cpu = info.device_type == vk::PhysicalDeviceType::CPU;
-    let f16 = !a.f32 && probe.features().storage_f16;
+    let f16 = match a.precision {
+        Some(p) if p == dstyle_vk::stylize::Precision::F16 && !dstyle_vk::stylize::Precision::f16_supported(&probe) => {
+            anyhow::bail!("bench: --precision f16 needs 16-bit storage and f16 arithmetic, which '{}' lacks", probe.info().name)
+        }
+        Some(p) => p == dstyle_vk::stylize::Precision::F16,
+        None => !a.f32 && probe.features().storage_f16,
+    };
     drop(probe);
     let peak = peaks::lookup(&info.name);
     let model = match a.model.as_deref() {
@@ -188,7 +198,7 @@ pub fn bench(g: &Global, a: &BenchArgs) -> anyhow::Result<()> {
     });
     let text = serde_json::to_string_pretty(&report)?;
     if let Some(p) = &a.report {
-        std::fs::write(p, &text).with_context(|| format!("writing {}", p.display()))?;
+        dstyle_vk::io::write_atomic(p, text.as_bytes())?;
     }
     if a.json {
         println!("{text}");

@@ -1,6 +1,7 @@
 //! `dstyle-vk info`.
 use super::Global;
-use dstyle_vk::engine::{enumerate_devices, tier, vk, KernelTier};
+use dstyle_vk::engine::{enumerate_devices, format_uuid, tier, vk, KernelTier};
+use dstyle_vk::stylize::Precision;
 
 /// Options of `info`.
 #[derive(Debug, clap::Args)]
@@ -20,6 +21,11 @@ pub fn info(g: &Global, _a: &InfoArgs) -> anyhow::Result<()> {
         let f = &a.features;
         println!("device {}: {} ({:?})", a.index, i.name, i.device_type);
         println!("  driver                 {}", i.driver);
+        println!("  uuid                   {}  (--device uuid:…)", format_uuid(&i.device_uuid));
+        match i.pci {
+            Some(p) => println!("  pci                    {p}  (--device pci:…)"),
+            None => println!("  pci                    none (no VK_EXT_pci_bus_info)"),
+        }
         println!(
             "  api                    {}.{}.{}",
             vk::api_version_major(i.api_version),
@@ -27,9 +33,21 @@ pub fn info(g: &Global, _a: &InfoArgs) -> anyhow::Result<()> {
             vk::api_version_patch(i.api_version)
         );
         println!("  subgroup size          {} (range {}..{})", i.subgroup_size, i.subgroup_size_range.0, i.subgroup_size_range.1);
+        if i.device_type == vk::PhysicalDeviceType::CPU {
+            println!("  llvmpipe SIMD width    {}", dstyle_vk::engine::cpu::choose_vector_width());
+            println!(
+                "  kernel warm-up         {} (compiles at graph build, {} at once; DSTYLE_WARMUP=on|off, DSTYLE_WARMUP_THREADS=n)",
+                if dstyle_vk::engine::warmup::env_choice() == Some(true) { "on" } else { "off: kernels compile at their first dispatch" },
+                dstyle_vk::engine::warmup::threads()
+            );
+        }
         println!("  max storage range      {}", mib(i.max_storage_buffer_range));
         println!("  max allocation         {}", mib(i.max_allocation_size));
         println!("  device-local heap      {}", mib(i.device_local_heap));
+        match a.memory_free_now {
+            Some(b) => println!("  free now               {} (VK_EXT_memory_budget)", mib(b)),
+            None => println!("  free now               unknown (no VK_EXT_memory_budget: the pre-check uses the heap size)"),
+        }
         println!("  shared memory          {} KiB", i.max_shared_memory / 1024);
         println!("  workgroup invocations  {}", i.max_workgroup_invocations);
         println!("  workgroup count        {:?}", i.max_workgroup_count);
@@ -37,14 +55,16 @@ pub fn info(g: &Global, _a: &InfoArgs) -> anyhow::Result<()> {
         println!("  timestamp period       {} ns", i.timestamp_period_ns);
         let yn = |b: bool| if b { "yes" } else { "no" };
         println!(
-            "  features               f16 storage {}, f16 math {}, int64 {}, f32 atomic add {}, device address {}, subgroup size control {}, timestamps {}",
+            "  features               f16 storage {}, f16 math {}, int64 {}, f32 atomic add {}, device address {}, subgroup size control {}, timestamps {}, external memory fd {}, external semaphore fd {}",
             yn(f.storage_f16),
             yn(f.shader_f16),
             yn(f.shader_int64),
             yn(f.atomic_float_add),
             yn(f.buffer_device_address),
             yn(f.subgroup_size_control),
-            yn(f.timestamps)
+            yn(f.timestamps),
+            yn(f.external_memory_fd),
+            yn(f.external_semaphore_fd)
         );
         println!(
             "  cooperative matrix     {}",
@@ -70,6 +90,8 @@ pub fn info(g: &Global, _a: &InfoArgs) -> anyhow::Result<()> {
             })
             .collect();
         println!("  kernel tiers           {} (default {default}; in use {chosen})", tiers.join(", "));
+        let precisions = if f.storage_f16 && f.shader_f16 { "f32, f16" } else { "f32" };
+        println!("  precision              {precisions} (default {}; run/probe --precision)", Precision::default_for_adapter(i, f));
     }
     Ok(())
 }

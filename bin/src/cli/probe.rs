@@ -9,6 +9,7 @@ use dstyle_vk::sd::images::load_rgb;
 use dstyle_vk::sd::probe::build_probe;
 use dstyle_vk::sd::Sd15;
 use dstyle_vk::stylize::stages::profile_split;
+use dstyle_vk::stylize::Precision;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -47,6 +48,11 @@ pub struct ProbeArgs {
     /// Output safetensors file.
     #[arg(long)]
     out: PathBuf,
+    /// Activation precision of the VAE and the UNet, f32 or f16 (default: the device's,
+    /// as `info` shows: f16 on GPUs with 16-bit storage and f16 arithmetic, f32 on CPU
+    /// devices such as lavapipe).
+    #[arg(long, value_name = "f32|f16")]
+    precision: Option<Precision>,
     /// The multi-view form (`--scene …`): geometry-guided attention over rendered views.
     #[command(flatten)]
     mv: super::probe_mv::MultiViewArgs,
@@ -61,7 +67,10 @@ pub fn probe(g: &Global, a: &ProbeArgs) -> anyhow::Result<()> {
     let model = dstyle_vk::sd::locate_sd15(a.model.as_deref())?;
     let opts = dstyle_vk::sd::ldm::LdmOptions { unet_heads: a.unet_heads, clip_heads: a.clip_heads, ..Default::default() };
     if a.mv.scene.is_some() {
-        let load = |dev: &dstyle_vk::engine::Device| -> anyhow::Result<Sd15> { Ok(Sd15::load_with(dev, &model, DType::F32, &opts)?) };
+        let load = |dev: &dstyle_vk::engine::Device| -> anyhow::Result<Sd15> {
+            let dtype = a.precision.unwrap_or_else(|| Precision::default_for(dev)).dtype();
+            Ok(Sd15::load_with(dev, &model, dtype, &opts)?)
+        };
         return super::probe_mv::probe_multiview(g, &a.mv, load, &a.style, a.size, layers, a.content_weight, &a.out);
     }
     let (image, content) = (a.image.clone().context("--image")?, a.content.clone().context("--content")?);
@@ -69,8 +78,9 @@ pub fn probe(g: &Global, a: &ProbeArgs) -> anyhow::Result<()> {
     let loaded = imgs.iter().map(|(_, p, _)| load_rgb(p)).collect::<Result<Vec<_>, _>>()?;
     let dev = g.open_device()?;
     let t0 = Instant::now();
-    let sd = Sd15::load_with(&dev, &model, DType::F32, &opts)?;
-    println!("model: {}", model.display());
+    let precision = a.precision.unwrap_or_else(|| Precision::default_for(&dev));
+    let sd = Sd15::load_with(&dev, &model, precision.dtype(), &opts)?;
+    println!("model: {} ({precision} activations)", model.display());
     let t_load = t0.elapsed();
     let s = a.size;
     let mut graph = Graph::new(&dev, "probe");

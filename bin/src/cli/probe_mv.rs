@@ -9,7 +9,7 @@ use dstyle_vk::sd::images::load_rgb;
 use dstyle_vk::sd::Sd15;
 use dstyle_vk::stylize::stages::profile_split;
 use dstyle_vk::stylize::trace::{geometry_tensors, loss_tensors, sh_tensors};
-use dstyle_vk::stylize::{content_photos, uniform_render_size, StyleConfig, StyleInputs, Stylizer};
+use dstyle_vk::stylize::{content_photos, uniform_render_size, Precision, StyleConfig, StyleInputs, Stylizer};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -77,6 +77,7 @@ pub fn probe_multiview(
     let sd = sd(&dev)?;
     let mut cfg = StyleConfig::defaults(size, views.len(), layers);
     cfg.content_weight = content_weight;
+    cfg.precision = Precision::of(sd.dtype()).context("the model's weights are not f32 or f16")?;
     cfg.occlusion_test = mv.occlusion_test;
     cfg.grey_init = mv.grey_init;
     cfg.iters = 1;

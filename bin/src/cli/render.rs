@@ -90,7 +90,7 @@ pub fn render(g: &Global, a: &RenderArgs) -> anyhow::Result<()> {
     let views = render_all(&dev, &scene, &cams, &cfg, |done| bar.set_position(done as u64))?;
     bar.finish();
     for (c, v) in cams.iter().zip(&views) {
-        let stem = sanitize(&c.img_name);
+        let stem = dstyle_vk::render::file_stem(&c.img_name);
         write_png(&a.out.join(format!("{stem}.png")), v.width, v.height, &to_rgb8(v))?;
         write_depth_exr(&a.out.join(format!("{stem}.depth.exr")), v.width, v.height, &v.depth)?;
     }
@@ -117,14 +117,4 @@ pub(crate) fn too_large(size_given: bool, scale: Option<f64>, cameras: &Path, e:
         }
     }
     SceneError::Bad { file: cameras.to_path_buf(), problem }
-}
-
-/// A file stem from an image name (path separators and odd characters replaced).
-pub(crate) fn sanitize(name: &str) -> String {
-    let s: String = name.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' }).collect();
-    if s.is_empty() {
-        "view".into()
-    } else {
-        s
-    }
 }

@@ -1,30 +1,22 @@
-//! `dstyle-vk run`: the whole DiffStyle3D optimisation (docs/method.md §3–§7). One recorded
-//! command buffer per iteration, replayed; the host submits, keeps two iterations in
-//! flight, and reads the loss history asynchronously for the progress bar.
+//! `dstyle-vk run`: the whole DiffStyle3D optimisation (docs/method.md §3–§7), a thin
+//! caller of the library job [`dstyle_vk::stylize::job::stylize`] (one recorded command
+//! buffer per iteration, replayed, two in flight): this file reads the inputs named on
+//! the command line, loads the model, and shows the job's progress.
 use super::Global;
 use anyhow::{bail, Context};
-use dstyle_vk::engine::DType;
-use dstyle_vk::kernels::render::splat::SplatConfig;
-use dstyle_vk::render::{render_all, to_rgb8, write_png, RenderedView};
-use dstyle_vk::report::{write_before_after_sheet, write_loss_csv, write_loss_png, LossRow};
-use dstyle_vk::scene::{write_atomic, Camera, GaussianScene};
+use dstyle_vk::scene::{Camera, GaussianScene};
 use dstyle_vk::sd::images::{load_rgb, Rgb};
 use dstyle_vk::sd::{Sd15, SdError};
-use dstyle_vk::stylize::stages::profile_split;
-use dstyle_vk::stylize::trace::write_trace;
-use dstyle_vk::stylize::{
-    checkpoint, content_photos, history_columns, uniform_render_size, HistoryRow, StyleConfig, StyleInputs, Stylizer, ViewOrder,
-};
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use dstyle_vk::stylize::job::{self, CancelToken, Event, JobConfig, JobInputs, Observer, Outcome};
+use dstyle_vk::stylize::{checkpoint, content_photos, uniform_render_size, HistoryRow, Precision, StyleConfig, ViewOrder};
+use std::path::PathBuf;
 use std::time::Instant;
 
 /// Options of `run` (defaults: docs/method.md; `--demo` changes the size/iteration defaults).
 #[derive(Debug, Clone, clap::Args)]
 pub struct RunArgs {
     /// The scene: a 3DGS PLY, or a 3DGS output folder (highest iteration + cameras.json).
-    #[arg(long, required_unless_present_any = ["demo", "resume"])]
+    #[arg(long)]
     pub scene: Option<PathBuf>,
     /// Cameras: a cameras.json or a COLMAP sparse model folder (default: the scene folder's cameras.json).
     #[arg(long)]
@@ -33,7 +25,7 @@ pub struct RunArgs {
     #[arg(long)]
     pub content_images: Option<PathBuf>,
     /// The style image (PNG / JPEG / EXR).
-    #[arg(long, required_unless_present_any = ["demo", "resume"])]
+    #[arg(long)]
     pub style: Option<PathBuf>,
     /// Stable Diffusion 1.5: a diffusers folder or a single-file checkpoint (default: the Hugging Face cache); `random`: the bundled small random-weight model, never searching for weights.
     #[arg(long)]
@@ -92,15 +84,27 @@ pub struct RunArgs {
     /// Recompute content targets in every iteration instead of caching them.
     #[arg(long)]
     pub recompute_content: bool,
-    /// One JSON line per progress update on stdout instead of a progress bar.
+    /// One JSON line per progress update on stdout instead of a progress bar (the same
+    /// as `--progress json`; errors too, as an `error` event).
     #[arg(long)]
     pub json_progress: bool,
+    /// Progress output: `auto` (a bar on a terminal, plain lines in a log), `json` (JSON
+    /// lines on stdout) or `openjd` (Open Job Description `openjd_progress:` /
+    /// `openjd_status:` lines on stdout).
+    #[arg(long, value_enum, default_value_t = ProgressMode::Auto)]
+    pub progress: ProgressMode,
     /// Save a checkpoint every this many iterations (0: only on Ctrl-C).
     #[arg(long, default_value_t = 100)]
     pub checkpoint_every: usize,
-    /// Continue the run whose output folder (with checkpoint/) is DIR.
+    /// Continue the run whose output folder (with checkpoint/) or checkpoint folder is DIR. `auto`: resume
+    /// from `--out`'s checkpoint when there is one, start fresh when there is none, and
+    /// exit 0 at once when `--out` already holds a finished run (requeue-safe farm jobs;
+    /// a folder named auto is `./auto`).
     #[arg(long)]
     pub resume: Option<PathBuf>,
+    /// Keep checkpoints in DIR instead of OUT/checkpoint/ (another disk: a full output disk then loses nothing).
+    #[arg(long, value_name = "DIR")]
+    pub checkpoint_dir: Option<PathBuf>,
     /// Write per-iteration safetensors traces into DIR.
     #[arg(long)]
     pub trace: Option<PathBuf>,
@@ -113,6 +117,40 @@ pub struct RunArgs {
     /// Print the per-stage time split of one iteration (timestamp queries) at the end.
     #[arg(long)]
     pub profile: bool,
+    /// Activation precision of the VAE and the UNet, f32 or f16 (default: f16 where the
+    /// device has 16-bit storage and f16 arithmetic, f32 on CPU devices such as
+    /// lavapipe; `info` shows it). A resumed run keeps its checkpoint's.
+    #[arg(long, value_name = "f32|f16")]
+    pub precision: Option<Precision>,
+}
+
+/// How progress is shown.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ProgressMode {
+    /// A bar on a terminal, plain lines when stderr is a log.
+    Auto,
+    /// JSON lines on stdout.
+    Json,
+    /// Open Job Description progress and status lines on stdout.
+    Openjd,
+}
+
+impl ProgressMode {
+    /// The mode of `--json-progress` (which is `--progress json`) and `--progress`.
+    pub fn of(json_progress: bool, progress: ProgressMode) -> ProgressMode {
+        if json_progress {
+            ProgressMode::Json
+        } else {
+            progress
+        }
+    }
+}
+
+impl RunArgs {
+    /// The progress mode.
+    pub fn mode(&self) -> ProgressMode {
+        ProgressMode::of(self.json_progress, self.progress)
+    }
 }
 
 /// What `run.json` records of the inputs.
@@ -193,6 +231,7 @@ const PLAIN_EVERY_S: f64 = 5.0;
 /// log (CI, a farm's job log, `> log`), where a bar would print nothing; or JSON lines.
 struct Progress {
     json: bool,
+    openjd: bool,
     bar: Option<indicatif::ProgressBar>,
     /// When the last plain line was printed (`None` on a terminal or with JSON).
     plain: Option<std::sync::Mutex<Option<Instant>>>,
@@ -205,8 +244,9 @@ fn stderr_is_terminal() -> bool {
 }
 
 impl Progress {
-    fn new(json: bool, total: usize, start: usize) -> Progress {
-        let plain = (!json && !stderr_is_terminal()).then(|| std::sync::Mutex::new(None));
+    fn new(mode: ProgressMode, total: usize, start: usize) -> Progress {
+        let (json, openjd) = (mode == ProgressMode::Json, mode == ProgressMode::Openjd);
+        let plain = (!json && (openjd || !stderr_is_terminal())).then(|| std::sync::Mutex::new(None));
         let bar = (!json && plain.is_none()).then(|| {
             let b = indicatif::ProgressBar::new(total as u64);
             b.set_style(
@@ -215,7 +255,7 @@ impl Progress {
             b.set_position(start as u64);
             b
         });
-        Progress { json, bar, plain }
+        Progress { json, openjd, bar, plain }
     }
     fn update(&self, it: usize, total: usize, row: &HistoryRow, its: f64, eta: f64) {
         if self.json {
@@ -228,17 +268,27 @@ impl Progress {
             b.set_position(it as u64);
             b.set_message(format!("loss {:.5}  {:.2} it/s", row.loss, its));
         } else if let Some(last) = &self.plain {
+            if self.openjd {
+                println!("openjd_progress: {:.1}", 100.0 * it as f64 / total.max(1) as f64);
+            }
             let mut last = last.lock().unwrap();
             let due = it == total || !matches!(*last, Some(t) if t.elapsed().as_secs_f64() < PLAIN_EVERY_S);
             if due {
                 *last = Some(Instant::now());
-                eprintln!("iteration {it}/{total}  loss {:.5}  {its:.2} it/s  eta {eta:.0} s", row.loss);
+                let line = format!("iteration {it}/{total}  loss {:.5}  {its:.2} it/s  eta {eta:.0} s", row.loss);
+                if self.openjd {
+                    println!("openjd_status: {line}");
+                } else {
+                    eprintln!("{line}");
+                }
             }
         }
     }
     fn event(&self, what: &str, detail: serde_json::Value) {
         if self.json {
             println!("{}", serde_json::json!({"event": what, "detail": detail}));
+        } else if self.openjd {
+            println!("openjd_status: {what}: {detail}");
         } else if let Some(b) = &self.bar {
             b.println(format!("{what}: {detail}"));
         } else {
@@ -252,10 +302,136 @@ impl Progress {
     }
 }
 
-pub fn run(g: &Global, a: &RunArgs) -> anyhow::Result<()> {
-    let t_start = Instant::now();
+/// The CLI's [`Observer`]: the setup bar or lines, then [`Progress`].
+struct Report {
+    mode: ProgressMode,
+    setup_bar: Option<indicatif::ProgressBar>,
+    setup_plain: bool,
+    last_stage: (String, Instant),
+    progress: Option<Progress>,
+}
+
+impl Report {
+    fn new(mode: ProgressMode) -> Report {
+        let json = mode == ProgressMode::Json;
+        let setup_plain = !json && (mode == ProgressMode::Openjd || !stderr_is_terminal());
+        let setup_bar = (!json && !setup_plain).then(|| {
+            let b = indicatif::ProgressBar::new(1);
+            b.set_style(indicatif::ProgressStyle::with_template("setup: {msg} {bar:24} {pos}/{len}").expect("valid template"));
+            b
+        });
+        Report { mode, setup_bar, setup_plain, last_stage: (String::new(), Instant::now()), progress: None }
+    }
+    /// Ends the bars (the iterations are over or never started).
+    fn finish(&mut self) {
+        if let Some(b) = self.setup_bar.take() {
+            b.finish_and_clear();
+        }
+        if let Some(p) = &self.progress {
+            p.finish();
+        }
+    }
+    /// A line (or JSON event) after the bars.
+    fn event(&self, what: &str, detail: serde_json::Value) {
+        match &self.progress {
+            Some(p) => p.event(what, detail),
+            None => Progress { json: self.mode == ProgressMode::Json, openjd: self.mode == ProgressMode::Openjd, bar: None, plain: None }
+                .event(what, detail),
+        }
+    }
+}
+
+impl Observer for Report {
+    fn event(&mut self, e: &Event<'_>) {
+        match e {
+            &Event::Setup { phase, done, total } => {
+                if let Some(b) = &self.setup_bar {
+                    b.set_message(phase.to_string());
+                    b.set_length(total as u64);
+                    b.set_position(done as u64);
+                } else if self.setup_plain {
+                    // A line per phase, and every few seconds within a long one.
+                    let last = &mut self.last_stage;
+                    if last.0 != phase || last.1.elapsed().as_secs_f64() >= PLAIN_EVERY_S || done == total {
+                        *last = (phase.to_string(), Instant::now());
+                        if self.mode == ProgressMode::Openjd {
+                            println!("openjd_status: setup: {phase} {done}/{total}");
+                        } else {
+                            eprintln!("setup: {phase} {done}/{total}");
+                        }
+                    }
+                } else {
+                    println!("{}", serde_json::json!({"event": "setup", "stage": phase, "done": done, "total": total}));
+                }
+            }
+            Event::Started(s) => {
+                if let Some(b) = self.setup_bar.take() {
+                    b.finish_and_clear();
+                }
+                let p = Progress::new(self.mode, s.iterations, s.from);
+                p.event("start", serde_json::to_value(s).unwrap_or_default());
+                self.progress = Some(p);
+            }
+            Event::Iteration(i) => {
+                if let Some(p) = &self.progress {
+                    p.update(i.iteration, i.total, &i.row, i.it_per_s, i.eta_s);
+                }
+            }
+            &Event::Checkpoint { iteration, folder } => {
+                if let Some(p) = &self.progress {
+                    if p.json {
+                        p.event("checkpoint", serde_json::json!({"iteration": iteration, "folder": folder}));
+                    }
+                }
+            }
+            Event::Outputs { .. } => {
+                if let Some(p) = &self.progress {
+                    p.finish();
+                }
+            }
+        }
+    }
+}
+
+/// A run read and checked, ready for a device: its inputs, configuration and the
+/// checkpoint it resumes from.
+pub struct Prepared {
+    started: Instant,
+    inputs: RunInputs,
+    config: StyleConfig,
+    resumed: Option<checkpoint::Checkpoint<RunInputs>>,
+    r: Resolved,
+}
+
+impl Prepared {
+    /// The model file (None: the small random model).
+    pub fn model(&self) -> Option<&std::path::Path> {
+        self.r.model.as_deref()
+    }
+}
+
+/// Reads the inputs (from the checkpoint when resuming; `--resume auto` decides from
+/// `--out`). None: `--out` already holds a finished run (`--resume auto`).
+pub fn prepare(a: &RunArgs) -> anyhow::Result<Option<Prepared>> {
+    let started = Instant::now();
+    let auto = a.resume.as_deref().is_some_and(|p| p.as_os_str() == "auto");
+    let resume_dir = if auto {
+        match job::resume_point(&a.out) {
+            job::ResumePoint::Finished => return Ok(None),
+            job::ResumePoint::Checkpoint => Some(a.out.clone()),
+            job::ResumePoint::Fresh => None,
+        }
+    } else {
+        a.resume.clone()
+    };
+    if resume_dir.is_none() && !a.demo && (a.scene.is_none() || a.style.is_none()) {
+        bail!(bad(
+            if a.scene.is_none() { "--scene" } else { "--style" },
+            "is required (or --demo; with --resume auto when OUT holds no checkpoint)"
+        ));
+    }
     // Inputs and configuration (from the checkpoint when resuming).
-    let resumed = match &a.resume {
+    let resumed = match &resume_dir {
         Some(dir) => Some(checkpoint::load::<RunInputs>(dir)?),
         None => None,
     };
@@ -278,229 +454,144 @@ pub fn run(g: &Global, a: &RunArgs) -> anyhow::Result<()> {
     if config.views > r.cameras.len() {
         bail!(bad("--views", format!("{} views per iteration, but the scene has {} cameras", config.views, r.cameras.len())));
     }
-    let dev = g.open_device()?;
-    let progress_json = a.json_progress;
-    let sd = match &r.model {
-        Some(p) => Sd15::load(&dev, p, DType::F32)?,
+    Ok(Some(Prepared { started, inputs, config, resumed, r }))
+}
+
+/// Settles the activation precision on the device: `--precision`, else the device's
+/// default; a resumed run keeps its checkpoint's (a different `--precision` is an error).
+pub fn settle_precision(dev: &dstyle_vk::engine::Device, p: &mut Prepared, a: &RunArgs) -> anyhow::Result<()> {
+    match (&p.resumed, a.precision) {
+        (Some(_), Some(x)) if x != p.config.precision => {
+            bail!(bad("--precision", format!("{x}: the checkpoint's run is {}, and a resumed run keeps it", p.config.precision)))
+        }
+        (Some(_), _) => {}
+        (None, x) => p.config.precision = x.unwrap_or_else(|| Precision::default_for(dev)),
+    }
+    Ok(())
+}
+
+impl Prepared {
+    /// The activation precision the run uses (after [`settle_precision`]).
+    pub fn precision(&self) -> Precision {
+        self.config.precision
+    }
+}
+
+/// Loads the model a prepared run names (the small random model, announced, when none).
+pub fn load_model(dev: &dstyle_vk::engine::Device, p: &Prepared, mode: ProgressMode) -> anyhow::Result<Sd15> {
+    Ok(match &p.r.model {
+        Some(m) => Sd15::load(dev, m, p.config.precision.dtype())?,
         None => {
-            let why = if inputs.model.is_some() { "--model random" } else { "no Stable Diffusion 1.5 weights found" };
+            let why = if p.inputs.model.is_some() { "--model random" } else { "no Stable Diffusion 1.5 weights found" };
             let line = format!("{why}: using a small randomly initialised model of the SD1.5 layout — the result shows the machinery, not artistic quality (pass --model or see `dstyle-vk run --help`)");
-            if progress_json {
-                println!("{}", serde_json::json!({"event": "demo_model", "detail": line}));
-            } else {
-                eprintln!("{line}");
+            match mode {
+                ProgressMode::Json => println!("{}", serde_json::json!({"event": "demo_model", "detail": line})),
+                ProgressMode::Openjd => println!("openjd_status: {line}"),
+                ProgressMode::Auto => eprintln!("{line}"),
             }
-            dstyle_vk::stylize::demo::demo_model(&dev, config.seed)?
+            dstyle_vk::stylize::demo::demo_model_as(dev, p.config.seed, p.config.precision.dtype())?
         }
-    };
-    let setup_plain = !progress_json && !stderr_is_terminal();
-    let last_stage = std::cell::RefCell::new((String::new(), Instant::now()));
-    let setup_bar = (!progress_json && !setup_plain).then(|| {
-        let b = indicatif::ProgressBar::new(1);
-        b.set_style(indicatif::ProgressStyle::with_template("setup: {msg} {bar:24} {pos}/{len}").expect("valid template"));
-        b
-    });
-    let t_setup = Instant::now();
-    let st = Stylizer::new(
-        &dev,
-        &StyleInputs {
-            sd: &sd,
-            scene: &r.scene,
-            cameras: &r.cameras,
-            style: &r.style,
-            content_photos: r.photos.as_deref(),
-            probe_views: None,
-            keep_geometry: a.trace.is_some(),
-        },
-        &config,
-        |stage, done, total| {
-            if let Some(b) = &setup_bar {
-                b.set_message(stage.to_string());
-                b.set_length(total as u64);
-                b.set_position(done as u64);
-            } else if setup_plain {
-                // A line per phase, and every few seconds within a long one.
-                let mut last = last_stage.borrow_mut();
-                if last.0 != stage || last.1.elapsed().as_secs_f64() >= PLAIN_EVERY_S || done == total {
-                    *last = (stage.to_string(), Instant::now());
-                    eprintln!("setup: {stage} {done}/{total}");
-                }
-            } else {
-                println!("{}", serde_json::json!({"event": "setup", "stage": stage, "done": done, "total": total}));
-            }
-        },
-    )?;
-    if let Some(b) = setup_bar {
-        b.finish_and_clear();
-    }
-    let setup_s = t_setup.elapsed().as_secs_f64();
-    let mem = st.exec().memory();
-    // Nothing is written before every input was read and the iteration was built.
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let mut start = 0usize;
-    if let Some(ck) = &resumed {
-        start = ck.state.iteration as usize;
-        st.restore(&ck.state)?;
-    }
-    let total = config.iters;
-    let prog = Progress::new(progress_json, total, start);
-    prog.event(
-        "start",
-        serde_json::json!({"device": dev.info().name, "cameras": r.cameras.len(), "gaussians": r.scene.len(), "size": config.size,
-            "views": config.views, "iterations": total, "from": start, "content_targets": st.content_mode,
-            "content_cache_bytes": st.content_cache_bytes, "peak_device_bytes": mem.peak_bytes(), "setup_s": setup_s}),
-    );
+    })
+}
 
-    // Ctrl-C: finish the iteration in flight, checkpoint, exit 130.
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let s = stop.clone();
-        let _ = ctrlc::set_handler(move || s.store(true, Ordering::SeqCst));
+/// A token that SIGINT, SIGTERM and SIGHUP cancel, with the signal number as reason:
+/// the job finishes the iteration in flight, checkpoints, and the command exits 128 + it.
+pub fn signal_token() -> anyhow::Result<CancelToken> {
+    let cancel = CancelToken::new();
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM, signal_hook::consts::SIGHUP] {
+        signal_hook::flag::register_usize(sig, cancel.flag(), sig as usize).context("installing the signal handlers")?;
     }
-    let end = a.stop_after.map_or(total, |k| (start + k).min(total));
-    let t_loop = Instant::now();
-    let mut inflight: std::collections::VecDeque<(usize, u64)> = Default::default();
-    let mut next = start;
-    let mut done = start;
-    let mut interrupted = false;
-    let tracing = |it: usize| a.trace.is_some() && it < a.trace_iters;
-    while done < end {
-        // Keep two iterations queued (one when tracing, which reads each iteration's state).
-        while next < end && inflight.len() < if tracing(next) { 1 } else { 2 } && !stop.load(Ordering::SeqCst) {
-            inflight.push_back((next, st.submit()?));
-            next += 1;
-        }
-        let Some((it, v)) = inflight.pop_front() else { break };
-        st.wait(v)?;
-        done = it + 1;
-        if tracing(it) {
-            write_trace(a.trace.as_ref().expect("tracing"), it, &st)?;
-        }
-        let row = st.history_row(it)?;
-        if !row.loss.is_finite() {
-            bail!("iteration {it}: the loss is {} (not finite); stopping before the scene is corrupted", row.loss);
-        }
-        let el = t_loop.elapsed().as_secs_f64();
-        let its = (done - start) as f64 / el.max(1e-9);
-        prog.update(done, total, &row, its, (total - done) as f64 / its.max(1e-9));
-        let ck = a.checkpoint_every > 0 && done % a.checkpoint_every == 0 && done < total;
-        if stop.load(Ordering::SeqCst) || ck {
-            for (_, v) in inflight.drain(..) {
-                st.wait(v)?;
-                done += 1;
-            }
-            next = done;
-            checkpoint::save(&a.out, &st, &r.inputs)?;
-            if stop.load(Ordering::SeqCst) {
-                interrupted = true;
-                break;
-            }
-        }
-    }
-    for (_, v) in inflight.drain(..) {
-        st.wait(v)?;
-    }
-    let done = st.step.download_u32(&dev)?[0] as usize;
-    prog.finish();
-    let loop_s = t_loop.elapsed().as_secs_f64();
-    if interrupted || done < total {
-        checkpoint::save(&a.out, &st, &r.inputs)?;
-        prog.event(
-            "stopped",
-            serde_json::json!({"iteration": done, "checkpoint": checkpoint::folder(&a.out), "resume": format!("dstyle-vk run --resume {} --out {}", a.out.display(), a.out.display())}),
-        );
-        if interrupted {
-            std::process::exit(130);
-        }
-        return Ok(());
-    }
+    Ok(cancel)
+}
 
-    // Outputs.
-    let nl = config.layers.len();
-    let hist = st.history_raw()?;
-    let cols = history_columns(nl);
-    let per_it = loop_s / (done - start).max(1) as f64;
-    let rows: Vec<LossRow> = (0..done)
-        .map(|i| {
-            let h = HistoryRow::parse(&hist[i * cols..(i + 1) * cols], nl);
-            LossRow {
-                iteration: i as u64 + 1,
-                loss: h.loss as f64,
-                loss_style: h.style as f64,
-                loss_content: h.content as f64,
-                seconds: per_it * (i + 1) as f64,
+/// How a run ended, for `batch`'s summary.
+#[derive(Debug, Clone)]
+pub struct Ended {
+    /// Iterations done.
+    pub iterations: usize,
+    /// The last loss (None when it did not finish).
+    pub final_loss: Option<f64>,
+    /// Whether every iteration ran.
+    pub finished: bool,
+}
+
+/// Runs a prepared run on `dev` with the model `sd`. A run the token cancelled returns
+/// the [`super::Exit`] error 128 + the signal number after its checkpoint.
+pub fn execute(dev: &dstyle_vk::engine::Device, sd: &Sd15, p: Prepared, a: &RunArgs, cancel: &CancelToken) -> anyhow::Result<Ended> {
+    let mut report = Report::new(a.mode());
+    let Prepared { started, config, resumed, r, .. } = p;
+    let job = JobConfig {
+        out: Some(a.out.clone()),
+        checkpoint_every: a.checkpoint_every,
+        checkpoint_dir: a.checkpoint_dir.clone(),
+        resume: resumed.as_ref().map(|ck| ck.state.clone()),
+        trace: a.trace.clone(),
+        trace_iters: a.trace_iters,
+        stop_after: a.stop_after,
+        renders: true,
+        cancel: cancel.clone(),
+        inputs: serde_json::to_value(&r.inputs)?,
+        model: match &r.model {
+            Some(p) => p.display().to_string(),
+            None => "random small SD1.5-layout model (demo)".into(),
+        },
+        command: std::env::args().collect(),
+        started,
+        ..JobConfig::new(config)
+    };
+    let job_inputs = JobInputs { sd, scene: &r.scene, cameras: &r.cameras, style: &r.style, content_photos: r.photos.as_deref() };
+    let outcome = job::stylize(dev, &job_inputs, &job, &mut report);
+    report.finish();
+    let finished = match outcome? {
+        Outcome::Finished(f) => f,
+        Outcome::Cancelled(s) | Outcome::Paused(s) => {
+            let ck = a.checkpoint_dir.clone().unwrap_or_else(|| checkpoint::folder(&a.out));
+            let mut detail = serde_json::json!({"iteration": s.iteration});
+            if ck.join("state.safetensors").is_file() {
+                detail["checkpoint"] = serde_json::json!(ck);
+                let from = if a.checkpoint_dir.is_some() { &ck } else { &a.out };
+                detail["resume"] = serde_json::json!(format!("dstyle-vk run --resume {} --out {}", from.display(), a.out.display()));
             }
-        })
-        .collect();
-    let guard_fired: Vec<usize> = (0..done).filter(|&i| hist[i * cols + 2 + 2 * nl] < 1.0).map(|i| i + 1).collect();
-    let mut styl = r.scene.clone();
-    styl.sh = st.scene.sh.download_f32(&dev)?;
-    if let Some(i) = styl.sh.iter().position(|v| !v.is_finite()) {
-        bail!("the optimised colours hold a non-finite value (coefficient {i}); nothing written");
-    }
-    styl.write_ply(&a.out.join("point_cloud.ply"))?;
-    // The cameras next to it: the output folder is a scene other tools (and `eval`) open.
-    dstyle_vk::scene::write_cameras_json(&a.out.join("cameras.json"), &r.cameras)?;
-    let profile_split = profile_split(st.exec())?;
-    let (recordings, barriers, nodes) = (st.exec().recordings(), st.exec().barrier_count(), st.exec().node_names().len());
-    let (content_mode, content_cache_bytes) = (st.content_mode, st.content_cache_bytes);
-    drop(st);
-    let rcfg = SplatConfig {
-        slots: config.views,
-        background: if config.white_background { [1.0; 3] } else { [0.0; 3] },
-        ..SplatConfig::new(1, 1)
-    };
-    let before = render_all(&dev, &r.scene, &r.cameras, &rcfg, |_| {})?;
-    let after = render_all(&dev, &styl, &r.cameras, &rcfg, |_| {})?;
-    let save_views = |dir: &Path, views: &[RenderedView]| -> anyhow::Result<()> {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        for (c, v) in r.cameras.iter().zip(views) {
-            write_png(&dir.join(format!("{}.png", super::render::sanitize(&c.img_name))), v.width, v.height, &to_rgb8(v))?;
+            if s.reason != 0 {
+                detail["signal"] = serde_json::json!(s.reason);
+            }
+            report.event("stopped", detail);
+            if s.reason != 0 {
+                return Err(super::Exit((128 + s.reason.min(127)) as u8).into());
+            }
+            return Ok(Ended { iterations: s.iteration, final_loss: None, finished: false });
         }
-        Ok(())
     };
-    save_views(&a.out.join("renders/before"), &before)?;
-    save_views(&a.out.join("renders/after"), &after)?;
-    let labels: Vec<&str> = r.cameras.iter().map(|c| c.img_name.as_str()).collect();
-    write_before_after_sheet(&a.out.join("contact_sheet.png"), &before, &after, &labels)?;
-    write_loss_csv(&a.out.join("loss.csv"), &rows)?;
-    write_loss_png(&a.out.join("loss.png"), &rows, 800, 480)?;
-    let metrics_before = dstyle_vk::eval::consistency(&before, &r.cameras).ok();
-    let metrics_after = dstyle_vk::eval::consistency(&after, &r.cameras).ok();
-    let run_json = serde_json::json!({
-        "dstyle_vk_version": env!("CARGO_PKG_VERSION"),
-        "command": std::env::args().collect::<Vec<_>>(),
-        "inputs": r.inputs,
-        "model": match &r.model { Some(p) => p.display().to_string(), None => "random small SD1.5-layout model (demo)".into() },
-        "config": config,
-        "device": {"name": dev.info().name, "driver": dev.info().driver, "kernels": dev.kernel_tier().to_string()},
-        "scene": {"gaussians": r.scene.len(), "sh_degree": r.scene.sh_degree, "cameras": r.cameras.len(), "render_size": [r.cameras[0].width, r.cameras[0].height]},
-        "content_targets": {"mode": content_mode, "cache_bytes": content_cache_bytes},
-        "memory": {"peak_device_bytes": mem.peak_bytes(), "persistent_bytes": mem.persistent_bytes, "arena_bytes": mem.arena_bytes, "transient_bytes": mem.transient_bytes},
-        "timings": {"setup_s": setup_s, "loop_s": loop_s, "per_iteration_s": per_it, "total_s": t_start.elapsed().as_secs_f64(),
-            "iteration_stage_ms": profile_split.iter().map(|(k, v)| serde_json::json!({"stage": k, "ms": v})).collect::<Vec<_>>()},
-        "graph": {"nodes": nodes, "barriers": barriers, "command_buffer_recordings": recordings, "replays": done - start},
-        "resumed_from": resumed.as_ref().map(|ck| ck.state.iteration as usize),
-        "iterations": done,
-        "final_loss": rows.last().map(|r| r.loss),
-        "first_loss": rows.first().map(|r| r.loss),
-        "brightness_guard_fired_at": guard_fired,
-        "consistency": {"before": metrics_before, "after": metrics_after},
-        "outputs": ["point_cloud.ply", "cameras.json", "renders/before", "renders/after", "contact_sheet.png", "loss.csv", "loss.png", "run.json"],
-    });
-    write_atomic(&a.out.join("run.json"), serde_json::to_string_pretty(&run_json)?.as_bytes())?;
-    let _ = std::fs::remove_dir_all(checkpoint::folder(&a.out));
     if a.profile {
         eprintln!("one iteration, by stage (timestamp queries):");
-        for (k, ms) in &profile_split {
-            eprintln!("  {k:<34} {ms:>10.1} ms");
+        for st in finished.record["timings"]["iteration_stage_ms"].as_array().into_iter().flatten() {
+            eprintln!("  {:<34} {:>10.1} ms", st["stage"].as_str().unwrap_or(""), st["ms"].as_f64().unwrap_or(0.0));
         }
     }
-    super::check_validation(&dev)?;
-    prog.event(
+    super::check_validation(dev)?;
+    let rows = &finished.history;
+    report.event(
         "done",
-        serde_json::json!({"iterations": done, "first_loss": rows.first().map(|r| r.loss), "final_loss": rows.last().map(|r| r.loss),
-            "per_iteration_s": per_it, "out": a.out}),
+        serde_json::json!({"iterations": rows.len(), "first_loss": rows.first().map(|r| r.loss), "final_loss": rows.last().map(|r| r.loss),
+            "per_iteration_s": finished.record["timings"]["per_iteration_s"], "out": a.out}),
     );
-    Ok(())
+    Ok(Ended { iterations: rows.len(), final_loss: rows.last().map(|r| r.loss), finished: true })
+}
+
+/// Prints that `--out` holds a finished run (`--resume auto`).
+pub fn report_already_finished(a: &RunArgs) {
+    Report::new(a.mode()).event("finished", serde_json::json!({"out": a.out, "detail": "already holds a finished run; nothing to do"}));
+}
+
+pub fn run(g: &Global, a: &RunArgs) -> anyhow::Result<()> {
+    // The handlers first: a signal during the setup stops it too (exit 128 + signal).
+    let cancel = signal_token()?;
+    let Some(mut p) = prepare(a)? else {
+        report_already_finished(a);
+        return Ok(());
+    };
+    let dev = g.open_device()?;
+    settle_precision(&dev, &mut p, a)?;
+    let sd = load_model(&dev, &p, a.mode())?;
+    execute(&dev, &sd, p, a, &cancel).map(|_| ())
 }

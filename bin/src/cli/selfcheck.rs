@@ -93,7 +93,7 @@ pub fn selfcheck(g: &Global, a: &SelfcheckArgs) -> anyhow::Result<()> {
     });
     let text = serde_json::to_string_pretty(&report)?;
     if let Some(p) = &a.report {
-        std::fs::write(p, &text).with_context(|| format!("writing {}", p.display()))?;
+        dstyle_vk::io::write_atomic(p, text.as_bytes())?;
     }
     if a.json {
         println!("{text}");

@@ -108,7 +108,7 @@ pub fn read_cameras_json(path: &Path) -> Result<Vec<Camera>> {
 /// Writes cameras as an Inria `cameras.json`.
 pub fn write_cameras_json(path: &Path, cams: &[Camera]) -> Result<()> {
     let s = serde_json::to_string_pretty(cams).map_err(|e| SceneError::bad(path, e.to_string()))?;
-    write_atomic(path, s.as_bytes())
+    Ok(write_atomic(path, s.as_bytes())?)
 }
 
 /// Picks cameras by a comma-separated list of indices, `a..b` index ranges, or image

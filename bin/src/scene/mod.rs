@@ -24,7 +24,10 @@ pub enum SceneError {
         /// What is wrong, in words.
         problem: String,
     },
-    /// The file could not be read or written.
+    /// A file could not be written (disk full, I/O error).
+    #[error("{0}")]
+    Write(crate::io::WriteError),
+    /// The file could not be read.
     #[error("{}: {source}", file.display())]
     Io {
         /// The file.
@@ -51,17 +54,7 @@ pub(crate) fn read_file(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|e| SceneError::io(path, e))
 }
 
-/// Writes a file through a temporary name and a rename, so that an interrupted write
-/// never leaves a half-written file under the final name.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_file_name(format!(
-        ".{}.tmp{}",
-        path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
-        std::process::id()
-    ));
-    std::fs::write(&tmp, bytes).map_err(|e| SceneError::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| SceneError::io(path, e))
-}
+pub use crate::io::write_atomic;
 
 /// Where a scene argument points: the PLY, and the `cameras.json` next to it if it is a
 /// 3DGS output folder.
@@ -76,6 +69,21 @@ pub struct ScenePaths {
 /// Resolves a scene argument: a PLY file, or a 3DGS output folder
 /// (`point_cloud/iteration_<N>/point_cloud.ply` with the highest N, plus `cameras.json`).
 pub fn resolve_scene(path: &Path) -> Result<ScenePaths> {
+    // A dstyle-vk output folder must be finished (its completion marker written last).
+    let folder = if path.is_dir() { Some(path) } else { path.parent().filter(|p| !p.as_os_str().is_empty()) };
+    if let Some(dir) = folder {
+        use crate::io::run_folder::{status, Status, INCOMPLETE};
+        match status(dir) {
+            Status::Unfinished => {
+                return Err(SceneError::bad(
+                    dir,
+                    format!("an unfinished dstyle-vk run ({INCOMPLETE} is there, no completion marker): resume it with `dstyle-vk run --resume {0} --out {0}` or run it again", dir.display()),
+                ))
+            }
+            Status::Damaged(why) => return Err(SceneError::bad(dir, format!("a damaged dstyle-vk output folder: {why}"))),
+            Status::NotARun | Status::Finished => {}
+        }
+    }
     if !path.is_dir() {
         if !path.exists() {
             return Err(SceneError::bad(path, "no such file or folder"));
@@ -133,4 +141,10 @@ pub fn load_cameras(path: &Path) -> Result<Vec<Camera>> {
         return Err(SceneError::bad(path, "no such file"));
     }
     read_cameras_json(path)
+}
+
+impl From<crate::io::WriteError> for SceneError {
+    fn from(e: crate::io::WriteError) -> SceneError {
+        SceneError::Write(e)
+    }
 }

@@ -221,7 +221,7 @@ impl GaussianScene {
     /// Writes the scene (through a temporary file and a rename).
     pub fn write_ply(&self, path: &Path) -> Result<()> {
         let bytes = self.to_ply_bytes().map_err(|p| SceneError::bad(path, p))?;
-        write_atomic(path, &bytes)
+        Ok(write_atomic(path, &bytes)?)
     }
 }
 

@@ -12,10 +12,33 @@ use super::load::LoadLayers;
 use super::unet::{Guidance, Tap};
 use super::Result;
 use crate::weights::VarBuilder;
-use dstyle_engine::Tensor;
+use dstyle_engine::{DType, Tensor};
 use dstyle_kernels::autodiff::{ConvW, GroupNormW, LayerNormW, LinearW, Net};
 use dstyle_kernels::core::{copy_strided, Strided4};
 use dstyle_kernels::nn::Conv2d;
+
+/// Runs the attention `op` of an f16 net in f32: q, k, v cast to f32, the op with the
+/// net's dtype set to f32 (its output is allocated in it), the result cast back; an f32
+/// net runs `op` directly. Gradients cross the casts unscaled (the loss scale is in them
+/// already). For the ops whose kernels are f32-only (geometry-guided attention, the
+/// materialised path of head dims above the flash kernels').
+fn in_f32(
+    net: &mut Net<'_>,
+    name: &str,
+    [q, k, v]: [&Tensor; 3],
+    op: impl FnOnce(&mut Net<'_>, &str, [&Tensor; 3]) -> dstyle_engine::Result<Tensor>,
+) -> Result<Tensor> {
+    let act = q.dtype();
+    if act == DType::F32 {
+        return Ok(op(net, name, [q, k, v])?);
+    }
+    let mut f32_of = |t: &Tensor, w: &str| net.cast(&format!("{name}.{w}.f32"), t, DType::F32, 1.0);
+    let (q32, k32, v32) = (f32_of(q, "q")?, f32_of(k, "k")?, f32_of(v, "v")?);
+    let was = std::mem::replace(&mut net.dtype, DType::F32);
+    let o = op(net, name, [&q32, &k32, &v32]);
+    net.dtype = was;
+    Ok(net.cast(&format!("{name}.out"), &o?, act, 1.0)?)
+}
 
 /// Multi-head attention projections (`attn1`, `attn2`): queries from the tokens, keys and
 /// values from the tokens (self-attention) or the text (cross-attention).
@@ -152,7 +175,10 @@ impl BasicTransformerBlock {
         let [q, k, v] = self.attn1.qkv(net, &format!("{p}.attn1"), &a)?;
         let o = match guidance.and_then(|g| g.at(res)) {
             // Geometry-guided: keys/values of every view of the batch.
-            Some((grid, vis)) => net.gga_attention(&format!("{p}.attn1.gga"), &q, &k, &v, grid, vis)?,
+            // The geometry-guided kernels take f32 only.
+            Some((grid, vis)) => {
+                in_f32(net, &format!("{p}.attn1.gga"), [&q, &k, &v], |net, nm, [q, k, v]| net.gga_attention(nm, q, k, v, grid, vis))?
+            }
             None => net.attention(&format!("{p}.attn1"), &q, &k, &v)?,
         };
         taps.push(Tap { name: format!("{p}.attn1"), q, k, v, out: o.clone(), res });
@@ -270,7 +296,13 @@ impl AttentionBlock {
         let n = net.group_norm(&format!("{name}.group_norm"), &self.norm, x)?;
         let t = net.to_tokens(&format!("{name}.tokens"), &n)?;
         let [q, k, v] = self.attn.qkv(net, name, &t)?;
-        let o = net.attention(&format!("{name}.attention"), &q, &k, &v)?;
+        // SD's single 512-wide head exceeds the flash kernels' head dims: the
+        // materialised path, whose GEMMs and softmax run f32.
+        let o = if q.shape()[3] > dstyle_kernels::nn::attention::MAX_HEAD_DIM {
+            in_f32(net, &format!("{name}.attention"), [&q, &k, &v], |net, nm, [q, k, v]| net.attention(nm, q, k, v))?
+        } else {
+            net.attention(&format!("{name}.attention"), &q, &k, &v)?
+        };
         let o = self.attn.project_out(net, name, &o)?;
         let o = net.to_nchw(&format!("{name}.nchw"), &o, h, w)?;
         Ok(net.add(&format!("{name}.residual"), &o, x)?)

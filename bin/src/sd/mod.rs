@@ -30,9 +30,12 @@ pub enum SdError {
     /// The engine failed.
     #[error(transparent)]
     Engine(#[from] EngineError),
-    /// A file could not be read or written.
+    /// A file could not be read.
     #[error(transparent)]
     Io(#[from] crate::io::IoError),
+    /// A file could not be written (disk full, I/O error).
+    #[error("{0}")]
+    Write(crate::io::WriteError),
     /// A setting is out of range. `field` names the [`crate::stylize::StyleConfig`]
     /// field or the [`crate::stylize::StyleInputs`] member (`views`, `layers`,
     /// `content_photos`, …); front ends map it to their own option names.
@@ -60,6 +63,16 @@ pub enum SdError {
         /// What is wrong.
         reason: String,
     },
+    /// An output or checkpoint file could not be written (disk full, permissions, an
+    /// I/O error): the inputs were fine, the run may be retried elsewhere.
+    #[error("writing the output failed: {0}")]
+    Output(crate::io::IoError),
+    /// The run produced a non-finite loss or colour and stopped before writing it.
+    #[error("{0}")]
+    NonFinite(String),
+    /// The caller's [`crate::stylize::job::CancelToken`] stopped the setup.
+    #[error("cancelled")]
+    Cancelled,
 }
 
 /// `size = 256, views = 2 or recompute_content = true`.
@@ -74,3 +87,9 @@ fn suggestions(s: &[(&'static str, String)]) -> String {
 
 /// Result alias.
 pub type Result<T, E = SdError> = std::result::Result<T, E>;
+
+impl From<crate::io::WriteError> for SdError {
+    fn from(e: crate::io::WriteError) -> SdError {
+        SdError::Write(e)
+    }
+}

@@ -23,6 +23,14 @@ pub struct Sd15 {
 }
 
 impl Sd15 {
+    /// The activation dtype of the VAE and the UNet: their weights' dtype (the `dtype`
+    /// they were loaded with; CLIP is always f32).
+    pub fn dtype(&self) -> DType {
+        self.unet.dtype()
+    }
+}
+
+impl Sd15 {
     /// Loads a diffusers folder (`text_encoder/`, `vae/`, `unet/`, each with
     /// `config.json` and `*.safetensors`), uploading weights as `dtype`.
     pub fn load_diffusers(device: &Device, dir: &Path, dtype: DType) -> Result<Sd15> {

@@ -57,7 +57,7 @@ pub fn build_probe(
     let x = EncodeIn { sd, cond: &cond, image: &render4, size: s[1], prepare: false, noise: None, guidance: None };
     let enc = record_encode(g, &mut tapes, x)?;
     let latent_out = Tensor::new(&dev, "probe.latent", &enc.latent.shape()[1..], DType::F32)?;
-    core::copy(g, "probe.latent.copy", &enc.latent, &latent_out)?;
+    core::cast(g, "probe.latent.copy", &enc.latent, &latent_out, 1.0)?;
 
     let x = TargetsIn { taps: &enc.taps, style: &style_kv, content: ContentTargets::Taps(&content_taps), masks: Masks::Ones };
     let targets = record_targets(g, x)?;

@@ -78,6 +78,11 @@ pub struct UNet {
 }
 
 impl UNet {
+    /// The weights' dtype, which is the activation dtype its forward runs in.
+    pub fn dtype(&self) -> DType {
+        self.conv_in.w.dtype()
+    }
+
     /// Loads the weights (names from the file root).
     pub fn load(vb: &VarBuilder<'_>, config: UNetConfig) -> Result<UNet> {
         let c = &config;
@@ -185,10 +190,15 @@ impl UNet {
         guidance: Option<&Guidance>,
     ) -> Result<Vec<Tap>> {
         let c0 = self.config.block_out_channels[0];
-        if net.dtype != DType::F32 {
+        if net.dtype != self.dtype() || latent.dtype() != net.dtype {
             return Err(dstyle_engine::EngineError::Tensor {
                 tensor: latent.name().into(),
-                reason: "the UNet runs with f32 activations (f16 storage is not wired yet)".into(),
+                reason: format!(
+                    "the UNet's weights are {:?}, the net runs {:?} and the latent is {:?}: one dtype for all three",
+                    self.dtype(),
+                    net.dtype,
+                    latent.dtype()
+                ),
             }
             .into());
         }
@@ -199,7 +209,8 @@ impl UNet {
             }
             .into());
         };
-        let text = text.reshape(&[1, tokens, width])?;
+        // The text embedding is f32 (CLIP runs once, in f32): a constant of the run.
+        let text = net.detached(|net| net.cast(&format!("{name}.text.cast"), &text.reshape(&[1, tokens, width])?, net.dtype, 1.0))?;
         // The time embedding is a constant of the run.
         let temb_silu = net.detached(|net| -> Result<Tensor> {
             let emb = net.tensor_f32(&format!("{name}.time_proj"), &[1, c0]);
@@ -209,6 +220,7 @@ impl UNet {
                 ..TimestepEmbedding::sd15(c0)
             }
             .record(net.g, &format!("{name}.time_proj"), timestep, &emb)?;
+            let emb = net.cast(&format!("{name}.time_proj.cast"), &emb, net.dtype, 1.0)?;
             let t = net.linear(&format!("{name}.time_embedding.linear_1"), &self.time_1, &emb)?;
             let t = net.act(&format!("{name}.time_embedding.act"), Activation::Silu, &t)?;
             let t = net.linear(&format!("{name}.time_embedding.linear_2"), &self.time_2, &t)?;

@@ -30,6 +30,11 @@ pub struct VaeEncoder {
 }
 
 impl VaeEncoder {
+    /// The weights' dtype, which is the activation dtype its forward runs in.
+    pub fn dtype(&self) -> dstyle_engine::DType {
+        self.conv_in.w.dtype()
+    }
+
     /// Loads the encoder half of an `AutoencoderKL` (names from the file root).
     pub fn load(vb: &VarBuilder<'_>, config: VaeConfig) -> Result<VaeEncoder> {
         let c = &config;
@@ -70,7 +75,10 @@ impl VaeEncoder {
     /// `image: [N, 3, S, S]` in [0, 1] → `latent_dist.mean · scaling_factor`,
     /// `[N, latent_channels, S/8, S/8]` (before any clamp).
     pub fn forward(&self, net: &mut Net<'_>, name: &str, image: &Tensor) -> Result<Tensor> {
-        let x = net.affine(&format!("{name}.preprocess"), image, 2.0, -1.0)?;
+        // An f32 image into an f16 net: the precision boundary (no-op at equal dtypes;
+        // the stylisation casts before calling, carrying the loss scale).
+        let image = net.cast(&format!("{name}.cast"), image, net.dtype, 1.0)?;
+        let x = net.affine(&format!("{name}.preprocess"), &image, 2.0, -1.0)?;
         let mut x = net.conv(&format!("{name}.encoder.conv_in"), &self.conv_in, &x)?;
         for (i, (resnets, down)) in self.blocks.iter().enumerate() {
             for (j, r) in resnets.iter().enumerate() {

@@ -66,6 +66,16 @@ impl Ctx<'_> {
             _ => f32_tol,
         }
     }
+
+    /// The attention tolerance: [`Ctx::tol_for`], but 2e-5 on the coopmat tier, whose
+    /// tile products take f16-rounded Q·scale, K, V, P, dO and dS (the same bound as
+    /// tests/tests/attention.rs; a wrong term gives 1e-4 and more).
+    fn attn_tol(&self, dt: DType, f32_tol: f64, f16_tol: f64) -> f64 {
+        if self.tier == "coopmat" {
+            return 2e-5f64.max(f16_tol);
+        }
+        self.tol_for(dt, f32_tol, f16_tol)
+    }
 }
 
 /// GEMM `C = A B` (the SD1.5 attention/MLP projection shapes).
@@ -301,7 +311,7 @@ pub(super) fn attention(c: &mut Ctx) -> Result<()> {
                         }
                     }
                     let [wo, wl, wq, wk, wv] = want;
-                    let tol = c.tol_for(dt, 1e-9, 1e-5);
+                    let tol = c.attn_tol(dt, 1e-9, 1e-5);
                     c.nmse("attention.fwd", dname(dt), shape.clone(), vec![("O", o, wo), ("LSE", lse, wl)], tol, ms_f);
                     c.nmse("attention.bwd", dname(dt), shape, vec![("dQ", dq, wq), ("dK", dk, wk), ("dV", dv, wv)], tol, ms_b);
                 }
@@ -424,11 +434,11 @@ pub(super) fn attention_gga(c: &mut Ctx) -> Result<()> {
                     "f32",
                     shape.clone(),
                     vec![("O", o, wo), ("LSE", lse, wl)],
-                    c.tol_for(DType::F32, 1e-9, 0.0),
+                    c.attn_tol(DType::F32, 1e-9, 0.0),
                     ms_f,
                 );
                 let parts = vec![("dQ", dq, wq), ("dK", dk, wk), ("dV", dv, wv)];
-                c.nmse("attention_gga.bwd", "f32", shape, parts, c.tol_for(DType::F32, 1e-9, 0.0), ms_b);
+                c.nmse("attention_gga.bwd", "f32", shape, parts, c.attn_tol(DType::F32, 1e-9, 0.0), ms_b);
             }
             Err(e) => {
                 c.failed("attention_gga.fwd", "f32", shape.clone(), &e);

@@ -8,7 +8,7 @@ use crate::stylize::schedule::ViewOrder;
 pub const ALPHA_BAR_1: f64 = 0.998296;
 
 /// Everything that decides what a run computes (docs/method.md §3–§6); `run.json` stores it.
-#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct StyleConfig {
     /// Views per iteration N.
     pub views: usize,
@@ -44,10 +44,126 @@ pub struct StyleConfig {
     /// term, whose targets are constants).
     #[serde(default = "one")]
     pub style_weight: f32,
+    /// Activation precision of the VAE encoder and the UNet (docs/precision.md); the
+    /// model must be loaded with the same weight dtype ([`Precision::dtype`]). Runs
+    /// recorded before the field existed were f32.
+    #[serde(default = "precision_f32")]
+    pub precision: Precision,
 }
 
 fn one() -> f32 {
     1.0
+}
+
+fn precision_f32() -> Precision {
+    Precision::F32
+}
+
+/// Activation (and weight) precision of the VAE encoder and the UNet: f32 throughout, or
+/// f16 storage with f32 arithmetic inside every kernel (accumulations, GroupNorm and
+/// LayerNorm statistics, softmax, the loss and the gradient scatters stay f32; see
+/// docs/precision.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// f32 activations and weights.
+    F32,
+    /// f16 activations and weights.
+    F16,
+}
+
+/// A string that names no precision.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown precision '{0}': expected f32 or f16")]
+pub struct ParsePrecisionError(pub String);
+
+impl Precision {
+    /// The name `--precision` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::F16 => "f16",
+        }
+    }
+
+    /// The weight and activation dtype.
+    pub fn dtype(self) -> dstyle_engine::DType {
+        match self {
+            Precision::F32 => dstyle_engine::DType::F32,
+            Precision::F16 => dstyle_engine::DType::F16,
+        }
+    }
+
+    /// The precision of a loaded model's dtype (None for a non-float dtype).
+    pub fn of(dtype: dstyle_engine::DType) -> Option<Precision> {
+        match dtype {
+            dstyle_engine::DType::F32 => Some(Precision::F32),
+            dstyle_engine::DType::F16 => Some(Precision::F16),
+            _ => None,
+        }
+    }
+
+    /// Whether the device runs f16 activations: 16-bit storage buffers and f16 shader
+    /// arithmetic.
+    pub fn f16_supported(dev: &dstyle_engine::Device) -> bool {
+        dev.features().storage_f16 && dev.features().shader_f16
+    }
+
+    /// The default on `dev`: f16 where the device has 16-bit storage and f16 arithmetic,
+    /// except on CPU devices (lavapipe), where f16 storage only adds conversions to the
+    /// f32 arithmetic and f32 stays the default.
+    pub fn default_for(dev: &dstyle_engine::Device) -> Precision {
+        Precision::default_for_adapter(dev.info(), dev.features())
+    }
+
+    /// [`Precision::default_for`] of an adapter before it is opened (`info`).
+    pub fn default_for_adapter(info: &dstyle_engine::DeviceInfo, f: &dstyle_engine::Features) -> Precision {
+        let cpu = info.device_type == dstyle_engine::vk::PhysicalDeviceType::CPU;
+        if !cpu && f.storage_f16 && f.shader_f16 {
+            Precision::F16
+        } else {
+            Precision::F32
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Precision {
+    type Err = ParsePrecisionError;
+    fn from_str(s: &str) -> std::result::Result<Precision, ParsePrecisionError> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "f32" | "fp32" | "float32" => Ok(Precision::F32),
+            "f16" | "fp16" | "float16" | "half" => Ok(Precision::F16),
+            _ => Err(ParsePrecisionError(s.to_string())),
+        }
+    }
+}
+
+/// Checks `cfg.precision` against the device and the loaded model's weights.
+pub fn check_precision(cfg: &StyleConfig, sd: &Sd15, dev: &dstyle_engine::Device) -> Result<()> {
+    if cfg.precision == Precision::F16 && !Precision::f16_supported(dev) {
+        return Err(setting(
+            "precision",
+            format!("f16 needs 16-bit storage buffers and f16 shader arithmetic, which '{}' lacks; use f32", dev.info().name),
+        ));
+    }
+    let (unet, vae) = (sd.unet.dtype(), sd.vae.dtype());
+    if unet != vae || Precision::of(unet) != Some(cfg.precision) {
+        return Err(setting(
+            "precision",
+            format!(
+                "{} activations, but the model's weights were loaded as {unet:?} (UNet) / {vae:?} (VAE): load it with dtype {:?}",
+                cfg.precision,
+                cfg.precision.dtype()
+            ),
+        ));
+    }
+    Ok(())
 }
 
 impl StyleConfig {
@@ -70,6 +186,7 @@ impl StyleConfig {
             view_order: ViewOrder::Sequential,
             recompute_content: false,
             style_weight: 1.0,
+            precision: Precision::F32,
         }
     }
 }
@@ -121,11 +238,11 @@ impl HistoryRow {
 /// A rough upper estimate of the device memory a run needs, made before any work:
 /// weights and scene state, the content cache, and the activations the backward keeps
 /// (dominated by the VAE's full-resolution levels: measured ≈ 9 tensors of
-/// `N·C₀·S²` floats on the demo model; 12 are budgeted).
+/// `N·C₀·S²` floats on the demo model; 12 are budgeted, of 2 bytes each at f16).
 pub fn estimate_bytes(sd: &Sd15, scene: &GaussianScene, cameras: usize, cfg: &StyleConfig) -> u64 {
     let (n, s) = (cfg.views as u64, cfg.size as u64);
     let c0 = sd.vae.config.block_out_channels.first().copied().unwrap_or(128) as u64;
-    let activations = 12 * n * c0 * s * s * 4;
+    let activations = 12 * n * c0 * s * s * cfg.precision.dtype().size();
     let unet_c0 = sd.unet.config.block_out_channels.first().copied().unwrap_or(320) as u64;
     let lat = (s / 8) * (s / 8);
     // GGA adds N× keys at each level; the taps and targets per used layer.
@@ -208,14 +325,16 @@ pub fn validate(cfg: &StyleConfig, x: &Checked<'_>) -> Result<()> {
     Ok(())
 }
 
-/// Refuses a run whose [`estimate_bytes`] exceeds 90 % of the device-local heap.
+/// Refuses a run whose [`estimate_bytes`] exceeds 90 % of `heap`: the device memory available
+/// ([`dstyle_engine::Device::memory_available`]: free now with `VK_EXT_memory_budget`, else the
+/// device-local heap).
 pub fn check_memory(sd: &Sd15, scene: &GaussianScene, cameras: usize, cfg: &StyleConfig, heap: u64) -> Result<()> {
     let need = estimate_bytes(sd, scene, cameras, cfg);
     if need > heap / 10 * 9 {
         let gib = |b: u64| b as f64 / (1u64 << 30) as f64;
         return Err(SdError::Memory {
             reason: format!(
-                "this run needs about {:.1} GiB of device memory (size {}, {} views, {cameras} cameras) and the device has {:.1} GiB",
+                "this run needs about {:.1} GiB of device memory (size {}, {} views, {cameras} cameras) and the device has {:.1} GiB available",
                 gib(need),
                 cfg.size,
                 cfg.views,

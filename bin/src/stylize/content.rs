@@ -139,9 +139,14 @@ pub struct ContentSetup {
 
 /// Uploads the photos and, when the cache fits (a quarter of the device-local heap, at
 /// most 16 GiB) and is not refused, computes every camera's content targets in batches
-/// of N. `progress("content", done, total)` reports the batches. A camera that sees
+/// of N. `progress("content", done, total)` reports the batches (an error from it stops
+/// the setup there: cancellation). A camera that sees
 /// none of the scene is an error (it would optimise nothing).
-pub fn setup_content(dev: &Device, x: ContentSetupIn<'_>, progress: &mut dyn FnMut(&str, usize, usize)) -> Result<ContentSetup> {
+pub fn setup_content(
+    dev: &Device,
+    x: ContentSetupIn<'_>,
+    progress: &mut dyn FnMut(&str, usize, usize) -> Result<()>,
+) -> Result<ContentSetup> {
     let (c, s, n) = (x.cameras.len(), x.size, x.splat_cfg.slots);
     let layers = &x.style.layers;
     // Per used layer: [1, heads, tokens, head_dim] values per camera (the style's shapes).
@@ -187,7 +192,9 @@ pub fn setup_content(dev: &Device, x: ContentSetupIn<'_>, progress: &mut dyn FnM
         for (li, &l) in layers.iter().enumerate() {
             core::copy(&mut g, &format!("content.{l}.keep"), &taps[l].out.reshape(&[n, lens[li]])?, &staging[li])?;
         }
-        let exec = g.build()?;
+        let exec = g.build_with(&mut |d, n| {
+            let _ = progress(super::COMPILING, d, n);
+        })?;
         let mut done = 0;
         while done < c {
             let batch: Vec<u32> = (0..n).map(|i| (done + i).min(c - 1) as u32).collect();
@@ -221,7 +228,7 @@ pub fn setup_content(dev: &Device, x: ContentSetupIn<'_>, progress: &mut dyn FnM
                 }
             }
             done = (done + n).min(c);
-            progress("content", done, c);
+            progress("content", done, c)?;
         }
     }
     Ok(ContentSetup { mode, cache, photos, cache_bytes })

@@ -46,6 +46,11 @@ pub fn demo_configs() -> (ClipConfig, VaeConfig, UNetConfig) {
 /// The small random-weight model of the SD1.5 layout: what `run --model random`
 /// (`crate::sd::locate::RANDOM_MODEL`) selects, and `--demo` uses without weights.
 pub fn demo_model(dev: &Device, seed: u64) -> Result<Sd15> {
+    demo_model_as(dev, seed, DType::F32)
+}
+
+/// [`demo_model`] with the VAE and UNet weights in `dtype` (f16 for `--precision f16`).
+pub fn demo_model_as(dev: &Device, seed: u64, dtype: DType) -> Result<Sd15> {
     let (clip, vae, unet) = demo_configs();
-    Sd15::random(dev, DType::F32, seed, clip, vae, unet)
+    Sd15::random(dev, dtype, seed, clip, vae, unet)
 }

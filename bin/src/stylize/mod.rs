@@ -18,6 +18,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod content;
 pub mod demo;
+pub mod job;
 pub mod schedule;
 pub mod stage;
 pub mod stages;
@@ -27,7 +28,7 @@ use crate::render::camera_table_row;
 use crate::scene::{Camera, GaussianScene};
 use crate::sd::images::Rgb;
 use crate::sd::{Result, Sd15, SdError};
-pub use config::{estimate_bytes, history_columns, ContentMode, HistoryRow, StyleConfig, ALPHA_BAR_1};
+pub use config::{estimate_bytes, history_columns, ContentMode, HistoryRow, Precision, StyleConfig, ALPHA_BAR_1};
 pub use content::{content_photos, grey_sh, resize_rgb, uniform_render_size};
 use dstyle_engine::{DType, Device, EngineError, Exec, Graph, Tensor};
 use dstyle_kernels::method::gga::Correspondences;
@@ -102,17 +103,68 @@ pub struct Stylizer {
     exec: Exec,
     /// Seconds spent in the setup graphs (style, content).
     pub setup_seconds: f64,
+    /// A digest of the inputs it was built from ([`inputs_digest`]); checkpoints carry
+    /// it, and [`Stylizer::restore`] refuses a state of other inputs.
+    pub inputs_digest: u64,
 }
+
+/// A digest (FNV-1a 64) of what a stylisation reads: the scene as loaded (positions,
+/// opacities, scales, rotations, colours), the cameras (at the render size), the style
+/// image and the content photos.
+pub fn inputs_digest(inp: &StyleInputs<'_>) -> u64 {
+    let f = |v: &[f32]| bytemuck::cast_slice::<f32, u8>(v).to_vec();
+    let flat3 = |v: &[[f32; 3]]| f(&v.iter().flatten().copied().collect::<Vec<f32>>());
+    let sc = inp.scene;
+    let (rw, rh) = inp.cameras.first().map_or((0, 0), |c| (c.width, c.height));
+    let table: Vec<f32> = inp.cameras.iter().flat_map(|cam| camera_table_row(cam, rw, rh)).collect();
+    let mut parts = vec![
+        flat3(&sc.positions),
+        f(&sc.opacity),
+        flat3(&sc.scales),
+        f(&sc.rotations.iter().flatten().copied().collect::<Vec<f32>>()),
+        f(&sc.sh),
+        f(&table),
+        [inp.style.width as u64, inp.style.height as u64].iter().flat_map(|d| d.to_le_bytes()).collect(),
+        f(&inp.style.data),
+    ];
+    for p in inp.content_photos.unwrap_or(&[]) {
+        parts.push(f(&p.data));
+    }
+    let refs: Vec<&[u8]> = parts.iter().map(|p| p.as_slice()).collect();
+    crate::io::fnv1a64(&refs)
+}
+
+/// The setup stage name under which [`Stylizer::new`] reports the kernel warm-up of
+/// each graph it builds (`dstyle_engine::warmup`: on CPU drivers every new kernel is
+/// compiled at graph build), as kernels done of kernels to compile.
+pub const COMPILING: &str = "compiling kernels";
 
 impl Stylizer {
     /// Checks the inputs, uploads the scene, computes the style keys/values and the
     /// content targets, and records the iteration graph from the stages.
-    /// `progress(stage, done, total)` reports setup work.
+    /// `progress(stage, done, total)` reports setup work (stages `style`, `content` and
+    /// [`COMPILING`]).
     pub fn new(
         dev: &Device,
         inp: &StyleInputs<'_>,
         config: &StyleConfig,
         mut progress: impl FnMut(&str, usize, usize),
+    ) -> Result<Stylizer> {
+        Self::build(dev, inp, config, &mut |stage, done, total| {
+            progress(stage, done, total);
+            Ok(())
+        })
+    }
+
+    /// [`Stylizer::new`] whose `progress` may stop the setup: it is called between the
+    /// setup phases (`style`, each `content` batch, `record` before and after the
+    /// iteration graph is recorded), and an error it returns (a cancelled job returns
+    /// [`SdError::Cancelled`]) ends the setup there, freeing what was built.
+    pub fn build(
+        dev: &Device,
+        inp: &StyleInputs<'_>,
+        config: &StyleConfig,
+        progress: &mut dyn FnMut(&str, usize, usize) -> Result<()>,
     ) -> Result<Stylizer> {
         let cfg = config.clone();
         let t_setup = std::time::Instant::now();
@@ -124,7 +176,10 @@ impl Stylizer {
             probe_views: inp.probe_views,
         };
         config::validate(&cfg, &checked)?;
-        config::check_memory(sd, inp.scene, c, &cfg, dev.info().device_local_heap)?;
+        config::check_precision(&cfg, sd, dev)?;
+        // What is free now (VK_EXT_memory_budget) where the device reports it: a farm node's
+        // GPU may be shared; the model is already loaded and not part of the estimate.
+        config::check_memory(sd, inp.scene, c, &cfg, dev.memory_available())?;
         let nl = cfg.layers.len();
 
         // Scene (original colours first: content targets are renders of the original).
@@ -137,16 +192,20 @@ impl Stylizer {
         splat.cameras.upload_f32(dev, &table)?;
 
         // Setup: the text embedding and the style keys/values, once.
-        progress("style", 0, 1);
+        progress("style", 0, 1)?;
         let (cond, style) = {
             let mut g = Graph::new(dev, "setup.style");
             let cond = setup::record_cond(&mut g, sd, true)?;
             let image = setup::record_style_image(&mut g, inp.style, s)?;
             let style = setup::record_style(&mut g, StyleIn { sd, cond: &cond, image: &image, layers: &cfg.layers, keep: true })?;
-            g.build()?.run()?;
+            g.build_with(&mut |d, n| {
+                // A cancel is seen at the next phase boundary.
+                let _ = progress(COMPILING, d, n);
+            })?
+            .run()?;
             (cond, style)
         };
-        progress("style", 1, 1);
+        progress("style", 1, 1)?;
         let content = content::setup_content(
             dev,
             content::ContentSetupIn {
@@ -161,7 +220,7 @@ impl Stylizer {
                 size: s,
                 recompute: cfg.recompute_content,
             },
-            &mut progress,
+            progress,
         )?;
 
         if cfg.grey_init {
@@ -172,6 +231,7 @@ impl Stylizer {
         let state = State::new(dev, &scene, inp, &cfg)?;
 
         // The iteration graph, stage by stage.
+        progress("record", 0, 1)?;
         let optimise = inp.probe_views.is_none();
         let persistent = !optimise || inp.keep_geometry;
         let mut g = Graph::new(dev, if optimise { "iteration" } else { "probe" });
@@ -261,13 +321,19 @@ impl Stylizer {
                 },
             )?;
         }
-        let exec = g.build().map_err(|e| match e {
-            EngineError::Alloc { name, bytes, reason } => SdError::Memory {
-                reason: format!("the iteration needs more device memory than is free ({name}: {bytes} bytes, {reason})"),
-                try_instead: config::smaller(&cfg),
-            },
-            e => e.into(),
-        })?;
+        let exec = g
+            .build_with(&mut |d, n| {
+                // A cancel is seen at the next phase boundary.
+                let _ = progress(COMPILING, d, n);
+            })
+            .map_err(|e| match e {
+                EngineError::Alloc { name, bytes, reason } => SdError::Memory {
+                    reason: format!("the iteration needs more device memory than is free ({name}: {bytes} bytes, {reason})"),
+                    try_instead: config::smaller(&cfg),
+                },
+                e => e.into(),
+            })?;
+        progress("record", 1, 1)?;
         let probe = if persistent { Some(ProbeTensors { corr: rendered.corr }) } else { None };
         Ok(Stylizer {
             dev: dev.clone(),
@@ -287,6 +353,7 @@ impl Stylizer {
             cameras: c,
             exec,
             setup_seconds: t_setup.elapsed().as_secs_f64(),
+            inputs_digest: inputs_digest(inp),
         })
     }
 

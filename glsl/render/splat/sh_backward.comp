@@ -46,8 +46,10 @@ void main() {
         vec3 campos = vec3(cameras.v[cc], cameras.v[cc + 1u], cameras.v[cc + 2u]);
         sh_basis(p.degree, normalize(m - campos), basis);
     }
-    for (uint k = 0u; k < p.coeffs; ++k)
+    // Constant trip count with a guard, so basis[] is indexed by constants (see preprocess.comp).
+    for (uint k = 0u; k < 16u; ++k)
         for (uint c = 0u; c < 3u; ++c) {
+            if (k >= p.coeffs) continue;
             float v = basis[k] * g[c];
             uint j = out0 + k * 3u + c;
             d_sh.v[j] = p.accumulate != 0u ? d_sh.v[j] + v : v;

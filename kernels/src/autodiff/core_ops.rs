@@ -5,7 +5,7 @@
 use super::Net;
 use crate::core::{self, binary, copy_strided, BinaryOp, Broadcast, Strided4};
 use crate::nn::dims4;
-use dstyle_engine::{EngineError, Result, Tensor};
+use dstyle_engine::{DType, EngineError, Result, Tensor};
 
 /// Fails unless `t` is 3-D, returning its dimensions.
 fn dims3(t: &Tensor, what: &str) -> Result<[usize; 3]> {
@@ -30,6 +30,29 @@ impl Net<'_> {
         let y = self.tensor(name, x.shape());
         binary(self.g, name, BinaryOp::AddScaled, x, bias, &y, 1.0, 1.0, Some(Broadcast { len: c, div: h * w }))?;
         self.pass_through(name, &[x], &y);
+        Ok(y)
+    }
+
+    /// `y = x` in `dtype` (f32 <-> f16; the same dtype returns `x` itself, no node): the
+    /// precision boundary of an f16 network. Its rule casts the gradient back to `x`'s
+    /// dtype multiplied by `grad_scale`: the f16 path's loss scale goes on where f32
+    /// gradients enter f16 (`grad_scale = S`) and comes off where they leave it
+    /// (`1/S`), see docs/precision.md.
+    pub fn cast(&mut self, name: &str, x: &Tensor, dtype: DType, grad_scale: f32) -> Result<Tensor> {
+        if x.dtype() == dtype {
+            return Ok(x.clone());
+        }
+        let y = Tensor::transient(self.g.device(), name, x.shape(), dtype);
+        core::cast(self.g, name, x, &y, 1.0)?;
+        if self.differentiate {
+            let (x, y, nm) = (x.clone(), y.clone(), name.to_string());
+            self.tape.push(name, move |g, grads| {
+                let Some(dy) = grads.get(&y) else { return Ok(()) };
+                let dx = Tensor::transient(g.device(), &format!("{nm}.dx"), x.shape(), x.dtype());
+                core::cast(g, &format!("{nm}.backward"), &dy, &dx, grad_scale)?;
+                grads.accumulate(g, &format!("{nm}.dx.sum"), &x, dx)
+            });
+        }
         Ok(y)
     }
 

@@ -5,7 +5,7 @@ pub mod reduce;
 
 use crate::{max_binding_elems, same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
-use dstyle_engine::{groups_1d, EngineError, Graph, Result, Spec, Tensor};
+use dstyle_engine::{groups_1d, DType, EngineError, Graph, Result, Spec, Tensor};
 
 const WG: u64 = 256;
 
@@ -148,6 +148,51 @@ pub fn scale(g: &mut Graph, name: &str, a: &Tensor, out: &Tensor, alpha: f32, be
             &k,
             groups_1d((len as u64).div_ceil(WG)),
             &UnaryPush { n: len as u32, alpha, beta },
+            &[("a", bound_r(a, start, len)?), ("out_", bound_w(out, start, len)?)],
+        )?;
+    }
+    Ok(())
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct CastPush {
+    n: u32,
+    alpha: f32,
+}
+
+/// `out = alpha * a` converted between f32 and f16 storage (`glsl/core/cast.comp`; the
+/// product is formed in f32, then rounded to `out`'s type): the precision boundaries of
+/// an f16 network (renders into the VAE, taps out to the loss, gradients back). Same
+/// dtypes on both sides are a plain [`scale`]. An f32 value beyond ±65504 becomes ±inf
+/// in f16 (IEEE rounding).
+pub fn cast(g: &mut Graph, name: &str, a: &Tensor, out: &Tensor, alpha: f32) -> Result<()> {
+    same_len(a, out)?;
+    let variant = match (a.dtype(), out.dtype()) {
+        (x, y) if x == y => return scale(g, name, a, out, alpha, 0.0),
+        (DType::F32, DType::F16) => "",
+        (DType::F16, DType::F32) => "to_f32",
+        (x, y) => {
+            return Err(EngineError::Tensor {
+                tensor: out.name().into(),
+                reason: format!("cast from {x:?} ('{}') to {y:?}: only f32 <-> f16", a.name()),
+            })
+        }
+    };
+    let dev = g.device().clone();
+    // Both sides are 16-bit storage on one of them: the device must have it.
+    variant_for(&dev, if a.dtype() == DType::F16 { a } else { out })?;
+    let k = dev.kernel("core/cast", variant, &[])?;
+    let n = a.len();
+    let max = max_binding_elems(&dev, DType::F32, 2);
+    for (ci, start) in (0..n.max(1)).step_by(max).enumerate() {
+        let len = max.min(n - start.min(n));
+        let nm = if n > max { format!("{name}.{ci}") } else { name.to_string() };
+        g.dispatch(
+            &nm,
+            &k,
+            groups_1d((len as u64).div_ceil(WG)),
+            &CastPush { n: len as u32, alpha },
             &[("a", bound_r(a, start, len)?), ("out_", bound_w(out, start, len)?)],
         )?;
     }

@@ -2,7 +2,7 @@
 //! forward + backward with every output guarded and poisoned, the LSE check, finite
 //! differences of the GPU forward, and the shape-error checks of one op.
 #![allow(dead_code)]
-use dstyle_engine::{DType, Graph, Tensor};
+use dstyle_engine::{DType, Graph, KernelTier, Tensor};
 use dstyle_kernels::nn::attention::{Attention, AttentionGrads, AttentionIo, Keys};
 use dstyle_tests::{device, input, Guarded, Rng};
 
@@ -69,7 +69,13 @@ pub struct GpuOut {
 /// Forward and backward in one graph; every output is guarded and poisoned (dK and dV
 /// too: an op that accumulates must zero them itself).
 pub fn run_gpu(a: &Attention, dtype: DType, x: &HostIo<'_>, name: &str) -> GpuOut {
+    run_gpu_in(a, dtype, x, name, None)
+}
+
+/// [`run_gpu`] in an explicit kernel tier (`None`: the device's).
+pub fn run_gpu_in(a: &Attention, dtype: DType, x: &HostIo<'_>, name: &str, tier: Option<KernelTier>) -> GpuOut {
     let dev = device();
+    let tier = tier.unwrap_or_else(|| dev.kernel_tier());
     let kt = KeyTensors::upload(a, x.keys, name);
     let keys = kt.keys();
     let (qs, ks) = (a.qshape(), a.kshape(&keys));
@@ -85,9 +91,9 @@ pub fn run_gpu(a: &Attention, dtype: DType, x: &HostIo<'_>, name: &str) -> GpuOu
     let dv = Guarded::new(&format!("{name}.dv"), &ks, dtype);
     let mut g = Graph::new(dev, name);
     let io = AttentionIo { q: &q, k: &k, v: &v, keys, o: &o.t, lse: &lse.t };
-    a.forward(&mut g, &format!("{name}.fwd"), &io).unwrap();
+    a.forward_tier(&mut g, &format!("{name}.fwd"), &io, tier).unwrap();
     let grads = AttentionGrads { dout: &dout, delta: &delta.t, dq: &dq.t, dk: &dk.t, dv: &dv.t };
-    a.backward(&mut g, &format!("{name}.bwd"), &io, grads).unwrap();
+    a.backward_tier(&mut g, &format!("{name}.bwd"), &io, grads, tier).unwrap();
     g.build().unwrap().run().unwrap();
     delta.check_guards();
     GpuOut { o: o.get(), lse: lse.get(), dq: dq.get(), dk: dk.get(), dv: dv.get() }
@@ -95,11 +101,26 @@ pub fn run_gpu(a: &Attention, dtype: DType, x: &HostIo<'_>, name: &str) -> GpuOu
 
 /// LSE within 1e-4 relative; a fully masked row (−∞ wanted) must be exactly −∞.
 pub fn check_lse(case: &str, got: &[f32], want: &[f64]) {
+    check_lse_tol(case, got, want, 1e-4)
+}
+
+/// The LSE tolerance of a tier (relative): 1e-4, 1e-3 for coopmat.
+pub fn lse_tol(tier: KernelTier) -> f64 {
+    if tier == KernelTier::Coopmat {
+        1e-3
+    } else {
+        1e-4
+    }
+}
+
+/// LSE within `rel` relative (the coopmat tier's logits come from f16-rounded operands:
+/// 1e-3); a fully masked row must be exactly −∞.
+pub fn check_lse_tol(case: &str, got: &[f32], want: &[f64], rel: f64) {
     for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
         if w == f64::NEG_INFINITY {
             assert_eq!(g, f32::NEG_INFINITY, "{case}: lse[{i}] of a fully masked row");
         } else {
-            assert!((g as f64 - w).abs() <= 1e-4 * w.abs().max(1.0), "{case}: lse[{i}] = {g}, want {w}");
+            assert!((g as f64 - w).abs() <= rel * w.abs().max(1.0), "{case}: lse[{i}] = {g}, want {w}");
         }
     }
 }
@@ -110,8 +131,16 @@ pub fn check_lse(case: &str, got: &[f32], want: &[f64]) {
 /// under the 2e-3 + 1% tolerance, while a wrong factor such as a missing 1/√d, a wrong
 /// bilinear weight or a missing scatter is off by tens of percent.
 pub fn check_gpu_finite_differences(a: &Attention, x: &HostIo<'_>, name: &str) {
+    check_gpu_finite_differences_in(a, x, name, None)
+}
+
+/// [`check_gpu_finite_differences`] in an explicit kernel tier (`None`: the device's). For
+/// f32 tiers only: the coopmat tier rounds its operands to f16, noise that differences
+/// at h = 1e-2 amplify past the tolerance (its backward is checked against the reference).
+pub fn check_gpu_finite_differences_in(a: &Attention, x: &HostIo<'_>, name: &str, tier: Option<KernelTier>) {
     let dev = device();
-    let grads = run_gpu(a, DType::F32, x, &format!("{name}.grads"));
+    let tier = tier.unwrap_or_else(|| dev.kernel_tier());
+    let grads = run_gpu_in(a, DType::F32, x, &format!("{name}.grads"), Some(tier));
     let kt = KeyTensors::upload(a, x.keys, name);
     let keys = kt.keys();
     let (qs, ks) = (a.qshape(), a.kshape(&keys));
@@ -121,7 +150,7 @@ pub fn check_gpu_finite_differences(a: &Attention, x: &HostIo<'_>, name: &str) {
     let o = Guarded::new(&format!("{name}.o"), &qs, DType::F32);
     let lse = Guarded::new(&format!("{name}.lse"), &a.row_shape(), DType::F32);
     let mut g = Graph::new(dev, name);
-    a.forward(&mut g, &format!("{name}.fwd"), &AttentionIo { q: &q, k: &k, v: &v, keys, o: &o.t, lse: &lse.t }).unwrap();
+    a.forward_tier(&mut g, &format!("{name}.fwd"), &AttentionIo { q: &q, k: &k, v: &v, keys, o: &o.t, lse: &lse.t }, tier).unwrap();
     let exec = g.build().unwrap();
     let inputs = [(&q, x.q), (&k, x.k), (&v, x.v)];
     let loss = |ti: usize, e: usize, delta: f32| -> f64 {

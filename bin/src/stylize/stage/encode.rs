@@ -2,13 +2,14 @@
 //! [0, 1] and resize them to S × S, VAE encode, clamp the latent to ±4, optionally add
 //! the t = 1 noise, and run the UNet (with geometry-guided self-attention when given),
 //! keeping every self-attention tap.
-use super::{Cond, Tapes};
+use super::{loss_scale, taps_f32, Cond, Tapes};
 use crate::sd::unet::{Guidance, Tap};
 use crate::sd::{Result, Sd15};
 use crate::stylize::config::ALPHA_BAR_1;
 use crate::stylize::stages;
 use dstyle_engine::{DType, Tensor};
 use dstyle_kernels::autodiff::Net;
+use dstyle_kernels::core;
 use dstyle_kernels::method::style::noise;
 
 /// The noise of `add_noise`: √ᾱ₁ z + √(1−ᾱ₁) ε with ε drawn per iteration.
@@ -45,9 +46,9 @@ pub struct EncodeIn<'a> {
 pub struct Encoded {
     /// What the VAE encoded: `[N, 3, S, S]` in [0, 1] (the guard's input).
     pub image: Tensor,
-    /// The clamped latent, before noise.
+    /// The clamped latent, before noise (in the model's dtype).
     pub latent: Tensor,
-    /// Every self-attention tap of the UNet.
+    /// Every self-attention tap of the UNet, `q` and `out` in f32 ([`taps_f32`]).
     pub taps: Vec<Tap>,
 }
 
@@ -61,10 +62,15 @@ pub fn record_encode(g: &mut dstyle_engine::Graph, tapes: &mut Tapes, x: EncodeI
     } else {
         x.image.clone()
     };
+    // f16 activations from here to the taps (the model's dtype); the casts at both ends
+    // carry the loss scale.
+    let dtype = x.sd.dtype();
+    let scale = loss_scale(dtype, image.shape()[0], x.size);
     let (latent, z) = {
         let mut g = g.staged(stages::VAE);
-        let mut net = Net { g: &mut g, tape: &mut tapes.vae, dtype: DType::F32, differentiate: true };
-        let z = x.sd.vae.forward(&mut net, "vae", &image)?;
+        let mut net = Net { g: &mut g, tape: &mut tapes.vae, dtype, differentiate: true };
+        let image_act = net.cast("vae.cast", &image, dtype, 1.0 / scale)?;
+        let z = x.sd.vae.forward(&mut net, "vae", &image_act)?;
         let latent = net.clamp("latent.clamp", &z, -4.0, 4.0)?;
         let z = match x.noise {
             Some(nz) => {
@@ -72,6 +78,15 @@ pub fn record_encode(g: &mut dstyle_engine::Graph, tapes: &mut Tapes, x: EncodeI
                 let sigma = (1.0 - ALPHA_BAR_1).sqrt() as f32;
                 let eps = net.tensor_f32("latent.noise", latent.shape());
                 noise(net.g, "latent.noise", nz.step, &eps, nz.seed, sigma)?;
+                // ε is a constant: a cast without a rule.
+                let eps = match dtype {
+                    DType::F32 => eps,
+                    _ => {
+                        let e = net.tensor("latent.noise.cast", latent.shape());
+                        core::cast(net.g, "latent.noise.cast", &eps, &e, 1.0)?;
+                        e
+                    }
+                };
                 let zs = net.affine("latent.scale", &latent, a, 0.0)?;
                 net.add("latent.add_noise", &zs, &eps)?
             }
@@ -80,7 +95,8 @@ pub fn record_encode(g: &mut dstyle_engine::Graph, tapes: &mut Tapes, x: EncodeI
         (latent, z)
     };
     let mut g = g.staged(stages::UNET);
-    let mut net = Net { g: &mut g, tape: &mut tapes.unet, dtype: DType::F32, differentiate: true };
+    let mut net = Net { g: &mut g, tape: &mut tapes.unet, dtype, differentiate: true };
     let taps = x.sd.unet.forward_guided(&mut net, "unet", &z, &x.cond.timestep, &x.cond.text, x.guidance)?;
+    let taps = taps_f32(&mut net, taps, scale)?;
     Ok(Encoded { image, latent, taps })
 }

@@ -71,23 +71,31 @@ pub fn record_style(g: &mut Graph, x: StyleIn<'_>) -> Result<StyleKv> {
     let mut g = g.staged(stages::STYLE);
     let mut tape = Tape::new();
     let taps = {
-        let mut net = Net { g: &mut g, tape: &mut tape, dtype: DType::F32, differentiate: false };
+        let mut net = Net { g: &mut g, tape: &mut tape, dtype: x.sd.dtype(), differentiate: false };
         let z = x.sd.vae.forward(&mut net, "style.vae", x.image)?;
         x.sd.unet.forward(&mut net, "style.unet", &z, &x.cond.timestep, &x.cond.text)?
     };
+    // The used layers' keys and values in f32 (the style targets' attention is f32): a
+    // copy when kept, a cast from an f16 net's activations.
+    let mut f32_of = |what: &str, l: usize, t: &Tensor| -> Result<Tensor> {
+        let nm = format!("style.{l}.{what}");
+        match (x.keep, t.dtype()) {
+            (false, DType::F32) => Ok(t.clone()),
+            (keep, dt) => {
+                let out =
+                    if keep { Tensor::new(&dev, &nm, t.shape(), DType::F32)? } else { Tensor::transient(&dev, &nm, t.shape(), DType::F32) };
+                match dt {
+                    DType::F32 => core::copy(&mut g, &format!("{nm}.keep"), t, &out)?,
+                    _ => core::cast(&mut g, &format!("{nm}.keep"), t, &out, 1.0)?,
+                }
+                Ok(out)
+            }
+        }
+    };
     let mut out = StyleKv { layers: x.layers.to_vec(), k: vec![], v: vec![] };
     for &l in x.layers {
-        let (k, v) = if x.keep {
-            let k = Tensor::new(&dev, &format!("style.{l}.k"), taps[l].k.shape(), DType::F32)?;
-            let v = Tensor::new(&dev, &format!("style.{l}.v"), taps[l].v.shape(), DType::F32)?;
-            core::copy(&mut g, &format!("style.{l}.k.keep"), &taps[l].k, &k)?;
-            core::copy(&mut g, &format!("style.{l}.v.keep"), &taps[l].v, &v)?;
-            (k, v)
-        } else {
-            (taps[l].k.clone(), taps[l].v.clone())
-        };
-        out.k.push(k);
-        out.v.push(v);
+        out.k.push(f32_of("k", l, &taps[l].k)?);
+        out.v.push(f32_of("v", l, &taps[l].v)?);
     }
     Ok(out)
 }

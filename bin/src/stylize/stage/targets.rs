@@ -2,7 +2,7 @@
 //! plain self-attention outputs, no gradient), the style targets A^s = softmax(Q K_sᵀ/√d)
 //! V_s of the rendered queries on the style's keys, and the loss mask of each layer.
 use super::setup::StyleKv;
-use super::Cond;
+use super::{taps_f32, Cond};
 use crate::sd::unet::Tap;
 use crate::sd::{Result, Sd15};
 use crate::stylize::stages;
@@ -76,13 +76,14 @@ pub fn record_content_images(g: &mut Graph, src: &ContentSource, views: &Tensor,
 }
 
 /// Records the content branch on `image` `[N, 3, S, S]` (VAE + UNet, no gradient) and
-/// returns every tap; a layer's content target is its tap's `out`.
+/// returns every tap (`q`, `out` in f32); a layer's content target is its tap's `out`.
 pub fn record_content_taps(g: &mut Graph, sd: &Sd15, cond: &Cond, image: &Tensor) -> Result<Vec<Tap>> {
     let mut g = g.staged(stages::CONTENT);
     let mut tape = Tape::new();
-    let mut net = Net { g: &mut g, tape: &mut tape, dtype: DType::F32, differentiate: false };
+    let mut net = Net { g: &mut g, tape: &mut tape, dtype: sd.dtype(), differentiate: false };
     let z = sd.vae.forward(&mut net, "content.vae", image)?;
-    sd.unet.forward(&mut net, "content.unet", &z, &cond.timestep, &cond.text)
+    let taps = sd.unet.forward(&mut net, "content.unet", &z, &cond.timestep, &cond.text)?;
+    taps_f32(&mut net, taps, 1.0)
 }
 
 /// Where the content targets of the views come from.

@@ -56,6 +56,16 @@
 //! bias, causal and geometry sizes are push constants, so one pipeline serves every mask
 //! and view count of a head_dim and dtype.
 //!
+//! ## Kernel tiers
+//! The above is the `portable` tier. [`Attention::forward`] / [`Attention::backward`] run
+//! the device's tier ([`Device::kernel_tier`]; `forward_tier` / `backward_tier` take one
+//! explicitly): `tiled` and `coopmat` run `glsl/nn/attention_tile_{fwd,dq,dkdv}.comp`,
+//! every product a 32×32 workgroup tile multiply of `glsl/include/tile_mma.glsl` (SIMT
+//! FMAs, or f16 × f16 + f32 cooperative matrices, emulated where the device has none),
+//! scores and accumulators in shared memory, head dims split into chunks that fit it
+//! (`tiles.rs`). Same layouts, masks, lse and guided sampling/scatter; the coopmat tier
+//! rounds its operands (Q·scale, K', V', P, dO, dS) to f16.
+//!
 //! ## Limits
 //! Each tensor is bound whole, so it must fit one binding (`maxStorageBufferRange`,
 //! 128 MiB on lavapipe: e.g. 4 views × 8 heads × 16,384 tokens × 40 × f32 = 84 MiB);
@@ -65,10 +75,11 @@
 //! `shaderInt64` ([`EngineError::MissingFeature`] otherwise).
 mod guided;
 mod rules;
+mod tiles;
 
 use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
-use dstyle_engine::{groups_1d, Bound, DType, Device, EngineError, Graph, Kernel, Result, Spec, Tensor};
+use dstyle_engine::{groups_1d, Bound, DType, Device, EngineError, Graph, Kernel, KernelTier, Result, Spec, Tensor};
 use std::sync::Arc;
 
 /// Largest head dimension of the portable path: every lane keeps four head_dim-long
@@ -201,6 +212,31 @@ struct PlainPush {
     header: AttnPushHeader,
     bias_batch_stride: u32,
     has_bias: u32,
+}
+
+/// The tail the tile kernels append to either key side's push block (`ATTN_PUSH_TAIL` in
+/// `glsl/include/attention_tile.glsl`): head dim and accumulator columns per workgroup.
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct TileTail {
+    head_dim: u32,
+    dch: u32,
+}
+
+/// Plain keys' push block followed by the tile tail.
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct PlainTilePush {
+    base: PlainPush,
+    tail: TileTail,
+}
+
+/// Guided keys' push block followed by the tile tail.
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct GuidedTilePush {
+    base: guided::GuidedPush,
+    tail: TileTail,
 }
 
 #[repr(C)]
@@ -358,6 +394,7 @@ impl Attention {
         io: &AttentionIo<'_>,
         side: &Side<'_>,
         mut bindings: Vec<(&'static str, Bound)>,
+        tail: Option<TileTail>,
     ) -> Result<()> {
         bindings.push(("k", io.k.read()));
         bindings.push(("v", io.v.read()));
@@ -366,19 +403,60 @@ impl Attention {
                 // Without a bias tensor the binding is never read; K stands in for it.
                 bindings.push(("bias", bias.unwrap_or(io.k).read()));
                 let push = PlainPush { header: self.header(), bias_batch_stride: *stride, has_bias: u32::from(bias.is_some()) };
-                g.dispatch(node, kernel, groups, &push, &bindings)
+                match tail {
+                    None => g.dispatch(node, kernel, groups, &push, &bindings),
+                    Some(tail) => g.dispatch(node, kernel, groups, &PlainTilePush { base: push, tail }, &bindings),
+                }
             }
             Side::Guided(geo) => {
                 bindings.extend(geo.bindings());
-                g.dispatch(node, kernel, groups, &geo.push(self.header()), &bindings)
+                let push = geo.push(self.header());
+                match tail {
+                    None => g.dispatch(node, kernel, groups, &push, &bindings),
+                    Some(tail) => g.dispatch(node, kernel, groups, &GuidedTilePush { base: push, tail }, &bindings),
+                }
             }
         }
     }
 
-    /// Adds the forward: `o = softmax(scale·q k'ᵀ + bias) v'` and the row logsumexp `lse`.
+    /// Adds the forward: `o = softmax(scale·q k'ᵀ + bias) v'` and the row logsumexp `lse`,
+    /// in the device's kernel tier ([`Device::kernel_tier`]).
     pub fn forward(&self, g: &mut Graph, name: &str, io: &AttentionIo<'_>) -> Result<()> {
-        let path = AttentionPath::for_device(g.device());
-        self.forward_with(g, name, io, path)
+        let tier = g.device().kernel_tier();
+        self.forward_tier(g, name, io, tier)
+    }
+
+    /// [`Attention::forward`] in an explicit kernel tier (tests, benchmarks, selfcheck).
+    pub fn forward_tier(&self, g: &mut Graph, name: &str, io: &AttentionIo<'_>, tier: KernelTier) -> Result<()> {
+        if tier == KernelTier::Portable {
+            let path = AttentionPath::for_device(g.device());
+            return self.forward_with(g, name, io, path);
+        }
+        let dev = g.device().clone();
+        let side = self.check(&dev, io)?;
+        if self.batch * self.heads * self.nq == 0 {
+            return Ok(());
+        }
+        let (kern, chunks, tail) = self.tile_kernel(&dev, io, &side, tier, tiles::Pass::Forward)?;
+        let groups = [self.nq.div_ceil(tiles::AT as usize) as u32, (self.batch * self.heads) as u32, chunks];
+        self.dispatch(g, name, &kern, groups, io, &side, vec![("q", io.q.read()), ("o", io.o.write()), ("lse", io.lse.write())], Some(tail))
+    }
+
+    /// A tile kernel of `pass` for this call in `tier`, its workgroups along z and its push
+    /// tail.
+    fn tile_kernel(
+        &self,
+        dev: &Device,
+        io: &AttentionIo<'_>,
+        side: &Side<'_>,
+        tier: KernelTier,
+        pass: tiles::Pass,
+    ) -> Result<(Arc<Kernel>, u32, TileTail)> {
+        let guided = matches!(side, Side::Guided(_));
+        let f16 = variant_for(dev, io.q)? == "f16";
+        let plan = tiles::plan(dev, self, guided, f16, tier, pass)?;
+        let kernel = dev.kernel_with(pass.shader(), plan.variant, &plan.spec, plan.subgroup)?;
+        Ok((kernel, plan.chunks, TileTail { head_dim: self.head_dim as u32, dch: plan.dch }))
     }
 
     /// [`Attention::forward`] with an explicit path (benchmarks and variant tests).
@@ -391,7 +469,7 @@ impl Attention {
         let tq = path.tq_for(self.head_dim);
         let kern = self.kernel(&dev, "nn/attention_fwd", &side, path, Some(tq))?;
         let groups = [self.nq.div_ceil((path.sg * path.nsub * tq) as usize) as u32, (self.batch * self.heads) as u32, 1];
-        self.dispatch(g, name, &kern, groups, io, &side, vec![("q", io.q.read()), ("o", io.o.write()), ("lse", io.lse.write())])
+        self.dispatch(g, name, &kern, groups, io, &side, vec![("q", io.q.read()), ("o", io.o.write()), ("lse", io.lse.write())], None)
     }
 
     /// Adds the backward: given the forward's `o`, `lse` and `grads.dout`, writes dQ, dK and
@@ -399,8 +477,21 @@ impl Attention {
     /// `{name}.dk.zero`, `{name}.dv.zero` (accumulators) and `{name}.dk.convert`,
     /// `{name}.dv.convert`.
     pub fn backward(&self, g: &mut Graph, name: &str, io: &AttentionIo<'_>, grads: AttentionGrads<'_>) -> Result<()> {
+        let tier = g.device().kernel_tier();
+        self.backward_tier(g, name, io, grads, tier)
+    }
+
+    /// [`Attention::backward`] in an explicit kernel tier.
+    pub fn backward_tier(
+        &self,
+        g: &mut Graph,
+        name: &str,
+        io: &AttentionIo<'_>,
+        grads: AttentionGrads<'_>,
+        tier: KernelTier,
+    ) -> Result<()> {
         let path = AttentionPath::for_device(g.device());
-        self.backward_with(g, name, io, grads, path)
+        self.backward_exec(g, name, io, grads, path, tier)
     }
 
     /// [`Attention::backward`] with an explicit path.
@@ -411,6 +502,19 @@ impl Attention {
         io: &AttentionIo<'_>,
         grads: AttentionGrads<'_>,
         path: AttentionPath,
+    ) -> Result<()> {
+        self.backward_exec(g, name, io, grads, path, KernelTier::Portable)
+    }
+
+    /// The backward in `tier` (the portable one with `path`).
+    fn backward_exec(
+        &self,
+        g: &mut Graph,
+        name: &str,
+        io: &AttentionIo<'_>,
+        grads: AttentionGrads<'_>,
+        path: AttentionPath,
+        tier: KernelTier,
     ) -> Result<()> {
         let dev = g.device().clone();
         let side = self.check(&dev, io)?;
@@ -444,7 +548,13 @@ impl Attention {
                 Side::Plain { .. } => 1,
                 Side::Guided(_) => path.tq_for(self.head_dim),
             };
-            let kq = self.kernel(&dev, "nn/attention_bwd_dq", &side, path, Some(tq))?;
+            let (kq, groups, tail) = if tier == KernelTier::Portable {
+                let kq = self.kernel(&dev, "nn/attention_bwd_dq", &side, path, Some(tq))?;
+                (kq, [self.nq.div_ceil(lanes * tq as usize) as u32, bh, 1], None)
+            } else {
+                let (kq, chunks, tail) = self.tile_kernel(&dev, io, &side, tier, tiles::Pass::Dq)?;
+                (kq, [self.nq.div_ceil(tiles::AT as usize) as u32, bh, chunks], Some(tail))
+            };
             let own = vec![
                 ("q", io.q.read()),
                 ("dout", grads.dout.read()),
@@ -452,7 +562,7 @@ impl Attention {
                 ("delta", grads.delta.read()),
                 ("dq", grads.dq.write()),
             ];
-            self.dispatch(g, &format!("{name}.dq"), &kq, [self.nq.div_ceil(lanes * tq as usize) as u32, bh, 1], io, &side, own)?;
+            self.dispatch(g, &format!("{name}.dq"), &kq, groups, io, &side, own, tail)?;
         }
         if self.nq == 0 || self.nk == 0 {
             // No query sees any key: the key gradients are zero.
@@ -465,22 +575,26 @@ impl Attention {
         if bh == 0 {
             return Ok(());
         }
-        let kk = self.kernel(&dev, "nn/attention_bwd_dkdv", &side, path, None)?;
+        let (kk, groups, tail) = if tier == KernelTier::Portable {
+            (self.kernel(&dev, "nn/attention_bwd_dkdv", &side, path, None)?, [self.nk.div_ceil(lanes) as u32, bh, 1], None)
+        } else {
+            let (kk, chunks, tail) = self.tile_kernel(&dev, io, &side, tier, tiles::Pass::Dkdv)?;
+            (kk, [self.nk.div_ceil(tiles::AT as usize) as u32, bh, chunks], Some(tail))
+        };
         let own = vec![("q", io.q.read()), ("dout", grads.dout.read()), ("lse", io.lse.read()), ("delta", grads.delta.read())];
-        let groups = [self.nk.div_ceil(lanes) as u32, bh, 1];
         match &side {
             Side::Plain { .. } => {
                 let mut own = own;
                 own.push(("dk", grads.dk.write()));
                 own.push(("dv", grads.dv.write()));
-                self.dispatch(g, &format!("{name}.dkdv"), &kk, groups, io, &side, own)
+                self.dispatch(g, &format!("{name}.dkdv"), &kk, groups, io, &side, own, tail)
             }
             Side::Guided(geo) => {
                 let acc = geo.accumulators(g, &dev, name, grads.dk)?;
                 let mut own = own;
                 own.push(("dk_fixed", acc[0].write()));
                 own.push(("dv_fixed", acc[1].write()));
-                self.dispatch(g, &format!("{name}.dkdv"), &kk, groups, io, &side, own)?;
+                self.dispatch(g, &format!("{name}.dkdv"), &kk, groups, io, &side, own, tail)?;
                 guided::convert(g, &dev, name, &acc, grads.dk, grads.dv)
             }
         }
