@@ -13,7 +13,7 @@ use gpu_allocator::vulkan::{Allocator, AllocatorCreateDesc};
 use std::ffi::{c_void, CStr, CString};
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 const VALIDATION_LAYER: &CStr = c"VK_LAYER_KHRONOS_validation";
 
@@ -312,6 +312,10 @@ pub struct DeviceInner {
     pub(crate) recorded_command_buffers: AtomicU64,
     pub(crate) next_id: AtomicU64,
     pub(crate) default_timeout: Duration,
+    /// The highest timeline value of a submitted graph replay that may JIT-compile kernels
+    /// at their first dispatch (a CPU driver, no warm-up): until the timeline passes it,
+    /// plain host waits do not count time spent behind it ([`Device::wait_value_patient`]).
+    pub(crate) cold_until: AtomicU64,
     tier: KernelTier,
     /// Set when a wait timed out or the device was lost: what is in flight may never
     /// finish, so nothing that it may use is destroyed any more (see [`Device::faulted`]).
@@ -895,6 +899,7 @@ impl Device {
             queue_lock: queue_lock.unwrap_or_else(|| Arc::new(MutexQueueLock::default())),
             timeline: Mutex::new(Timeline { semaphore: timeline_sem, last: 0 }),
             timeline_sem,
+            cold_until: AtomicU64::new(0),
             timeline_exportable,
             pending_waits: Mutex::new(Vec::new()),
             allocator: Mutex::new(Some(allocator)),
@@ -971,6 +976,52 @@ impl Device {
     /// The default host-wait timeout (`DSTYLE_TIMEOUT_S`, 600 s unless set).
     pub fn default_timeout(&self) -> Duration {
         self.0.default_timeout
+    }
+
+    /// Waits until the timeline reaches `value`, allowing `timeout` of waiting **behind
+    /// no compile**: while a graph replay submitted before `value` may still be
+    /// JIT-compiling kernels at their first dispatch ([`Device::note_cold_submission`]),
+    /// the clock does not run (up to the compile bound, [`crate::warmup::compile_timeout`]).
+    /// Work that makes no progress marks of its own (uploads, downloads, all submitted work)
+    /// waits with this: on lavapipe a download issued by one thread while another thread's
+    /// first replay compiles queues behind that compile, which can outlast the default
+    /// timeout without anything being hung.
+    pub fn wait_value_patient(&self, value: u64, timeout: Duration, what: &str) -> Result<()> {
+        let start = Instant::now();
+        let slice = timeout.clamp(Duration::from_millis(1), Duration::from_millis(250));
+        let mut idle_since = Instant::now();
+        loop {
+            match self.wait_value(value, slice, what) {
+                Err(EngineError::Timeout { .. }) => {
+                    if self.patient_for(value, start) {
+                        idle_since = Instant::now();
+                    } else if idle_since.elapsed() >= timeout {
+                        return Err(EngineError::Timeout { what: what.to_string(), waited_ms: timeout.as_millis() as u64 });
+                    }
+                }
+                other => return other,
+            }
+        }
+    }
+
+    /// Whether a wait for `value` that began at `start` should not count the time now:
+    /// a replay before it may be compiling, the device has not faulted, and the compile
+    /// bound has not passed.
+    pub(crate) fn patient_for(&self, value: u64, start: Instant) -> bool {
+        !self.faulted() && self.cold_in_flight(value) && start.elapsed() < crate::warmup::compile_timeout(self)
+    }
+
+    /// Whether a replay submitted before timeline value `before` may still be compiling
+    /// kernels at their first dispatch ([`Device::note_cold_submission`]).
+    pub(crate) fn cold_in_flight(&self, before: u64) -> bool {
+        let cold = self.0.cold_until.load(Ordering::SeqCst);
+        cold > 0 && cold < before && self.completed_value().map_or(true, |done| done < cold)
+    }
+
+    /// Records that the submission with timeline value `value` may JIT-compile kernels
+    /// at their first dispatch (see [`Device::wait_value_patient`]).
+    pub(crate) fn note_cold_submission(&self, value: u64) {
+        self.0.cold_until.fetch_max(value, Ordering::SeqCst);
     }
 
     /// Whether the device has faulted: a host wait timed out or the device was lost.
@@ -1121,7 +1172,7 @@ impl Device {
     /// Waits for all submitted work.
     pub fn wait_idle(&self) -> Result<()> {
         let v = self.last_submitted();
-        self.wait_value(v, self.default_timeout(), "all submitted work")
+        self.wait_value_patient(v, self.default_timeout(), "all submitted work")
     }
 }
 

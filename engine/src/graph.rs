@@ -803,6 +803,9 @@ impl Exec {
         self.reset_progress_mark();
         let v = self.device.submit_sync(&[self.cb], &waits, signals, &format!("graph '{}'", self.name)).map_err(|e| self.map_lost(e))?;
         self.last_submit.store(v, Ordering::SeqCst);
+        if self.cold_kernels.iter().any(|k| !k.warmed.load(Ordering::SeqCst)) {
+            self.device.note_cold_submission(v);
+        }
         Ok(v)
     }
 
@@ -835,6 +838,8 @@ impl Exec {
         let what = format!("graph '{}' (timeline value {value})", self.name);
         let cold = self.cold_kernels.iter().any(|k| !k.warmed.load(Ordering::SeqCst));
         let timeout = if cold { timeout.max(crate::warmup::compile_timeout(&self.device)) } else { timeout };
+        let start = Instant::now();
+        let mut behind_cold = false;
         // Poll in slices so progress can be observed between them.
         let slice = timeout.clamp(Duration::from_millis(1), Duration::from_millis(250));
         let mut mark = self.progress_mark();
@@ -855,6 +860,11 @@ impl Exec {
                     if now != mark {
                         mark = now;
                         idle_since = Instant::now();
+                    } else if self.device.patient_for(value, start) {
+                        // Queued behind another graph's first replay (another thread's),
+                        // this one cannot start before that replay's compiles end.
+                        behind_cold = true;
+                        idle_since = Instant::now();
                     } else if idle_since.elapsed() >= timeout {
                         // The device is hung (or far slower than the watchdog allows): what
                         // is queued may never finish, so nothing it uses may be destroyed.
@@ -871,7 +881,13 @@ impl Exec {
                         return Err(EngineError::Timeout {
                             what: format!(
                                 "{what}: no progress; last node that completed: {last}{stuck}{}",
-                                if cold { " (its next node's kernel may have been compiling: a first run on a CPU driver)" } else { "" }
+                                if cold {
+                                    " (its next node's kernel may have been compiling: a first run on a CPU driver)"
+                                } else if behind_cold {
+                                    " (queued behind another graph's first run, which may have been compiling kernels on a CPU driver)"
+                                } else {
+                                    ""
+                                }
                             ),
                             waited_ms: timeout.as_millis() as u64,
                         });
@@ -991,7 +1007,7 @@ impl Drop for Exec {
         }
         let v = self.last_submit.load(Ordering::SeqCst);
         if v > 0 {
-            if let Err(e) = self.device.wait_value(v, self.device.default_timeout(), "a graph being dropped") {
+            if let Err(e) = self.device.wait_value_patient(v, self.device.default_timeout(), "a graph being dropped") {
                 // Still running (or the device is lost): destroying its command buffer,
                 // descriptors or memory now would be undefined behaviour. Leak them.
                 log::error!("graph '{}' dropped while its replay may still run ({e}); leaking its Vulkan objects", self.name);

@@ -422,7 +422,7 @@ pub(crate) fn one_shot(device: &Device, what: &str, record: impl FnOnce(vk::Comm
     let (pool, cb) = record_one_shot(device, what, record)?;
     let res = (|| {
         let v = device.submit(&[cb], what)?;
-        device.wait_value(v, device.default_timeout().max(Duration::from_secs(1)), what)
+        device.wait_value_patient(v, device.default_timeout().max(Duration::from_secs(1)), what)
     })();
     if matches!(res, Err(EngineError::Timeout { .. })) {
         device.mark_faulted();
@@ -456,13 +456,13 @@ impl PendingCopy {
     }
     /// Waits for the copy (with the device's default timeout).
     pub fn wait(self) -> Result<()> {
-        self.device.wait_value(self.value, self.device.default_timeout(), "a copy to a host buffer")
+        self.device.wait_value_patient(self.value, self.device.default_timeout(), "a copy to a host buffer")
     }
 }
 
 impl Drop for PendingCopy {
     fn drop(&mut self) {
-        if let Err(e) = self.device.wait_value(self.value, self.device.default_timeout(), "a copy to a host buffer") {
+        if let Err(e) = self.device.wait_value_patient(self.value, self.device.default_timeout(), "a copy to a host buffer") {
             log::error!("copy to a host buffer still pending at drop ({e}); leaking its command pool");
             return;
         }

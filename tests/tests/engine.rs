@@ -369,30 +369,87 @@ fn graph_build_warms_new_kernels_once_reporting_progress() {
     assert_no_validation_errors();
 }
 
+/// A device of its own (validation on): its kernels have never run on it, whatever the
+/// other tests of this binary ran on the shared one (they run in parallel, in any order).
+fn fresh_device() -> Device {
+    Device::new(&DeviceOptions { validation: Some(true), ..Default::default() }).expect("a second device")
+}
+
+/// A graph of `reduce_all` on 4096 × 0.25, not warmed at build: its first replay compiles
+/// at first dispatch on a CPU driver.
+fn cold_sum(d: &Device, name: &str) -> (dstyle_engine::Exec, Tensor, usize) {
+    use dstyle_kernels::core::reduce::{reduce_all, ReduceOp};
+    let n = 4096;
+    let x = Tensor::new(d, &format!("{name}.x"), &[n], DType::F32).unwrap();
+    x.upload_f32(d, &vec![0.25; n]).unwrap();
+    let out = Tensor::new(d, &format!("{name}.sum"), &[1], DType::F32).unwrap();
+    let mut g = Graph::new(d, name);
+    g.set_warmup(Some(false));
+    reduce_all(&mut g, &format!("{name}.sum"), ReduceOp::Sum, &x, &out).unwrap();
+    (g.build().unwrap(), out, n)
+}
+
 /// A CPU driver compiles a kernel at its first dispatch, a node that can take minutes
 /// without a progress mark. The first replay of a graph whose kernels never ran is
 /// therefore not failed by a host-wait timeout shorter than that compile (here 1 ms: any
 /// node of it takes longer); the bound is then `DSTYLE_COMPILE_TIMEOUT_S` (`Exec::wait`).
 #[test]
 fn first_replay_of_never_run_kernels_outlasts_a_short_timeout() {
-    use dstyle_kernels::core::reduce::{reduce_all, ReduceOp};
-    let d = device();
+    let d = &fresh_device();
     if d.info().device_type != vk::PhysicalDeviceType::CPU {
         eprintln!("skipped: '{}' is not a CPU device (GPU drivers compile at pipeline creation)", d.info().name);
         return;
     }
-    let n = 4096;
-    let x = Tensor::new(d, "cold.x", &[n], DType::F32).unwrap();
-    x.upload_f32(d, &vec![0.25; n]).unwrap();
-    let out = Tensor::new(d, "cold.sum", &[1], DType::F32).unwrap();
-    let mut g = Graph::new(d, "cold");
-    g.set_warmup(Some(false));
-    reduce_all(&mut g, "cold.sum", ReduceOp::Sum, &x, &out).unwrap();
-    let exec = g.build().unwrap();
+    let (exec, out, n) = cold_sum(d, "cold");
     let t0 = std::time::Instant::now();
     let v = exec.submit().unwrap();
     exec.wait(v, Duration::from_millis(1)).unwrap_or_else(|e| panic!("the compiling first replay failed: {e}"));
     assert!(t0.elapsed() > Duration::from_millis(1), "the replay took under the timeout: the test proves nothing");
     assert_eq!(out.download_f32(d).unwrap()[0], 0.25 * n as f32);
-    assert_no_validation_errors();
+    assert_eq!(d.validation().error_count(), 0, "{:#?}", d.validation().messages());
+}
+
+/// Work queued behind another graph's compiling first replay (on lavapipe: a download, or
+/// a warm graph, of another thread) cannot start before that replay's compiles end, and
+/// is not failed by a short timeout meanwhile (`Device::wait_value_patient`, `Exec::wait`).
+/// The cold replay is held back by a host semaphore for 1 s, so whatever the driver's
+/// cache holds, the queued work waits ≥ 1 s behind it: over 6× its 150 ms bound (which
+/// leaves the queued fill itself time to run after the cold replay on a loaded machine).
+#[test]
+fn work_queued_behind_a_compiling_first_replay_outlasts_a_short_timeout() {
+    use dstyle_engine::SemaphoreWait;
+    let d = &fresh_device();
+    if d.info().device_type != vk::PhysicalDeviceType::CPU {
+        eprintln!("skipped: '{}' is not a CPU device (GPU drivers compile at pipeline creation)", d.info().name);
+        return;
+    }
+    let warm_t = Tensor::new(d, "warm.t", &[64], DType::F32).unwrap();
+    let mut g = Graph::new(d, "warm");
+    fill(&mut g, "warm.fill", &warm_t, 2.0).unwrap();
+    let warm = g.build().unwrap();
+    warm.run().unwrap(); // compiled: its replays make progress marks at once
+    let (cold, out, n) = cold_sum(d, "gated-cold");
+    let mut ti = vk::SemaphoreTypeCreateInfo::default().semaphore_type(vk::SemaphoreType::TIMELINE).initial_value(0);
+    let ci = vk::SemaphoreCreateInfo::default().push_next(&mut ti);
+    // SAFETY: valid device; destroyed below after the replay waiting on it completed.
+    let gate = unsafe { d.raw().create_semaphore(&ci, None) }.unwrap();
+    let t0 = std::time::Instant::now();
+    let v_cold = cold.submit_waiting(&[SemaphoreWait::timeline(gate, 1)]).unwrap();
+    let v_warm = warm.submit().unwrap();
+    let raw = d.raw().clone();
+    let opener = std::thread::spawn(move || {
+        std::thread::sleep(Duration::from_millis(1000));
+        // SAFETY: valid semaphore; 1 is greater than its current value.
+        unsafe { raw.signal_semaphore(&vk::SemaphoreSignalInfo::default().semaphore(gate).value(1)) }.unwrap();
+    });
+    warm.wait(v_warm, Duration::from_millis(150)).unwrap_or_else(|e| panic!("the replay queued behind a first replay failed: {e}"));
+    assert!(t0.elapsed() >= Duration::from_millis(1000), "the queued replay finished before the gate opened");
+    d.wait_value_patient(v_warm, Duration::from_millis(1), "the queued replay").unwrap();
+    cold.wait(v_cold, Duration::from_secs(600)).unwrap();
+    opener.join().unwrap();
+    // SAFETY: the only submission waiting on it has completed.
+    unsafe { d.raw().destroy_semaphore(gate, None) };
+    assert_eq!(out.download_f32(d).unwrap()[0], 0.25 * n as f32);
+    assert_eq!(warm_t.download_f32(d).unwrap(), vec![2.0; 64]);
+    assert_eq!(d.validation().error_count(), 0, "{:#?}", d.validation().messages());
 }
