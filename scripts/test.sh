@@ -33,8 +33,9 @@ work=target/test-run
 rm -rf "$work"; mkdir -p "$work"
 cargo test --workspace --no-run --message-format=json > "$work/artifacts.json"
 
-# One line per test binary: "<package folder> <executable>".
-grep '"executable":"/' "$work/artifacts.json" \
+# One line per test binary: "<package folder> <executable>" (test harnesses only:
+# `cargo test` also builds the examples and the binaries, and runs neither).
+grep '"executable":"/' "$work/artifacts.json" | grep '"test":true' \
   | sed -E 's/.*"manifest_path":"([^"]*)\/Cargo\.toml".*"executable":"([^"]*)".*/\1 \2/' \
   > "$work/all.txt"
 # The longest-running binaries (measured on 2 cores: the attention families JIT-compile
