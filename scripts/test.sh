@@ -35,7 +35,7 @@ cargo test --workspace --no-run --message-format=json > "$work/artifacts.json"
 
 # One line per test binary: "<package folder> <executable>" (test harnesses only:
 # `cargo test` also builds the examples and the binaries, and runs neither).
-grep '"executable":"/' "$work/artifacts.json" | grep '"test":true' \
+grep '"executable":"/' "$work/artifacts.json" | grep -E '"profile":\{[^}]*"test":true' \
   | sed -E 's/.*"manifest_path":"([^"]*)\/Cargo\.toml".*"executable":"([^"]*)".*/\1 \2/' \
   > "$work/all.txt"
 # The longest-running binaries (measured on 2 cores: the attention families JIT-compile
@@ -73,7 +73,7 @@ echo
 echo "==== summary: $(wc -l < "$work/order.txt") test binaries, $jobs at a time, $(( SECONDS - t0 )) s"
 failed=0
 while read -r rc secs name; do
-  res=$(grep -E '^test result:' "$work/$(basename "$name").log" | tail -1 | sed 's/^test result: //')
+  res=$(grep -E '^test result:' "$work/$(basename "$name").log" | tail -1 | sed 's/^test result: //' || true)
   printf '%6s s  %-4s %s  %s\n' "$secs" "$([ "$rc" = 0 ] && echo ok || echo FAIL)" "$name" "$res"
   [ "$rc" = 0 ] || failed=$((failed + 1))
 done < <(cat "$work"/*.rc | sort -k2 -n -r)
