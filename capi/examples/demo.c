@@ -2,9 +2,13 @@
  * asks the engine what to enable, hands the device over, runs the demo job at a tiny
  * size, and consumes the result on the GPU: the engine copies the stylised SH into the
  * host's buffer and the host's own vkQueueSubmit2 waits on the engine's timeline
- * semaphore before the host reads it.
+ * semaphore before the host reads it. Then the same job with an output folder is
+ * cancelled (it checkpoints), resumed by a new job from the checkpoint on disk (as a
+ * requeued farm task would) and found finished by a third; the cancelled job itself,
+ * run again, continues from the state it kept in memory.
  *
  * Build: cc -std=c11 demo.c -Iinclude -Ltarget/debug -ldstyle -lvulkan -lm
+ * Run:   ./demo [WORK_DIR]   (the output folder goes to WORK_DIR/run; default: .)
  * (capi/tests/capi.rs builds and runs it on lavapipe). */
 #include "dstyle.h"
 
@@ -13,6 +17,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/stat.h>
 #include <unistd.h>
 
 static int validation_errors = 0;
@@ -61,15 +66,38 @@ static void queue_unlock(void *user) {
     pthread_mutex_unlock(&queue_mutex);
 }
 
+/* What the progress callback saw, and when it cancels. */
+typedef struct {
+    uint32_t cancel_at; /* cancel after this iteration (0: never) */
+    uint32_t calls;
+    uint32_t started_from;
+    uint32_t checkpoints;
+} Watch;
+
 static int32_t on_progress(const DstyleProgress *p, void *user) {
-    (void)user;
+    Watch *w = user;
+    w->calls++;
     if (strcmp(p->phase, "iterate") == 0) {
         printf("iteration %u/%u loss %.6f\n", p->done, p->total, p->loss);
+    } else if (strcmp(p->phase, "start") == 0) {
+        w->started_from = p->done;
+        printf("start at iteration %u of %u\n", p->done, p->total);
+    } else if (strcmp(p->phase, "checkpoint") == 0) {
+        w->checkpoints++;
+        printf("checkpoint of %u iterations in %s\n", p->done, p->path);
     } else {
-        printf("setup %s %u/%u\n", p->setup_stage ? p->setup_stage : "", p->done, p->total);
+        printf("%s %s %u/%u\n", p->phase, p->stage ? p->stage : "", p->done, p->total);
     }
     fflush(stdout);
-    return 0; /* non-zero cancels */
+    /* Non-zero cancels: the job finishes the iteration in flight and checkpoints. */
+    return w->cancel_at && strcmp(p->phase, "iterate") == 0 && p->done >= w->cancel_at;
+}
+
+static int file_exists(const char *dir, const char *name) {
+    char path[4096];
+    struct stat st;
+    snprintf(path, sizeof path, "%s/%s", dir, name);
+    return stat(path, &st) == 0;
 }
 
 static uint32_t find_memory(VkPhysicalDevice pd, uint32_t bits, VkMemoryPropertyFlags flags) {
@@ -81,7 +109,8 @@ static uint32_t find_memory(VkPhysicalDevice pd, uint32_t bits, VkMemoryProperty
     exit(1);
 }
 
-int main(void) {
+int main(int argc, char **argv) {
+    const char *work = argc > 1 ? argv[1] : ".";
     /* 1. The host's instance, with the validation layer and a messenger. */
     VkApplicationInfo app = {.sType = VK_STRUCTURE_TYPE_APPLICATION_INFO, .pApplicationName = "dstyle C host",
                              .apiVersion = VK_API_VERSION_1_3};
@@ -189,16 +218,18 @@ int main(void) {
     }
     printf("refused: %s\n", dstyle_last_error());
 
-    /* 5. The demo job at a tiny size. */
-    cfg.views = 4;
-    cfg.iterations = 2;
+    /* 5. The demo job at a tiny size (4 cameras of 96², 2 views of 64² per iteration), in
+     * memory (no output folder). */
+    cfg.views = 2;
+    cfg.iterations = 3;
     cfg.seed = 7;
-    DstyleJob *job = dstyle_job_create_demo(model, 3000, 8, 96, &cfg);
+    DstyleJob *job = dstyle_job_create_demo(model, 3000, 4, 96, &cfg);
     if (!job) {
         fprintf(stderr, "dstyle_job_create_demo: %s\n", dstyle_last_error());
         return 1;
     }
-    CHECK_DS(dstyle_job_run(job, on_progress, NULL));
+    Watch watch = {0};
+    CHECK_DS(dstyle_job_run(job, on_progress, &watch));
     printf("job done: %u iterations, %d engine submits through the host's queue lock\n", dstyle_job_iterations_done(job),
            engine_submits);
 
@@ -273,7 +304,96 @@ int main(void) {
         printf("no export: %s\n", dstyle_last_error());
     }
 
-    /* 8. Tear down: the engine's objects first, then the host's. */
+    /* 8. Checkpoint and resume through the C API. The same job, writing an output
+     * folder, is cancelled after its first iteration: it finishes the one in flight,
+     * writes WORK_DIR/run/checkpoint/ and returns DSTYLE_CANCELLED. */
+    char out_dir[4096];
+    snprintf(out_dir, sizeof out_dir, "%s/run", work);
+    DstyleJobConfig fcfg = cfg;
+    fcfg.out_dir = out_dir;
+    fcfg.checkpoint_every = 0; /* only when cancelled (and once before the outputs) */
+    fcfg.resume = DSTYLE_RESUME_NONE;
+    DstyleJob *first = dstyle_job_create_demo(model, 3000, 4, 96, &fcfg);
+    if (!first) {
+        fprintf(stderr, "dstyle_job_create_demo: %s\n", dstyle_last_error());
+        return 1;
+    }
+    Watch w1 = {.cancel_at = 1};
+    DstyleStatus s1 = dstyle_job_run(first, on_progress, &w1);
+    uint32_t stopped_at = dstyle_job_iterations_done(first);
+    if (s1 != DSTYLE_CANCELLED || stopped_at == 0 || stopped_at >= cfg.iterations || w1.checkpoints != 1 ||
+        !file_exists(out_dir, "checkpoint/state.safetensors") || file_exists(out_dir, "run.json")) {
+        fprintf(stderr, "the cancelled job: status %d (%s), %u iterations, %u checkpoint(s)\n", s1, dstyle_last_error(),
+                stopped_at, w1.checkpoints);
+        return 1;
+    }
+    printf("cancelled at iteration %u of %u: checkpoint in %s/checkpoint\n", stopped_at, cfg.iterations, out_dir);
+
+    /* A new job (a requeued farm task) with DSTYLE_RESUME_AUTO continues from the
+     * checkpoint and ends bit-identical to the uninterrupted job of step 5. */
+    fcfg.resume = DSTYLE_RESUME_AUTO;
+    DstyleJob *resumed = dstyle_job_create_demo(model, 3000, 4, 96, &fcfg);
+    if (!resumed) {
+        fprintf(stderr, "dstyle_job_create_demo: %s\n", dstyle_last_error());
+        return 1;
+    }
+    Watch w2 = {0};
+    CHECK_DS(dstyle_job_run(resumed, on_progress, &w2));
+    float *sh2 = malloc(n * sizeof(float));
+    CHECK_DS(dstyle_job_read_sh(resumed, sh2, n));
+    if (w2.started_from != stopped_at || dstyle_job_iterations_done(resumed) != cfg.iterations ||
+        !file_exists(out_dir, "run.json") || !file_exists(out_dir, "point_cloud.ply") ||
+        file_exists(out_dir, "checkpoint/state.safetensors") || memcmp(sh2, sh, bytes) != 0) {
+        fprintf(stderr, "the resumed job: started at %u, %u iterations, SH %s the uninterrupted job's\n", w2.started_from,
+                dstyle_job_iterations_done(resumed), memcmp(sh2, sh, bytes) ? "differ from" : "equal");
+        return 1;
+    }
+    printf("resumed from the checkpoint at iteration %u: run.json written, SH bit-identical to the uninterrupted job\n",
+           w2.started_from);
+    dstyle_job_destroy(resumed);
+
+    /* A third finds the finished folder: nothing runs, the results come from it. */
+    DstyleJob *again = dstyle_job_create_demo(model, 3000, 4, 96, &fcfg);
+    if (!again) {
+        fprintf(stderr, "dstyle_job_create_demo: %s\n", dstyle_last_error());
+        return 1;
+    }
+    Watch w3 = {0};
+    CHECK_DS(dstyle_job_run(again, on_progress, &w3));
+    memset(sh2, 0, bytes);
+    CHECK_DS(dstyle_job_read_sh(again, sh2, n));
+    if (w3.calls != 0 || memcmp(sh2, sh, bytes) != 0) {
+        fprintf(stderr, "the finished folder was run again (%u progress calls) or its SH differ\n", w3.calls);
+        return 1;
+    }
+    printf("finished folder found: nothing ran, its SH read back\n");
+    dstyle_job_destroy(again);
+
+    /* The cancelled first job kept its state in memory: a cancel while no run is going
+     * on stops its next run at once, and the run after that continues from where it
+     * stopped (and writes the folder's outputs again). */
+    dstyle_job_cancel(first);
+    Watch w4 = {0};
+    DstyleStatus s4 = dstyle_job_run(first, on_progress, &w4);
+    if (s4 != DSTYLE_CANCELLED || w4.calls != 0 || dstyle_job_iterations_done(first) != stopped_at) {
+        fprintf(stderr, "a cancel between runs: status %d, %u progress calls (%s)\n", s4, w4.calls, dstyle_last_error());
+        return 1;
+    }
+    Watch w5 = {0};
+    CHECK_DS(dstyle_job_run(first, on_progress, &w5));
+    memset(sh2, 0, bytes);
+    CHECK_DS(dstyle_job_read_sh(first, sh2, n));
+    if (w5.started_from != stopped_at || dstyle_job_iterations_done(first) != cfg.iterations || memcmp(sh2, sh, bytes) != 0) {
+        fprintf(stderr, "the continued job: started at %u, %u iterations, SH %s\n", w5.started_from,
+                dstyle_job_iterations_done(first), memcmp(sh2, sh, bytes) ? "differ" : "equal");
+        return 1;
+    }
+    printf("the first job continued in memory from iteration %u: SH bit-identical to the uninterrupted job\n",
+           w5.started_from);
+    dstyle_job_destroy(first);
+    free(sh2);
+
+    /* 9. Tear down: the engine's objects first, then the host's. */
     dstyle_job_destroy(job);
     dstyle_model_destroy(model);
     dstyle_engine_destroy(engine);

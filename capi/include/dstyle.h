@@ -39,6 +39,18 @@
 // The most extensions [`DstyleRequirements::extensions`] lists.
 #define DSTYLE_MAX_EXTENSIONS 8
 
+// [`DstyleJobConfig::resume`]: start fresh (a checkpoint or finished run already in the
+// folders is overwritten by this run's).
+#define DSTYLE_RESUME_NONE 0
+
+// [`DstyleJobConfig::resume`]: as `dstyle-vk run --resume auto`. When `out_dir` holds a
+// finished run of this job's configuration, [`dstyle_job_run`] runs nothing and returns
+// `DSTYLE_OK` with the results read from `out_dir/point_cloud.ply`; when the checkpoint
+// folder holds a checkpoint, the job continues from it (a checkpoint of another
+// configuration or other inputs is an error saying what differs); otherwise it starts
+// fresh. Needs `out_dir` or `checkpoint_dir`.
+#define DSTYLE_RESUME_AUTO 1
+
 // What a function returns.
 typedef enum DstyleStatus {
   // Success.
@@ -54,7 +66,7 @@ typedef enum DstyleStatus {
 // An engine on a host's device.
 typedef struct DstyleEngine DstyleEngine;
 
-// One stylisation job: its inputs, its state on the device, and its results.
+// One stylisation job: its inputs, how it runs, and its results.
 typedef struct DstyleJob DstyleJob;
 
 // A loaded model (shared by any number of jobs of its engine).
@@ -109,7 +121,8 @@ typedef struct DstyleHostDevice {
   void *queue_lock_user;
 } DstyleHostDevice;
 
-// Options of a job (defaults: [`dstyle_job_config_default`]).
+// Options of a job (defaults: [`dstyle_job_config_default`]). The strings are copied
+// when the job is created.
 typedef struct DstyleJobConfig {
   // Working size S, a multiple of 64.
   uint32_t size;
@@ -121,20 +134,42 @@ typedef struct DstyleJobConfig {
   uint64_t seed;
   // λ, the weight of the content term.
   float content_weight;
+  // The output folder, as `dstyle-vk run --out` writes it: `point_cloud.ply`,
+  // `cameras.json`, `renders/`, `contact_sheet.png`, `loss.csv`, `loss.png`, then
+  // `run.json` (the completion marker) last, and `checkpoint/` while the run is
+  // unfinished. NULL: nothing is written (the results are only in memory, and a
+  // cancelled job's state only in the job, for [`dstyle_job_run`] to continue).
+  const char *out_dir;
+  // The checkpoint folder (NULL: `out_dir/checkpoint`; another disk than the outputs'
+  // keeps the state when the output disk fills).
+  const char *checkpoint_dir;
+  // Checkpoint every this many iterations (0: only when cancelled), and once more
+  // before the outputs are written. Only with `out_dir` or `checkpoint_dir`.
+  uint32_t checkpoint_every;
+  // [`DSTYLE_RESUME_NONE`] or [`DSTYLE_RESUME_AUTO`].
+  uint32_t resume;
 } DstyleJobConfig;
 
 // What the progress callback receives.
 typedef struct DstyleProgress {
-  // `"setup"` (then `setup_stage` names the stage) or `"iterate"`.
+  // The phase, in this order: `"setup"` (`stage` names the setup stage; `done` of
+  // `total` units), `"start"` (the iterations start: `done` is the iteration resumed
+  // from, 0 for a fresh run, of `total`), `"iterate"` (after each iteration: `done` of
+  // `total`, `loss`), `"checkpoint"` (a checkpoint of `done` iterations was written
+  // into `path`), `"outputs"` (only with `out_dir`: `stage` `"renders"`, then
+  // `"files"`).
   const char *phase;
-  // The setup stage (`"style"`, `"content"`, …; NULL while iterating).
-  const char *setup_stage;
-  // Work done in this phase (iterations while iterating).
+  // The setup stage (`"style"`, `"content"`, `"record"`) or the outputs stage; NULL
+  // in the other phases.
+  const char *stage;
+  // Work done in this phase (iterations from `"start"` on).
   uint32_t done;
-  // Work in this phase.
+  // Work in this phase (the run's iterations from `"start"` on).
   uint32_t total;
-  // The loss of the last finished iteration (NaN during setup).
+  // The loss of the iteration just finished (`"iterate"`; NaN otherwise).
   float loss;
+  // The checkpoint folder (`"checkpoint"`; NULL otherwise).
+  const char *path;
 } DstyleProgress;
 
 // Progress callback: return non-zero to cancel the job (as [`dstyle_job_cancel`]).
@@ -211,7 +246,9 @@ struct DstyleModel *dstyle_model_load(const struct DstyleEngine *engine,
 // Frees a model (NULL is ignored). Jobs made from it keep their own reference.
 void dstyle_model_destroy(struct DstyleModel *model);
 
-// The defaults of docs/method.md: size 512, 4 views, 600 iterations, seed 0, λ 0.1.
+// The defaults of docs/method.md: size 512, 4 views, 600 iterations, seed 0, λ 0.1;
+// nothing written (`out_dir` and `checkpoint_dir` NULL), a checkpoint every 100
+// iterations when there is a folder, no resume.
 struct DstyleJobConfig dstyle_job_config_default(void);
 
 // A job on the bundled procedural demo scene (`gaussians` Gaussians, `cameras` cameras of
@@ -232,14 +269,18 @@ struct DstyleJob *dstyle_job_create(const struct DstyleModel *model,
                                     const struct DstyleJobConfig *config);
 
 // Asks a running job to stop (thread-safe; any thread, or the progress callback). The
-// job finishes the iterations in flight and [`dstyle_job_run`] returns
-// `DSTYLE_CANCELLED`; the results so far stay readable.
+// job finishes the iteration in flight, checkpoints (into the checkpoint folder when it
+// has one, and in memory) and [`dstyle_job_run`] returns `DSTYLE_CANCELLED`; the
+// results so far stay readable. Called when no run is going on, it cancels the next one.
 void dstyle_job_cancel(const struct DstyleJob *job);
 
-// Runs the job to the end (blocking): setup (style keys/values, content targets), then
-// the iterations, two in flight, with `progress` called after each (and during setup).
+// Runs the job (blocking): the setup (style keys/values, content targets), then the
+// iterations, two in flight, with `progress` called for every phase (see
+// [`DstyleProgress`]); then the outputs (written into `out_dir` when it is set).
 // Returns `DSTYLE_OK`, `DSTYLE_CANCELLED`, or `DSTYLE_ERROR` (a non-finite loss stops
-// the job before the colours are corrupted). Run a job once.
+// the job before the colours are corrupted; a failed write of an output or a
+// checkpoint). A cancelled job can be run again: it continues from the state it stopped
+// at. A finished job is not run again (`DSTYLE_BAD_ARGUMENT`).
 enum DstyleStatus dstyle_job_run(const struct DstyleJob *job,
                                  DstyleProgressFn progress,
                                  void *user);

@@ -13,27 +13,32 @@
 //! message of the last failure on the calling thread. No function panics across the
 //! boundary (a panic is caught and reported as an error).
 //!
-//! The job loop here drives `dstyle_vk::stylize::Stylizer` directly (two iterations in
-//! flight, a NaN check, progress and cancellation between iterations); checkpoints and
-//! run.json are the CLI's.
+//! A job is the library job `dstyle_vk::stylize::job::stylize`, the one `dstyle-vk run`
+//! is a thin caller of: two iterations in flight, a NaN check, progress (an observer that
+//! calls the host's callback) and cancellation (its cancel token) between iterations,
+//! and — with [`DstyleJobConfig::out_dir`] — the CLI's output folder (`run.json` last),
+//! periodic checkpoints, a checkpoint when cancelled, and resuming
+//! ([`DSTYLE_RESUME_AUTO`]: `dstyle-vk run --resume auto`). The results stay readable in
+//! memory either way.
 #![allow(non_camel_case_types)]
 #![allow(clippy::missing_safety_doc)]
 
 use ash::vk;
 use dstyle_vk::engine::interop::{requirements, QueueLock, RequirementKind, SemaphoreWait};
-use dstyle_vk::engine::{Buffer, DType, Device, DeviceOptions, ExternalDevice, Features, HostEnabled, PendingCopy};
+use dstyle_vk::engine::{Buffer, DType, Device, DeviceOptions, ExternalDevice, Features, HostEnabled, PendingCopy, Tensor};
 use dstyle_vk::kernels::render::splat::SplatConfig;
 use dstyle_vk::render::{render_all, to_rgb8};
 use dstyle_vk::scene::{Camera, GaussianScene};
 use dstyle_vk::sd::images::Rgb;
 use dstyle_vk::sd::Sd15;
-use dstyle_vk::stylize::{uniform_render_size, StyleConfig, StyleInputs, Stylizer};
+use dstyle_vk::stylize::job::{self, CancelToken, Event, JobConfig, JobInputs, Observer, Outcome};
+use dstyle_vk::stylize::{checkpoint, uniform_render_size, StyleConfig};
 use std::cell::RefCell;
 use std::ffi::{c_char, c_void, CStr, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
+use std::time::Instant;
 
 /// `VkInstance` (from `vulkan.h`).
 pub type VkInstance = vk::Instance;
@@ -160,9 +165,23 @@ pub struct DstyleEngine {
 pub struct DstyleModel {
     dev: Device,
     sd: Arc<Sd15>,
+    /// What `run.json` records as the model.
+    name: String,
 }
 
-/// Options of a job (defaults: [`dstyle_job_config_default`]).
+/// [`DstyleJobConfig::resume`]: start fresh (a checkpoint or finished run already in the
+/// folders is overwritten by this run's).
+pub const DSTYLE_RESUME_NONE: u32 = 0;
+/// [`DstyleJobConfig::resume`]: as `dstyle-vk run --resume auto`. When `out_dir` holds a
+/// finished run of this job's configuration, [`dstyle_job_run`] runs nothing and returns
+/// `DSTYLE_OK` with the results read from `out_dir/point_cloud.ply`; when the checkpoint
+/// folder holds a checkpoint, the job continues from it (a checkpoint of another
+/// configuration or other inputs is an error saying what differs); otherwise it starts
+/// fresh. Needs `out_dir` or `checkpoint_dir`.
+pub const DSTYLE_RESUME_AUTO: u32 = 1;
+
+/// Options of a job (defaults: [`dstyle_job_config_default`]). The strings are copied
+/// when the job is created.
 #[repr(C)]
 #[derive(Debug, Clone, Copy)]
 pub struct DstyleJobConfig {
@@ -176,22 +195,44 @@ pub struct DstyleJobConfig {
     pub seed: u64,
     /// λ, the weight of the content term.
     pub content_weight: f32,
+    /// The output folder, as `dstyle-vk run --out` writes it: `point_cloud.ply`,
+    /// `cameras.json`, `renders/`, `contact_sheet.png`, `loss.csv`, `loss.png`, then
+    /// `run.json` (the completion marker) last, and `checkpoint/` while the run is
+    /// unfinished. NULL: nothing is written (the results are only in memory, and a
+    /// cancelled job's state only in the job, for [`dstyle_job_run`] to continue).
+    pub out_dir: *const c_char,
+    /// The checkpoint folder (NULL: `out_dir/checkpoint`; another disk than the outputs'
+    /// keeps the state when the output disk fills).
+    pub checkpoint_dir: *const c_char,
+    /// Checkpoint every this many iterations (0: only when cancelled), and once more
+    /// before the outputs are written. Only with `out_dir` or `checkpoint_dir`.
+    pub checkpoint_every: u32,
+    /// [`DSTYLE_RESUME_NONE`] or [`DSTYLE_RESUME_AUTO`].
+    pub resume: u32,
 }
 
 /// What the progress callback receives.
 #[repr(C)]
 #[derive(Debug)]
 pub struct DstyleProgress {
-    /// `"setup"` (then `setup_stage` names the stage) or `"iterate"`.
+    /// The phase, in this order: `"setup"` (`stage` names the setup stage; `done` of
+    /// `total` units), `"start"` (the iterations start: `done` is the iteration resumed
+    /// from, 0 for a fresh run, of `total`), `"iterate"` (after each iteration: `done` of
+    /// `total`, `loss`), `"checkpoint"` (a checkpoint of `done` iterations was written
+    /// into `path`), `"outputs"` (only with `out_dir`: `stage` `"renders"`, then
+    /// `"files"`).
     pub phase: *const c_char,
-    /// The setup stage (`"style"`, `"content"`, …; NULL while iterating).
-    pub setup_stage: *const c_char,
-    /// Work done in this phase (iterations while iterating).
+    /// The setup stage (`"style"`, `"content"`, `"record"`) or the outputs stage; NULL
+    /// in the other phases.
+    pub stage: *const c_char,
+    /// Work done in this phase (iterations from `"start"` on).
     pub done: u32,
-    /// Work in this phase.
+    /// Work in this phase (the run's iterations from `"start"` on).
     pub total: u32,
-    /// The loss of the last finished iteration (NaN during setup).
+    /// The loss of the iteration just finished (`"iterate"`; NaN otherwise).
     pub loss: f32,
+    /// The checkpoint folder (`"checkpoint"`; NULL otherwise).
+    pub path: *const c_char,
 }
 
 /// Progress callback: return non-zero to cancel the job (as [`dstyle_job_cancel`]).
@@ -213,15 +254,22 @@ pub struct DstyleExportedMemory {
 }
 
 struct JobState {
-    stylizer: Option<Stylizer>,
+    /// Whether the job ran (or its finished run was found) to its last iteration.
+    finished: bool,
     iterations_done: u32,
+    /// The stylised SH of the last run (its state when it stopped); None before a run.
+    sh: Option<Vec<f32>>,
+    /// `sh` on the device, uploaded by the first copy or export.
+    sh_device: Option<Tensor>,
+    /// A cancelled run's optimisation state, which the next run continues from.
+    resume: Option<checkpoint::State>,
     /// Copies into host buffers not yet known to be finished, and exported buffers: kept
     /// alive until the job is destroyed.
     pending: Vec<PendingCopy>,
     exports: Vec<Arc<Buffer>>,
 }
 
-/// One stylisation job: its inputs, its state on the device, and its results.
+/// One stylisation job: its inputs, how it runs, and its results.
 pub struct DstyleJob {
     dev: Device,
     sd: Arc<Sd15>,
@@ -229,7 +277,16 @@ pub struct DstyleJob {
     cameras: Vec<Camera>,
     style: Rgb,
     config: StyleConfig,
-    cancel: AtomicBool,
+    out: Option<PathBuf>,
+    checkpoint_dir: Option<PathBuf>,
+    checkpoint_every: usize,
+    resume: u32,
+    /// What `run.json` and the checkpoint record as the inputs and the model.
+    inputs: serde_json::Value,
+    model: String,
+    /// The token of the next (or running) [`dstyle_job_run`]; a cancelled run leaves a
+    /// fresh one for the run that continues it.
+    cancel: Mutex<CancelToken>,
     state: Mutex<JobState>,
 }
 
@@ -577,14 +634,17 @@ pub unsafe extern "C" fn dstyle_model_load(engine: *const DstyleEngine, path: *c
         let e = unsafe { engine.as_ref() }.ok_or("engine is NULL")?;
         // SAFETY: NULL or a C string.
         let p = if path.is_null() { None } else { Some(unsafe { path_arg(path, "path") }?) };
-        let sd = match p {
+        let (sd, name) = match p {
             Some(p) if p.as_os_str() != "random" => {
                 let p = dstyle_vk::sd::locate::locate_sd15(Some(&p)).map_err(|e| e.to_string())?;
-                Sd15::load(&e.dev, &p, DType::F32).map_err(|e| e.to_string())?
+                (Sd15::load(&e.dev, &p, DType::F32).map_err(|e| e.to_string())?, p.display().to_string())
             }
-            _ => dstyle_vk::stylize::demo::demo_model(&e.dev, seed).map_err(|e| e.to_string())?,
+            _ => (
+                dstyle_vk::stylize::demo::demo_model(&e.dev, seed).map_err(|e| e.to_string())?,
+                format!("random small SD1.5-layout model (demo, seed {seed})"),
+            ),
         };
-        Ok(Box::new(DstyleModel { dev: e.dev.clone(), sd: Arc::new(sd) }))
+        Ok(Box::new(DstyleModel { dev: e.dev.clone(), sd: Arc::new(sd), name }))
     })
 }
 
@@ -597,24 +657,60 @@ pub unsafe extern "C" fn dstyle_model_destroy(model: *mut DstyleModel) {
     }
 }
 
-/// The defaults of docs/method.md: size 512, 4 views, 600 iterations, seed 0, λ 0.1.
+/// The defaults of docs/method.md: size 512, 4 views, 600 iterations, seed 0, λ 0.1;
+/// nothing written (`out_dir` and `checkpoint_dir` NULL), a checkpoint every 100
+/// iterations when there is a folder, no resume.
 #[no_mangle]
 pub extern "C" fn dstyle_job_config_default() -> DstyleJobConfig {
-    DstyleJobConfig { size: 512, views: 4, iterations: 600, seed: 0, content_weight: 0.1 }
+    DstyleJobConfig {
+        size: 512,
+        views: 4,
+        iterations: 600,
+        seed: 0,
+        content_weight: 0.1,
+        out_dir: std::ptr::null(),
+        checkpoint_dir: std::ptr::null(),
+        checkpoint_every: 100,
+        resume: DSTYLE_RESUME_NONE,
+    }
 }
 
-fn make_job(
+/// # Safety
+/// `p` is NULL or a NUL-terminated string.
+unsafe fn opt_path(p: *const c_char, what: &str) -> Result<Option<PathBuf>, String> {
+    // SAFETY: the caller's contract.
+    if p.is_null() {
+        Ok(None)
+    } else {
+        unsafe { path_arg(p, what) }.map(Some)
+    }
+}
+
+/// # Safety
+/// `cfg`'s strings are NULL or NUL-terminated.
+unsafe fn make_job(
     model: &DstyleModel,
     scene: GaussianScene,
     cameras: Vec<Camera>,
     style: Rgb,
     cfg: &DstyleJobConfig,
+    inputs: serde_json::Value,
 ) -> Result<Box<DstyleJob>, String> {
     if cfg.iterations == 0 || cfg.views == 0 {
         return Err("iterations and views must be at least 1".into());
     }
     if cfg.views as usize > cameras.len() {
         return Err(format!("{} views per iteration, but the scene has {} cameras", cfg.views, cameras.len()));
+    }
+    // SAFETY: the caller's contract.
+    let (out, checkpoint_dir) = unsafe { (opt_path(cfg.out_dir, "out_dir")?, opt_path(cfg.checkpoint_dir, "checkpoint_dir")?) };
+    match cfg.resume {
+        DSTYLE_RESUME_NONE => {}
+        DSTYLE_RESUME_AUTO if out.is_none() && checkpoint_dir.is_none() => {
+            return Err("resume DSTYLE_RESUME_AUTO needs out_dir or checkpoint_dir (where to look for the run)".into())
+        }
+        DSTYLE_RESUME_AUTO => {}
+        r => return Err(format!("resume {r} is neither DSTYLE_RESUME_NONE (0) nor DSTYLE_RESUME_AUTO (1)")),
     }
     let cameras = uniform_render_size(&cameras, 1.0).map_err(|e| e.to_string())?;
     let layers: Vec<usize> = (0..model.sd.unet.tap_count()).collect();
@@ -629,8 +725,22 @@ fn make_job(
         cameras,
         style,
         config,
-        cancel: AtomicBool::new(false),
-        state: Mutex::new(JobState { stylizer: None, iterations_done: 0, pending: vec![], exports: vec![] }),
+        out,
+        checkpoint_dir,
+        checkpoint_every: cfg.checkpoint_every as usize,
+        resume: cfg.resume,
+        inputs,
+        model: model.name.clone(),
+        cancel: Mutex::new(CancelToken::new()),
+        state: Mutex::new(JobState {
+            finished: false,
+            iterations_done: 0,
+            sh: None,
+            sh_device: None,
+            resume: None,
+            pending: vec![],
+            exports: vec![],
+        }),
     }))
 }
 
@@ -652,7 +762,9 @@ pub unsafe extern "C" fn dstyle_job_create_demo(
         }
         let scene = dstyle_vk::scene::demo::demo_scene(gaussians as usize);
         let cams = dstyle_vk::scene::demo::demo_cameras(cameras as usize, camera_size, camera_size);
-        make_job(m, scene, cams, dstyle_vk::stylize::demo::demo_style(), cfg)
+        let inputs = serde_json::json!({"demo": {"gaussians": gaussians, "cameras": cameras, "camera_size": camera_size}});
+        // SAFETY: the caller's config.
+        unsafe { make_job(m, scene, cams, dstyle_vk::stylize::demo::demo_style(), cfg, inputs) }
     })
 }
 
@@ -671,103 +783,162 @@ pub unsafe extern "C" fn dstyle_job_create(
         // SAFETY: the caller's contract.
         let (m, cfg) = unsafe { (model.as_ref().ok_or("model is NULL")?, config.as_ref().ok_or("config is NULL")?) };
         // SAFETY: C strings (cameras may be NULL).
-        let (sp, cp, stp) = unsafe {
-            (
-                path_arg(scene, "scene")?,
-                if cameras.is_null() { None } else { Some(path_arg(cameras, "cameras")?) },
-                path_arg(style, "style")?,
-            )
-        };
+        let (sp, cp, stp) = unsafe { (path_arg(scene, "scene")?, opt_path(cameras, "cameras")?, path_arg(style, "style")?) };
         let (s, c, _) = dstyle_vk::eval::load_inputs(&sp, cp.as_deref()).map_err(|e| format!("{e:#}"))?;
         let st = dstyle_vk::sd::images::load_rgb(&stp).map_err(|e| e.to_string())?;
-        make_job(m, s, c, st, cfg)
+        let inputs = serde_json::json!({"scene": sp, "cameras": cp, "style": stp});
+        // SAFETY: the caller's config.
+        unsafe { make_job(m, s, c, st, cfg, inputs) }
     })
 }
 
 /// Asks a running job to stop (thread-safe; any thread, or the progress callback). The
-/// job finishes the iterations in flight and [`dstyle_job_run`] returns
-/// `DSTYLE_CANCELLED`; the results so far stay readable.
+/// job finishes the iteration in flight, checkpoints (into the checkpoint folder when it
+/// has one, and in memory) and [`dstyle_job_run`] returns `DSTYLE_CANCELLED`; the
+/// results so far stay readable. Called when no run is going on, it cancels the next one.
 #[no_mangle]
 pub unsafe extern "C" fn dstyle_job_cancel(job: *const DstyleJob) {
     // SAFETY: the caller's contract.
     if let Some(j) = unsafe { job.as_ref() } {
-        j.cancel.store(true, Ordering::SeqCst);
+        if let Ok(t) = j.cancel.lock() {
+            t.cancel();
+        }
     }
 }
 
-fn report(cb: DstyleProgressFn, user: *mut c_void, phase: &CStr, stage: Option<&str>, done: usize, total: usize, loss: f32) -> bool {
-    let Some(cb) = cb else { return false };
-    let stage_c = stage.map(|s| CString::new(s).unwrap_or_default());
-    let p = DstyleProgress {
-        phase: phase.as_ptr(),
-        setup_stage: stage_c.as_ref().map_or(std::ptr::null(), |s| s.as_ptr()),
-        done: done as u32,
-        total: total as u32,
-        loss,
-    };
-    cb(&p, user) != 0
+/// The observer of a job run from C: each event becomes a call of the host's callback,
+/// whose non-zero return cancels the job.
+struct CObserver<'a> {
+    cb: DstyleProgressFn,
+    user: *mut c_void,
+    cancel: &'a CancelToken,
 }
 
-/// Runs the job to the end (blocking): setup (style keys/values, content targets), then
-/// the iterations, two in flight, with `progress` called after each (and during setup).
+impl CObserver<'_> {
+    fn report(&self, phase: &CStr, stage: Option<&str>, done: usize, total: usize, loss: f32, path: Option<&Path>) {
+        let Some(cb) = self.cb else { return };
+        let stage_c = stage.map(|s| CString::new(s).unwrap_or_default());
+        let path_c = path.map(|p| CString::new(p.to_string_lossy().into_owned()).unwrap_or_default());
+        let p = DstyleProgress {
+            phase: phase.as_ptr(),
+            stage: stage_c.as_ref().map_or(std::ptr::null(), |s| s.as_ptr()),
+            done: done as u32,
+            total: total as u32,
+            loss,
+            path: path_c.as_ref().map_or(std::ptr::null(), |s| s.as_ptr()),
+        };
+        if cb(&p, self.user) != 0 {
+            self.cancel.cancel();
+        }
+    }
+}
+
+impl Observer for CObserver<'_> {
+    fn event(&mut self, e: &Event<'_>) {
+        match e {
+            Event::Setup { phase, done, total } => self.report(c"setup", Some(phase), *done, *total, f32::NAN, None),
+            Event::Started(s) => self.report(c"start", None, s.from, s.iterations, f32::NAN, None),
+            Event::Iteration(i) => self.report(c"iterate", None, i.iteration, i.total, i.row.loss, None),
+            Event::Checkpoint { iteration, folder } => {
+                self.report(c"checkpoint", None, *iteration, 0, f32::NAN, Some(folder));
+            }
+            Event::Outputs { phase } => self.report(c"outputs", Some(phase), 0, 0, f32::NAN, None),
+        }
+    }
+}
+
+/// The SH of the finished run in `out` when it is a run of `j`'s configuration and scene.
+fn finished_results(j: &DstyleJob, out: &Path) -> Result<Vec<f32>, (DstyleStatus, String)> {
+    let marker = job::completion_marker(out);
+    let text = std::fs::read_to_string(&marker).map_err(|e| err(format!("{}: {e}", marker.display())))?;
+    let record: serde_json::Value = serde_json::from_str(&text).map_err(|e| err(format!("{}: {e}", marker.display())))?;
+    let theirs: Option<StyleConfig> = serde_json::from_value(record["config"].clone()).ok();
+    if theirs.map(|c| serde_json::to_value(c).ok()) != Some(serde_json::to_value(&j.config).ok()) {
+        return Err(err(format!(
+            "{} holds a finished run of another configuration ({}): use another out_dir, or DSTYLE_RESUME_NONE to run again",
+            out.display(),
+            marker.display()
+        )));
+    }
+    let ply = out.join("point_cloud.ply");
+    let scene = dstyle_vk::scene::read_ply(&ply).map_err(err)?;
+    if scene.sh.len() != j.scene.sh.len() {
+        return Err(err(format!(
+            "{} holds {} SH values, this job's scene {}: a run of another scene",
+            ply.display(),
+            scene.sh.len(),
+            j.scene.sh.len()
+        )));
+    }
+    Ok(scene.sh)
+}
+
+/// Runs the job (blocking): the setup (style keys/values, content targets), then the
+/// iterations, two in flight, with `progress` called for every phase (see
+/// [`DstyleProgress`]); then the outputs (written into `out_dir` when it is set).
 /// Returns `DSTYLE_OK`, `DSTYLE_CANCELLED`, or `DSTYLE_ERROR` (a non-finite loss stops
-/// the job before the colours are corrupted). Run a job once.
+/// the job before the colours are corrupted; a failed write of an output or a
+/// checkpoint). A cancelled job can be run again: it continues from the state it stopped
+/// at. A finished job is not run again (`DSTYLE_BAD_ARGUMENT`).
 #[no_mangle]
 pub unsafe extern "C" fn dstyle_job_run(job: *const DstyleJob, progress: DstyleProgressFn, user: *mut c_void) -> DstyleStatus {
     guarded(|| {
         // SAFETY: the caller's contract.
         let j = unsafe { obj(job, "job") }?;
         let mut state = j.state.lock().map_err(|_| err("the job's state is poisoned by an earlier panic"))?;
-        if state.stylizer.is_some() {
-            return Err((DSTYLE_BAD_ARGUMENT, "the job has already run".into()));
+        if state.finished {
+            return Err((DSTYLE_BAD_ARGUMENT, "the job has finished (its results stay readable)".into()));
         }
-        let inputs = StyleInputs {
-            sd: &j.sd,
-            scene: &j.scene,
-            cameras: &j.cameras,
-            style: &j.style,
-            content_photos: None,
-            probe_views: None,
-            keep_geometry: false,
+        let cancel = j.cancel.lock().map_err(|_| err("the job's cancel token is poisoned"))?.clone();
+        // What to continue from: this job's own cancelled run, else (DSTYLE_RESUME_AUTO)
+        // the folders.
+        let mut resume = state.resume.clone();
+        if resume.is_none() && j.resume == DSTYLE_RESUME_AUTO {
+            if let Some(out) = j.out.as_deref().filter(|o| job::finished(o)) {
+                state.sh = Some(finished_results(j, out)?);
+                state.sh_device = None;
+                state.iterations_done = j.config.iters as u32;
+                state.finished = true;
+                return Ok(DSTYLE_OK);
+            }
+            let ck = j.checkpoint_dir.clone().or_else(|| j.out.as_deref().map(checkpoint::folder));
+            if let Some(ck) = ck.filter(|c| c.join("state.safetensors").is_file()) {
+                resume = Some(checkpoint::load::<serde_json::Value>(&ck).map_err(err)?.state);
+            }
+        }
+        let config = JobConfig {
+            out: j.out.clone(),
+            checkpoint_every: j.checkpoint_every,
+            checkpoint_dir: j.checkpoint_dir.clone(),
+            resume,
+            renders: j.out.is_some(),
+            cancel: cancel.clone(),
+            inputs: j.inputs.clone(),
+            model: j.model.clone(),
+            started: Instant::now(),
+            ..JobConfig::new(j.config.clone())
         };
-        let st = Stylizer::new(&j.dev, &inputs, &j.config, |stage, done, total| {
-            if report(progress, user, c"setup", Some(stage), done, total, f32::NAN) {
-                j.cancel.store(true, Ordering::SeqCst);
+        let inputs = JobInputs { sd: &j.sd, scene: &j.scene, cameras: &j.cameras, style: &j.style, content_photos: None };
+        let mut observer = CObserver { cb: progress, user, cancel: &cancel };
+        let outcome = job::stylize(&j.dev, &inputs, &config, &mut observer).map_err(err)?;
+        state.sh_device = None;
+        match outcome {
+            Outcome::Finished(f) => {
+                state.iterations_done = f.history.len() as u32;
+                state.sh = Some(f.scene.sh);
+                state.resume = None;
+                state.finished = true;
+                Ok(DSTYLE_OK)
             }
-        })
-        .map_err(err)?;
-        let total = j.config.iters;
-        let mut inflight = std::collections::VecDeque::new();
-        let (mut next, mut done) = (0usize, 0usize);
-        let cancelled = || j.cancel.load(Ordering::SeqCst);
-        let mut result = Ok(DSTYLE_OK);
-        while done < total {
-            while next < total && inflight.len() < 2 && !cancelled() {
-                inflight.push_back((next, st.submit().map_err(err)?));
-                next += 1;
-            }
-            let Some((it, v)) = inflight.pop_front() else { break };
-            st.wait(v).map_err(err)?;
-            done = it + 1;
-            let row = st.history_row(it).map_err(err)?;
-            if !row.loss.is_finite() {
-                result =
-                    Err(err(format!("iteration {it}: the loss is {} (not finite); stopped before the colours are corrupted", row.loss)));
-                break;
-            }
-            if report(progress, user, c"iterate", None, done, total, row.loss) {
-                j.cancel.store(true, Ordering::SeqCst);
+            Outcome::Cancelled(s) | Outcome::Paused(s) => {
+                state.iterations_done = s.iteration as u32;
+                // Cancelled in the setup of a fresh run: no iteration, the input colours.
+                state.sh = Some(s.state.as_ref().map_or_else(|| j.scene.sh.clone(), |st| st.sh.clone()));
+                state.resume = s.state;
+                *j.cancel.lock().map_err(|_| err("the job's cancel token is poisoned"))? = CancelToken::new();
+                Ok(DSTYLE_CANCELLED)
             }
         }
-        for (_, v) in inflight.drain(..) {
-            st.wait(v).map_err(err)?;
-        }
-        state.iterations_done = st.step.download_u32(&j.dev).map_err(err)?[0];
-        state.stylizer = Some(st);
-        if result.is_ok() && (state.iterations_done as usize) < total {
-            return Ok(DSTYLE_CANCELLED);
-        }
-        result
     })
 }
 
@@ -787,13 +958,24 @@ pub unsafe extern "C" fn dstyle_job_sh_count(job: *const DstyleJob) -> u64 {
 
 fn with_result<T>(
     j: &DstyleJob,
-    f: impl FnOnce(&Stylizer, &mut JobState) -> Result<T, (DstyleStatus, String)>,
+    f: impl FnOnce(&[f32], &mut JobState) -> Result<T, (DstyleStatus, String)>,
 ) -> Result<T, (DstyleStatus, String)> {
     let mut state = j.state.lock().map_err(|_| err("the job's state is poisoned by an earlier panic"))?;
-    let st = state.stylizer.take().ok_or_else(|| (DSTYLE_BAD_ARGUMENT, "the job has not run (dstyle_job_run)".to_string()))?;
-    let r = f(&st, &mut state);
-    state.stylizer = Some(st);
+    let sh = state.sh.take().ok_or_else(|| (DSTYLE_BAD_ARGUMENT, "the job has not run (dstyle_job_run)".to_string()))?;
+    let r = f(&sh, &mut state);
+    state.sh = Some(sh);
     r
+}
+
+/// The result SH on the device (uploaded once per result).
+fn device_sh(j: &DstyleJob, sh: &[f32], state: &mut JobState) -> Result<Tensor, (DstyleStatus, String)> {
+    if let Some(t) = &state.sh_device {
+        return Ok(t.clone());
+    }
+    let t = Tensor::new(&j.dev, "job.sh", &[j.scene.len(), j.scene.sh_coeffs(), 3], DType::F32).map_err(err)?;
+    t.upload_f32(&j.dev, sh).map_err(err)?;
+    state.sh_device = Some(t.clone());
+    Ok(t)
 }
 
 /// Reads the stylised SH (`count` must be [`dstyle_job_sh_count`]; layout
@@ -806,10 +988,11 @@ pub unsafe extern "C" fn dstyle_job_read_sh(job: *const DstyleJob, out: *mut f32
         if out.is_null() || count != j.scene.sh.len() as u64 {
             return Err((DSTYLE_BAD_ARGUMENT, format!("out is NULL or count {count} is not dstyle_job_sh_count ({})", j.scene.sh.len())));
         }
-        let sh = with_result(j, |st, _| st.scene.sh.download_f32(&j.dev).map_err(err))?;
-        // SAFETY: the caller's buffer of `count` floats.
-        unsafe { std::ptr::copy_nonoverlapping(sh.as_ptr(), out, sh.len()) };
-        Ok(DSTYLE_OK)
+        with_result(j, |sh, _| {
+            // SAFETY: the caller's buffer of `count` floats.
+            unsafe { std::ptr::copy_nonoverlapping(sh.as_ptr(), out, sh.len()) };
+            Ok(DSTYLE_OK)
+        })
     })
 }
 
@@ -843,9 +1026,8 @@ pub unsafe extern "C" fn dstyle_job_render(
         if capacity < need {
             return Err((DSTYLE_BAD_ARGUMENT, format!("capacity {capacity} < {need} bytes")));
         }
-        let sh = with_result(j, |st, _| st.scene.sh.download_f32(&j.dev).map_err(err))?;
         let mut styl = j.scene.clone();
-        styl.sh = sh;
+        styl.sh = with_result(j, |sh, _| Ok(sh.to_vec()))?;
         let rcfg = SplatConfig { slots: j.config.views, ..SplatConfig::new(1, 1) };
         let views = render_all(&j.dev, &styl, std::slice::from_ref(cam), &rcfg, |_| {}).map_err(err)?;
         let bytes = to_rgb8(&views[0]);
@@ -873,8 +1055,9 @@ pub unsafe extern "C" fn dstyle_job_copy_sh_to_buffer(
         if buffer == vk::Buffer::null() || timeline_value.is_null() {
             return Err(bad_arg("buffer or timeline_value"));
         }
-        let v = with_result(j, |st, state| {
-            let c = st.scene.sh.copy_to_host_buffer(&j.dev, buffer, offset, buffer_size).map_err(err)?;
+        let v = with_result(j, |sh, state| {
+            let t = device_sh(j, sh, state)?;
+            let c = t.copy_to_host_buffer(&j.dev, buffer, offset, buffer_size).map_err(err)?;
             let v = c.value();
             state.pending.push(c);
             Ok(v)
@@ -895,8 +1078,9 @@ pub unsafe extern "C" fn dstyle_job_export_sh(job: *const DstyleJob, out: *mut D
         if out.is_null() {
             return Err(bad_arg("out"));
         }
-        let e = with_result(j, |st, state| {
-            let (buf, e) = st.scene.sh.export(&j.dev).map_err(err)?;
+        let e = with_result(j, |sh, state| {
+            let t = device_sh(j, sh, state)?;
+            let (buf, e) = t.export(&j.dev).map_err(err)?;
             state.exports.push(buf);
             Ok(e)
         })?;

@@ -1,7 +1,10 @@
 //! The C API from C: the committed header is what cbindgen generates from src/lib.rs,
 //! and the C example (examples/demo.c) — its own Vulkan instance (validation on) and
 //! device, handed over, the demo job at a tiny size, the engine's semaphore waited on in
-//! its own vkQueueSubmit2 — compiles with `cc` against libdstyle.so and runs clean.
+//! its own vkQueueSubmit2, then the job with an output folder cancelled (checkpoint),
+//! resumed by a new job to the uninterrupted result and found finished by a third, and
+//! the cancelled job run again to the same result from the state it kept in memory —
+//! compiles with `cc` against libdstyle.so and runs clean.
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -29,7 +32,14 @@ fn header_is_up_to_date() {
         have == want,
         "capi/include/dstyle.h is not what cbindgen generates from capi/src/lib.rs: run `DSTYLE_BLESS=1 cargo test -p dstyle-capi --test capi header`"
     );
-    for f in ["dstyle_engine_create", "dstyle_job_run", "dstyle_engine_timeline", "dstyle_last_error", "DSTYLE_FEATURE_SHADER_INT64"] {
+    for f in [
+        "dstyle_engine_create",
+        "dstyle_job_run",
+        "dstyle_engine_timeline",
+        "dstyle_last_error",
+        "DSTYLE_FEATURE_SHADER_INT64",
+        "DSTYLE_RESUME_AUTO",
+    ] {
         assert!(want.contains(f), "{f} missing from the header");
     }
 }
@@ -63,13 +73,36 @@ fn c_example_runs_the_demo_job_on_its_own_device() {
         .output()
         .unwrap_or_else(|e| panic!("running {cc}: {e} (install a C compiler: apt-get install gcc)"));
     assert!(o.status.success(), "compiling examples/demo.c failed:\n{}", String::from_utf8_lossy(&o.stderr));
+    let work = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("dstyle_demo_c_work");
+    let _ = std::fs::remove_dir_all(&work);
+    std::fs::create_dir_all(&work).unwrap();
     let t = std::time::Instant::now();
-    let r = Command::new(&out).output().unwrap();
+    let r = Command::new(&out).arg(&work).output().unwrap();
     let stdout = String::from_utf8_lossy(&r.stdout);
     let stderr = String::from_utf8_lossy(&r.stderr);
     eprintln!("{stdout}\n{stderr}\n(ran in {:.1} s)", t.elapsed().as_secs_f64());
     assert!(r.status.success(), "the C example failed ({:?})", r.status);
-    for line in ["engine created", "iteration 2/2", "host submit waited on the engine timeline", "validation errors: 0"] {
+    for line in [
+        "engine created",
+        "iteration 3/3",
+        "host submit waited on the engine timeline",
+        "cancelled at iteration",
+        "resumed from the checkpoint at iteration",
+        "SH bit-identical to the uninterrupted job",
+        "finished folder found: nothing ran",
+        "continued in memory from iteration",
+        "validation errors: 0",
+    ] {
         assert!(stdout.contains(line), "missing '{line}' in the example's output");
     }
+    // The folder the resumed job finished is the CLI's: run.json last, no checkpoint left.
+    let run = work.join("run");
+    let rj: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
+    assert_eq!(rj["iterations"], 3);
+    assert!(rj["resumed_from"].as_u64().is_some_and(|r| (1..3).contains(&r)), "resumed_from: {}", rj["resumed_from"]);
+    assert!(rj["model"].as_str().unwrap().contains("random"), "{}", rj["model"]);
+    for f in ["point_cloud.ply", "cameras.json", "contact_sheet.png", "loss.csv"] {
+        assert!(run.join(f).is_file(), "{f} missing from {}", run.display());
+    }
+    assert!(!run.join("checkpoint").exists() && !run.join("run.incomplete").exists());
 }
