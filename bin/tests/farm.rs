@@ -4,7 +4,9 @@
 //! lines, and `batch` (two demo jobs on one device, a failing one, rerun = skipped).
 //!
 //! Behind `DSTYLE_FARM_TESTS=1` and `--ignored`: the OpenJD template validated and run
-//! through openjd-cli (PyPI).
+//! through openjd-cli (PyPI), and the Slurm template run on a single-node Slurm cluster
+//! that the test brings up on this machine (root; `apt-get install -y slurm-wlm munge`),
+//! with a signalled task checkpointing, requeued and resumed.
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
@@ -271,4 +273,312 @@ fn openjd_template_runs_two_tasks() {
             serde_json::from_str(&std::fs::read_to_string(dir.join("out").join(t).join("run.json")).unwrap()).unwrap();
         assert_eq!(rj["iterations"], 2);
     }
+}
+
+/// A tool of a Slurm or MUNGE install (the daemons live in sbin).
+fn slurm_tool(name: &str) -> PathBuf {
+    let path = std::env::var_os("PATH").unwrap_or_default();
+    std::env::split_paths(&path)
+        .chain(["/usr/sbin", "/usr/bin", "/usr/local/sbin", "/usr/local/bin"].map(PathBuf::from))
+        .map(|d| d.join(name))
+        .find(|p| p.is_file())
+        .unwrap_or_else(|| panic!("`{name}` not found: install Slurm and MUNGE (Debian/Ubuntu: apt-get install -y slurm-wlm munge)"))
+}
+
+/// Waits up to `secs` for `ready`, polling every 200 ms.
+fn wait_for(secs: u64, mut ready: impl FnMut() -> bool) -> bool {
+    let t = std::time::Instant::now();
+    while t.elapsed().as_secs() < secs {
+        if ready() {
+            return true;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    }
+    ready()
+}
+
+/// The last `n` lines of a file (or why there are none).
+fn tail(path: &Path, n: usize) -> String {
+    match std::fs::read_to_string(path) {
+        Ok(t) => {
+            let lines: Vec<&str> = t.lines().collect();
+            lines[lines.len().saturating_sub(n)..].join("\n")
+        }
+        Err(e) => format!("({e})"),
+    }
+}
+
+/// A single-node Slurm cluster for one test: munged, slurmctld and slurmd as children of
+/// the test, localhost only, with their key, sockets, free ports, state and logs in a
+/// temporary folder and a `slurm.conf` written there (clients find it through
+/// `SLURM_CONF`). Dropping it (also when the test fails) cancels the jobs it submitted
+/// and stops the daemons; a failing test prints the daemons' and the jobs' logs.
+///
+/// The configuration runs in a container without systemd or cgroup delegation: every
+/// daemon and job as root (`SlurmUser`/`SlurmdUser`), processes tracked through their
+/// parent ids (`proctrack/linuxproc`), no task binding (`task/none`), no accounting, and
+/// the node's CPUs taken from the file rather than the hardware
+/// (`SlurmdParameters=config_overrides`), so the committed template's
+/// `--cpus-per-task=4` fits a smaller machine. The template's `--gres=gpu:1` is not
+/// overridden: the node declares one GPU GRES backed by `/dev/null` (Slurm keeps only
+/// GPUs with a device file), which Slurm schedules like a real one (the two array tasks
+/// take turns on it) while the jobs run on whatever Vulkan device the test sees
+/// (lavapipe). `cred_expire=5` shortens the wait before a requeued job may start again
+/// (120 s by default).
+struct Slurm {
+    dir: PathBuf,
+    conf: PathBuf,
+    daemons: Vec<(&'static str, std::process::Child)>,
+    jobs: Vec<String>,
+}
+
+impl Slurm {
+    fn start(dir: &Path) -> Slurm {
+        let id = Command::new("id").arg("-u").output().expect("run id -u");
+        assert_eq!(String::from_utf8_lossy(&id.stdout).trim(), "0", "the Slurm test runs slurmd, which must be root");
+        for t in ["munged", "slurmctld", "slurmd", "sbatch", "squeue", "scontrol", "scancel", "sinfo"] {
+            slurm_tool(t);
+        }
+        std::fs::create_dir_all(dir.join("state")).unwrap();
+        std::fs::create_dir_all(dir.join("spool")).unwrap();
+        let mut s = Slurm { dir: dir.to_path_buf(), conf: dir.join("slurm.conf"), daemons: vec![], jobs: vec![] };
+        use std::io::Read;
+        use std::os::unix::fs::PermissionsExt;
+        // MUNGE: a fresh key, readable by root alone, and a socket of our own.
+        let key = dir.join("munge.key");
+        let mut bytes = vec![0u8; 1024];
+        std::fs::File::open("/dev/urandom").unwrap().read_exact(&mut bytes).unwrap();
+        std::fs::write(&key, &bytes).unwrap();
+        std::fs::set_permissions(&key, std::fs::Permissions::from_mode(0o600)).unwrap();
+        let sock = dir.join("munge.sock");
+        let d = |f: &str| format!("{}", dir.join(f).display());
+        s.spawn(
+            "munged",
+            &[
+                "-F",
+                "--force",
+                &format!("--socket={}", sock.display()),
+                &format!("--key-file={}", key.display()),
+                &format!("--log-file={}", d("munged.log")),
+                &format!("--pid-file={}", d("munged.pid")),
+                &format!("--seed-file={}", d("munged.seed")),
+            ],
+        );
+        assert!(wait_for(15, || sock.exists()), "munged did not create its socket");
+        let host = Command::new("hostname").arg("-s").output().expect("run hostname -s");
+        let host = String::from_utf8_lossy(&host.stdout).trim().to_string();
+        assert!(!host.is_empty(), "hostname -s printed nothing");
+        let port = || std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let (ctld_port, slurmd_port) = (port(), port());
+        let conf = format!(
+            "ClusterName=dstyle-test\n\
+             SlurmctldHost={host}(127.0.0.1)\n\
+             SlurmctldPort={ctld_port}\n\
+             SlurmdPort={slurmd_port}\n\
+             SlurmUser=root\n\
+             SlurmdUser=root\n\
+             AuthType=auth/munge\n\
+             CredType=cred/munge\n\
+             AuthInfo=socket={sock},cred_expire=5\n\
+             StateSaveLocation={state}\n\
+             SlurmdSpoolDir={spool}\n\
+             SlurmctldPidFile={ctld_pid}\n\
+             SlurmdPidFile={slurmd_pid}\n\
+             SlurmctldLogFile={ctld_log}\n\
+             SlurmdLogFile={slurmd_log}\n\
+             MailProg=/bin/true\n\
+             ProctrackType=proctrack/linuxproc\n\
+             TaskPlugin=task/none\n\
+             JobAcctGatherType=jobacct_gather/none\n\
+             AccountingStorageType=accounting_storage/none\n\
+             MpiDefault=none\n\
+             SchedulerType=sched/builtin\n\
+             SelectType=select/cons_tres\n\
+             SelectTypeParameters=CR_Core\n\
+             ReturnToService=2\n\
+             MinJobAge=3600\n\
+             SlurmdParameters=config_overrides\n\
+             GresTypes=gpu\n\
+             NodeName={host} NodeAddr=127.0.0.1 CPUs=4 Gres=gpu:1 State=UNKNOWN\n\
+             PartitionName=dstyle Nodes={host} Default=YES MaxTime=INFINITE State=UP\n",
+            sock = sock.display(),
+            state = d("state"),
+            spool = d("spool"),
+            ctld_pid = d("slurmctld.pid"),
+            slurmd_pid = d("slurmd.pid"),
+            ctld_log = d("slurmctld.log"),
+            slurmd_log = d("slurmd.log"),
+        );
+        std::fs::write(&s.conf, conf).unwrap();
+        std::fs::write(dir.join("gres.conf"), format!("NodeName={host} Name=gpu File=/dev/null\n")).unwrap();
+        s.spawn("slurmctld", &["-D", "-i"]);
+        assert!(
+            wait_for(30, || String::from_utf8_lossy(&s.client("scontrol", &["ping"]).stdout).contains("is UP")),
+            "slurmctld did not come up"
+        );
+        s.spawn("slurmd", &["-D"]);
+        assert!(
+            wait_for(30, || String::from_utf8_lossy(&s.client("sinfo", &["-h", "-o", "%T"]).stdout).trim() == "idle"),
+            "the node did not become idle"
+        );
+        s
+    }
+
+    /// Starts a daemon in the foreground (a child of the test), its output into DIR/NAME.out.
+    fn spawn(&mut self, name: &'static str, args: &[&str]) {
+        let out = std::fs::File::create(self.dir.join(format!("{name}.out"))).unwrap();
+        let child = Command::new(slurm_tool(name))
+            .args(args)
+            .env("SLURM_CONF", &self.conf)
+            .stdin(Stdio::null())
+            .stdout(out.try_clone().unwrap())
+            .stderr(out)
+            .spawn()
+            .unwrap_or_else(|e| panic!("starting {name}: {e}"));
+        self.daemons.push((name, child));
+    }
+
+    /// A client command (sbatch, squeue, ...) against this cluster.
+    fn command(&self, tool: &str) -> Command {
+        let mut c = Command::new(slurm_tool(tool));
+        c.env("SLURM_CONF", &self.conf);
+        c
+    }
+
+    fn client(&self, tool: &str, args: &[&str]) -> Output {
+        self.command(tool).args(args).output().unwrap_or_else(|e| panic!("running {tool}: {e}"))
+    }
+
+    /// `scontrol -o show job ID` (one line of Key=Value fields).
+    fn job(&self, id: &str) -> String {
+        String::from_utf8_lossy(&self.client("scontrol", &["-o", "show", "job", id]).stdout).into_owned()
+    }
+
+    /// The daemons' logs and every job log in `work`, for a failure message.
+    fn logs(&self) -> String {
+        let mut s = String::new();
+        let mut files: Vec<PathBuf> =
+            ["munged.out", "slurmctld.out", "slurmctld.log", "slurmd.out", "slurmd.log"].iter().map(|f| self.dir.join(f)).collect();
+        if let Ok(rd) = std::fs::read_dir(self.dir.join("work")) {
+            let mut logs: Vec<PathBuf> = rd.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|e| e == "log")).collect();
+            logs.sort();
+            files.extend(logs);
+        }
+        for f in files {
+            s += &format!("==== {} ====\n{}\n", f.display(), tail(&f, 60));
+        }
+        s += &format!("==== squeue ====\n{}", String::from_utf8_lossy(&self.client("squeue", &["-a"]).stdout));
+        s
+    }
+}
+
+impl Drop for Slurm {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            eprintln!("Slurm logs:\n{}", self.logs());
+        }
+        if !self.jobs.is_empty() {
+            let _ = self.command("scancel").args(&self.jobs).output();
+            wait_for(30, || self.command("squeue").args(["-h"]).output().is_ok_and(|o| o.stdout.iter().all(u8::is_ascii_whitespace)));
+        }
+        // Daemons in reverse order: SIGTERM, then SIGKILL after 10 s.
+        for (name, child) in self.daemons.iter_mut().rev() {
+            let _ = Command::new("kill").args(["-TERM", &child.id().to_string()]).status();
+            if !wait_for(10, || child.try_wait().is_ok_and(|s| s.is_some())) {
+                eprintln!("{name} ignored SIGTERM; killing it");
+                let _ = child.kill();
+                let _ = child.wait();
+            }
+        }
+    }
+}
+
+/// The committed Slurm template, unmodified, on a single-node cluster that the test
+/// brings up on this machine ([`Slurm`]): a two-task array through `sbatch --array=0-1`
+/// (one demo job per task, through `batch --task $SLURM_ARRAY_TASK_ID`). Task 0 gets
+/// what the template's `--signal=B:TERM@120` sends before a time limit, at once:
+/// `scancel --signal=TERM --batch` while it iterates; the template passes SIGTERM on,
+/// dstyle-vk checkpoints and exits 143, the template requeues the task and the rerun
+/// resumes from the checkpoint to a finished folder. Behind `DSTYLE_FARM_TESTS=1` (it
+/// needs root and Slurm + MUNGE installed: `apt-get install -y slurm-wlm munge`).
+#[test]
+#[ignore = "needs root and slurm-wlm + munge; DSTYLE_FARM_TESTS=1 and --ignored"]
+fn slurm_template_runs_an_array_and_requeues_a_signalled_task() {
+    if std::env::var("DSTYLE_FARM_TESTS").ok().as_deref() != Some("1") {
+        eprintln!("skipped: set DSTYLE_FARM_TESTS=1");
+        return;
+    }
+    let t0 = std::time::Instant::now();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let template = root.join("farm/slurm/dstyle-array.sbatch");
+    let dir = tmp("slurm");
+    let work = dir.join("work");
+    std::fs::create_dir_all(&work).unwrap();
+    let scene = scene().clone();
+    let mut slurm = Slurm::start(&dir);
+    eprintln!("Slurm up after {:.1} s", t0.elapsed().as_secs_f64());
+    // Task 0 iterates long enough to be signalled in its iterations (JSON progress in its
+    // log tells when); task 1 is the short demo job.
+    const ITERS: u64 = 8;
+    let manifest = work.join("manifest.json");
+    let m = serde_json::json!({"model": "random", "jobs": [
+        {"name": "t0", "demo": true, "scene": scene, "out": "out/t0",
+         "options": ["--iters", ITERS.to_string(), "--size", "64", "--seed", "1", "--json-progress"]},
+        {"name": "t1", "demo": true, "scene": scene, "out": "out/t1", "options": ["--iters", "2", "--size", "64", "--seed", "2"]}
+    ]});
+    std::fs::write(&manifest, serde_json::to_string(&m).unwrap()).unwrap();
+    let o = slurm
+        .command("sbatch")
+        .args(["--parsable", "--array=0-1", p(&template), p(&manifest)])
+        .current_dir(&work)
+        .env("DSTYLE_VK", BIN)
+        .env("DSTYLE_VALIDATION", "1")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "sbatch failed: {}", String::from_utf8_lossy(&o.stderr));
+    let array = String::from_utf8_lossy(&o.stdout).trim().split(';').next().unwrap().to_string();
+    slurm.jobs.push(array.clone());
+    let log0 = work.join(format!("dstyle-{array}_0.log"));
+    let iterating = |path: &Path| {
+        std::fs::read_to_string(path)
+            .unwrap_or_default()
+            .lines()
+            .any(|l| serde_json::from_str::<serde_json::Value>(l).is_ok_and(|v| v["event"] == "iteration"))
+    };
+    let task0 = format!("{array}_0");
+    let queued = |id: &str| {
+        let o = slurm.client("squeue", &["-h", "-j", id]);
+        !(o.status.success() && o.stdout.iter().all(u8::is_ascii_whitespace))
+    };
+    // Bounded: a cold lavapipe compiles the pipelines in the setup and the first iteration.
+    assert!(wait_for(600, || iterating(&log0) || !queued(&task0)), "task 0 did not reach its first iteration in 10 minutes");
+    assert!(iterating(&log0), "task 0 ended before its first iteration");
+    let o = slurm.client("scancel", &["--signal=TERM", "--batch", &task0]);
+    assert!(o.status.success(), "scancel --signal=TERM --batch: {}", String::from_utf8_lossy(&o.stderr));
+    eprintln!("task 0 signalled after {:.1} s", t0.elapsed().as_secs_f64());
+    assert!(wait_for(900, || !queued(&array)), "the array did not finish in 15 minutes");
+    eprintln!("array done after {:.1} s", t0.elapsed().as_secs_f64());
+    // Task 0 checkpointed on SIGTERM and exited 143 (the template then requeued it).
+    let log = std::fs::read_to_string(&log0).unwrap();
+    let events: Vec<serde_json::Value> = log.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+    let stopped = events.iter().find(|e| e["event"] == "stopped").unwrap_or_else(|| panic!("no stopped event in {}", log0.display()));
+    assert_eq!(stopped["detail"]["signal"], 15);
+    let at = stopped["detail"]["iteration"].as_u64().unwrap();
+    assert!((1..ITERS).contains(&at), "stopped at {at} of {ITERS}: the signal came too late to test a resume");
+    for (task, restarts) in [(0, 1), (1, 0)] {
+        let info = slurm.job(&format!("{array}_{task}"));
+        assert!(
+            info.contains("JobState=COMPLETED") && info.contains(&format!("Restarts={restarts} ")) && info.contains("ExitCode=0:0"),
+            "task {task}: {info}"
+        );
+    }
+    for (job, iters, resumed) in [("t0", ITERS, Some(at)), ("t1", 2, None)] {
+        let out = work.join("out").join(job);
+        let rj: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+        assert_eq!(rj["iterations"], iters, "{job}");
+        assert_eq!(rj["resumed_from"].as_u64(), resumed, "{job}");
+        assert!(out.join("point_cloud.ply").is_file() && out.join("contact_sheet.png").is_file(), "{job}");
+        assert!(!out.join("checkpoint").exists() && !out.join("run.incomplete").exists(), "{job}");
+    }
+    eprintln!("Slurm test done in {:.1} s", t0.elapsed().as_secs_f64());
 }
