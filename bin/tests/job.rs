@@ -97,6 +97,28 @@ fn jobs_share_a_model_cancel_and_resume_exactly() {
     assert_eq!(seen.started, 0, "a job cancelled in its setup must not start iterating");
     assert!(!seen.setup.iter().any(|p| p == "content"), "the setup went on after the cancel: {:?}", seen.setup);
 
+    // 2b. Cancelled when the loop starts (from the Started event, before any iteration
+    // was submitted): a cancelled job at iteration 0 with a state to resume from.
+    let cfg = JobConfig { cancel: CancelToken::new(), ..base.clone() };
+    let token = cfg.cancel.clone();
+    let mut seen = Seen::default();
+    let o = job::stylize(&dev, &inputs, &cfg, &mut |e: &Event<'_>| {
+        seen.record(e);
+        if matches!(e, Event::Started(_)) {
+            token.cancel();
+        }
+    })
+    .unwrap();
+    match o {
+        Outcome::Cancelled(s) => {
+            assert_eq!(s.iteration, 0);
+            assert!(s.state.is_some(), "a job cancelled at its start keeps a state to resume from");
+            assert_eq!(s.reason, 1);
+        }
+        o => panic!("expected a cancelled job, got {o:?}"),
+    }
+    assert!(seen.iterations.is_empty(), "iterations after a cancel at the start: {:?}", seen.iterations);
+
     // 3. Cancelled after its first iteration, with an output folder: the iteration in
     // flight finishes, a checkpoint is written there and kept in memory, no result.
     let out = tmp("cancelled");

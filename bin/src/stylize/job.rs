@@ -492,6 +492,9 @@ pub fn stylize(dev: &Device, inputs: &JobInputs<'_>, config: &JobConfig, observe
     }
     let done = st.step.download_u32(dev)?[0] as usize;
     let loop_s = t_loop.elapsed().as_secs_f64();
+    // A cancel before the loop submitted anything (from the `Started` event) ends it at
+    // once, with nothing saved yet: still a cancel, not a pause.
+    let cancelled = cancelled || (done < total && cancel.is_cancelled());
     if cancelled || done < total {
         let checkpoint = match saved {
             Some(folder) => folder,
