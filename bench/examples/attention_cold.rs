@@ -49,7 +49,9 @@ fn main() {
         let t0 = Instant::now();
         att.forward_tier(&mut g, "fwd", &io, tier).unwrap();
         let grads = AttentionGrads { dout: &dout, delta: &delta, dq: &dq, dk: &dk, dv: &dv };
-        att.backward_tier(&mut g, "bwd", &io, grads, tier).unwrap();
+        if std::env::var("XFWD").is_err() {
+            att.backward_tier(&mut g, "bwd", &io, grads, tier).unwrap();
+        }
         let exec = g.build().unwrap();
         exec.run().unwrap();
         let cold = t0.elapsed().as_secs_f64();

@@ -46,6 +46,17 @@
 #ifndef DSTYLE_ATTENTION_KV_GLSL
 #define DSTYLE_ATTENTION_KV_GLSL
 
+// Loops over head_dim in the portable kernels: unrolled (the per-lane rows stay in
+// registers, statically indexed), or rolled in the `rolled` variants (ATTN_ROLLED, head
+// dims above ROLLED_ABOVE in kernels/src/nn/attention/mod.rs): the rows are then indexed
+// dynamically, 3–5× slower on llvmpipe but a fraction of the cold JIT (8 s instead of 69 s
+// for the head-dim-160 forward).
+#ifdef ATTN_ROLLED
+#define D_UNROLL [[dont_unroll]]
+#else
+#define D_UNROLL [[unroll]]
+#endif
+
 // Logits of masked keys. Finite on purpose: llvmpipe compiles with fast-math flags in
 // places, and exp(NEG − m) must be an ordinary 0, never exp(−∞ + ∞).
 const float ATTN_NEG = -1.0e30;
@@ -117,7 +128,7 @@ float attn_v(AttnKey key, uint d) { return float(v.v[key.row + d]); }
 // atomically).
 void attn_store_grads(AttnKey key, float gk[HEAD_DIM], float gv[HEAD_DIM]) {
     if (!key.in_range) return;
-    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
+    D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) {
         dk.v[key.row + d] = TO_STORE(gk[d]);
         dv.v[key.row + d] = TO_STORE(gv[d]);
     }
@@ -131,10 +142,10 @@ void attn_store_grads(AttnKey key, float gk[HEAD_DIM], float gv[HEAD_DIM]) {
 // value row into `vt`. Out-of-range keys are masked and their values never count. The
 // kernels then read element (c, d) of the tile with subgroupBroadcast(kt[d], c).
 void attn_load_k_row(AttnKey key, out float kt[HEAD_DIM]) {
-    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) kt[d] = attn_k(key, d);
+    D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) kt[d] = attn_k(key, d);
 }
 void attn_load_v_row(AttnKey key, out float vt[HEAD_DIM]) {
-    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) vt[d] = attn_v(key, d);
+    D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) vt[d] = attn_v(key, d);
 }
 #endif
 

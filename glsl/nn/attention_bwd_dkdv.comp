@@ -8,6 +8,9 @@
 // lse = −∞ (every key masked) contribute nothing.
 // @variant f16: STORAGE_F16
 // @variant guided: ATTN_KEYS_GUIDED
+// @variant rolled: ATTN_ROLLED
+// @variant rolled_f16: ATTN_ROLLED STORAGE_F16
+// @variant rolled_guided: ATTN_ROLLED ATTN_KEYS_GUIDED
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_KHR_shader_subgroup_vote : require
@@ -40,7 +43,7 @@ void main() {
     float vr[HEAD_DIM];
     float dk_acc[HEAD_DIM];
     float dv_acc[HEAD_DIM];
-    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
+    D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) {
         kr[d] = attn_k(key, d) * p.scale;
         vr[d] = attn_v(key, d);
         dk_acc[d] = 0.0;
@@ -57,7 +60,7 @@ void main() {
         uint qrow = (bh * p.nq + (q_ok ? qi : 0u)) * HEAD_DIM;
         float qt[HEAD_DIM];
         float dot_[HEAD_DIM];
-        [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
+        D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) {
             // Loads of a valid row, then selects (no branch per element: JIT time, see
             // attention_fwd.comp).
             float x = float(q.v[qrow + d]), g = float(dout.v[qrow + d]);
@@ -72,7 +75,7 @@ void main() {
         // unrolled over head_dim: the same JIT-size trade as attention_fwd.comp.
         [[dont_unroll]] for (uint c = 0u; c < SG; ++c) {
             float s = 0.0, dp = 0.0;
-            [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
+            D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) {
                 s = fma(kr[d], subgroupBroadcast(qt[d], c), s);
                 dp = fma(vr[d], subgroupBroadcast(dot_[d], c), dp);
             }
@@ -82,12 +85,12 @@ void main() {
             float e = exp(s + kbias - lc);
             float pc = dead ? 0.0 : e;
             float ds = pc * (dp - dc);
-            [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
+            D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) {
                 dv_acc[d] = fma(pc, subgroupBroadcast(dot_[d], c), dv_acc[d]);
                 dk_acc[d] = fma(ds, subgroupBroadcast(qt[d], c), dk_acc[d]);
             }
         }
     }
-    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) dk_acc[d] *= p.scale;
+    D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) dk_acc[d] *= p.scale;
     attn_store_grads(key, dk_acc, dv_acc);
 }

@@ -10,6 +10,9 @@
 // the forward at TQ = 1 on llvmpipe); the plain path keeps the default 1.
 // @variant f16: STORAGE_F16
 // @variant guided: ATTN_KEYS_GUIDED
+// @variant rolled: ATTN_ROLLED
+// @variant rolled_f16: ATTN_ROLLED STORAGE_F16
+// @variant rolled_guided: ATTN_ROLLED ATTN_KEYS_GUIDED
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_KHR_shader_subgroup_vote : require
@@ -49,7 +52,7 @@ void main() {
         qi[t] = q_first + t * SG + lane;
         q_ok[t] = qi[t] < p.nq;
         qrow[t] = (bh * p.nq + (q_ok[t] ? qi[t] : 0u)) * HEAD_DIM;
-        [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
+        D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) {
             // Loads of a valid row, then selects (no branch per element: JIT time, see
             // attention_fwd.comp).
             float x = float(q.v[qrow[t] + d]) * p.scale, g = float(dout.v[qrow[t] + d]);
@@ -82,7 +85,7 @@ void main() {
                 s[t] = 0.0;
                 dp[t] = 0.0;
             }
-            [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
+            D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) {
                 float kc = subgroupBroadcast(kt[d], c);
                 float vc = subgroupBroadcast(vt[d], c);
                 [[unroll]] for (uint t = 0u; t < TQ; ++t) {
@@ -98,7 +101,7 @@ void main() {
                 float pc = dead ? 0.0 : e;
                 ds[t] = pc * (dp[t] - delta_i[t]);
             }
-            [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
+            D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) {
                 float kc = subgroupBroadcast(kt[d], c);
                 [[unroll]] for (uint t = 0u; t < TQ; ++t) acc[t][d] = fma(ds[t], kc, acc[t][d]);
             }
@@ -106,6 +109,6 @@ void main() {
     }
     [[unroll]] for (uint t = 0u; t < TQ; ++t) {
         if (q_ok[t])
-            [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) dq.v[qrow[t] + d] = TO_STORE(acc[t][d] * p.scale);
+            D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) dq.v[qrow[t] + d] = TO_STORE(acc[t][d] * p.scale);
     }
 }

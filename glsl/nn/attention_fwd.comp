@@ -24,9 +24,13 @@
 // (~4 GFLOPS, 0.05× PyTorch's CPU SDPA); TQ = 4 queries per lane share each broadcast
 // and were 4× faster at head_dim 40. Unrolling costs JIT time (seconds per pipeline),
 // so TQ shrinks at larger head dims (kernels/src/nn/attention/mod.rs) and the tile loop stays
-// rolled. Next: a shared-memory / cooperative-matrix variant for real GPUs.
+// rolled; above head_dim 128 the `rolled` variants keep the head_dim loops rolled too
+// (D_UNROLL, attention_kv.glsl). Next: a shared-memory / cooperative-matrix variant for real GPUs.
 // @variant f16: STORAGE_F16
 // @variant guided: ATTN_KEYS_GUIDED
+// @variant rolled: ATTN_ROLLED
+// @variant rolled_f16: ATTN_ROLLED STORAGE_F16
+// @variant rolled_guided: ATTN_ROLLED ATTN_KEYS_GUIDED
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_KHR_shader_subgroup_vote : require
@@ -65,7 +69,7 @@ void main() {
         // nq load row 0 (a valid address) and select 0: a select, where a conditional load
         // would be one branch per element, and lavapipe's JIT time grows with the square
         // of the basic blocks (LLVM's coroutine split of every compute shader).
-        [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
+        D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) {
             float x = float(q.v[qrow[t] + d]) * p.scale;
             qr[t][d] = ok ? x : 0.0;
             acc[t][d] = 0.0;
@@ -95,7 +99,7 @@ void main() {
             float bc = subgroupBroadcast(kbias, c);
             float s[TQ];
             [[unroll]] for (uint t = 0u; t < TQ; ++t) s[t] = 0.0;
-            [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
+            D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) {
                 float kc = subgroupBroadcast(kt[d], c);
                 [[unroll]] for (uint t = 0u; t < TQ; ++t) s[t] = fma(qr[t][d], kc, s[t]);
             }
@@ -114,7 +118,7 @@ void main() {
                     float mt = max(m[t], s[t]);
                     float alpha = exp(m[t] - mt);
                     l[t] *= alpha;
-                    [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) acc[t][d] *= alpha;
+                    D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) acc[t][d] *= alpha;
                     m[t] = mt;
                 }
             }
@@ -124,7 +128,7 @@ void main() {
                 pr[t] = s[t] <= ATTN_NEG_HALF ? 0.0 : e;
                 l[t] += pr[t];
             }
-            [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) {
+            D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) {
                 float vc = subgroupBroadcast(vt[d], c);
                 [[unroll]] for (uint t = 0u; t < TQ; ++t) acc[t][d] = fma(pr[t], vc, acc[t][d]);
             }
@@ -134,7 +138,7 @@ void main() {
     [[unroll]] for (uint t = 0u; t < TQ; ++t) {
         if (qi[t] < p.nq) {
             float inv = l[t] > 0.0 ? 1.0 / l[t] : 0.0;
-            [[unroll]] for (uint d = 0u; d < HEAD_DIM; ++d) o.v[qrow[t] + d] = TO_STORE(acc[t][d] * inv);
+            D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) o.v[qrow[t] + d] = TO_STORE(acc[t][d] * inv);
             lse.v[bh * p.nq + qi[t]] = l[t] > 0.0 ? m[t] + log(l[t]) : uintBitsToFloat(0xff800000u);
         }
     }

@@ -51,7 +51,8 @@
 //! tiles of one subgroup, read one after the other by `subgroupBroadcast` (the
 //! register-tiling style of `core/gemm`). The loops over head_dim and TQ are unrolled
 //! (they index per-lane register rows), the loop over a tile is not: that keeps each
-//! pipeline small enough for lavapipe to JIT-compile head dims up to 160 in seconds. Subgroup size, subgroups per workgroup and TQ are specialization
+//! pipeline small enough for lavapipe to JIT-compile (tens of seconds at head_dim 40–80);
+//! above [`ROLLED_ABOVE`] the head_dim loops stay rolled as well (the `rolled` variants). Subgroup size, subgroups per workgroup and TQ are specialization
 //! constants ([`AttentionPath`]), head_dim too (it sizes the per-lane register rows); the
 //! bias, causal and geometry sizes are push constants, so one pipeline serves every mask
 //! and view count of a head_dim and dtype.
@@ -85,6 +86,29 @@ use std::sync::Arc;
 /// Largest head dimension of the portable path: every lane keeps four head_dim-long
 /// rows in registers (forward: Q, O accumulator, K and V tile rows).
 pub const MAX_HEAD_DIM: usize = 256;
+
+/// Head dims above this run the portable kernels' `rolled` variants: their loops over
+/// head_dim stay loops (`ATTN_ROLLED` in `glsl/include/attention_kv.glsl`), so the
+/// per-lane rows are indexed dynamically. Measured on lavapipe (2 cores, forward
+/// 4×2×1024×1024, f32): at head_dim 160 the cold JIT of the forward fell from 69 s to 8 s
+/// and its warm time rose 3.3× (2.5 s → 8.2 s); at 80, 35 s → 2.7 s cold but 4.8× warm.
+/// SD1.5 uses head_dim 160 only at its two coarsest levels (a 64² latent: 16² and 8²
+/// tokens), whose attention is under 2% of the UNet's attention FLOPs, so 160 takes the
+/// cold-start gain; 40 and 80 (4096 and 1024 tokens) keep the unrolled kernels.
+pub const ROLLED_ABOVE: usize = 128;
+
+/// The portable kernel variant for a key-side variant (`""`, `"f16"`, `"guided"`) at a
+/// head dim: the rolled one above [`ROLLED_ABOVE`].
+pub fn portable_variant(variant: &'static str, head_dim: usize) -> &'static str {
+    if head_dim <= ROLLED_ABOVE {
+        return variant;
+    }
+    match variant {
+        "f16" => "rolled_f16",
+        "guided" => "rolled_guided",
+        _ => "rolled",
+    }
+}
 
 /// Shape and options of one multi-head attention.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -243,6 +267,7 @@ struct GuidedTilePush {
 #[derive(Clone, Copy, Pod, Zeroable)]
 struct DeltaPush {
     rows: u32,
+    head_dim: u32,
 }
 
 /// What the checks resolved about the key side of a call: the shader variant, the push
@@ -380,7 +405,7 @@ impl Attention {
             Side::Plain { variant, .. } => variant,
             Side::Guided(_) => guided::VARIANT,
         };
-        dev.kernel_with(name, variant, &spec, Some(path.sg))
+        dev.kernel_with(name, portable_variant(variant, self.head_dim), &spec, Some(path.sg))
     }
 
     /// The one dispatch path of the fwd/dq/dkdv kernels: the kernel's own bindings plus
@@ -533,12 +558,12 @@ impl Attention {
         let rows = self.batch * self.heads * self.nq;
         if rows > 0 {
             let variant = variant_for(&dev, io.q)?;
-            let kd = dev.kernel("nn/attention_bwd_delta", variant, &[("HEAD_DIM", Spec::U32(self.head_dim as u32))])?;
+            let kd = dev.kernel("nn/attention_bwd_delta", variant, &[])?;
             g.dispatch(
                 &format!("{name}.delta"),
                 &kd,
                 groups_1d(rows.div_ceil(64) as u64),
-                &DeltaPush { rows: rows as u32 },
+                &DeltaPush { rows: rows as u32, head_dim: self.head_dim as u32 },
                 &[("o", io.o.read()), ("dout", grads.dout.read()), ("delta", grads.delta.write())],
             )?;
             // Guided keys: dQ with TQ queries per lane like the forward, so that every
