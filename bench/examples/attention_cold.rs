@@ -5,7 +5,7 @@
 //! `MESA_SHADER_CACHE_DISABLE=true` for a cold driver cache.
 //! `DSTYLE_ATTN=guided|plain`, `DSTYLE_ATTN_D=80` (head dim), `DSTYLE_ATTN_RES=16` (guided:
 //! tokens per side; plain: tokens = res²), `DSTYLE_ATTN_VIEWS=4`,
-//! `DSTYLE_ATTN_TIERS=portable,tiled`.
+//! `DSTYLE_ATTN_TIERS=portable,tiled`, `DSTYLE_ATTN_FWD_ONLY=1` (the forward alone).
 use dstyle_bench::device;
 use dstyle_engine::{DType, Graph, KernelTier, Tensor};
 use dstyle_kernels::core::fill;
@@ -49,7 +49,7 @@ fn main() {
         let t0 = Instant::now();
         att.forward_tier(&mut g, "fwd", &io, tier).unwrap();
         let grads = AttentionGrads { dout: &dout, delta: &delta, dq: &dq, dk: &dk, dv: &dv };
-        if std::env::var("XFWD").is_err() {
+        if std::env::var("DSTYLE_ATTN_FWD_ONLY").map_or(true, |v| v != "1") {
             att.backward_tier(&mut g, "bwd", &io, grads, tier).unwrap();
         }
         let exec = g.build().unwrap();

@@ -47,10 +47,10 @@
 #define DSTYLE_ATTENTION_KV_GLSL
 
 // Loops over head_dim in the portable kernels: unrolled (the per-lane rows stay in
-// registers, statically indexed), or rolled in the `rolled` variants (ATTN_ROLLED, head
-// dims above ROLLED_ABOVE in kernels/src/nn/attention/mod.rs): the rows are then indexed
-// dynamically, 3–5× slower on llvmpipe but a fraction of the cold JIT (8 s instead of 69 s
-// for the head-dim-160 forward).
+// registers, statically indexed), or rolled in the `rolled` variants (ATTN_ROLLED: head
+// dims outside UNROLLED_HEAD_DIMS in kernels/src/nn/attention/mod.rs): the rows are then
+// indexed dynamically, 3–5× slower on llvmpipe but a tenth of the cold JIT (8 s instead of
+// 69 s for the head-dim-160 forward).
 #ifdef ATTN_ROLLED
 #define D_UNROLL [[dont_unroll]]
 #else

@@ -422,18 +422,26 @@ fn sd_head_dim_40() {
     assert_no_validation_errors();
 }
 
-/// SD1.5's head dimensions 80 and 160 (TQ 2 and 1): disjoint views against the plain
-/// attention, partial visibility against the reference. Heavy on lavapipe: with the tile
-/// loops rolled the guided head-dim-80 pipelines still took over 4 CPU-minutes of cold
-/// JIT on the loaded 2-core machine (LLVM's coroutine frame building); run with
-/// `--ignored` or `DSTYLE_HEAVY=1 scripts/test.sh`.
+/// SD1.5's head dimension 160 (its 16² and 8² levels; the `rolled` kernels, see
+/// `UNROLLED_HEAD_DIMS`): partial visibility against the reference.
+#[test]
+fn sd_head_dim_160() {
+    check_case(Attention::guided(2, 1, 3, 160), Geometry::Partial, 53);
+    assert_no_validation_errors();
+}
+
+/// SD1.5's head dimension 80 (TQ 2): disjoint views against the plain attention and the
+/// reference. Heavy on lavapipe: the unrolled guided head-dim-80 pipelines take minutes of
+/// cold JIT (the guided dQ at head dim 40 alone took 233 s on the loaded 2-core machine);
+/// run with `--ignored` or `DSTYLE_HEAVY=1 scripts/test.sh`. The plain head-dim-80
+/// kernels are in the default suite (tests/tests/attention.rs), and so are the guided
+/// tiers at 80 (`tiers_match_the_reference` below).
 #[test]
 #[ignore]
-fn sd_head_dims_80_and_160() {
+fn sd_head_dim_80() {
     let a = Attention::guided(2, 1, 3, 80);
     let (x, got) = check_case(a, Geometry::Disjoint, 52);
     check_equals_plain("disjoint d80", &a, &x, &got, 52);
-    check_case(Attention::guided(2, 1, 3, 160), Geometry::Partial, 53);
     assert_no_validation_errors();
 }
 

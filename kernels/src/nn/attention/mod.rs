@@ -52,7 +52,8 @@
 //! register-tiling style of `core/gemm`). The loops over head_dim and TQ are unrolled
 //! (they index per-lane register rows), the loop over a tile is not: that keeps each
 //! pipeline small enough for lavapipe to JIT-compile (tens of seconds at head_dim 40–80);
-//! above [`ROLLED_ABOVE`] the head_dim loops stay rolled as well (the `rolled` variants). Subgroup size, subgroups per workgroup and TQ are specialization
+//! outside [`UNROLLED_HEAD_DIMS`] the head_dim loops stay rolled as well (the `rolled`
+//! variants). Subgroup size, subgroups per workgroup and TQ are specialization
 //! constants ([`AttentionPath`]), head_dim too (it sizes the per-lane register rows); the
 //! bias, causal and geometry sizes are push constants, so one pipeline serves every mask
 //! and view count of a head_dim and dtype.
@@ -87,20 +88,35 @@ use std::sync::Arc;
 /// rows in registers (forward: Q, O accumulator, K and V tile rows).
 pub const MAX_HEAD_DIM: usize = 256;
 
-/// Head dims above this run the portable kernels' `rolled` variants: their loops over
-/// head_dim stay loops (`ATTN_ROLLED` in `glsl/include/attention_kv.glsl`), so the
-/// per-lane rows are indexed dynamically. Measured on lavapipe (2 cores, forward
-/// 4×2×1024×1024, f32): at head_dim 160 the cold JIT of the forward fell from 69 s to 8 s
-/// and its warm time rose 3.3× (2.5 s → 8.2 s); at 80, 35 s → 2.7 s cold but 4.8× warm.
-/// SD1.5 uses head_dim 160 only at its two coarsest levels (a 64² latent: 16² and 8²
-/// tokens), whose attention is under 2% of the UNet's attention FLOPs, so 160 takes the
-/// cold-start gain; 40 and 80 (4096 and 1024 tokens) keep the unrolled kernels.
-pub const ROLLED_ABOVE: usize = 128;
+/// Head dims whose portable kernels unroll their loops over head_dim; every other head dim
+/// runs the `rolled` variants, whose head_dim loops stay loops (`ATTN_ROLLED` in
+/// `glsl/include/attention_kv.glsl`), so the per-lane rows are indexed dynamically.
+///
+/// The trade, measured on lavapipe (2 cores, nothing else running; fwd + bwd of 4 views ×
+/// 2 heads × 1024 tokens, `bench/examples/attention_cold.rs`, Mesa's cache off):
+///
+/// | head dim | keys   | cold JIT unrolled → rolled | warm unrolled → rolled |
+/// |----------|--------|----------------------------|------------------------|
+/// | 16       | plain  | 11 s → 3 s                 | 0.47 s → 2.0 s         |
+/// | 32       | plain  | 35 s → 4 s                 | 1.0 s → 3.5 s          |
+/// | 16       | guided | 62 s → 12 s                | 2.5 s → 8.6 s          |
+/// | 32       | guided | 178 s → 18 s               | 4.7 s → 15.4 s         |
+/// | 80 (fwd) | plain  | 35 s → 2.7 s               | 0.53 s → 2.5 s         |
+/// | 160 (fwd)| plain  | 69 s → 8 s                 | 2.5 s → 8.2 s          |
+///
+/// SD1.5's head dims are 40, 80 and 160: 40 and 80 run at its large token counts (4096 and
+/// 1024 at a 64² latent) and keep the unrolled kernels; 160 only at 16² and 8² tokens,
+/// under 2% of the UNet's attention FLOPs, so it takes the cold-start gain. Head dims
+/// under 40 are the small test and demo models', whose attention is tiny: the demo
+/// iteration (64², N = 2) went from 2.64–2.85 s to 3.10 s warm, and its cold start lost
+/// minutes of attention JIT. A head dim in this range costs one JIT of 10–180 s per
+/// kernel, dtype and key side on a CPU driver, once per machine (Mesa's disk cache).
+pub const UNROLLED_HEAD_DIMS: std::ops::RangeInclusive<usize> = 33..=128;
 
 /// The portable kernel variant for a key-side variant (`""`, `"f16"`, `"guided"`) at a
-/// head dim: the rolled one above [`ROLLED_ABOVE`].
+/// head dim: the rolled one outside [`UNROLLED_HEAD_DIMS`].
 pub fn portable_variant(variant: &'static str, head_dim: usize) -> &'static str {
-    if head_dim <= ROLLED_ABOVE {
+    if UNROLLED_HEAD_DIMS.contains(&head_dim) {
         return variant;
     }
     match variant {
