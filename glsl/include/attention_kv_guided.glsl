@@ -6,7 +6,7 @@
 //
 // ## Semantics
 // N views (the kernels' batch index b is the reference view), `heads` heads, nq = res²
-// tokens per view (token t = y·res + x). K, V, dK, dV: (N, heads, nq, HEAD_DIM) f32, i.e.
+// tokens per view (token t = y·res + x). K, V, dK, dV: (N, heads, nq, HEAD_DIM), i.e.
 // view j's (res, res, HEAD_DIM) map of each head. Grid: f32 (N, N, res, res, 2), the
 // align-corners normalised (gx, gy) ∈ [−1, 1]² position in view j of view b's token t;
 // visibility: f32 (N, N, res, res), a key is visible iff the entry is > 0.5.
@@ -29,14 +29,16 @@
 // source texel). The scatter adds into deterministic fixed-point accumulators
 // (fixed_accum.glsl: two u32 words per element, order-independent integer sums), so the
 // gradients are bit-identical from run to run; the Rust op zeroes them first and
-// converts them to f32 afterwards (core/fixed_to_f32). Masked keys and zero-weight taps
-// add nothing. f32 storage only.
+// converts them to the storage type afterwards (core/fixed_to_f32). Masked keys and
+// zero-weight taps add nothing.
+//
+// ## Storage
+// Q, K, V, O, dO, dQ, dK, dV are f32 or f16 (STORAGE_F16: the `guided_f16` variants); the
+// 4-tap blend, the logits, the softmax and the fixed-point sums are f32 in both; grid and
+// visibility are f32.
 #ifndef DSTYLE_ATTENTION_KV_GUIDED_GLSL
 #define DSTYLE_ATTENTION_KV_GUIDED_GLSL
 
-#ifdef STORAGE_F16
-#error "the guided variant is f32 only"
-#endif
 #ifdef ATTN_KV_GRAD
 #include "fixed_accum.glsl"
 #endif
@@ -51,8 +53,8 @@ layout(push_constant) uniform Push {
 #endif
 } p;
 
-layout(binding = 16) readonly buffer K { float v[]; } k;
-layout(binding = 17) readonly buffer V { float v[]; } v;
+layout(binding = 16) readonly buffer K { STORE_T v[]; } k;
+layout(binding = 17) readonly buffer V { STORE_T v[]; } v;
 layout(binding = 21) readonly buffer Grid { float v[]; } grid;
 layout(binding = 22) readonly buffer Vis { float v[]; } vis;
 #ifdef ATTN_KV_GRAD
@@ -111,10 +113,12 @@ AttnKey attn_key(uint b, uint h, uint heads, uint kj) {
 // The sampled key / value element: the bilinear blend of the 4 taps (computed on the fly,
 // never stored). Masked keys read valid texels; their values never count.
 float attn_k(AttnKey key, uint d) {
-    return key.w.x * k.v[key.r00 + d] + key.w.y * k.v[key.r01 + d] + key.w.z * k.v[key.r10 + d] + key.w.w * k.v[key.r11 + d];
+    return key.w.x * float(k.v[key.r00 + d]) + key.w.y * float(k.v[key.r01 + d]) + key.w.z * float(k.v[key.r10 + d])
+        + key.w.w * float(k.v[key.r11 + d]);
 }
 float attn_v(AttnKey key, uint d) {
-    return key.w.x * v.v[key.r00 + d] + key.w.y * v.v[key.r01 + d] + key.w.z * v.v[key.r10 + d] + key.w.w * v.v[key.r11 + d];
+    return key.w.x * float(v.v[key.r00 + d]) + key.w.y * float(v.v[key.r01 + d]) + key.w.z * float(v.v[key.r10 + d])
+        + key.w.w * float(v.v[key.r11 + d]);
 }
 
 #ifdef ATTN_KV_GRAD

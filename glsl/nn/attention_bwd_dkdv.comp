@@ -11,6 +11,8 @@
 // @variant rolled: ATTN_ROLLED
 // @variant rolled_f16: ATTN_ROLLED STORAGE_F16
 // @variant rolled_guided: ATTN_ROLLED ATTN_KEYS_GUIDED
+// @variant guided_f16: ATTN_KEYS_GUIDED STORAGE_F16
+// @variant rolled_guided_f16: ATTN_ROLLED ATTN_KEYS_GUIDED STORAGE_F16
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_KHR_shader_subgroup_vote : require

@@ -10,12 +10,15 @@
 // O += P V' (tile_mma, K = the tile's keys). See include/attention_tile.glsl.
 // @variant f16: STORAGE_F16
 // @variant guided: ATTN_KEYS_GUIDED
+// @variant guided_f16: ATTN_KEYS_GUIDED STORAGE_F16
 // @variant coopmat_emu: TILE_COOPMAT
 // @variant coopmat_emu_f16: TILE_COOPMAT STORAGE_F16
 // @variant coopmat_emu_guided: TILE_COOPMAT ATTN_KEYS_GUIDED
+// @variant coopmat_emu_guided_f16: TILE_COOPMAT ATTN_KEYS_GUIDED STORAGE_F16
 // @variant coopmat: TILE_COOPMAT TILE_MMA_KHR
 // @variant coopmat_f16: TILE_COOPMAT TILE_MMA_KHR STORAGE_F16
 // @variant coopmat_guided: TILE_COOPMAT TILE_MMA_KHR ATTN_KEYS_GUIDED
+// @variant coopmat_guided_f16: TILE_COOPMAT TILE_MMA_KHR ATTN_KEYS_GUIDED STORAGE_F16
 #include "common.glsl"
 
 layout(local_size_x_id = 5) in;

@@ -13,7 +13,7 @@ use attention_common::{
 };
 use dstyle_engine::{DType, Graph, KernelTier};
 use dstyle_kernels::nn::attention::{Attention, AttentionGrads, AttentionIo, Keys};
-use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, Rng};
+use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, round_f16, Rng};
 
 // ---------------------------------------------------------------- CPU reference (f64)
 
@@ -240,6 +240,14 @@ fn run_gga_in(a: &Attention, x: &Inputs, name: &str, tier: KernelTier) -> GpuOut
     run_gpu_in(a, DType::F32, &x.io(), name, Some(tier))
 }
 
+/// f16 storage: Q, K, V, dO rounded to f16 on the host (what the f16 tensors hold, so the
+/// reference sees the GPU's inputs), the guided forward and backward in f16.
+fn run_gga_f16(a: &Attention, x: &Inputs, name: &str, tier: KernelTier) -> (Inputs, GpuOut) {
+    let r = Inputs { q: round_f16(&x.q), k: round_f16(&x.k), v: round_f16(&x.v), dout: round_f16(&x.dout), ..x.clone() };
+    let got = run_gpu_in(a, DType::F16, &r.io(), name, Some(tier));
+    (r, got)
+}
+
 /// The plain flash attention with batch = N on the same Q, K, V (each view attends to
 /// its own tokens only).
 fn run_plain(a: &Attention, x: &Inputs, name: &str) -> GpuOut {
@@ -393,7 +401,7 @@ fn wrong_shapes_and_dtypes_are_errors_naming_the_tensor() {
     assert!(e.contains("err.vis2"), "{e}");
     let k16 = t("err.k16", &qs, DType::F16);
     let e = err(&mut g, AttentionIo { k: &k16, ..io });
-    assert!(e.contains("err.k16") && e.contains("f32"), "{e}");
+    assert!(e.contains("err.k16") && e.contains("differs"), "{e}");
     let v_bad = t("err.v2", &[2, 2, 8, 8], DType::F32);
     let e = err(&mut g, AttentionIo { v: &v_bad, ..io });
     assert!(e.contains("err.v2") && e.contains("[2, 2, 9, 8]"), "{e}");
@@ -456,6 +464,32 @@ fn tiers_match_the_reference() {
         check_case_in(Attention::guided(3, 1, 4, 40), Geometry::Partial, 51, tier);
         check_case_in(Attention::guided(2, 1, 3, 80), Geometry::Border, 52, tier);
         check_case_in(Attention::guided(2, 1, 3, 160), Geometry::Partial, 53, tier);
+    }
+    assert_no_validation_errors();
+}
+
+/// f16 storage (the `guided_f16` variants) against the f64 reference on the same
+/// f16-rounded inputs, in every tier (coopmat emulated on lavapipe): head dim 8 with
+/// partial visibility, SD1.5's 160 with border grids (both the portable tier's `rolled`
+/// kernels; the tile kernels split 160 into head-dim chunks). The outputs are stored
+/// in f16 (relative 2⁻¹¹ → NMSE ≈ 1e-7): tolerance 2e-6 (attention.rs's f16 tolerance),
+/// 2e-5 for coopmat's f16 operands.
+#[test]
+fn f16_storage_matches_the_reference() {
+    for tier in [KernelTier::Portable, KernelTier::Tiled, KernelTier::Coopmat] {
+        for (a, geom, seed) in
+            [(Attention::guided(3, 2, 4, 8), Geometry::Partial, 81), (Attention::guided(2, 1, 3, 160), Geometry::Border, 82)]
+        {
+            let case = format!("{a:?} {geom:?} {tier} f16");
+            let (x, got) = run_gga_f16(&a, &inputs(&a, geom, seed), &format!("gga.f16.{seed}"), tier);
+            let want = reference(&a, &x);
+            let t = if tier == KernelTier::Coopmat { 2e-5 } else { 2e-6 };
+            assert_nmse(&format!("{case}: O"), &got.o, &want.o, t);
+            check_lse_tol(&case, &got.lse, &want.lse, lse_tol(tier));
+            assert_nmse(&format!("{case}: dQ"), &got.dq, &want.dq, t);
+            assert_nmse(&format!("{case}: dK"), &got.dk, &want.dk, t);
+            assert_nmse(&format!("{case}: dV"), &got.dv, &want.dv, t);
+        }
     }
     assert_no_validation_errors();
 }

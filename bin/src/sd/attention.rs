@@ -20,8 +20,8 @@ use dstyle_kernels::nn::Conv2d;
 /// Runs the attention `op` of an f16 net in f32: q, k, v cast to f32, the op with the
 /// net's dtype set to f32 (its output is allocated in it), the result cast back; an f32
 /// net runs `op` directly. Gradients cross the casts unscaled (the loss scale is in them
-/// already). For the ops whose kernels are f32-only (geometry-guided attention, the
-/// materialised path of head dims above the flash kernels').
+/// already). For the ops whose kernels are f32-only (the materialised path of head dims
+/// above the flash kernels').
 fn in_f32(
     net: &mut Net<'_>,
     name: &str,
@@ -174,11 +174,8 @@ impl BasicTransformerBlock {
         let a = net.layer_norm(&format!("{p}.norm1"), &self.norm1, t)?;
         let [q, k, v] = self.attn1.qkv(net, &format!("{p}.attn1"), &a)?;
         let o = match guidance.and_then(|g| g.at(res)) {
-            // Geometry-guided: keys/values of every view of the batch.
-            // The geometry-guided kernels take f32 only.
-            Some((grid, vis)) => {
-                in_f32(net, &format!("{p}.attn1.gga"), [&q, &k, &v], |net, nm, [q, k, v]| net.gga_attention(nm, q, k, v, grid, vis))?
-            }
+            // Geometry-guided: keys/values of every view of the batch, in the net's dtype.
+            Some((grid, vis)) => net.gga_attention(&format!("{p}.attn1.gga"), &q, &k, &v, grid, vis)?,
             None => net.attention(&format!("{p}.attn1"), &q, &k, &v)?,
         };
         taps.push(Tap { name: format!("{p}.attn1"), q, k, v, out: o.clone(), res });

@@ -10,11 +10,19 @@
 //! (`core/fixed_to_f32`), so dK/dV are bit-identical from run to run: resumed runs and
 //! farm jobs reproduce (float atomics would not). Needs `shaderInt64`.
 use super::{expect, terr, Attention, AttentionGrads, AttentionIo, AttnPushHeader};
+use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{groups_1d, Bound, DType, Device, EngineError, Graph, Result, Tensor};
 
-/// The shader variant of the guided key side (`// @variant guided: ATTN_KEYS_GUIDED`).
-pub(super) const VARIANT: &str = "guided";
+/// The shader variant of the guided key side (`// @variant guided: ATTN_KEYS_GUIDED`,
+/// `guided_f16` with f16 storage).
+pub(super) fn variant(f16: bool) -> &'static str {
+    if f16 {
+        "guided_f16"
+    } else {
+        "guided"
+    }
+}
 
 /// Push constants with guided keys: the common header (its nk = views·nq) and the view
 /// geometry.
@@ -38,17 +46,17 @@ pub(super) struct Geometry<'a> {
     visible: &'a Tensor,
     views: usize,
     res: usize,
+    /// f16 storage (Q, K, V and their gradients).
+    pub(super) f16: bool,
 }
 
 impl<'a> Geometry<'a> {
-    /// Checks what only guided keys require of `a` and `io`: f32 storage, a square token
-    /// grid, nk = batch·nq, no causal mask, 32-bit key indices and the geometry's shapes.
-    pub(super) fn check(a: &Attention, io: &AttentionIo<'a>, grid: &'a Tensor, visible: &'a Tensor) -> Result<Geometry<'a>> {
-        for (t, what) in [(io.q, "Q"), (io.k, "K"), (io.v, "V")] {
-            if t.dtype() != DType::F32 {
-                return Err(terr(t, format!("geometry-guided attention takes f32 tensors only; {what} is {:?}", t.dtype())));
-            }
-        }
+    /// Checks what only guided keys require of `a` and `io`: f32 or f16 storage (one for
+    /// Q, K and V), a square token grid, nk = batch·nq, no causal mask, 32-bit key indices
+    /// and the geometry's shapes.
+    pub(super) fn check(dev: &Device, a: &Attention, io: &AttentionIo<'a>, grid: &'a Tensor, visible: &'a Tensor) -> Result<Geometry<'a>> {
+        same_dtype(&[io.q, io.k, io.v])?;
+        let f16 = variant_for(dev, io.q)? == "f16";
         let res = (a.nq as f64).sqrt().round() as usize;
         if res * res != a.nq {
             return Err(terr(io.q, format!("geometry-guided attention needs res² queries per view, {} is not a square", a.nq)));
@@ -68,7 +76,7 @@ impl<'a> Geometry<'a> {
         let views = a.batch;
         expect(grid, "grid", &[views, views, res, res, 2], DType::F32)?;
         expect(visible, "visibility", &[views, views, res, res], DType::F32)?;
-        Ok(Geometry { grid, visible, views, res })
+        Ok(Geometry { grid, visible, views, res, f16 })
     }
 
     /// Fails where the device cannot run the deterministic scatter.
@@ -109,9 +117,9 @@ impl<'a> Geometry<'a> {
     }
 }
 
-/// Converts the filled accumulators into the f32 gradients.
+/// Converts the filled accumulators into the gradients (f32, or f16 storage).
 pub(super) fn convert(g: &mut Graph, dev: &Device, name: &str, acc: &[Tensor; 2], dk: &Tensor, dv: &Tensor) -> Result<()> {
-    let kc = dev.kernel("core/fixed_to_f32", "", &[])?;
+    let kc = dev.kernel("core/fixed_to_f32", variant_for(dev, dk)?, &[])?;
     let n = dk.len();
     for (acc, out, what) in [(&acc[0], dk, "dk"), (&acc[1], dv, "dv")] {
         g.dispatch(

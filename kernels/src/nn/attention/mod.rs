@@ -73,8 +73,8 @@
 //! 128 MiB on lavapipe: e.g. 4 views × 8 heads × 16,384 tokens × 40 × f32 = 84 MiB);
 //! the engine's error names the tensor otherwise. Splitting along batch·heads is the
 //! way to lift that if a caller needs it. batch·heads ≤ 65,535 (one y workgroup each).
-//! Guided keys: f32 storage only (the accumulators take f32), and the backward needs
-//! `shaderInt64` ([`EngineError::MissingFeature`] otherwise).
+//! Guided keys: f32 or f16 storage (the fixed-point dK/dV sums are converted to either),
+//! and the backward needs `shaderInt64` ([`EngineError::MissingFeature`] otherwise).
 mod guided;
 mod rules;
 mod tiles;
@@ -113,7 +113,8 @@ pub const MAX_HEAD_DIM: usize = 256;
 /// kernel, dtype and key side on a CPU driver, once per machine (Mesa's disk cache).
 pub const UNROLLED_HEAD_DIMS: std::ops::RangeInclusive<usize> = 33..=128;
 
-/// The portable kernel variant for a key-side variant (`""`, `"f16"`, `"guided"`) at a
+/// The portable kernel variant for a key-side variant (`""`, `"f16"`, `"guided"`,
+/// `"guided_f16"`) at a
 /// head dim: the rolled one outside [`UNROLLED_HEAD_DIMS`].
 pub fn portable_variant(variant: &'static str, head_dim: usize) -> &'static str {
     if UNROLLED_HEAD_DIMS.contains(&head_dim) {
@@ -122,6 +123,7 @@ pub fn portable_variant(variant: &'static str, head_dim: usize) -> &'static str 
     match variant {
         "f16" => "rolled_f16",
         "guided" => "rolled_guided",
+        "guided_f16" => "rolled_guided_f16",
         _ => "rolled",
     }
 }
@@ -383,7 +385,7 @@ impl Attention {
                 };
                 Side::Plain { variant: variant_for(dev, q)?, bias, stride }
             }
-            Keys::Guided { grid, visible } => Side::Guided(guided::Geometry::check(self, io, grid, visible)?),
+            Keys::Guided { grid, visible } => Side::Guided(guided::Geometry::check(dev, self, io, grid, visible)?),
         };
         let dt = q.dtype();
         let ks = self.kshape(&io.keys);
@@ -419,7 +421,7 @@ impl Attention {
         }
         let variant = match side {
             Side::Plain { variant, .. } => variant,
-            Side::Guided(_) => guided::VARIANT,
+            Side::Guided(geo) => guided::variant(geo.f16),
         };
         dev.kernel_with(name, portable_variant(variant, self.head_dim), &spec, Some(path.sg))
     }

@@ -68,13 +68,16 @@ pub(super) struct TilePlan {
 
 fn variant(tier: KernelTier, native: bool, guided: bool, f16: bool) -> &'static str {
     match (tier, native, guided, f16) {
-        (KernelTier::Tiled, _, true, _) => "guided",
+        (KernelTier::Tiled, _, true, true) => "guided_f16",
+        (KernelTier::Tiled, _, true, false) => "guided",
         (KernelTier::Tiled, _, false, true) => "f16",
         (KernelTier::Tiled, _, false, false) => "",
-        (_, true, true, _) => "coopmat_guided",
+        (_, true, true, true) => "coopmat_guided_f16",
+        (_, true, true, false) => "coopmat_guided",
         (_, true, false, true) => "coopmat_f16",
         (_, true, false, false) => "coopmat",
-        (_, false, true, _) => "coopmat_emu_guided",
+        (_, false, true, true) => "coopmat_emu_guided_f16",
+        (_, false, true, false) => "coopmat_emu_guided",
         (_, false, false, true) => "coopmat_emu_f16",
         (_, false, false, false) => "coopmat_emu",
     }
