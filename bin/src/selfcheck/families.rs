@@ -333,116 +333,125 @@ pub(super) fn attention_gga(c: &mut Ctx) -> Result<()> {
     let mut rng = Lcg(5);
     let dev = c.dev.clone();
     for &(d, res) in cases {
-        let att = Attention::guided(views, heads, res, d);
-        let nq = att.nq;
-        let len = views * heads * nq * d;
-        let q: Vec<f32> = rng.vec(len).iter().map(|v| 2.0 * v).collect();
-        let (k, v, dout) = (rng.vec(len), rng.vec(len), rng.vec(len));
-        let grid = rng.vec(views * views * nq * 2);
-        let visible: Vec<f32> = (0..views * views * nq).map(|_| if rng.bits() % 10 < 7 { 1.0 } else { 0.0 }).collect();
-        let shape = format!("{views} views x{heads}x{res}²x{d}");
-        let run = || -> Result<[(f64, Vec<f32>); 5]> {
-            let sh = att.qshape();
-            let tq = input(&dev, "selfcheck.gga.q", &sh, DType::F32, &q)?;
-            let tk = input(&dev, "selfcheck.gga.k", &sh, DType::F32, &k)?;
-            let tv = input(&dev, "selfcheck.gga.v", &sh, DType::F32, &v)?;
-            let tdo = input(&dev, "selfcheck.gga.dout", &sh, DType::F32, &dout)?;
-            let tg = input(&dev, "selfcheck.gga.grid", &[views, views, res, res, 2], DType::F32, &grid)?;
-            let tvis = input(&dev, "selfcheck.gga.visible", &[views, views, res, res], DType::F32, &visible)?;
-            let mk = |n: &str, s: &[usize]| Tensor::new(&dev, n, s, DType::F32);
-            let (to, tdq, tdk, tdv) =
-                (mk("selfcheck.gga.o", &sh)?, mk("selfcheck.gga.dq", &sh)?, mk("selfcheck.gga.dk", &sh)?, mk("selfcheck.gga.dv", &sh)?);
-            let (lse, delta) = (mk("selfcheck.gga.lse", &att.row_shape())?, mk("selfcheck.gga.delta", &att.row_shape())?);
-            let mut g = Graph::new(&dev, "selfcheck.gga.fwd");
-            att.forward(
-                &mut g,
-                "selfcheck.gga.fwd",
-                &AttentionIo { q: &tq, k: &tk, v: &tv, keys: Keys::Guided { grid: &tg, visible: &tvis }, o: &to, lse: &lse },
-            )?;
-            let ms_f = timed(&g.build()?)?;
-            let mut g = Graph::new(&dev, "selfcheck.gga.bwd");
-            let grads = AttentionGrads { dout: &tdo, delta: &delta, dq: &tdq, dk: &tdk, dv: &tdv };
-            att.backward(
-                &mut g,
-                "selfcheck.gga.bwd",
-                &AttentionIo { q: &tq, k: &tk, v: &tv, keys: Keys::Guided { grid: &tg, visible: &tvis }, o: &to, lse: &lse },
-                grads,
-            )?;
-            let ms_b = timed(&g.build()?)?;
-            Ok([
-                (ms_f, to.download_f32(&dev)?),
-                (ms_f, lse.download_f32(&dev)?),
-                (ms_b, tdq.download_f32(&dev)?),
-                (ms_b, tdk.download_f32(&dev)?),
-                (ms_b, tdv.download_f32(&dev)?),
-            ])
-        };
-        match run() {
-            Ok([(ms_f, o), (_, lse), (ms_b, dq), (_, dk), (_, dv)]) => {
-                let (mut wo, mut wl, mut wq) = (vec![0f64; len], vec![0f64; views * heads * nq], vec![0f64; len]);
-                let (mut wk, mut wv) = (vec![0f64; len], vec![0f64; len]);
-                for b in 0..views {
-                    for h in 0..heads {
-                        // The keys of view b: every view's tokens, sampled where j ≠ b.
-                        let (mut kp, mut vp, mut mask) = (vec![0f32; views * nq * d], vec![0f32; views * nq * d], vec![true; views * nq]);
-                        let mut taps = vec![];
-                        for j in 0..views {
-                            let (kj, vj) = (head(&k, j, h, heads, nq, d), head(&v, j, h, heads, nq, d));
-                            for t in 0..nq {
-                                let key = j * nq + t;
-                                let tp = if j == b {
-                                    [(t, 1.0), (0, 0.0), (0, 0.0), (0, 0.0)]
-                                } else {
-                                    let gi = ((b * views + j) * nq + t) * 2;
-                                    mask[key] = visible[(b * views + j) * nq + t] > 0.5;
-                                    bilinear_taps(grid[gi], grid[gi + 1], res)
-                                };
-                                for ch in 0..d {
-                                    kp[key * d + ch] = tp.iter().map(|&(s, w)| w * kj[s * d + ch] as f64).sum::<f64>() as f32;
-                                    vp[key * d + ch] = tp.iter().map(|&(s, w)| w * vj[s * d + ch] as f64).sum::<f64>() as f32;
+        for dt in dtypes(&dev) {
+            // Quick mode: f16 at the smallest head dim only (as the plain attention).
+            if c.quick && dt == DType::F16 && d != cases[0].0 {
+                continue;
+            }
+            let f16 = dt == DType::F16;
+            let att = Attention::guided(views, heads, res, d);
+            let nq = att.nq;
+            let len = views * heads * nq * d;
+            let q: Vec<f32> = rng.vec(len).iter().map(|v| 2.0 * v).collect();
+            let (k, v, dout) = (rng.vec(len), rng.vec(len), rng.vec(len));
+            let grid = rng.vec(views * views * nq * 2);
+            let visible: Vec<f32> = (0..views * views * nq).map(|_| if rng.bits() % 10 < 7 { 1.0 } else { 0.0 }).collect();
+            let shape = format!("{views} views x{heads}x{res}²x{d}");
+            let run = || -> Result<[(f64, Vec<f32>); 5]> {
+                let sh = att.qshape();
+                let tq = input(&dev, "selfcheck.gga.q", &sh, dt, &q)?;
+                let tk = input(&dev, "selfcheck.gga.k", &sh, dt, &k)?;
+                let tv = input(&dev, "selfcheck.gga.v", &sh, dt, &v)?;
+                let tdo = input(&dev, "selfcheck.gga.dout", &sh, dt, &dout)?;
+                let tg = input(&dev, "selfcheck.gga.grid", &[views, views, res, res, 2], DType::F32, &grid)?;
+                let tvis = input(&dev, "selfcheck.gga.visible", &[views, views, res, res], DType::F32, &visible)?;
+                let mk = |n: &str, s: &[usize], dt: DType| Tensor::new(&dev, n, s, dt);
+                let (to, tdq, tdk, tdv) = (
+                    mk("selfcheck.gga.o", &sh, dt)?,
+                    mk("selfcheck.gga.dq", &sh, dt)?,
+                    mk("selfcheck.gga.dk", &sh, dt)?,
+                    mk("selfcheck.gga.dv", &sh, dt)?,
+                );
+                let (lse, delta) =
+                    (mk("selfcheck.gga.lse", &att.row_shape(), DType::F32)?, mk("selfcheck.gga.delta", &att.row_shape(), DType::F32)?);
+                let mut g = Graph::new(&dev, "selfcheck.gga.fwd");
+                att.forward(
+                    &mut g,
+                    "selfcheck.gga.fwd",
+                    &AttentionIo { q: &tq, k: &tk, v: &tv, keys: Keys::Guided { grid: &tg, visible: &tvis }, o: &to, lse: &lse },
+                )?;
+                let ms_f = timed(&g.build()?)?;
+                let mut g = Graph::new(&dev, "selfcheck.gga.bwd");
+                let grads = AttentionGrads { dout: &tdo, delta: &delta, dq: &tdq, dk: &tdk, dv: &tdv };
+                att.backward(
+                    &mut g,
+                    "selfcheck.gga.bwd",
+                    &AttentionIo { q: &tq, k: &tk, v: &tv, keys: Keys::Guided { grid: &tg, visible: &tvis }, o: &to, lse: &lse },
+                    grads,
+                )?;
+                let ms_b = timed(&g.build()?)?;
+                Ok([
+                    (ms_f, to.download_f32(&dev)?),
+                    (ms_f, lse.download_f32(&dev)?),
+                    (ms_b, tdq.download_f32(&dev)?),
+                    (ms_b, tdk.download_f32(&dev)?),
+                    (ms_b, tdv.download_f32(&dev)?),
+                ])
+            };
+            match run() {
+                Ok([(ms_f, o), (_, lse), (ms_b, dq), (_, dk), (_, dv)]) => {
+                    // The reference sees what the tensors hold (f16-rounded inputs in f16).
+                    let (q, k, v, dout) = (stored(&q, f16), stored(&k, f16), stored(&v, f16), stored(&dout, f16));
+                    let (mut wo, mut wl, mut wq) = (vec![0f64; len], vec![0f64; views * heads * nq], vec![0f64; len]);
+                    let (mut wk, mut wv) = (vec![0f64; len], vec![0f64; len]);
+                    for b in 0..views {
+                        for h in 0..heads {
+                            // The keys of view b: every view's tokens, sampled where j ≠ b.
+                            let (mut kp, mut vp, mut mask) =
+                                (vec![0f32; views * nq * d], vec![0f32; views * nq * d], vec![true; views * nq]);
+                            let mut taps = vec![];
+                            for j in 0..views {
+                                let (kj, vj) = (head(&k, j, h, heads, nq, d), head(&v, j, h, heads, nq, d));
+                                for t in 0..nq {
+                                    let key = j * nq + t;
+                                    let tp = if j == b {
+                                        [(t, 1.0), (0, 0.0), (0, 0.0), (0, 0.0)]
+                                    } else {
+                                        let gi = ((b * views + j) * nq + t) * 2;
+                                        mask[key] = visible[(b * views + j) * nq + t] > 0.5;
+                                        bilinear_taps(grid[gi], grid[gi + 1], res)
+                                    };
+                                    for ch in 0..d {
+                                        kp[key * d + ch] = tp.iter().map(|&(s, w)| w * kj[s * d + ch] as f64).sum::<f64>() as f32;
+                                        vp[key * d + ch] = tp.iter().map(|&(s, w)| w * vj[s * d + ch] as f64).sum::<f64>() as f32;
+                                    }
+                                    taps.push(tp);
                                 }
-                                taps.push(tp);
                             }
-                        }
-                        let r = attention_head(
-                            head(&q, b, h, heads, nq, d),
-                            &kp,
-                            &vp,
-                            head(&dout, b, h, heads, nq, d),
-                            Some(&mask),
-                            d,
-                            att.scale as f64,
-                        );
-                        let o0 = (b * heads + h) * nq;
-                        wo[o0 * d..(o0 + nq) * d].copy_from_slice(&r.o);
-                        wq[o0 * d..(o0 + nq) * d].copy_from_slice(&r.dq);
-                        wl[o0..o0 + nq].copy_from_slice(&r.lse);
-                        // Sampled-key gradients go back to the tokens they were sampled from.
-                        for (key, tp) in taps.iter().enumerate() {
-                            let j0 = ((key / nq) * heads + h) * nq;
-                            for &(s, w) in tp {
-                                for ch in 0..d {
-                                    wk[(j0 + s) * d + ch] += w * r.dk[key * d + ch];
-                                    wv[(j0 + s) * d + ch] += w * r.dv[key * d + ch];
+                            let r = attention_head(
+                                head(&q, b, h, heads, nq, d),
+                                &kp,
+                                &vp,
+                                head(&dout, b, h, heads, nq, d),
+                                Some(&mask),
+                                d,
+                                att.scale as f64,
+                            );
+                            let o0 = (b * heads + h) * nq;
+                            wo[o0 * d..(o0 + nq) * d].copy_from_slice(&r.o);
+                            wq[o0 * d..(o0 + nq) * d].copy_from_slice(&r.dq);
+                            wl[o0..o0 + nq].copy_from_slice(&r.lse);
+                            // Sampled-key gradients go back to the tokens they were sampled from.
+                            for (key, tp) in taps.iter().enumerate() {
+                                let j0 = ((key / nq) * heads + h) * nq;
+                                for &(s, w) in tp {
+                                    for ch in 0..d {
+                                        wk[(j0 + s) * d + ch] += w * r.dk[key * d + ch];
+                                        wv[(j0 + s) * d + ch] += w * r.dv[key * d + ch];
+                                    }
                                 }
                             }
                         }
                     }
+                    let tol = c.attn_tol(dt, 1e-9, 1e-5);
+                    c.nmse("attention_gga.fwd", dname(dt), shape.clone(), vec![("O", o, wo), ("LSE", lse, wl)], tol, ms_f);
+                    let parts = vec![("dQ", dq, wq), ("dK", dk, wk), ("dV", dv, wv)];
+                    c.nmse("attention_gga.bwd", dname(dt), shape, parts, tol, ms_b);
                 }
-                c.nmse(
-                    "attention_gga.fwd",
-                    "f32",
-                    shape.clone(),
-                    vec![("O", o, wo), ("LSE", lse, wl)],
-                    c.attn_tol(DType::F32, 1e-9, 0.0),
-                    ms_f,
-                );
-                let parts = vec![("dQ", dq, wq), ("dK", dk, wk), ("dV", dv, wv)];
-                c.nmse("attention_gga.bwd", "f32", shape, parts, c.attn_tol(DType::F32, 1e-9, 0.0), ms_b);
-            }
-            Err(e) => {
-                c.failed("attention_gga.fwd", "f32", shape.clone(), &e);
-                c.failed("attention_gga.bwd", "f32", shape, &e);
+                Err(e) => {
+                    c.failed("attention_gga.fwd", dname(dt), shape.clone(), &e);
+                    c.failed("attention_gga.bwd", dname(dt), shape, &e);
+                }
             }
         }
     }
