@@ -20,6 +20,10 @@ if ! command -v cargo >/dev/null 2>&1; then
   exit 1
 fi
 args=("$@")
+# The suite only ever runs cold on CI: the small test models' attention takes the rolled
+# kernels (a tenth of the JIT; the unrolled ones are tested at SD1.5's head dims 40/80 by
+# tests/tests/attention*.rs either way). See DSTYLE_ATTN_ROLLED in the README.
+export DSTYLE_ATTN_ROLLED=${DSTYLE_ATTN_ROLLED:-small}
 if [ "${DSTYLE_HEAVY:-0}" = "1" ]; then args+=(--include-ignored); fi
 ncpu=$(nproc 2>/dev/null || echo 2)
 jobs=${DSTYLE_TEST_JOBS:-$(( ncpu < 4 ? ncpu : 4 ))}

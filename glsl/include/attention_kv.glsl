@@ -48,7 +48,7 @@
 
 // Loops over head_dim in the portable kernels: unrolled (the per-lane rows stay in
 // registers, statically indexed), or rolled in the `rolled` variants (ATTN_ROLLED: head
-// dims outside UNROLLED_HEAD_DIMS in kernels/src/nn/attention/mod.rs): the rows are then
+// dims above 128, see rolled_policy in kernels/src/nn/attention/mod.rs): the rows are then
 // indexed dynamically, 3–5× slower on llvmpipe but a tenth of the cold JIT (8 s instead of
 // 69 s for the head-dim-160 forward).
 #ifdef ATTN_ROLLED

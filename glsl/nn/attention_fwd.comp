@@ -24,8 +24,8 @@
 // (~4 GFLOPS, 0.05× PyTorch's CPU SDPA); TQ = 4 queries per lane share each broadcast
 // and were 4× faster at head_dim 40. Unrolling costs JIT time (seconds per pipeline),
 // so TQ shrinks at larger head dims (kernels/src/nn/attention/mod.rs) and the tile loop stays
-// rolled; outside head dims 33..128 the `rolled` variants keep the head_dim loops rolled
-// too (D_UNROLL, attention_kv.glsl). Next: a shared-memory / cooperative-matrix variant for real GPUs.
+// rolled; above head_dim 128 the `rolled` variants keep the head_dim loops rolled too
+// (D_UNROLL, attention_kv.glsl; rolled_policy in kernels/src/nn/attention/mod.rs). Next: a shared-memory / cooperative-matrix variant for real GPUs.
 // @variant f16: STORAGE_F16
 // @variant guided: ATTN_KEYS_GUIDED
 // @variant rolled: ATTN_ROLLED

@@ -431,7 +431,7 @@ fn sd_head_dim_40() {
 }
 
 /// SD1.5's head dimension 160 (its 16² and 8² levels; the `rolled` kernels, see
-/// `UNROLLED_HEAD_DIMS`): partial visibility against the reference.
+/// `rolled_policy`): partial visibility against the reference.
 #[test]
 fn sd_head_dim_160() {
     check_case(Attention::guided(2, 1, 3, 160), Geometry::Partial, 53);

@@ -52,8 +52,8 @@
 //! register-tiling style of `core/gemm`). The loops over head_dim and TQ are unrolled
 //! (they index per-lane register rows), the loop over a tile is not: that keeps each
 //! pipeline small enough for lavapipe to JIT-compile (tens of seconds at head_dim 40–80);
-//! outside [`UNROLLED_HEAD_DIMS`] the head_dim loops stay rolled as well (the `rolled`
-//! variants). Subgroup size, subgroups per workgroup and TQ are specialization
+//! above [`UNROLLED_MAX_HEAD_DIM`] (and, with `DSTYLE_ATTN_ROLLED=small`, below
+//! [`SMALL_HEAD_DIM`]) the head_dim loops stay rolled as well (the `rolled` variants). Subgroup size, subgroups per workgroup and TQ are specialization
 //! constants ([`AttentionPath`]), head_dim too (it sizes the per-lane register rows); the
 //! bias, causal and geometry sizes are push constants, so one pipeline serves every mask
 //! and view count of a head_dim and dtype.
@@ -88,9 +88,11 @@ use std::sync::Arc;
 /// rows in registers (forward: Q, O accumulator, K and V tile rows).
 pub const MAX_HEAD_DIM: usize = 256;
 
-/// Head dims whose portable kernels unroll their loops over head_dim; every other head dim
-/// runs the `rolled` variants, whose head_dim loops stay loops (`ATTN_ROLLED` in
+/// Largest head dim whose portable kernels unroll their loops over head_dim; above it
+/// they run the `rolled` variants, whose head_dim loops stay loops (`ATTN_ROLLED` in
 /// `glsl/include/attention_kv.glsl`), so the per-lane rows are indexed dynamically.
+/// `DSTYLE_ATTN_ROLLED=small` rolls head dims below [`SMALL_HEAD_DIM`] as well
+/// ([`rolled_policy`]).
 ///
 /// The trade, measured on lavapipe (2 cores, nothing else running; fwd + bwd of 4 views ×
 /// 2 heads × 1024 tokens, `bench/examples/attention_cold.rs`, Mesa's cache off):
@@ -106,18 +108,31 @@ pub const MAX_HEAD_DIM: usize = 256;
 ///
 /// SD1.5's head dims are 40, 80 and 160: 40 and 80 run at its large token counts (4096 and
 /// 1024 at a 64² latent) and keep the unrolled kernels; 160 only at 16² and 8² tokens,
-/// under 2% of the UNet's attention FLOPs, so it takes the cold-start gain. Head dims
-/// under 40 are the small test and demo models', whose attention is tiny: the demo
-/// iteration (64², N = 2) went from 2.64–2.85 s to 3.10 s warm, and its cold start lost
-/// minutes of attention JIT. A head dim in this range costs one JIT of 10–180 s per
-/// kernel, dtype and key side on a CPU driver, once per machine (Mesa's disk cache).
-pub const UNROLLED_HEAD_DIMS: std::ops::RangeInclusive<usize> = 33..=128;
+/// under 2% of the UNet's attention FLOPs, so it takes the cold-start gain (its unrolled
+/// forward + backward took ~540 s of cold JIT). Head dims under 40 are the small demo and
+/// test models': rolled, one iteration of the demo model at 128², N = 4 (`dstyle-vk bench
+/// --what iteration --size 128 --views 4 --model demo --tier portable`) spent 5.5 s
+/// instead of 3.8 s in the UNet (17.5 s vs 17.0 s per iteration), while its cold start
+/// saved about 250 s of attention JIT; so the default keeps them unrolled (the warm path is what a long run
+/// pays) and the test suite (`scripts/test.sh`), which only ever runs cold, rolls them.
+pub const UNROLLED_MAX_HEAD_DIM: usize = 128;
+
+/// Head dims below this are rolled too under `DSTYLE_ATTN_ROLLED=small`.
+pub const SMALL_HEAD_DIM: usize = 33;
+
+/// Whether the portable kernels at `head_dim` run the `rolled` variants: above
+/// [`UNROLLED_MAX_HEAD_DIM`] always; below [`SMALL_HEAD_DIM`] where `DSTYLE_ATTN_ROLLED`
+/// is `small` (read once per process).
+pub fn rolled_policy(head_dim: usize) -> bool {
+    static SMALL: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    let small = *SMALL.get_or_init(|| std::env::var("DSTYLE_ATTN_ROLLED").is_ok_and(|v| v.trim() == "small"));
+    head_dim > UNROLLED_MAX_HEAD_DIM || (small && head_dim < SMALL_HEAD_DIM)
+}
 
 /// The portable kernel variant for a key-side variant (`""`, `"f16"`, `"guided"`,
-/// `"guided_f16"`) at a
-/// head dim: the rolled one outside [`UNROLLED_HEAD_DIMS`].
+/// `"guided_f16"`) at a head dim: the rolled one where [`rolled_policy`] says so.
 pub fn portable_variant(variant: &'static str, head_dim: usize) -> &'static str {
-    if UNROLLED_HEAD_DIMS.contains(&head_dim) {
+    if !rolled_policy(head_dim) {
         return variant;
     }
     match variant {
