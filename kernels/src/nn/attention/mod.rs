@@ -53,9 +53,9 @@
 //! (they index per-lane register rows), the loop over a tile is not: that keeps each
 //! pipeline small enough for lavapipe to JIT-compile (tens of seconds at head_dim 40–80);
 //! above [`UNROLLED_MAX_HEAD_DIM`] (and, with `DSTYLE_ATTN_ROLLED=small`, below
-//! [`SMALL_HEAD_DIM`]) the head_dim loops stay rolled as well (the `rolled` variants). Subgroup size, subgroups per workgroup and TQ are specialization
-//! constants ([`AttentionPath`]), head_dim too (it sizes the per-lane register rows); the
-//! bias, causal and geometry sizes are push constants, so one pipeline serves every mask
+//! [`SMALL_HEAD_DIM`]) the head_dim loops stay rolled as well (the `rolled` variants).
+//! Subgroup size, subgroups per workgroup and TQ are specialization constants
+//! ([`AttentionPath`]), head_dim too (it sizes the per-lane register rows); the bias, causal and geometry sizes are push constants, so one pipeline serves every mask
 //! and view count of a head_dim and dtype.
 //!
 //! ## Kernel tiers
@@ -113,8 +113,9 @@ pub const MAX_HEAD_DIM: usize = 256;
 /// test models': rolled, one iteration of the demo model at 128², N = 4 (`dstyle-vk bench
 /// --what iteration --size 128 --views 4 --model demo --tier portable`) spent 5.5 s
 /// instead of 3.8 s in the UNet (17.5 s vs 17.0 s per iteration), while its cold start
-/// saved about 250 s of attention JIT; so the default keeps them unrolled (the warm path is what a long run
-/// pays) and the test suite (`scripts/test.sh`), which only ever runs cold, rolls them.
+/// saved about 250 s of attention JIT; so the default keeps them unrolled (the warm path
+/// is what a long run pays) and the test suite (`scripts/test.sh`), which only ever runs
+/// cold, rolls them.
 pub const UNROLLED_MAX_HEAD_DIM: usize = 128;
 
 /// Head dims below this are rolled too under `DSTYLE_ATTN_ROLLED=small`.
@@ -136,10 +137,11 @@ pub fn portable_variant(variant: &'static str, head_dim: usize) -> &'static str 
         return variant;
     }
     match variant {
+        "" => "rolled",
         "f16" => "rolled_f16",
         "guided" => "rolled_guided",
         "guided_f16" => "rolled_guided_f16",
-        _ => "rolled",
+        other => other, // no rolled form: the kernel's own variant
     }
 }
 
