@@ -233,6 +233,53 @@ fn head(v: &[f32], b: usize, h: usize, heads: usize, rows: usize, d: usize) -> &
     &v[o..o + rows * d]
 }
 
+/// Attention forward and backward on `dev` as two timed graphs: Q, K, V, dO uploaded in
+/// `dt` (shaped `att.qshape()`), plain keys or guided ones (`([N, N, res, res], grid,
+/// visibility)`); returns (ms, values) of O, LSE, dQ, dK and dV.
+fn run_attention(
+    dev: &Device,
+    name: &str,
+    att: &Attention,
+    dt: DType,
+    [q, k, v, dout]: [&[f32]; 4],
+    guided: Option<([usize; 4], &[f32], &[f32])>,
+) -> Result<[(f64, Vec<f32>); 5]> {
+    let sh = att.qshape();
+    let tq = input(dev, &format!("{name}.q"), &sh, dt, q)?;
+    let tk = input(dev, &format!("{name}.k"), &sh, dt, k)?;
+    let tv = input(dev, &format!("{name}.v"), &sh, dt, v)?;
+    let tdo = input(dev, &format!("{name}.dout"), &sh, dt, dout)?;
+    let geo = match guided {
+        Some((gs, grid, vis)) => Some((
+            input(dev, &format!("{name}.grid"), &[gs[0], gs[1], gs[2], gs[3], 2], DType::F32, grid)?,
+            input(dev, &format!("{name}.visible"), &gs, DType::F32, vis)?,
+        )),
+        None => None,
+    };
+    let keys = || match &geo {
+        Some((grid, visible)) => Keys::Guided { grid, visible },
+        None => Keys::Plain { bias: None },
+    };
+    let mk = |w: &str, s: &[usize], dt: DType| Tensor::new(dev, &format!("{name}.{w}"), s, dt);
+    let (to, tdq, tdk, tdv) = (mk("o", &sh, dt)?, mk("dq", &sh, dt)?, mk("dk", &sh, dt)?, mk("dv", &sh, dt)?);
+    let (lse, delta) = (mk("lse", &att.row_shape(), DType::F32)?, mk("delta", &att.row_shape(), DType::F32)?);
+    let (fwd, bwd) = (format!("{name}.fwd"), format!("{name}.bwd"));
+    let mut g = Graph::new(dev, &fwd);
+    att.forward(&mut g, &fwd, &AttentionIo { q: &tq, k: &tk, v: &tv, keys: keys(), o: &to, lse: &lse })?;
+    let ms_f = timed(&g.build()?)?;
+    let mut g = Graph::new(dev, &bwd);
+    let grads = AttentionGrads { dout: &tdo, delta: &delta, dq: &tdq, dk: &tdk, dv: &tdv };
+    att.backward(&mut g, &bwd, &AttentionIo { q: &tq, k: &tk, v: &tv, keys: keys(), o: &to, lse: &lse }, grads)?;
+    let ms_b = timed(&g.build()?)?;
+    Ok([
+        (ms_f, to.download_f32(dev)?),
+        (ms_f, lse.download_f32(dev)?),
+        (ms_b, tdq.download_f32(dev)?),
+        (ms_b, tdk.download_f32(dev)?),
+        (ms_b, tdv.download_f32(dev)?),
+    ])
+}
+
 /// Plain self-attention at SD1.5's three head dims and their token counts at 512²
 /// (40: 4096, 80: 1024, 160: 256), 2 heads, forward and backward.
 pub(super) fn attention(c: &mut Ctx) -> Result<()> {
@@ -253,45 +300,7 @@ pub(super) fn attention(c: &mut Ctx) -> Result<()> {
             let (k, v, dout) = (rng.vec(len), rng.vec(len), rng.vec(len));
             let att = Attention::new(1, heads, t, t, d);
             let shape = format!("1x{heads}x{t}x{d}");
-            let run = || -> Result<[(f64, Vec<f32>); 5]> {
-                let sh = [1, heads, t, d];
-                let tq = input(&dev, "selfcheck.attn.q", &sh, dt, &q)?;
-                let tk = input(&dev, "selfcheck.attn.k", &sh, dt, &k)?;
-                let tv = input(&dev, "selfcheck.attn.v", &sh, dt, &v)?;
-                let tdo = input(&dev, "selfcheck.attn.dout", &sh, dt, &dout)?;
-                let mk = |n: &str, s: &[usize], dt: DType| Tensor::new(&dev, n, s, dt);
-                let (to, tdq, tdk, tdv) = (
-                    mk("selfcheck.attn.o", &sh, dt)?,
-                    mk("selfcheck.attn.dq", &sh, dt)?,
-                    mk("selfcheck.attn.dk", &sh, dt)?,
-                    mk("selfcheck.attn.dv", &sh, dt)?,
-                );
-                let (lse, delta) =
-                    (mk("selfcheck.attn.lse", &att.row_shape(), DType::F32)?, mk("selfcheck.attn.delta", &att.row_shape(), DType::F32)?);
-                let mut g = Graph::new(&dev, "selfcheck.attn.fwd");
-                att.forward(
-                    &mut g,
-                    "selfcheck.attn.fwd",
-                    &AttentionIo { q: &tq, k: &tk, v: &tv, keys: Keys::Plain { bias: None }, o: &to, lse: &lse },
-                )?;
-                let ms_f = timed(&g.build()?)?;
-                let mut g = Graph::new(&dev, "selfcheck.attn.bwd");
-                let grads = AttentionGrads { dout: &tdo, delta: &delta, dq: &tdq, dk: &tdk, dv: &tdv };
-                att.backward(
-                    &mut g,
-                    "selfcheck.attn.bwd",
-                    &AttentionIo { q: &tq, k: &tk, v: &tv, keys: Keys::Plain { bias: None }, o: &to, lse: &lse },
-                    grads,
-                )?;
-                let ms_b = timed(&g.build()?)?;
-                Ok([
-                    (ms_f, to.download_f32(&dev)?),
-                    (ms_f, lse.download_f32(&dev)?),
-                    (ms_b, tdq.download_f32(&dev)?),
-                    (ms_b, tdk.download_f32(&dev)?),
-                    (ms_b, tdv.download_f32(&dev)?),
-                ])
-            };
+            let run = || run_attention(&dev, "selfcheck.attn", &att, dt, [&q, &k, &v, &dout], None);
             match run() {
                 Ok([(ms_f, o), (_, lse), (ms_b, dq), (_, dk), (_, dv)]) => {
                     let (qs, ks, vs, ds) = (stored(&q, f16), stored(&k, f16), stored(&v, f16), stored(&dout, f16));
@@ -347,47 +356,8 @@ pub(super) fn attention_gga(c: &mut Ctx) -> Result<()> {
             let grid = rng.vec(views * views * nq * 2);
             let visible: Vec<f32> = (0..views * views * nq).map(|_| if rng.bits() % 10 < 7 { 1.0 } else { 0.0 }).collect();
             let shape = format!("{views} views x{heads}x{res}²x{d}");
-            let run = || -> Result<[(f64, Vec<f32>); 5]> {
-                let sh = att.qshape();
-                let tq = input(&dev, "selfcheck.gga.q", &sh, dt, &q)?;
-                let tk = input(&dev, "selfcheck.gga.k", &sh, dt, &k)?;
-                let tv = input(&dev, "selfcheck.gga.v", &sh, dt, &v)?;
-                let tdo = input(&dev, "selfcheck.gga.dout", &sh, dt, &dout)?;
-                let tg = input(&dev, "selfcheck.gga.grid", &[views, views, res, res, 2], DType::F32, &grid)?;
-                let tvis = input(&dev, "selfcheck.gga.visible", &[views, views, res, res], DType::F32, &visible)?;
-                let mk = |n: &str, s: &[usize], dt: DType| Tensor::new(&dev, n, s, dt);
-                let (to, tdq, tdk, tdv) = (
-                    mk("selfcheck.gga.o", &sh, dt)?,
-                    mk("selfcheck.gga.dq", &sh, dt)?,
-                    mk("selfcheck.gga.dk", &sh, dt)?,
-                    mk("selfcheck.gga.dv", &sh, dt)?,
-                );
-                let (lse, delta) =
-                    (mk("selfcheck.gga.lse", &att.row_shape(), DType::F32)?, mk("selfcheck.gga.delta", &att.row_shape(), DType::F32)?);
-                let mut g = Graph::new(&dev, "selfcheck.gga.fwd");
-                att.forward(
-                    &mut g,
-                    "selfcheck.gga.fwd",
-                    &AttentionIo { q: &tq, k: &tk, v: &tv, keys: Keys::Guided { grid: &tg, visible: &tvis }, o: &to, lse: &lse },
-                )?;
-                let ms_f = timed(&g.build()?)?;
-                let mut g = Graph::new(&dev, "selfcheck.gga.bwd");
-                let grads = AttentionGrads { dout: &tdo, delta: &delta, dq: &tdq, dk: &tdk, dv: &tdv };
-                att.backward(
-                    &mut g,
-                    "selfcheck.gga.bwd",
-                    &AttentionIo { q: &tq, k: &tk, v: &tv, keys: Keys::Guided { grid: &tg, visible: &tvis }, o: &to, lse: &lse },
-                    grads,
-                )?;
-                let ms_b = timed(&g.build()?)?;
-                Ok([
-                    (ms_f, to.download_f32(&dev)?),
-                    (ms_f, lse.download_f32(&dev)?),
-                    (ms_b, tdq.download_f32(&dev)?),
-                    (ms_b, tdk.download_f32(&dev)?),
-                    (ms_b, tdv.download_f32(&dev)?),
-                ])
-            };
+            let geometry = ([views, views, res, res], &grid[..], &visible[..]);
+            let run = || run_attention(&dev, "selfcheck.gga", &att, dt, [&q, &k, &v, &dout], Some(geometry));
             match run() {
                 Ok([(ms_f, o), (_, lse), (ms_b, dq), (_, dk), (_, dv)]) => {
                     // The reference sees what the tensors hold (f16-rounded inputs in f16).
