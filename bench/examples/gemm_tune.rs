@@ -2,11 +2,13 @@
 //! current device, with the cold cost (pipeline creation + first run, JIT included) of
 //! each: `cargo run -p dstyle-bench --example gemm_tune --release`.
 //! `DSTYLE_BENCH_GEMM=MxNxK` sets the shape (default 1024³), `DSTYLE_TUNE=8x4,4x4` the
-//! tilings (NSUBxTN), `DSTYLE_TUNE_TRANS=tn` the transposes (A, B: t or n).
+//! tilings (NSUBxTN), `DSTYLE_TUNE_TRANS=tn` the transposes (A, B: t or n),
+//! `DSTYLE_TUNE_LOADS=bound|addr|rows` how A and B are read ([`GemmLoads`]; with `rows`
+//! a tiling is ROWSxTN).
 use dstyle_bench::{device, time_exec};
 use dstyle_engine::{DType, Graph, Tensor};
 use dstyle_kernels::core::fill;
-use dstyle_kernels::core::gemm::{Gemm, GemmPath};
+use dstyle_kernels::core::gemm::{Gemm, GemmLoads, GemmPath};
 use std::time::Instant;
 
 fn dims(v: &str, sep: char) -> Vec<u32> {
@@ -36,13 +38,19 @@ fn main() {
     let b = Tensor::new(&dev, "b", &[k, n], dtype).unwrap();
     let c = Tensor::new(&dev, "c", &[m, n], dtype).unwrap();
     println!("{m}×{n}×{k} {dtype:?} trans {trans}, subgroup {}", dev.info().subgroup_size);
+    let mode = std::env::var("DSTYLE_TUNE_LOADS").unwrap_or_else(|_| "bound".into());
     for (tm, tn) in tiles {
+        let loads = match mode.as_str() {
+            "addr" => GemmLoads::Address,
+            "rows" => GemmLoads::AddressRows(tm),
+            _ => GemmLoads::Bound,
+        };
         let mut g = Graph::new(&dev, "tune");
         fill(&mut g, "fa", &a, 0.5).unwrap();
         fill(&mut g, "fb", &b, 0.5).unwrap();
         let gemm = Gemm::new(m, n, k).transposed(ta, tb);
         let t0 = Instant::now();
-        gemm.record_with(&mut g, "gemm", &a, &b, &c, GemmPath { sg: dev.info().subgroup_size, nsub: tm, tn }).unwrap();
+        gemm.record_with(&mut g, "gemm", &a, &b, &c, GemmPath { sg: dev.info().subgroup_size, nsub: tm, tn, loads }).unwrap();
         let exec = g.build().unwrap();
         exec.run().unwrap();
         let cold = t0.elapsed().as_secs_f64();
@@ -55,7 +63,7 @@ fn main() {
         let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) as f64;
         let norm = 3.0 * gemm.flops() / (cpu / cores) / 1e9;
         println!(
-            "nsub {tm:2} tn {tn}: {ms:8.1} ms, {:6.1} GFLOPS; {norm:6.1} GFLOPS per CPU time ({:.0}% of {cores} cores); cold build + first run {cold:.2} s",
+            "{mode} {tm:2}x{tn}: {ms:8.1} ms, {:6.1} GFLOPS; {norm:6.1} GFLOPS per CPU time ({:.0}% of {cores} cores); cold build + first run {cold:.2} s",
             gemm.flops() / ms / 1e6,
             100.0 * cpu / wall / cores
         );

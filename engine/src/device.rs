@@ -932,6 +932,16 @@ impl Device {
     pub fn features(&self) -> &Features {
         &self.0.features
     }
+    /// Whether the engine's buffers have device addresses (`bufferDeviceAddress`
+    /// enabled, and memory from the engine's own allocator rather than a host's VMA),
+    /// as [`crate::Graph::dispatch_addressed`] needs.
+    pub fn addressable_buffers(&self) -> bool {
+        #[cfg(feature = "vk-mem")]
+        if self.0.vma.is_some() {
+            return false;
+        }
+        self.0.features.buffer_device_address
+    }
     /// The kernel tier ops use on this device: [`DeviceOptions::kernels`], else
     /// `DSTYLE_KERNELS`, else [`Device::default_kernel_tier`].
     pub fn kernel_tier(&self) -> KernelTier {

@@ -36,8 +36,18 @@ impl Res {
 }
 
 enum Op {
-    Dispatch { kernel: Arc<Kernel>, groups: [u32; 3], push: Vec<u8>, slots: Vec<(u32, bool)> },
-    Fill { value: u32 },
+    /// `slots`: (binding, uniform) for the first `slots.len()` bounds; `addr`: for each
+    /// further bound, the push-constant byte offset its device address is written to.
+    Dispatch {
+        kernel: Arc<Kernel>,
+        groups: [u32; 3],
+        push: Vec<u8>,
+        slots: Vec<(u32, bool)>,
+        addr: Vec<u32>,
+    },
+    Fill {
+        value: u32,
+    },
     Copy,
 }
 
@@ -192,6 +202,24 @@ impl Graph {
         push: &P,
         bindings: &[(&str, Bound)],
     ) -> Result<()> {
+        self.dispatch_addressed(name, kernel, groups, push, bindings, &[])
+    }
+
+    /// As [`Graph::dispatch`], and besides the descriptor bindings, `addressed` tensors
+    /// that the kernel reads or writes through buffer device addresses: for each, the
+    /// byte offset in `push` of a `uint64_t` that receives the range's address when the
+    /// graph is built (the memory plan fixes it then). Addressed ranges take part in the
+    /// graph's hazard tracking like bound ones, and have no `maxStorageBufferRange`
+    /// limit. Needs the device's `bufferDeviceAddress` feature.
+    pub fn dispatch_addressed<P: bytemuck::Pod>(
+        &mut self,
+        name: &str,
+        kernel: &Arc<Kernel>,
+        groups: [u32; 3],
+        push: &P,
+        bindings: &[(&str, Bound)],
+        addressed: &[(u32, Bound)],
+    ) -> Result<()> {
         let label = kernel.label();
         let berr = |reason: String| EngineError::Binding { node: name.into(), kernel: label.clone(), reason };
         let push = bytemuck::bytes_of(push).to_vec();
@@ -233,10 +261,25 @@ impl Graph {
         if let Some(missing) = kernel.reflection.bindings.iter().find(|b| !seen.contains(b.name.as_str())) {
             return Err(berr(format!("binding '{}' is not given", missing.name)));
         }
+        if !addressed.is_empty() && !self.device.features().buffer_device_address {
+            return Err(berr("the kernel reads tensors by device address and the device has no bufferDeviceAddress".into()));
+        }
+        let mut addr = vec![];
+        for (offset, bound) in addressed {
+            if offset % 8 != 0 || *offset as usize + 8 > push.len() {
+                return Err(berr(format!(
+                    "the address of '{}' goes to push-constant byte {offset}, not an aligned u64 within the {} bytes",
+                    bound.range.name,
+                    push.len()
+                )));
+            }
+            addr.push(*offset);
+            bounds.push(bound.clone());
+        }
         self.nodes.push(Node {
             name: name.into(),
             tag: self.stage.clone(),
-            op: Op::Dispatch { kernel: kernel.clone(), groups, push, slots },
+            op: Op::Dispatch { kernel: kernel.clone(), groups, push, slots, addr },
             bounds,
         });
         Ok(())
@@ -561,8 +604,28 @@ impl Graph {
                     du.cmd_begin_debug_utils_label(cb, &vk::DebugUtilsLabelEXT::default().label_name(c));
                 }
                 match &node.op {
-                    Op::Dispatch { kernel, groups, push, .. } => {
+                    Op::Dispatch { kernel, groups, push, slots, addr } => {
                         let set = *set_iter.next().unwrap();
+                        let mut patched;
+                        let mut push = push;
+                        if !addr.is_empty() {
+                            patched = push.clone();
+                            for (j, off) in addr.iter().enumerate() {
+                                let r = &res[i][slots.len() + j];
+                                if r.buffer.address == 0 {
+                                    return Err(EngineError::Graph {
+                                        graph: gname.clone(),
+                                        reason: format!(
+                                            "node '{}' reads '{}' by device address, and its buffer has none (imported, or from the host's allocator)",
+                                            node.name, r.buffer.name
+                                        ),
+                                    });
+                                }
+                                let a = r.buffer.address + r.offset;
+                                patched[*off as usize..*off as usize + 8].copy_from_slice(&a.to_ne_bytes());
+                            }
+                            push = &patched;
+                        }
                         if kernel.pipeline != bound_pipeline {
                             raw.cmd_bind_pipeline(cb, vk::PipelineBindPoint::COMPUTE, kernel.pipeline);
                             bound_pipeline = kernel.pipeline;

@@ -46,6 +46,9 @@ pub struct Buffer {
     pub id: u64,
     /// Memory kind.
     pub kind: MemoryKind,
+    /// The buffer's device address (`vkGetBufferDeviceAddress`), or 0 where the device
+    /// has no buffer device addresses (and for imported or exported buffers).
+    pub address: u64,
 }
 
 impl std::fmt::Debug for Buffer {
@@ -71,7 +74,15 @@ impl Buffer {
                 reason: format!("larger than the device's maxMemoryAllocationSize ({} bytes)", device.info().max_allocation_size),
             });
         }
-        let usage = vk::BufferUsageFlags::STORAGE_BUFFER | vk::BufferUsageFlags::TRANSFER_SRC | vk::BufferUsageFlags::TRANSFER_DST | extra;
+        let mut usage =
+            vk::BufferUsageFlags::STORAGE_BUFFER | vk::BufferUsageFlags::TRANSFER_SRC | vk::BufferUsageFlags::TRANSFER_DST | extra;
+        // Device addresses let a kernel read a tensor through a pointer (see
+        // `Graph::dispatch_addressed`): on lavapipe such loads are vector gathers, where
+        // storage-buffer loads are one branchy scalar load per lane.
+        let addressable = device.addressable_buffers();
+        if addressable {
+            usage |= vk::BufferUsageFlags::SHADER_DEVICE_ADDRESS;
+        }
         let ci = vk::BufferCreateInfo::default().size(size).usage(usage).sharing_mode(vk::SharingMode::EXCLUSIVE);
         #[cfg(feature = "vk-mem")]
         if let Some(vma) = &device.vma {
@@ -106,6 +117,12 @@ impl Buffer {
         device.set_name(raw, name);
         device.live.buffers.fetch_add(1, Ordering::SeqCst);
         device.live.buffer_bytes.fetch_add(size, Ordering::SeqCst);
+        // SAFETY: the buffer has SHADER_DEVICE_ADDRESS usage and bound memory.
+        let address = if addressable {
+            unsafe { device.raw.get_buffer_device_address(&vk::BufferDeviceAddressInfo::default().buffer(raw)) }
+        } else {
+            0
+        };
         Ok(Arc::new(Buffer {
             device: device.clone(),
             raw,
@@ -114,6 +131,7 @@ impl Buffer {
             name: name.to_string(),
             id: device.next_id(),
             kind,
+            address,
         }))
     }
 
@@ -159,6 +177,7 @@ impl Buffer {
             name: name.to_string(),
             id: device.next_id(),
             kind,
+            address: 0,
         }))
     }
 
@@ -234,6 +253,7 @@ impl Buffer {
             name: name.to_string(),
             id: device.next_id(),
             kind: MemoryKind::Device,
+            address: 0,
         }))
     }
 

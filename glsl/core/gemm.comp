@@ -22,6 +22,10 @@
 // @variant coopmat_emu_f16: TILE_COOPMAT STORAGE_F16
 // @variant coopmat: TILE_COOPMAT TILE_MMA_KHR
 // @variant coopmat_f16: TILE_COOPMAT TILE_MMA_KHR STORAGE_F16
+// @variant bda: GEMM_BDA
+// @variant bda_f16: GEMM_BDA STORAGE_F16
+// @variant bda_rows: GEMM_BDA GEMM_ROWS
+// @variant bda_rows_f16: GEMM_BDA GEMM_ROWS STORAGE_F16
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #include "common.glsl"
@@ -30,6 +34,24 @@
 layout(constant_id = 0) const uint SG = 8;        // subgroup size: rows per broadcast step
 layout(constant_id = 1) const uint NSUB = 8;      // subgroups per workgroup, stacked along M
 layout(constant_id = 2) const uint TN = 4;        // columns per lane
+#endif
+#ifdef GEMM_BDA
+// A and B read through buffer device addresses (Graph::dispatch_addressed). lavapipe
+// turns a pointer load whose address differs across the lanes into one vector gather,
+// where a storage-buffer load is a branchy scalar load per lane (the bound check and
+// the execution mask tested lane by lane). Loads use clamped indices, never a branch:
+// a pointer load has no bound check, and clamped rows/columns feed only accumulators
+// that are never stored.
+#extension GL_EXT_buffer_reference : require
+#extension GL_EXT_control_flow_attributes : require
+#extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
+layout(buffer_reference, std430, buffer_reference_align = 2) readonly buffer Elems { STORE_T v[]; };
+#ifdef GEMM_ROWS
+// Each workgroup is one subgroup owning ROWS rows, and all lanes read the same A element
+// (one load broadcast to the lanes); without GEMM_ROWS, the subgroupBroadcast tiling of
+// the base variant.
+layout(constant_id = 6) const uint ROWS = 8;
+#endif
 #endif
 layout(constant_id = 3) const bool TRANS_A = false;
 layout(constant_id = 4) const bool TRANS_B = false;
@@ -48,17 +70,23 @@ layout(binding = 0) readonly buffer A { STORE4_T v[]; } a;
 layout(binding = 1) readonly buffer B { STORE4_T v[]; } b;
 #define LOAD_A(i_) float(a.v[(i_) >> 2u][(i_) & 3u])
 #define LOAD_B(i_) float(b.v[(i_) >> 2u][(i_) & 3u])
-#else
+#elif !defined(GEMM_BDA)
 layout(binding = 0) readonly buffer A { STORE_T v[]; } a;
 layout(binding = 1) readonly buffer B { STORE_T v[]; } b;
 #endif
 layout(binding = 2) buffer C { STORE_T v[]; } c;
 
 layout(push_constant) uniform Push {
+#ifdef GEMM_BDA
+    uint64_t addr_a; uint64_t addr_b;
+#endif
     uint M; uint N; uint K;
     uint lda; uint ldb; uint ldc;
     uint stride_a; uint stride_b; uint stride_c;
     float alpha; float beta;
+#ifdef GEMM_BDA
+    uint pad_;
+#endif
 } p;
 
 #if defined(TILE_SIMT) || defined(TILE_COOPMAT)
@@ -90,6 +118,96 @@ void main() {
     g_base_b = batch * p.stride_b;
     g_base_c = batch * p.stride_c;
     tile_mma(gl_WorkGroupID.y * BM, gl_WorkGroupID.x * BN, p.M, p.N, p.K);
+}
+#elif defined(GEMM_BDA)
+float ld_a(uint i) { return float(Elems(p.addr_a).v[i]); }
+float ld_b(uint i) { return float(Elems(p.addr_b).v[i]); }
+uint a_at(uint m, uint k) { return TRANS_A ? k * p.lda + m : m * p.lda + k; }
+uint b_at(uint k, uint n) { return TRANS_B ? n * p.ldb + k : k * p.ldb + n; }
+
+void store_c(uint base_c, uint m, uint n, float acc) {
+    uint ci = base_c + m * p.ldc + n;
+    float v = p.alpha * acc;
+    if (p.beta != 0.0) v += p.beta * float(c.v[ci]);
+    c.v[ci] = TO_STORE(v);
+}
+
+void main() {
+    uint lane = gl_SubgroupInvocationID;
+    uint batch = gl_WorkGroupID.z;
+    uint base_a = batch * p.stride_a;
+    uint base_b = batch * p.stride_b;
+    uint base_c = batch * p.stride_c;
+    uint n0 = gl_WorkGroupID.x * (SG * TN);
+    uint ncl[TN];
+    for (uint t = 0u; t < TN; ++t) ncl[t] = min(n0 + lane + SG * t, p.N - 1u);
+
+#ifdef GEMM_ROWS
+    {
+        uint m0 = gl_WorkGroupID.y * ROWS;
+        uint mcl[ROWS];
+        for (uint r = 0u; r < ROWS; ++r) mcl[r] = min(m0 + r, p.M - 1u);
+        float acc[ROWS][TN];
+        for (uint r = 0u; r < ROWS; ++r)
+            for (uint t = 0u; t < TN; ++t) acc[r][t] = 0.0;
+        for (uint k = 0u; k < p.K; ++k) {
+            float bv[TN];
+            for (uint t = 0u; t < TN; ++t) bv[t] = ld_b(base_b + b_at(k, ncl[t]));
+            for (uint r = 0u; r < ROWS; ++r) {
+                float ar = ld_a(base_a + a_at(mcl[r], k));
+                for (uint t = 0u; t < TN; ++t) acc[r][t] = fma(ar, bv[t], acc[r][t]);
+            }
+        }
+        for (uint r = 0u; r < ROWS; ++r) {
+            if (m0 + r >= p.M) break;
+            for (uint t = 0u; t < TN; ++t) {
+                uint n = n0 + lane + SG * t;
+                if (n < p.N) store_c(base_c, m0 + r, n, acc[r][t]);
+            }
+        }
+    }
+#else
+
+    // Per block of SG k's, lane i holds A[m0 + r, k0 + i] in arow[r] (A stored M x K) or
+    // A[k0 + r, m0 + i] (stored K x M), zero past K; the unrolled block sums into
+    // block-local values and adds them to the accumulators once. On llvmpipe every
+    // update of a loop-carried value is blended with the loop's execution mask: once
+    // per block instead of once per k.
+    uint m0 = (gl_WorkGroupID.y * NSUB + gl_SubgroupID) * SG;
+    float acc[SG][TN];
+    [[unroll]] for (uint r = 0u; r < SG; ++r)
+        [[unroll]] for (uint t = 0u; t < TN; ++t) acc[r][t] = 0.0;
+    uint my_row = min(m0 + lane, p.M - 1u);
+    for (uint k0 = 0u; k0 < p.K; k0 += SG) {
+        float arow[SG];
+        uint kl = min(k0 + lane, p.K - 1u);
+        [[unroll]] for (uint r = 0u; r < SG; ++r) {
+            float v = TRANS_A ? ld_a(base_a + a_at(my_row, min(k0 + r, p.K - 1u)))
+                              : ld_a(base_a + a_at(min(m0 + r, p.M - 1u), kl));
+            arow[r] = (TRANS_A ? k0 + r : k0 + lane) < p.K ? v : 0.0;
+        }
+        float part[SG][TN];
+        [[unroll]] for (uint kk = 0u; kk < SG; ++kk) {
+            uint k = min(k0 + kk, p.K - 1u);
+            float bv[TN];
+            [[unroll]] for (uint t = 0u; t < TN; ++t) bv[t] = ld_b(base_b + b_at(k, ncl[t]));
+            [[unroll]] for (uint r = 0u; r < SG; ++r) {
+                float ar = TRANS_A ? subgroupBroadcast(arow[kk], r) : subgroupBroadcast(arow[r], kk);
+                [[unroll]] for (uint t = 0u; t < TN; ++t) part[r][t] = kk == 0u ? ar * bv[t] : fma(ar, bv[t], part[r][t]);
+            }
+        }
+        [[unroll]] for (uint r = 0u; r < SG; ++r)
+            [[unroll]] for (uint t = 0u; t < TN; ++t) acc[r][t] += part[r][t];
+    }
+    for (uint r = 0u; r < SG; ++r) {
+        uint m = m0 + r;
+        if (m >= p.M) break;
+        for (uint t = 0u; t < TN; ++t) {
+            uint n = n0 + lane + SG * t;
+            if (n < p.N) store_c(base_c, m, n, acc[r][t]);
+        }
+    }
+#endif
 }
 #else
 void main() {

@@ -25,6 +25,12 @@
 // @variant coopmat_emu_f16: TILE_COOPMAT STORAGE_F16
 // @variant coopmat: TILE_COOPMAT TILE_MMA_KHR
 // @variant coopmat_f16: TILE_COOPMAT TILE_MMA_KHR STORAGE_F16
+// @variant bda: CONV_BDA
+// @variant bda_f16: CONV_BDA STORAGE_F16
+//
+// CONV_BDA (`bda`): the portable tiling, x and w read through buffer device addresses
+// (Graph::dispatch_addressed; see core/gemm.comp): vector gathers on lavapipe. Taps
+// outside the image load a valid element and are zeroed by a select, never a branch.
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #include "common.glsl"
@@ -39,7 +45,15 @@ layout(constant_id = 4) const uint KW = 3;
 layout(constant_id = 5) const uint S = 1;
 layout(local_size_x_id = 6) in;                  // = SG * NSUB (spec name local_size_x)
 
+#ifdef CONV_BDA
+#define CONV_CB 4u
+#extension GL_EXT_control_flow_attributes : require
+#extension GL_EXT_buffer_reference : require
+#extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
+layout(buffer_reference, std430, buffer_reference_align = 2) readonly buffer Elems { STORE_T v[]; };
+#else
 layout(binding = 0) readonly buffer X { STORE_T v[]; } x;
+#endif
 #if defined(TILE_SIMT) || defined(TILE_COOPMAT)
 // The tile tiers stage the weights (A, contiguous along k) with vec4 / f16vec4 loads where
 // aligned (tile_mma.glsl's TILE_VEC4_A): element i is component i % 4 of vector i / 4.
@@ -48,19 +62,32 @@ layout(binding = 1) readonly buffer Wt { f16vec4 v[]; } w;
 #else
 layout(binding = 1) readonly buffer Wt { vec4 v[]; } w;
 #endif
-#else
+#elif !defined(CONV_BDA)
 layout(binding = 1) readonly buffer Wt { STORE_T v[]; } w;
 #endif
 layout(binding = 2) readonly buffer Bias { STORE_T v[]; } bias;
 layout(binding = 3) buffer Y { STORE_T v[]; } y;
 
 layout(push_constant) uniform Push {
+#ifdef CONV_BDA
+    uint64_t addr_x; uint64_t addr_w;
+#endif
     uint cin; uint h; uint w_; uint cout; uint ho; uint wo;
     int pad_top; int pad_left;
     uint cin_total; uint ci_base; uint co_base;
     uint x_img_stride; uint y_img_stride;
     uint has_bias; uint accumulate;
+#ifdef CONV_BDA
+    uint pad_;
+#endif
 } p;
+#ifdef CONV_BDA
+#define LOAD_X(i_) float(Elems(p.addr_x).v[i_])
+#define LOAD_W(i_) float(Elems(p.addr_w).v[i_])
+#else
+#define LOAD_X(i_) float(x.v[i_])
+#define LOAD_W(i_) float(w.v[i_])
+#endif
 
 #if defined(TILE_SIMT) || defined(TILE_COOPMAT)
 const uint KTAPS = KH * KW;
@@ -122,7 +149,12 @@ void main() {
     bool row_ok = co < p.cout;
     uint ktaps = KH * KW;
     // weight index of (co_base + co, ci_base + ci, tap)
+#ifdef CONV_BDA
+    // Rows past cout read the last row: they feed only accumulators never stored.
+    uint w_row = ((p.co_base + min(co, p.cout - 1u)) * p.cin_total + p.ci_base) * ktaps;
+#else
     uint w_row = row_ok ? ((p.co_base + co) * p.cin_total + p.ci_base) * ktaps : 0u;
+#endif
 
     for (uint ky = 0u; ky < KH; ++ky) {
         for (uint kx = 0u; kx < KW; ++kx) {
@@ -134,17 +166,43 @@ void main() {
                 off[t] = ok[t] ? xb + uint(iy) * p.w_ + uint(ix) : 0u;
             }
             uint wi = w_row + ky * KW + kx;
+#ifdef CONV_BDA
+            // Blocks of CONV_CB input channels, unrolled, summed into block-local values
+            // that reach the accumulators once per block (see core/gemm.comp: on
+            // llvmpipe each update of a loop-carried value is blended with the loop
+            // mask). Channels past cin get a zero weight.
+            for (uint ci0 = 0u; ci0 < p.cin; ci0 += CONV_CB) {
+                float part[SG][TN];
+                [[unroll]] for (uint j = 0u; j < CONV_CB; ++j) {
+                    uint ci = min(ci0 + j, p.cin - 1u);
+                    float wv = LOAD_W(wi + ci * ktaps);
+                    float av = ci0 + j < p.cin ? wv : 0.0;
+                    float bv[TN];
+                    [[unroll]] for (uint t = 0u; t < TN; ++t) {
+                        float xv = LOAD_X(off[t] + ci * hw);
+                        bv[t] = ok[t] ? xv : 0.0;
+                    }
+                    [[unroll]] for (uint r = 0u; r < SG; ++r) {
+                        float ar = subgroupBroadcast(av, r);
+                        [[unroll]] for (uint t = 0u; t < TN; ++t) part[r][t] = j == 0u ? ar * bv[t] : fma(ar, bv[t], part[r][t]);
+                    }
+                }
+                [[unroll]] for (uint r = 0u; r < SG; ++r)
+                    [[unroll]] for (uint t = 0u; t < TN; ++t) acc[r][t] += part[r][t];
+            }
+#else
             for (uint ci = 0u; ci < p.cin; ++ci) {
-                float av = row_ok ? float(w.v[wi]) : 0.0;
+                float av = row_ok ? LOAD_W(wi) : 0.0;
                 wi += ktaps;
                 float bv[TN];
-                for (uint t = 0u; t < TN; ++t) bv[t] = ok[t] ? float(x.v[off[t]]) : 0.0;
+                for (uint t = 0u; t < TN; ++t) bv[t] = ok[t] ? LOAD_X(off[t]) : 0.0;
                 for (uint t = 0u; t < TN; ++t) off[t] += hw;
                 for (uint r = 0u; r < SG; ++r) {
                     float ar = subgroupBroadcast(av, r);
                     for (uint t = 0u; t < TN; ++t) acc[r][t] = fma(ar, bv[t], acc[r][t]);
                 }
             }
+#endif
         }
     }
 

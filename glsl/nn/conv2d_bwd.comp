@@ -22,6 +22,11 @@
 // @variant coopmat_emu_f16: TILE_COOPMAT STORAGE_F16
 // @variant coopmat: TILE_COOPMAT TILE_MMA_KHR
 // @variant coopmat_f16: TILE_COOPMAT TILE_MMA_KHR STORAGE_F16
+// @variant bda: CONV_BDA
+// @variant bda_f16: CONV_BDA STORAGE_F16
+//
+// CONV_BDA (`bda`): the portable tiling, dy and w read through buffer device addresses
+// in unrolled blocks of output channels (see conv2d.comp and core/gemm.comp).
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #include "common.glsl"
@@ -36,11 +41,22 @@ layout(constant_id = 4) const uint KW = 3;
 layout(constant_id = 5) const uint S = 1;
 layout(local_size_x_id = 6) in;
 
+#ifdef CONV_BDA
+#define CONV_CB 4u
+#extension GL_EXT_control_flow_attributes : require
+#extension GL_EXT_buffer_reference : require
+#extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
+layout(buffer_reference, std430, buffer_reference_align = 2) readonly buffer Elems { STORE_T v[]; };
+#else
 layout(binding = 0) readonly buffer DY { STORE_T v[]; } dy;
 layout(binding = 1) readonly buffer Wt { STORE_T v[]; } w;
+#endif
 layout(binding = 2) buffer DX { STORE_T v[]; } dx;
 
 layout(push_constant) uniform Push {
+#ifdef CONV_BDA
+    uint64_t addr_dy; uint64_t addr_w;
+#endif
     uint cin; uint h; uint w_; uint cout; uint ho; uint wo;
     int pad_top; int pad_left;
     uint cin_total; uint ci_base; uint co_base;
@@ -48,6 +64,13 @@ layout(push_constant) uniform Push {
     uint accumulate;
     uint py; uint px; uint hc; uint wc;   // this dispatch's phase and its pixel grid
 } p;
+#ifdef CONV_BDA
+#define LOAD_DY(i_) float(Elems(p.addr_dy).v[i_])
+#define LOAD_W(i_) float(Elems(p.addr_w).v[i_])
+#else
+#define LOAD_DY(i_) float(dy.v[i_])
+#define LOAD_W(i_) float(w.v[i_])
+#endif
 
 #if defined(TILE_SIMT) || defined(TILE_COOPMAT)
 const uint KTAPS = KH * KW;
@@ -141,17 +164,41 @@ void main() {
                 off[t] = ok[t] ? yb + uint(oy) * p.wo + uint(ox) : 0u;
             }
             uint wi = (p.co_base * p.cin_total + p.ci_base + (row_ok ? ci : 0u)) * ktaps + ky * KW + kx;
+#ifdef CONV_BDA
+            // Rows past cin read row 0's weights (valid memory) and are never stored;
+            // output channels past cout get a zero weight.
+            for (uint co0 = 0u; co0 < p.cout; co0 += CONV_CB) {
+                float part[SG][TN];
+                [[unroll]] for (uint j = 0u; j < CONV_CB; ++j) {
+                    uint co = min(co0 + j, p.cout - 1u);
+                    float wv = LOAD_W(wi + co * co_step);
+                    float av = co0 + j < p.cout ? wv : 0.0;
+                    float bv[TN];
+                    [[unroll]] for (uint t = 0u; t < TN; ++t) {
+                        float gv = LOAD_DY(off[t] + co * onpix);
+                        bv[t] = ok[t] ? gv : 0.0;
+                    }
+                    [[unroll]] for (uint r = 0u; r < SG; ++r) {
+                        float ar = subgroupBroadcast(av, r);
+                        [[unroll]] for (uint t = 0u; t < TN; ++t) part[r][t] = j == 0u ? ar * bv[t] : fma(ar, bv[t], part[r][t]);
+                    }
+                }
+                [[unroll]] for (uint r = 0u; r < SG; ++r)
+                    [[unroll]] for (uint t = 0u; t < TN; ++t) acc[r][t] += part[r][t];
+            }
+#else
             for (uint co = 0u; co < p.cout; ++co) {
-                float av = row_ok ? float(w.v[wi]) : 0.0;
+                float av = row_ok ? LOAD_W(wi) : 0.0;
                 wi += co_step;
                 float bv[TN];
-                for (uint t = 0u; t < TN; ++t) bv[t] = ok[t] ? float(dy.v[off[t]]) : 0.0;
+                for (uint t = 0u; t < TN; ++t) bv[t] = ok[t] ? LOAD_DY(off[t]) : 0.0;
                 for (uint t = 0u; t < TN; ++t) off[t] += onpix;
                 for (uint r = 0u; r < SG; ++r) {
                     float ar = subgroupBroadcast(av, r);
                     for (uint t = 0u; t < TN; ++t) acc[r][t] = fma(ar, bv[t], acc[r][t]);
                 }
             }
+#endif
         }
     }
 

@@ -1,7 +1,7 @@
 //! The first kernel families (fill, copy, elementwise, reductions, GEMM) against CPU
 //! references written from the math, with guard regions, poisoned outputs and odd shapes.
 use dstyle_engine::{DType, Graph, Tensor};
-use dstyle_kernels::core::gemm::Gemm;
+use dstyle_kernels::core::gemm::{Gemm, GemmLoads, GemmPath};
 use dstyle_kernels::core::reduce::{reduce_all, reduce_axis, ReduceOp};
 use dstyle_kernels::core::{self, BinaryOp, Broadcast, Strided4};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, input, round_f16, Guarded, Rng};
@@ -221,6 +221,10 @@ fn gemm_ref(p: &Gemm, a: &[f32], b: &[f32], c0: &[f32]) -> Vec<f64> {
 }
 
 fn check_gemm(p: Gemm, dtype: DType, seed: u64) {
+    check_gemm_with(p, dtype, seed, None)
+}
+
+fn check_gemm_with(p: Gemm, dtype: DType, seed: u64, loads: Option<GemmLoads>) {
     let d = device();
     let mut rng = Rng::new(seed);
     let a_len = (p.batch - 1) * p.stride_a + if p.trans_a { p.k * p.lda } else { p.m * p.lda };
@@ -234,13 +238,47 @@ fn check_gemm(p: Gemm, dtype: DType, seed: u64) {
     let c = Guarded::new("gemm.c", &[c_len], dtype);
     c.t.upload_f32(d, &c0).unwrap();
     let mut g = Graph::new(d, "gemm");
-    p.record(&mut g, "gemm", &ta, &tb, &c.t).unwrap();
+    match loads {
+        Some(loads) => p.record_with(&mut g, "gemm", &ta, &tb, &c.t, GemmPath { loads, ..GemmPath::for_device(d) }).unwrap(),
+        None => p.record(&mut g, "gemm", &ta, &tb, &c.t).unwrap(),
+    }
     run(g);
     let want = gemm_ref(&p, &a, &b, &c0);
     // f32: summation-order rounding over K terms, NMSE ~ K·eps² ≪ 1e-10. f16 storage:
     // exact f16 inputs, f32 accumulation, then one f16 rounding of C (NMSE ≲ 1e-7).
     let tol = if dtype == DType::F16 { 1e-6 } else { 1e-10 };
-    assert_nmse(&format!("gemm {p:?} {dtype:?}"), &c.get(), &want, tol);
+    assert_nmse(&format!("gemm {p:?} {dtype:?} {loads:?}"), &c.get(), &want, tol);
+}
+
+/// The portable GEMM each way it reads A and B: storage-buffer bindings (every device)
+/// and, where the device has buffer device addresses, the `bda` variants (the default on
+/// CPU devices) and the one-subgroup-per-rows tiling; whichever the default is.
+#[test]
+fn gemm_storage_buffer_and_address_loads() {
+    let mut modes = vec![GemmLoads::Bound];
+    if device().features().buffer_device_address {
+        modes.extend([GemmLoads::Address, GemmLoads::AddressRows(8), GemmLoads::AddressRows(3)]);
+    }
+    let mut seed = 200;
+    for loads in modes {
+        for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+            seed += 1;
+            check_gemm_with(Gemm::new(97, 131, 67).transposed(ta, tb), DType::F32, seed, Some(loads));
+        }
+        let mut p = Gemm::new(33, 45, 29).batched(3);
+        p.lda = 31;
+        p.ldb = 50;
+        p.ldc = 47;
+        p.stride_a = 33 * 31 + 5;
+        p.stride_b = 29 * 50 + 3;
+        p.stride_c = 33 * 47 + 11;
+        p.alpha = 0.5;
+        p.beta = -1.5;
+        check_gemm_with(p, DType::F32, seed + 10, Some(loads));
+        check_gemm_with(Gemm::new(1, 1, 1), DType::F32, seed + 11, Some(loads));
+        check_gemm_with(Gemm::new(50, 70, 33).transposed(true, true).batched(2), DType::F16, seed + 12, Some(loads));
+    }
+    assert_no_validation_errors();
 }
 
 #[test]

@@ -3,7 +3,8 @@
 //! odd shapes (not multiples of the 64×32 register tile) and the f16 storage variant.
 mod nn_common;
 use dstyle_engine::DType;
-use dstyle_kernels::nn::Conv2d;
+use dstyle_kernels::core::gemm::{GemmLoads, GemmPath};
+use dstyle_kernels::nn::{Conv2d, ConvPlan};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, round_f16, Rng};
 use nn_common::{f64s, fd_grad_at, inp, out, run, spread};
 
@@ -61,6 +62,10 @@ fn cases() -> Vec<Case> {
 }
 
 fn run_forward(c: &Case, dtype: DType, accumulate: bool, seed: u64) -> (Vec<f32>, Vec<f64>) {
+    run_forward_plan(c, dtype, accumulate, seed, None)
+}
+
+fn run_forward_plan(c: &Case, dtype: DType, accumulate: bool, seed: u64, plan: Option<ConvPlan>) -> (Vec<f32>, Vec<f64>) {
     let cv = c.conv;
     let (ho, wo) = cv.out_hw(c.h, c.w);
     let mut rng = Rng::new(seed);
@@ -76,7 +81,10 @@ fn run_forward(c: &Case, dtype: DType, accumulate: bool, seed: u64) -> (Vec<f32>
     if accumulate {
         y.t.upload_f32(device(), &y0).unwrap();
     }
-    run("conv.fwd", |g| cv.forward(g, "unet.conv_in", &x, &w, c.bias.then_some(&b), &y.t, accumulate).unwrap());
+    run("conv.fwd", |g| match plan {
+        Some(pl) => cv.forward_plan(g, "unet.conv_in", &x, &w, c.bias.then_some(&b), &y.t, accumulate, pl).unwrap(),
+        None => cv.forward(g, "unet.conv_in", &x, &w, c.bias.then_some(&b), &y.t, accumulate).unwrap(),
+    });
     let mut want = conv_ref(&cv, c.n, c.h, c.w, &f64s(&xv), &f64s(&wv), c.bias.then(|| f64s(&bv)).as_deref());
     if accumulate {
         want.iter_mut().zip(&y0).for_each(|(a, b)| *a += *b as f64);
@@ -108,6 +116,10 @@ fn conv2d_forward_matches_reference_f16_storage() {
 }
 
 fn run_backward(c: &Case, dtype: DType, seed: u64) -> (Vec<f32>, Vec<f64>) {
+    run_backward_plan(c, dtype, seed, None)
+}
+
+fn run_backward_plan(c: &Case, dtype: DType, seed: u64, plan: Option<ConvPlan>) -> (Vec<f32>, Vec<f64>) {
     let cv = c.conv;
     let (ho, wo) = cv.out_hw(c.h, c.w);
     let mut rng = Rng::new(seed);
@@ -119,7 +131,10 @@ fn run_backward(c: &Case, dtype: DType, seed: u64) -> (Vec<f32>, Vec<f64>) {
     let w = inp("conv.w", &[cv.cout, cv.cin, cv.k[0], cv.k[1]], dtype, &wv);
     let dy = inp("conv.dy", &[c.n, cv.cout, ho, wo], dtype, &gv);
     let dx = out("conv.dx", &[c.n, cv.cin, c.h, c.w], dtype);
-    run("conv.bwd", |g| cv.backward_input(g, "unet.conv_in.bwd", &dy, &w, &dx.t, false).unwrap());
+    run("conv.bwd", |g| match plan {
+        Some(pl) => cv.backward_input_plan(g, "unet.conv_in.bwd", &dy, &w, &dx.t, false, pl).unwrap(),
+        None => cv.backward_input(g, "unet.conv_in.bwd", &dy, &w, &dx.t, false).unwrap(),
+    });
     let got = dx.get();
     // Reference: the scatter form of the transposed convolution (every forward tap adds
     // w·dy to the input it read), independent of the kernel's gather form.
@@ -163,6 +178,30 @@ fn conv2d_input_gradient_matches_finite_differences() {
         assert_nmse(&format!("conv2d bwd {} f32", c.label), &got, &want, 1e-10);
         let (got, want) = run_backward(&c, DType::F16, 5);
         assert_nmse(&format!("conv2d bwd {} f16", c.label), &got, &want, 1e-6);
+    }
+    assert_no_validation_errors();
+}
+
+/// The portable kernels both ways they read x/dy and w: storage-buffer bindings (every
+/// device) and buffer device addresses (the `bda` variants, the default on CPU devices),
+/// whichever the default is.
+#[test]
+fn conv2d_storage_buffer_and_address_loads_match_the_reference() {
+    let d = device();
+    let mut modes = vec![GemmLoads::Bound];
+    if d.features().buffer_device_address {
+        modes.push(GemmLoads::Address);
+    }
+    for loads in modes {
+        let plan = ConvPlan::Portable(GemmPath { loads, ..GemmPath::for_device(d) });
+        for c in cases() {
+            for (dtype, tol) in [(DType::F32, 1e-10), (DType::F16, 1e-6)] {
+                let (got, want) = run_forward_plan(&c, dtype, true, 6, Some(plan));
+                assert_nmse(&format!("conv2d fwd {} {dtype:?} {loads:?}", c.label), &got, &want, tol);
+                let (got, want) = run_backward_plan(&c, dtype, 7, Some(plan));
+                assert_nmse(&format!("conv2d bwd {} {dtype:?} {loads:?}", c.label), &got, &want, tol);
+            }
+        }
     }
     assert_no_validation_errors();
 }

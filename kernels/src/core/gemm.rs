@@ -107,6 +107,52 @@ pub struct GemmPath {
     pub nsub: u32,
     /// Columns per lane.
     pub tn: u32,
+    /// How A and B are read.
+    pub loads: GemmLoads,
+}
+
+impl GemmLoads {
+    /// The default for a device: [`GemmLoads::Address`] on CPU devices (lavapipe) whose
+    /// buffers have device addresses, [`GemmLoads::Bound`] elsewhere.
+    /// `DSTYLE_GEMM_LOADS=bound|addr|rows` (read once) overrides it; `addr`/`rows` only
+    /// where buffers have device addresses.
+    ///
+    /// Why addresses on lavapipe (Mesa 25.0, `GALLIVM_DEBUG=asm`): a storage-buffer load
+    /// whose index differs across the lanes is one scalar load per lane, each behind a
+    /// test of the lane's execution mask and a bound check; a pointer load is one
+    /// `vpgatherqd`. Side by side on 2 cores, 1024³ f32 (`examples/gemm_tune`): 8×4
+    /// tiling 2.1 GFLOPS bound, 3.4 addressed, 5.2 addressed with the k loop in unrolled
+    /// blocks of block-local sums (the variant kept). The one-subgroup-per-rows tiling
+    /// (`rows`) reads A with the same address in every lane, which lavapipe also
+    /// gathers (its loads are scalar only for addresses it proves uniform, never inside
+    /// a loop): 0.6-1.2 GFLOPS.
+    pub fn for_device(device: &Device) -> GemmLoads {
+        static ENV: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+        let env = ENV.get_or_init(|| std::env::var("DSTYLE_GEMM_LOADS").unwrap_or_default());
+        if !device.addressable_buffers() {
+            return GemmLoads::Bound;
+        }
+        match env.as_str() {
+            "bound" => GemmLoads::Bound,
+            "addr" => GemmLoads::Address,
+            "rows" => GemmLoads::AddressRows(8),
+            _ if device.info().device_type == dstyle_engine::vk::PhysicalDeviceType::CPU => GemmLoads::Address,
+            _ => GemmLoads::Bound,
+        }
+    }
+}
+
+/// How the portable GEMM reads A and B.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GemmLoads {
+    /// Storage-buffer bindings (every device).
+    Bound,
+    /// Buffer device addresses, with the subgroup-broadcast tiling of `Bound`
+    /// (variant `bda`): vector gathers on lavapipe.
+    Address,
+    /// Buffer device addresses, one subgroup per workgroup owning this many rows, every
+    /// lane reading the same A element (variant `bda_rows`).
+    AddressRows(u32),
 }
 
 impl GemmPath {
@@ -122,7 +168,7 @@ impl GemmPath {
         };
         let nsub = (128 / sg).clamp(1, 16).min(device.info().max_workgroup_invocations / sg);
         let nsub = if sg <= 8 { 8 } else { nsub };
-        GemmPath { sg, nsub, tn }
+        GemmPath { sg, nsub, tn, loads: GemmLoads::for_device(device) }
     }
 }
 
@@ -285,6 +331,16 @@ struct GemmPush {
     beta: f32,
 }
 
+/// [`GemmPush`] with the addresses of A and B first (variants `bda*`).
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct GemmAddrPush {
+    addr_a: u64,
+    addr_b: u64,
+    base: GemmPush,
+    pad: u32,
+}
+
 impl Gemm {
     /// Adds the GEMM to the graph in the device's kernel tier ([`Device::kernel_tier`]).
     pub fn record(&self, g: &mut Graph, name: &str, a: &Tensor, b: &Tensor, c: &Tensor) -> Result<()> {
@@ -369,18 +425,39 @@ impl Gemm {
     pub fn record_with(&self, g: &mut Graph, name: &str, a: &Tensor, b: &Tensor, c: &Tensor, path: GemmPath) -> Result<()> {
         self.validate(g.device(), a, b, c)?;
         let dev = g.device().clone();
-        let spec = [
+        let f16 = variant_for(&dev, a)? == "f16";
+        let mut spec = vec![
             ("SG", Spec::U32(path.sg)),
-            ("NSUB", Spec::U32(path.nsub)),
             ("TN", Spec::U32(path.tn)),
             ("TRANS_A", Spec::Bool(self.trans_a)),
             ("TRANS_B", Spec::Bool(self.trans_b)),
-            ("local_size_x", Spec::U32(path.sg * path.nsub)),
         ];
-        let k = dev.kernel_with("core/gemm", variant_for(&dev, a)?, &spec, Some(path.sg))?;
+        let (variant, rows_per_group) = match path.loads {
+            GemmLoads::Bound => (if f16 { "f16" } else { "" }, path.sg * path.nsub),
+            GemmLoads::Address => (if f16 { "bda_f16" } else { "bda" }, path.sg * path.nsub),
+            GemmLoads::AddressRows(rows) => (if f16 { "bda_rows_f16" } else { "bda_rows" }, rows),
+        };
+        match path.loads {
+            GemmLoads::AddressRows(rows) => {
+                spec.push(("ROWS", Spec::U32(rows)));
+                spec.push(("local_size_x", Spec::U32(path.sg)));
+            }
+            _ => {
+                spec.push(("NSUB", Spec::U32(path.nsub)));
+                spec.push(("local_size_x", Spec::U32(path.sg * path.nsub)));
+            }
+        }
+        let k = dev.kernel_with("core/gemm", variant, &spec, Some(path.sg))?;
         let push = self.push();
         let gx = self.n.div_ceil((path.sg * path.tn) as usize) as u32;
-        let gy = self.m.div_ceil((path.sg * path.nsub) as usize) as u32;
-        g.dispatch(name, &k, [gx, gy, self.batch as u32], &push, &[("a", a.read()), ("b", b.read()), ("c", c.write())])
+        let gy = self.m.div_ceil(rows_per_group as usize) as u32;
+        let groups = [gx, gy, self.batch as u32];
+        match path.loads {
+            GemmLoads::Bound => g.dispatch(name, &k, groups, &push, &[("a", a.read()), ("b", b.read()), ("c", c.write())]),
+            _ => {
+                let push = GemmAddrPush { addr_a: 0, addr_b: 0, base: push, pad: 0 };
+                g.dispatch_addressed(name, &k, groups, &push, &[("c", c.write())], &[(0, a.read()), (8, b.read())])
+            }
+        }
     }
 }

@@ -5,7 +5,7 @@
 //! `glsl/include/tile_mma.glsl`.
 use super::{bound, chunks, dims4, expect_shape, max_elems};
 use crate::autodiff::Net;
-use crate::core::gemm::{tile_plan, GemmPath, TileCfg};
+use crate::core::gemm::{tile_plan, GemmLoads, GemmPath, TileCfg};
 use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{Access, Device, EngineError, Graph, Kernel, KernelTier, Result, Spec, Tensor};
@@ -111,12 +111,24 @@ impl Conv2d {
                     ("local_size_x", Spec::U32(path.sg * path.nsub)),
                 ];
                 spec.extend(shape);
-                let k = dev.kernel_with(shader, variant_for(dev, t)?, &spec, Some(path.sg))?;
+                let base = variant_for(dev, t)?;
+                let variant = match (Self::addressed(shader, path), base) {
+                    (true, "f16") => "bda_f16",
+                    (true, _) => "bda",
+                    (false, v) => v,
+                };
+                let k = dev.kernel_with(shader, variant, &spec, Some(path.sg))?;
                 Ok((k, ((path.sg * path.tn) as usize, (path.sg * path.nsub) as usize)))
             }
             ConvPlan::Tiled(cfg) => self.tile_kernel(dev, shader, t, KernelTier::Tiled, cfg, shape),
             ConvPlan::Coopmat => self.tile_kernel(dev, shader, t, KernelTier::Coopmat, TileCfg::SMALL, shape),
         }
+    }
+
+    /// Whether the portable `shader` reads its input and weights by device address
+    /// (`bda` variants).
+    fn addressed(_shader: &str, path: GemmPath) -> bool {
+        path.loads != GemmLoads::Bound
     }
 
     fn tile_kernel(
@@ -216,7 +228,14 @@ impl Conv2d {
             let yr = bound_chunk(y, c.n0, c.nb, self.cout, c.o0, c.oc, ho * wo, Access::Write)?;
             let groups = [(ho * wo).div_ceil(tile_n) as u32, c.oc.div_ceil(tile_m) as u32, c.nb as u32];
             let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
-            g.dispatch(&nm, &k, groups, &push, &[("x", xr), ("w", w.read()), ("bias", bias.unwrap_or(w).read()), ("y", yr)])?;
+            let bias_r = bias.unwrap_or(w).read();
+            match plan {
+                ConvPlan::Portable(path) if Self::addressed("nn/conv2d", path) => {
+                    let push = ConvAddrPush { addr_x: 0, addr_w: 0, base: push, pad: 0 };
+                    g.dispatch_addressed(&nm, &k, groups, &push, &[("bias", bias_r), ("y", yr)], &[(0, xr), (8, w.read())])?
+                }
+                _ => g.dispatch(&nm, &k, groups, &push, &[("x", xr), ("w", w.read()), ("bias", bias_r), ("y", yr)])?,
+            }
         }
         Ok(())
     }
@@ -285,7 +304,13 @@ impl Conv2d {
                     if st > 1 {
                         nm = format!("{nm}.phase{py}{px}");
                     }
-                    g.dispatch(&nm, &k, groups, &push, &[("dy", dyr), ("w", w.read()), ("dx", dxr)])?;
+                    match plan {
+                        ConvPlan::Portable(path) if Self::addressed("nn/conv2d_bwd", path) => {
+                            let push = ConvBwdAddrPush { addr_dy: 0, addr_w: 0, base: push };
+                            g.dispatch_addressed(&nm, &k, groups, &push, &[("dx", dxr)], &[(0, dyr), (8, w.read())])?
+                        }
+                        _ => g.dispatch(&nm, &k, groups, &push, &[("dy", dyr), ("w", w.read()), ("dx", dxr)])?,
+                    }
                 }
             }
         }
@@ -357,6 +382,25 @@ struct ConvPush {
     y_img_stride: u32,
     has_bias: u32,
     accumulate: u32,
+}
+
+/// [`ConvPush`] with the addresses of x and w first (variants `bda*`).
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct ConvAddrPush {
+    addr_x: u64,
+    addr_w: u64,
+    base: ConvPush,
+    pad: u32,
+}
+
+/// [`ConvBwdPush`] with the addresses of dy and w first (variants `bda*`).
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct ConvBwdAddrPush {
+    addr_dy: u64,
+    addr_w: u64,
+    base: ConvBwdPush,
 }
 
 #[repr(C)]
