@@ -50,12 +50,25 @@ for t in attention attention_gga faults precision tiers bench run farm; do
 done
 grep -vxF -f "$work/order.txt" "$work/all.txt" >> "$work/order.txt" || true
 
+# The attention binaries are JIT-bound on lavapipe (their kernels at SD1.5's head dims
+# are the largest pipelines; the work itself is small): with LLVM's optimisation passes
+# off (GALLIVM_PERF=nopt) they took 258 s and 377 s cold against 418 s and 654 s. The
+# other binaries are compute-bound and got slower with it (faults 1169 s against 492 s),
+# so only these two get it, and only when GALLIVM_PERF is not set already. It changes
+# how lavapipe compiles the kernels, not what they compute (llvmpipe lowers fma to a
+# multiply and an add either way).
+jit_bound() { case "$(basename "$1")" in attention-*|attention_gga-*) return 0;; *) return 1;; esac; }
+
 run_one() {
   # $1: package folder, $2: executable; the rest: arguments for the test binary.
   local dir=$1 exe=$2 name t0=$SECONDS rc=0
   shift 2
   name=$(basename "$exe")
-  (cd "$dir" && exec "$exe" "$@") > "$work/$name.log" 2>&1 || rc=$?
+  if jit_bound "$exe" && [ -z "${GALLIVM_PERF+x}" ]; then
+    (cd "$dir" && GALLIVM_PERF=nopt exec "$exe" "$@") > "$work/$name.log" 2>&1 || rc=$?
+  else
+    (cd "$dir" && exec "$exe" "$@") > "$work/$name.log" 2>&1 || rc=$?
+  fi
   local rel=${dir#"$PWD"}; rel=${rel#/}; rel=${rel:-.}
   printf '%s %s %s\n' "$rc" "$(( SECONDS - t0 ))" "$rel/$name" > "$work/$name.rc"
   { printf '==== %s %s (exit %s, %s s)\n' "$rel" "$name" "$rc" "$(( SECONDS - t0 ))"
