@@ -4,7 +4,7 @@
 //! `coopmat` (cooperative matrices, emulated where the device has none).
 use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
-use dstyle_engine::{Device, EngineError, Graph, KernelTier, Result, Spec, Tensor};
+use dstyle_engine::{DType, Device, EngineError, Graph, KernelTier, Result, Spec, Tensor};
 
 /// `C[b] = alpha · op(A[b]) · op(B[b]) + beta · C[b]` for `b < batch`, row-major.
 #[derive(Debug, Clone, Copy)]
@@ -127,6 +127,15 @@ impl GemmLoads {
     /// gathers (its loads are scalar only for addresses it proves uniform, never inside
     /// a loop): 0.6-1.2 GFLOPS.
     pub fn for_device(device: &Device) -> GemmLoads {
+        Self::for_dtype(device, DType::F32)
+    }
+
+    /// [`GemmLoads::for_device`] for operands of `dtype`: by default f16 operands keep
+    /// storage-buffer loads on every device (f16 is not lavapipe's default precision, and
+    /// `tests/tests/precision.rs`'s f16-against-f32 probe of the random fixture model is
+    /// calibrated on them: see the README's lavapipe note); `DSTYLE_GEMM_LOADS` still
+    /// applies to both.
+    pub fn for_dtype(device: &Device, dtype: DType) -> GemmLoads {
         static ENV: std::sync::OnceLock<String> = std::sync::OnceLock::new();
         let env = ENV.get_or_init(|| std::env::var("DSTYLE_GEMM_LOADS").unwrap_or_default());
         if !device.addressable_buffers() {
@@ -136,7 +145,7 @@ impl GemmLoads {
             "bound" => GemmLoads::Bound,
             "addr" => GemmLoads::Address,
             "rows" => GemmLoads::AddressRows(8),
-            _ if device.info().device_type == dstyle_engine::vk::PhysicalDeviceType::CPU => GemmLoads::Address,
+            _ if dtype == DType::F32 && device.info().device_type == dstyle_engine::vk::PhysicalDeviceType::CPU => GemmLoads::Address,
             _ => GemmLoads::Bound,
         }
     }
@@ -353,7 +362,7 @@ impl Gemm {
     pub fn record_tier(&self, g: &mut Graph, name: &str, a: &Tensor, b: &Tensor, c: &Tensor, tier: KernelTier) -> Result<()> {
         match tier {
             KernelTier::Portable => {
-                let path = GemmPath::for_device(g.device());
+                let path = GemmPath { loads: GemmLoads::for_dtype(g.device(), a.dtype()), ..GemmPath::for_device(g.device()) };
                 self.record_with(g, name, a, b, c, path)
             }
             _ => {

@@ -23,6 +23,15 @@ pub enum ConvPlan {
 }
 
 impl ConvPlan {
+    /// [`ConvPlan::for_tier`] for activations of `dtype` (the portable loads follow
+    /// [`GemmLoads::for_dtype`]).
+    pub fn for_dtype(device: &Device, tier: KernelTier, dtype: dstyle_engine::DType) -> ConvPlan {
+        match ConvPlan::for_tier(device, tier) {
+            ConvPlan::Portable(p) => ConvPlan::Portable(GemmPath { loads: GemmLoads::for_dtype(device, dtype), ..p }),
+            other => other,
+        }
+    }
+
     /// The plan of a tier on a device (its default register tiling or tile).
     pub fn for_tier(device: &Device, tier: KernelTier) -> ConvPlan {
         match tier {
@@ -159,7 +168,7 @@ impl Conv2d {
         y: &Tensor,
         accumulate: bool,
     ) -> Result<()> {
-        let plan = ConvPlan::for_tier(g.device(), g.device().kernel_tier());
+        let plan = ConvPlan::for_dtype(g.device(), g.device().kernel_tier(), x.dtype());
         self.forward_plan(g, name, x, w, bias, y, accumulate, plan)
     }
 
@@ -243,7 +252,7 @@ impl Conv2d {
     /// `dx = conv_transpose(dy, w)`: the gradient of [`Conv2d::forward`] with respect to
     /// its input (`dx += ...` when `accumulate`). `dy: [n, cout, ho, wo]`, `dx` the shape of x.
     pub fn backward_input(&self, g: &mut Graph, name: &str, dy: &Tensor, w: &Tensor, dx: &Tensor, accumulate: bool) -> Result<()> {
-        let plan = ConvPlan::for_tier(g.device(), g.device().kernel_tier());
+        let plan = ConvPlan::for_dtype(g.device(), g.device().kernel_tier(), dy.dtype());
         self.backward_input_plan(g, name, dy, w, dx, accumulate, plan)
     }
 
