@@ -52,8 +52,10 @@ grep -vxF -f "$work/order.txt" "$work/all.txt" >> "$work/order.txt" || true
 
 # The attention binaries are JIT-bound on lavapipe (their kernels at SD1.5's head dims
 # are the largest pipelines; the work itself is small): with LLVM's optimisation passes
-# off (GALLIVM_PERF=nopt) they took 258 s and 377 s cold against 418 s and 654 s. The
-# other binaries are compute-bound and got slower with it (faults 1169 s against 492 s),
+# off (GALLIVM_PERF=nopt) the guided head-dim-40 test took 170 s cold against 298 s side
+# by side, and the two binaries 231 s and 317 s in a suite run (418 s and 654 s in an
+# earlier one without it). The other binaries are compute-bound and got slower with it
+# (faults 1169 s against 492 s),
 # so only these two get it, and only when GALLIVM_PERF is not set already. It changes
 # how lavapipe compiles the kernels, not what they compute (llvmpipe lowers fma to a
 # multiply and an add either way).
