@@ -265,15 +265,7 @@ fn gemm_storage_buffer_and_address_loads() {
             seed += 1;
             check_gemm_with(Gemm::new(97, 131, 67).transposed(ta, tb), DType::F32, seed, Some(loads));
         }
-        let mut p = Gemm::new(33, 45, 29).batched(3);
-        p.lda = 31;
-        p.ldb = 50;
-        p.ldc = 47;
-        p.stride_a = 33 * 31 + 5;
-        p.stride_b = 29 * 50 + 3;
-        p.stride_c = 33 * 47 + 11;
-        p.alpha = 0.5;
-        p.beta = -1.5;
+        let p = padded_batched();
         check_gemm_with(p, DType::F32, seed + 10, Some(loads));
         check_gemm_with(Gemm::new(1, 1, 1), DType::F32, seed + 11, Some(loads));
         check_gemm_with(Gemm::new(50, 70, 33).transposed(true, true).batched(2), DType::F16, seed + 12, Some(loads));
@@ -293,9 +285,8 @@ fn gemm_odd_shapes_and_transposes() {
     assert_no_validation_errors();
 }
 
-#[test]
-fn gemm_batched_strided_alpha_beta_and_f16() {
-    // Batch of 3 with padded leading dimensions and gaps between matrices.
+/// A batch of 3 with padded leading dimensions, gaps between the matrices, alpha and beta.
+fn padded_batched() -> Gemm {
     let mut p = Gemm::new(33, 45, 29).batched(3);
     p.lda = 31;
     p.ldb = 50;
@@ -305,6 +296,12 @@ fn gemm_batched_strided_alpha_beta_and_f16() {
     p.stride_c = 33 * 47 + 11;
     p.alpha = 0.5;
     p.beta = -1.5;
+    p
+}
+
+#[test]
+fn gemm_batched_strided_alpha_beta_and_f16() {
+    let p = padded_batched();
     check_gemm(p, DType::F32, 100);
     // A shared across the batch (stride 0).
     let mut q = Gemm::new(20, 9, 40).batched(4);
