@@ -210,7 +210,7 @@ impl Graph {
     /// byte offset in `push` of a `uint64_t` that receives the range's address when the
     /// graph is built (the memory plan fixes it then). Addressed ranges take part in the
     /// graph's hazard tracking like bound ones, and have no `maxStorageBufferRange`
-    /// limit. Needs the device's `bufferDeviceAddress` feature.
+    /// limit. Needs [`Device::addressable_buffers`].
     pub fn dispatch_addressed<P: bytemuck::Pod>(
         &mut self,
         name: &str,
@@ -261,8 +261,10 @@ impl Graph {
         if let Some(missing) = kernel.reflection.bindings.iter().find(|b| !seen.contains(b.name.as_str())) {
             return Err(berr(format!("binding '{}' is not given", missing.name)));
         }
-        if !addressed.is_empty() && !self.device.features().buffer_device_address {
-            return Err(berr("the kernel reads tensors by device address and the device has no bufferDeviceAddress".into()));
+        if !addressed.is_empty() && !self.device.addressable_buffers() {
+            return Err(berr(
+                "the kernel reads tensors by device address, and this device's buffers have none (no bufferDeviceAddress, or a host's VMA allocator)".into(),
+            ));
         }
         let mut addr = vec![];
         for (offset, bound) in addressed {

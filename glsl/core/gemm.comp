@@ -89,6 +89,14 @@ layout(push_constant) uniform Push {
 #endif
 } p;
 
+// The alpha/beta epilogue of every variant: C[base_c + m * ldc + n] from an accumulator.
+void store_c(uint base_c, uint m, uint n, float acc) {
+    uint ci = base_c + m * p.ldc + n;
+    float v = p.alpha * acc;
+    if (p.beta != 0.0) v += p.beta * float(c.v[ci]);
+    c.v[ci] = TO_STORE(v);
+}
+
 #if defined(TILE_SIMT) || defined(TILE_COOPMAT)
 uint g_base_a, g_base_b, g_base_c;
 // A stored M x K is contiguous along k, stored K x M along m; likewise B.
@@ -104,12 +112,7 @@ bool tile_a4_ok(uint m, uint k) { return (tile_a_index(m, k) & 3u) == 0u; }
 bool tile_b4_ok(uint k, uint n) { return (tile_b_index(k, n) & 3u) == 0u; }
 vec4 tile_load_a4(uint m, uint k) { return vec4(a.v[tile_a_index(m, k) >> 2u]); }
 vec4 tile_load_b4(uint k, uint n) { return vec4(b.v[tile_b_index(k, n) >> 2u]); }
-void tile_store_c(uint m, uint n, float acc) {
-    uint ci = g_base_c + m * p.ldc + n;
-    float v = p.alpha * acc;
-    if (p.beta != 0.0) v += p.beta * float(c.v[ci]);
-    c.v[ci] = TO_STORE(v);
-}
+void tile_store_c(uint m, uint n, float acc) { store_c(g_base_c, m, n, acc); }
 #include "tile_mma.glsl"
 
 void main() {
@@ -125,12 +128,6 @@ float ld_b(uint i) { return float(Elems(p.addr_b).v[i]); }
 uint a_at(uint m, uint k) { return TRANS_A ? k * p.lda + m : m * p.lda + k; }
 uint b_at(uint k, uint n) { return TRANS_B ? n * p.ldb + k : k * p.ldb + n; }
 
-void store_c(uint base_c, uint m, uint n, float acc) {
-    uint ci = base_c + m * p.ldc + n;
-    float v = p.alpha * acc;
-    if (p.beta != 0.0) v += p.beta * float(c.v[ci]);
-    c.v[ci] = TO_STORE(v);
-}
 
 void main() {
     uint lane = gl_SubgroupInvocationID;
@@ -274,12 +271,7 @@ void main() {
         if (m >= p.M) break;
         for (uint t = 0u; t < TN; ++t) {
             uint n = n0 + lane + SG * t;
-            if (n < p.N) {
-                uint ci = base_c + m * p.ldc + n;
-                float v = p.alpha * acc[r][t];
-                if (p.beta != 0.0) v += p.beta * float(c.v[ci]);
-                c.v[ci] = TO_STORE(v);
-            }
+            if (n < p.N) store_c(base_c, m, n, acc[r][t]);
         }
     }
 }

@@ -121,7 +121,7 @@ impl Conv2d {
                 ];
                 spec.extend(shape);
                 let base = variant_for(dev, t)?;
-                let variant = match (Self::addressed(shader, path), base) {
+                let variant = match (Self::addressed(path), base) {
                     (true, "f16") => "bda_f16",
                     (true, _) => "bda",
                     (false, v) => v,
@@ -134,9 +134,10 @@ impl Conv2d {
         }
     }
 
-    /// Whether the portable `shader` reads its input and weights by device address
-    /// (`bda` variants).
-    fn addressed(_shader: &str, path: GemmPath) -> bool {
+    /// Whether the portable kernels read the input (or dy) and the weights by device
+    /// address (`bda` variants; [`GemmLoads::AddressRows`] has no convolution tiling of
+    /// its own and runs the `bda` one).
+    fn addressed(path: GemmPath) -> bool {
         path.loads != GemmLoads::Bound
     }
 
@@ -239,7 +240,7 @@ impl Conv2d {
             let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
             let bias_r = bias.unwrap_or(w).read();
             match plan {
-                ConvPlan::Portable(path) if Self::addressed("nn/conv2d", path) => {
+                ConvPlan::Portable(path) if Self::addressed(path) => {
                     let push = ConvAddrPush { addr_x: 0, addr_w: 0, base: push, pad: 0 };
                     g.dispatch_addressed(&nm, &k, groups, &push, &[("bias", bias_r), ("y", yr)], &[(0, xr), (8, w.read())])?
                 }
@@ -314,7 +315,7 @@ impl Conv2d {
                         nm = format!("{nm}.phase{py}{px}");
                     }
                     match plan {
-                        ConvPlan::Portable(path) if Self::addressed("nn/conv2d_bwd", path) => {
+                        ConvPlan::Portable(path) if Self::addressed(path) => {
                             let push = ConvBwdAddrPush { addr_dy: 0, addr_w: 0, base: push };
                             g.dispatch_addressed(&nm, &k, groups, &push, &[("dx", dxr)], &[(0, dyr), (8, w.read())])?
                         }
