@@ -162,6 +162,20 @@ fn sort_reads_the_count_from_the_device_and_leaves_the_rest() {
     let mut all = keys.clone();
     all.sort_unstable();
     assert!(got == all, "count over the capacity: not sorted");
+    // Then a smaller count again, on fresh keys: the blocks past it were full in the
+    // last replay, and their histograms must read as empty now (stale counts there
+    // would shift every offset after them).
+    lo.upload_u32(d, &keys.iter().map(|&k| k as u32).collect::<Vec<_>>()).unwrap();
+    hi.upload_u32(d, &keys.iter().map(|&k| (k >> 32) as u32).collect::<Vec<_>>()).unwrap();
+    count.upload_u32(d, &[1000]).unwrap();
+    exec.run().unwrap();
+    let glo = lo.download_u32(d).unwrap();
+    let ghi = hi.download_u32(d).unwrap();
+    let got: Vec<u64> = glo.iter().zip(&ghi).map(|(&l, &h)| ((h as u64) << 32) | l as u64).collect();
+    let mut want = keys[..1000].to_vec();
+    want.sort_unstable();
+    assert!(got[..1000] == want[..], "after a larger count: the first 1000 pairs are not sorted");
+    assert!(got[1000..] == keys[1000..], "after a larger count: pairs past the count must stay");
     assert_no_validation_errors();
 }
 

@@ -19,10 +19,16 @@ void main() {
     uint b = linear_group();
     if (b >= p.blocks) return;
     uint lid = gl_LocalInvocationID.x;
-    if (lid < 16u) h[lid] = 0u;
-    barrier();
     uint n = min(count.v[0], p.capacity);
     uint base = b * 256u * CHUNKS;
+    // A block past the count (the capacity is sized for the worst case, the count is
+    // usually far below it) only writes its zeros: no barrier, no loop.
+    if (base >= n) {  // uniform over the workgroup
+        if (lid < 16u) hist.v[lid * p.blocks + b] = 0u;
+        return;
+    }
+    if (lid < 16u) h[lid] = 0u;
+    barrier();
     // (Counting in a per-thread array first was slower on lavapipe: dynamically indexed
     // per-lane arrays go through memory.)
     for (uint c = 0u; c < CHUNKS; ++c) {

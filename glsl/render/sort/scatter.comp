@@ -32,9 +32,10 @@ void main() {
     uint b = linear_group();
     if (b >= p.blocks) return;
     uint lid = gl_LocalInvocationID.x;
-    if (lid < 16u) run[lid] = offsets.v[lid * p.blocks + b];
     uint n = min(count.v[0], p.capacity);
     uint base = b * 256u * CHUNKS;
+    if (base >= n) return;  // a block past the count has no keys (uniform)
+    if (lid < 16u) run[lid] = offsets.v[lid * p.blocks + b];
     barrier();
     for (uint c = 0u; c < CHUNKS; ++c) {
         uint i = base + c * 256u + lid;

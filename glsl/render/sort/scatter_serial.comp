@@ -28,6 +28,7 @@ void main() {
     if (b >= p.blocks) return;
     uint lid = gl_LocalInvocationID.x;
     uint n = min(count.v[0], p.capacity);
+    if (b * 256u * CHUNKS >= n) return;  // a block past the count has no keys (uniform)
     uint per = 4u * CHUNKS;
     uint seg = b * 256u * CHUNKS + lid * per;
     uint end = min(seg + per, n);

@@ -8,6 +8,9 @@ use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{groups_1d, Access, DType, Device, EngineError, Graph, Result, Spec, Tensor};
 
+/// Largest group (elements) that [`GroupNorm::workgroup`] gives 64 invocations.
+pub const SMALL_GROUP: usize = 4096;
+
 /// GroupNorm over NCHW activations (`torch.nn.GroupNorm` with affine weights).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GroupNorm {
@@ -53,8 +56,24 @@ impl GroupNorm {
         Ok(s)
     }
 
-    fn spec(&self) -> [(&'static str, Spec); 1] {
-        [("ACT", Spec::U32(if self.silu { 0 } else { 3 }))]
+    /// Invocations per workgroup for groups of `per` elements: 64 up to
+    /// [`SMALL_GROUP`] elements, 256 above. On lavapipe every invocation of a workgroup
+    /// costs at each barrier of the reductions, whatever its share of the work; the UNet's
+    /// groups at a small latent have a few hundred elements.
+    pub fn workgroup(per: usize) -> u32 {
+        static FORCE: std::sync::OnceLock<Option<u32>> = std::sync::OnceLock::new();
+        if let Some(w) = *FORCE.get_or_init(|| std::env::var("DSTYLE_GN_WG").ok().and_then(|v| v.parse().ok())) {
+            return w;
+        }
+        if per <= SMALL_GROUP {
+            64
+        } else {
+            256
+        }
+    }
+
+    fn spec(&self, per: usize) -> [(&'static str, Spec); 2] {
+        [("ACT", Spec::U32(if self.silu { 0 } else { 3 })), ("WG", Spec::U32(Self::workgroup(per)))]
     }
 
     /// Whole groups per dispatch so that each binding fits one descriptor range.
@@ -77,8 +96,8 @@ impl GroupNorm {
         expect_shape(y, &s, "group norm output")?;
         same_dtype(&[x, y])?;
         let dev = g.device().clone();
-        let k = dev.kernel("nn/group_norm", variant_for(&dev, x)?, &self.spec())?;
         let per = (s[1] / self.groups) * s[2] * s[3];
+        let k = dev.kernel("nn/group_norm", variant_for(&dev, x)?, &self.spec(per))?;
         let parts = self.group_chunks(&dev, x, s)?;
         for (i, &(g0, ng)) in parts.iter().enumerate() {
             let push = GnPush {
@@ -125,8 +144,8 @@ impl GroupNorm {
         expect_shape(dx, &s, "group norm input gradient")?;
         same_dtype(&[x, dy, dx])?;
         let dev = g.device().clone();
-        let k = dev.kernel("nn/group_norm_bwd", variant_for(&dev, x)?, &self.spec())?;
         let per = (s[1] / self.groups) * s[2] * s[3];
+        let k = dev.kernel("nn/group_norm_bwd", variant_for(&dev, x)?, &self.spec(per))?;
         let parts = self.group_chunks(&dev, x, s)?;
         for (i, &(g0, ng)) in parts.iter().enumerate() {
             let push = GnPush {

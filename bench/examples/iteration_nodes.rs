@@ -1,0 +1,39 @@
+//! Where one whole iteration's device time goes, by kernel: the `bench --what iteration`
+//! graph replayed, its per-node timestamps summed by node name with the layer indices
+//! taken out (so `unet.down.1.res.0.conv1` and `unet.down.2.res.1.conv1` are one row),
+//! with the count of dispatches each row stands for.
+//! `cargo run --release -p dstyle-bench --example iteration_nodes`
+//! (`DSTYLE_BENCH_ITER=SIZE,VIEWS,GAUSSIANS`, default 64,4,3000; demo model, f32).
+use dstyle_bench::device;
+use dstyle_vk::bench::iteration::{build, Model, Spec};
+use std::collections::HashMap;
+
+fn main() {
+    let dev = device();
+    let arg = std::env::var("DSTYLE_BENCH_ITER").unwrap_or_else(|_| "64,4,3000".into());
+    let v: Vec<usize> = arg.split(',').map(|s| s.trim().parse().expect("a number")).collect();
+    let spec = Spec { size: v[0], views: v[1], gaussians: v[2], model: Model::Demo, f16: false, warmup: 1, iters: 2, peer_dir: None };
+    let (st, model, _sd) = build(&dev, &spec).unwrap();
+    st.wait(st.submit().unwrap()).unwrap();
+    st.wait(st.submit().unwrap()).unwrap();
+    let p = st.exec().profile().unwrap();
+    let total = p.total_ms();
+    let mut rows: HashMap<String, (f64, usize)> = HashMap::new();
+    for n in &p.nodes {
+        let key: String =
+            n.name.split('.').map(|s| if s.chars().all(|c| c.is_ascii_digit()) { "#" } else { s }).collect::<Vec<_>>().join(".");
+        let e = rows.entry(key).or_default();
+        e.0 += n.ms;
+        e.1 += 1;
+    }
+    let mut rows: Vec<_> = rows.into_iter().collect();
+    rows.sort_by(|a, b| b.1 .0.total_cmp(&a.1 .0));
+    println!("{model}, {}², N = {}, {} Gaussians: {total:.1} ms in {} dispatches", spec.size, spec.views, spec.gaussians, p.nodes.len());
+    for (lo, hi) in [(0.0, 0.1), (0.1, 0.5), (0.5, 2.0), (2.0, 10.0), (10.0, 1e9)] {
+        let sel: Vec<f64> = p.nodes.iter().map(|n| n.ms).filter(|&m| m >= lo && m < hi).collect();
+        println!("nodes of {lo}..{hi} ms: {} of them, {:.1} ms", sel.len(), sel.iter().sum::<f64>());
+    }
+    for (name, (ms, count)) in rows.iter().take(40) {
+        println!("{ms:>9.2} ms {:>5.1}% {count:>5}×  {name}", 100.0 * ms / total);
+    }
+}
