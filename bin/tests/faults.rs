@@ -44,12 +44,14 @@ fn dstyle(fault: &str, args: &[&str]) -> Output {
     out
 }
 
-/// The scene on disk (the same demo scene as bin/tests/run.rs: pipelines shared in the cache).
+/// The scene on disk: the demo scene of bin/tests/run.rs with 4 cameras instead of 8 (the
+/// same pipelines, shared in the cache; half the content targets to compute at each of
+/// this binary's ~20 starts).
 fn scene() -> &'static PathBuf {
     static S: OnceLock<PathBuf> = OnceLock::new();
     S.get_or_init(|| {
         let d = tmp("scene");
-        let o = dstyle("", &["demo-scene", "--out", p(&d), "--gaussians", "3000", "--cameras", "8", "--size", "96x96"]);
+        let o = dstyle("", &["demo-scene", "--out", p(&d), "--gaussians", "3000", "--cameras", "4", "--size", "96x96"]);
         assert!(o.status.success(), "demo-scene failed");
         d
     })
@@ -65,8 +67,10 @@ fn run_args(out: &Path) -> Vec<String> {
         p(scene()),
         "--size",
         "64",
+        // Two views per iteration: these tests check the bookkeeping around the
+        // iterations (checkpoints, exit codes, resumption), not the method.
         "--views",
-        "4",
+        "2",
         "--seed",
         "7",
         "--iters",

@@ -106,8 +106,19 @@ struct ProbeRun {
     peak: u64,
 }
 
+/// The single-view probe on 64² random images, with the demo model (the SD1.5 block
+/// layout at small widths, random weights scaled by fan-in; `stylize::demo`).
+///
+/// Not the diffusers fixture of the multi-view probes below: that one's weights come
+/// from diffusers' own initialisation and its single-view probe is ill-conditioned —
+/// rounding only its VAE and UNet weights to f16 (kept in f32 arithmetic) moved one tap
+/// by 1.7e-2 and dL/dimage by 28%, and a change of f16 ulps in one convolution (another
+/// summation order) moved the f16 probe's worst tap between 5e-4 and 1e-1 and its
+/// gradient cosine between 0.99 and 0.68, so no threshold there bounds f16 error. On the
+/// demo model the same two realisations (storage-buffer and by-address f16 convolutions,
+/// `DSTYLE_GEMM_LOADS`) agree to within a few times.
 fn single_view_probe(dev: &Device, dtype: DType) -> ProbeRun {
-    let sd = fixture_model(dev, dtype);
+    let sd = dstyle_vk::stylize::demo::demo_model_as(dev, 5, dtype).unwrap();
     let s = 64;
     let mut rng = Rng::new(21);
     let img = |name: &str, rng: &mut Rng| {
@@ -165,14 +176,14 @@ fn single_view_probe_f16_agrees_with_f32() {
         "single-view probe f16 vs f32: worst tap rel {worst_tap:.2e}, latent rel {latent:.2e}, loss rel {loss:.2e}, dL/dimage cos {gcos:.6} rel {grel:.2e}; peak memory f32 {} B, f16 {} B",
         a.peak, h.peak
     );
-    // Measured on lavapipe (docs/precision.md): worst tap 2.1e-2 (down_blocks.1), latent
-    // 4.1e-4, loss 2.4e-3, dL/dimage cosine 0.9923 (relative 0.16, the same for loss
-    // scales 1/64 … 512: f16 rounding, not under- or overflow).
-    assert!(worst_tap < 5e-2, "tap relative error {worst_tap:e}");
-    assert!(latent < 2e-3, "latent relative error {latent:e}");
-    assert!(loss < 1e-2, "loss relative error {loss:e}");
-    assert!(gcos > 0.98, "dL/dimage cosine {gcos}");
-    assert!(grel < 0.4, "dL/dimage relative error {grel:e}");
+    // Measured on lavapipe (docs/precision.md), f16 convolutions with storage-buffer
+    // loads / by address: worst tap 6.7e-3 / 1.0e-2, latent 2.2e-3 / 2.0e-3, loss 2.4e-5 /
+    // 4.0e-4, dL/dimage cosine 0.99995 / 0.99873 (relative 9.7e-3 / 5.1e-2).
+    assert!(worst_tap < 3e-2, "tap relative error {worst_tap:e}");
+    assert!(latent < 1e-2, "latent relative error {latent:e}");
+    assert!(loss < 5e-3, "loss relative error {loss:e}");
+    assert!(gcos > 0.995, "dL/dimage cosine {gcos}");
+    assert!(grel < 0.2, "dL/dimage relative error {grel:e}");
     assert!(h.peak < a.peak, "f16 peak {} not below f32 {}", h.peak, a.peak);
     assert_no_validation_errors();
 }

@@ -61,10 +61,6 @@ impl GroupNorm {
     /// costs at each barrier of the reductions, whatever its share of the work; the UNet's
     /// groups at a small latent have a few hundred elements.
     pub fn workgroup(per: usize) -> u32 {
-        static FORCE: std::sync::OnceLock<Option<u32>> = std::sync::OnceLock::new();
-        if let Some(w) = *FORCE.get_or_init(|| std::env::var("DSTYLE_GN_WG").ok().and_then(|v| v.parse().ok())) {
-            return w;
-        }
         if per <= SMALL_GROUP {
             64
         } else {
