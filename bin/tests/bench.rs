@@ -34,11 +34,33 @@ fn quick_kernels_report_every_op_with_flops_and_no_invented_peak() {
 
 #[test]
 fn quick_iteration_is_split_by_stage_with_memory_and_projection() {
-    let args = ["--quick", "--what", "iteration", "--f32", "--size", "64", "--gaussians", "500", "--warmup", "0", "--iters", "1", "--json"];
+    // The portable tier only: every tier's whole iteration is a cold JIT of its own
+    // (all three took 175 s here); the tiled and coopmat iterations are checked against
+    // the portable one in tests/tests/precision.rs.
+    let args = [
+        "--quick",
+        "--what",
+        "iteration",
+        "--tier",
+        "portable",
+        "--f32",
+        "--size",
+        "64",
+        "--gaussians",
+        "500",
+        "--warmup",
+        "0",
+        "--iters",
+        "1",
+        "--json",
+    ];
     let out = bench(&args);
     assert!(out.status.success());
     let r: Value = serde_json::from_slice(&out.stdout).unwrap();
-    let it = &r["iterations"].as_array().unwrap()[0]["report"];
+    let its = r["iterations"].as_array().unwrap();
+    assert_eq!(its.len(), 1, "one tier asked for");
+    assert_eq!(its[0]["tier"], "portable");
+    let it = &its[0]["report"];
     let s = it["s_per_iteration"].as_f64().unwrap();
     assert!(s > 0.0);
     assert!((it["projected_s_per_scene"].as_f64().unwrap() - 600.0 * s).abs() < 1e-6 * s.max(1.0));
