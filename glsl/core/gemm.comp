@@ -171,6 +171,7 @@ void main() {
     // update of a loop-carried value is blended with the loop's execution mask: once
     // per block instead of once per k.
     uint m0 = (gl_WorkGroupID.y * NSUB + gl_SubgroupID) * SG;
+    if (m0 >= p.M) return;  // rows all past M (uniform over the subgroup; no barrier here)
     float acc[SG][TN];
     [[unroll]] for (uint r = 0u; r < SG; ++r)
         [[unroll]] for (uint t = 0u; t < TN; ++t) acc[r][t] = 0.0;
@@ -212,6 +213,7 @@ void main() {
     uint sub = gl_SubgroupID;
     uint batch = gl_WorkGroupID.z;
     uint m0 = (gl_WorkGroupID.y * NSUB + sub) * SG;
+    if (m0 >= p.M) return;  // rows all past M (uniform over the subgroup; no barrier here)
     uint n0 = gl_WorkGroupID.x * (SG * TN);
     uint base_a = batch * p.stride_a;
     uint base_b = batch * p.stride_b;

@@ -127,6 +127,11 @@ void main() {
     uint img = gl_WorkGroupID.z;
     uint m0 = (gl_WorkGroupID.y * NSUB + sub) * SG;
     uint n0 = gl_WorkGroupID.x * (SG * TN);
+    // A subgroup whose channel rows all lie past the last one has nothing to do (no
+    // barrier follows; the return is uniform over the subgroup): the workgroup's
+    // NSUB * SG channels outnumber small layers' (32 in the demo VAE, 3 in a
+    // conv_in's input gradient), and lavapipe runs every subgroup it is given.
+    if (m0 >= p.cin) return;
     uint npix = p.h * p.w_;
     uint cpix = p.hc * p.wc;
     uint onpix = p.ho * p.wo;

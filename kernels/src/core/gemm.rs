@@ -132,9 +132,8 @@ impl GemmLoads {
 
     /// [`GemmLoads::for_device`] for operands of `dtype`: by default f16 operands keep
     /// storage-buffer loads on every device (f16 is not lavapipe's default precision, and
-    /// `tests/tests/precision.rs`'s f16-against-f32 probe of the random fixture model is
-    /// calibrated on them: see the README's lavapipe note); `DSTYLE_GEMM_LOADS` still
-    /// applies to both.
+    /// by address is untimed for it: see the README's lavapipe note);
+    /// `DSTYLE_GEMM_LOADS` still applies to both.
     pub fn for_dtype(device: &Device, dtype: DType) -> GemmLoads {
         static ENV: std::sync::OnceLock<String> = std::sync::OnceLock::new();
         let env = ENV.get_or_init(|| std::env::var("DSTYLE_GEMM_LOADS").unwrap_or_default());
