@@ -145,37 +145,30 @@ fn sort_reads_the_count_from_the_device_and_leaves_the_rest() {
     let mut g = Graph::new(d, "sort.count");
     sort.record(&mut g, "sort.count", &lo, &hi, &vals, &count, 44).unwrap();
     let exec = g.build().unwrap();
-    exec.run().unwrap();
-    let glo = lo.download_u32(d).unwrap();
-    let ghi = hi.download_u32(d).unwrap();
-    let got: Vec<u64> = glo.iter().zip(&ghi).map(|(&l, &h)| ((h as u64) << 32) | l as u64).collect();
-    let mut want = keys[..3001].to_vec();
-    want.sort_unstable();
-    assert!(got[..3001] == want[..], "the first 3001 pairs are not sorted");
-    assert!(got[3001..] == keys[3001..], "pairs past the count must stay");
-    // Replay with a count over the capacity: clamped, the whole array is sorted.
-    count.upload_u32(d, &[u32::MAX]).unwrap();
-    exec.run().unwrap();
-    let glo = lo.download_u32(d).unwrap();
-    let ghi = hi.download_u32(d).unwrap();
-    let got: Vec<u64> = glo.iter().zip(&ghi).map(|(&l, &h)| ((h as u64) << 32) | l as u64).collect();
-    let mut all = keys.clone();
-    all.sort_unstable();
-    assert!(got == all, "count over the capacity: not sorted");
+    // Replays with the count `n` and checks: the first min(n, 5000) keys sorted, the
+    // rest untouched.
+    let check = |n: u32, what: &str| {
+        count.upload_u32(d, &[n]).unwrap();
+        exec.run().unwrap();
+        let glo = lo.download_u32(d).unwrap();
+        let ghi = hi.download_u32(d).unwrap();
+        let got: Vec<u64> = glo.iter().zip(&ghi).map(|(&l, &h)| ((h as u64) << 32) | l as u64).collect();
+        let n = (n as usize).min(keys.len());
+        let mut want = keys[..n].to_vec();
+        want.sort_unstable();
+        assert!(got[..n] == want[..], "{what}: the first {n} pairs are not sorted");
+        assert!(got[n..] == keys[n..], "{what}: pairs past the count must stay");
+    };
+    check(3001, "count 3001");
+    // A count over the capacity: clamped, the whole array is sorted (in place: the keys
+    // are restored below).
+    check(u32::MAX, "count over the capacity");
     // Then a smaller count again, on fresh keys: the blocks past it were full in the
     // last replay, and their histograms must read as empty now (stale counts there
     // would shift every offset after them).
     lo.upload_u32(d, &keys.iter().map(|&k| k as u32).collect::<Vec<_>>()).unwrap();
     hi.upload_u32(d, &keys.iter().map(|&k| (k >> 32) as u32).collect::<Vec<_>>()).unwrap();
-    count.upload_u32(d, &[1000]).unwrap();
-    exec.run().unwrap();
-    let glo = lo.download_u32(d).unwrap();
-    let ghi = hi.download_u32(d).unwrap();
-    let got: Vec<u64> = glo.iter().zip(&ghi).map(|(&l, &h)| ((h as u64) << 32) | l as u64).collect();
-    let mut want = keys[..1000].to_vec();
-    want.sort_unstable();
-    assert!(got[..1000] == want[..], "after a larger count: the first 1000 pairs are not sorted");
-    assert!(got[1000..] == keys[1000..], "after a larger count: pairs past the count must stay");
+    check(1000, "count 1000 after a larger one");
     assert_no_validation_errors();
 }
 
