@@ -73,7 +73,7 @@ fn groupnorm_forward_and_input_gradient() {
     gn_case(2, 64, 3, 5, 32, true, DType::F16, 4);
     // Groups of 4 × 1200 = 4800 elements, above SMALL_GROUP: the 256-invocation
     // workgroup, channel boundaries not aligned with it.
-    assert!(4 * 40 * 30 > dstyle_kernels::nn::norm::SMALL_GROUP);
+    const { assert!(4 * 40 * 30 > dstyle_kernels::nn::norm::SMALL_GROUP) };
     gn_case(1, 8, 40, 30, 2, true, DType::F32, 5);
     assert_no_validation_errors();
 }
