@@ -53,8 +53,10 @@ layout(buffer_reference, std430, buffer_reference_align = 2) readonly buffer Ele
 layout(constant_id = 6) const uint ROWS = 8;
 #endif
 #endif
+#ifndef GEMM_BDA
 layout(constant_id = 3) const bool TRANS_A = false;
 layout(constant_id = 4) const bool TRANS_B = false;
+#endif
 layout(local_size_x_id = 5) in;                  // = SG * NSUB, or the tile's threads
 
 #if defined(TILE_SIMT) || defined(TILE_COOPMAT)
@@ -85,7 +87,10 @@ layout(push_constant) uniform Push {
     uint stride_a; uint stride_b; uint stride_c;
     float alpha; float beta;
 #ifdef GEMM_BDA
-    uint pad_;
+    // The by-address variants read the transposes here instead of specialising on them
+    // (one pipeline for every layout; on lavapipe each is over a second of JIT at first
+    // use): their loads go through element strides, whose choice is uniform.
+    uint trans_a; uint trans_b; uint pad_;
 #endif
 } p;
 
@@ -125,9 +130,6 @@ void main() {
 #elif defined(GEMM_BDA)
 float ld_a(uint i) { return float(Elems(p.addr_a).v[i]); }
 float ld_b(uint i) { return float(Elems(p.addr_b).v[i]); }
-uint a_at(uint m, uint k) { return TRANS_A ? k * p.lda + m : m * p.lda + k; }
-uint b_at(uint k, uint n) { return TRANS_B ? n * p.ldb + k : k * p.ldb + n; }
-
 
 void main() {
     uint lane = gl_SubgroupInvocationID;
@@ -135,23 +137,28 @@ void main() {
     uint base_a = batch * p.stride_a;
     uint base_b = batch * p.stride_b;
     uint base_c = batch * p.stride_c;
+    // Element strides: op(A)[m, k] at m * sam + k * sak, op(B)[k, n] at k * sbk + n * sbn.
+    uint sam = p.trans_a != 0u ? 1u : p.lda;
+    uint sak = p.trans_a != 0u ? p.lda : 1u;
+    uint sbk = p.trans_b != 0u ? 1u : p.ldb;
+    uint sbn = p.trans_b != 0u ? p.ldb : 1u;
     uint n0 = gl_WorkGroupID.x * (SG * TN);
-    uint ncl[TN];
-    for (uint t = 0u; t < TN; ++t) ncl[t] = min(n0 + lane + SG * t, p.N - 1u);
+    uint bcol[TN];   // B's offset of this lane's column t (clamped to the last)
+    for (uint t = 0u; t < TN; ++t) bcol[t] = base_b + min(n0 + lane + SG * t, p.N - 1u) * sbn;
 
 #ifdef GEMM_ROWS
     {
         uint m0 = gl_WorkGroupID.y * ROWS;
-        uint mcl[ROWS];
-        for (uint r = 0u; r < ROWS; ++r) mcl[r] = min(m0 + r, p.M - 1u);
+        uint arow0[ROWS];
+        for (uint r = 0u; r < ROWS; ++r) arow0[r] = base_a + min(m0 + r, p.M - 1u) * sam;
         float acc[ROWS][TN];
         for (uint r = 0u; r < ROWS; ++r)
             for (uint t = 0u; t < TN; ++t) acc[r][t] = 0.0;
         for (uint k = 0u; k < p.K; ++k) {
             float bv[TN];
-            for (uint t = 0u; t < TN; ++t) bv[t] = ld_b(base_b + b_at(k, ncl[t]));
+            for (uint t = 0u; t < TN; ++t) bv[t] = ld_b(bcol[t] + k * sbk);
             for (uint r = 0u; r < ROWS; ++r) {
-                float ar = ld_a(base_a + a_at(mcl[r], k));
+                float ar = ld_a(arow0[r] + k * sak);
                 for (uint t = 0u; t < TN; ++t) acc[r][t] = fma(ar, bv[t], acc[r][t]);
             }
         }
@@ -165,32 +172,30 @@ void main() {
     }
 #else
 
-    // Per block of SG k's, lane i holds A[m0 + r, k0 + i] in arow[r] (A stored M x K) or
-    // A[k0 + r, m0 + i] (stored K x M), zero past K; the unrolled block sums into
-    // block-local values and adds them to the accumulators once. On llvmpipe every
-    // update of a loop-carried value is blended with the loop's execution mask: once
-    // per block instead of once per k.
+    // Per block of SG k's, lane i holds op(A)[m0 + i, k0 + j] in arow[j] (its row
+    // clamped to the last, zero past K), and row r's value at k0 + kk is lane r's
+    // arow[kk]. The unrolled block sums into block-local values and adds them to the
+    // accumulators once: on llvmpipe every update of a loop-carried value is blended
+    // with the loop's execution mask, once per block instead of once per k.
     uint m0 = (gl_WorkGroupID.y * NSUB + gl_SubgroupID) * SG;
     if (m0 >= p.M) return;  // rows all past M (uniform over the subgroup; no barrier here)
     float acc[SG][TN];
     [[unroll]] for (uint r = 0u; r < SG; ++r)
         [[unroll]] for (uint t = 0u; t < TN; ++t) acc[r][t] = 0.0;
-    uint my_row = min(m0 + lane, p.M - 1u);
+    uint my_row = base_a + min(m0 + lane, p.M - 1u) * sam;
     for (uint k0 = 0u; k0 < p.K; k0 += SG) {
         float arow[SG];
-        uint kl = min(k0 + lane, p.K - 1u);
-        [[unroll]] for (uint r = 0u; r < SG; ++r) {
-            float v = TRANS_A ? ld_a(base_a + a_at(my_row, min(k0 + r, p.K - 1u)))
-                              : ld_a(base_a + a_at(min(m0 + r, p.M - 1u), kl));
-            arow[r] = (TRANS_A ? k0 + r : k0 + lane) < p.K ? v : 0.0;
+        [[unroll]] for (uint j = 0u; j < SG; ++j) {
+            float v = ld_a(my_row + min(k0 + j, p.K - 1u) * sak);
+            arow[j] = k0 + j < p.K ? v : 0.0;
         }
         float part[SG][TN];
         [[unroll]] for (uint kk = 0u; kk < SG; ++kk) {
             uint k = min(k0 + kk, p.K - 1u);
             float bv[TN];
-            [[unroll]] for (uint t = 0u; t < TN; ++t) bv[t] = ld_b(base_b + b_at(k, ncl[t]));
+            [[unroll]] for (uint t = 0u; t < TN; ++t) bv[t] = ld_b(bcol[t] + k * sbk);
             [[unroll]] for (uint r = 0u; r < SG; ++r) {
-                float ar = TRANS_A ? subgroupBroadcast(arow[kk], r) : subgroupBroadcast(arow[r], kk);
+                float ar = subgroupBroadcast(arow[kk], r);
                 [[unroll]] for (uint t = 0u; t < TN; ++t) part[r][t] = kk == 0u ? ar * bv[t] : fma(ar, bv[t], part[r][t]);
             }
         }

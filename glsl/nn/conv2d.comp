@@ -40,9 +40,20 @@ layout(constant_id = 0) const uint SG = 8;
 layout(constant_id = 1) const uint NSUB = 8;
 layout(constant_id = 2) const uint TN = 4;
 #endif
+#if defined(TILE_SIMT) || defined(TILE_COOPMAT)
 layout(constant_id = 3) const uint KH = 3;
 layout(constant_id = 4) const uint KW = 3;
 layout(constant_id = 5) const uint S = 1;
+#else
+// The portable variants take the kernel size and stride from the push constants: their
+// tap loops stay loops either way (the unrolled channel block is the body), so one
+// pipeline serves every convolution shape; on lavapipe each pipeline is about a second
+// and a half of JIT at first use. The tile tiers decode k per element, where constant
+// divisors are cheaper.
+#define KH p.kh
+#define KW p.kw
+#define S p.s
+#endif
 layout(local_size_x_id = 6) in;                  // = SG * NSUB (spec name local_size_x)
 
 #ifdef CONV_BDA
@@ -77,9 +88,7 @@ layout(push_constant) uniform Push {
     uint cin_total; uint ci_base; uint co_base;
     uint x_img_stride; uint y_img_stride;
     uint has_bias; uint accumulate;
-#ifdef CONV_BDA
-    uint pad_;
-#endif
+    uint kh; uint kw; uint s;   // kernel size and stride (the portable variants' only)
 } p;
 #ifdef CONV_BDA
 #define LOAD_X(i_) float(Elems(p.addr_x).v[i_])

@@ -36,9 +36,17 @@ layout(constant_id = 0) const uint SG = 8;
 layout(constant_id = 1) const uint NSUB = 8;
 layout(constant_id = 2) const uint TN = 4;
 #endif
+#if defined(TILE_SIMT) || defined(TILE_COOPMAT)
 layout(constant_id = 3) const uint KH = 3;
 layout(constant_id = 4) const uint KW = 3;
 layout(constant_id = 5) const uint S = 1;
+#else
+// Kernel size and stride from the push constants in the portable variants (one pipeline
+// for every shape; see conv2d.comp).
+#define KH p.kh
+#define KW p.kw
+#define S p.s
+#endif
 layout(local_size_x_id = 6) in;
 
 #ifdef CONV_BDA
@@ -63,6 +71,10 @@ layout(push_constant) uniform Push {
     uint dy_img_stride; uint dx_img_stride;
     uint accumulate;
     uint py; uint px; uint hc; uint wc;   // this dispatch's phase and its pixel grid
+    uint kh; uint kw; uint s;             // kernel size and stride (the portable variants' only)
+#ifdef CONV_BDA
+    uint pad_;
+#endif
 } p;
 #ifdef CONV_BDA
 #define LOAD_DY(i_) float(Elems(p.addr_dy).v[i_])
@@ -141,12 +153,16 @@ void main() {
     for (uint r = 0u; r < SG; ++r)
         for (uint t = 0u; t < TN; ++t) acc[r][t] = 0.0;
 
-    int iy[TN]; int ix[TN]; bool pix_ok[TN];
+    // Pixel (qy, qx) of the phase grid is input pixel (qy*S + py, qx*S + px). The phase's
+    // taps are ky = ky0 + jy*S with ky0 = (py + pad_top) mod S, so iy + pad_top - ky =
+    // S * (qy + cy - jy) with cy = (py + pad_top) / S: the output row is qy + cy - jy,
+    // no division per tap.
+    int qy[TN]; int qx[TN]; bool pix_ok[TN];
     for (uint t = 0u; t < TN; ++t) {
         uint q = n0 + lane + SG * t;
         pix_ok[t] = q < cpix;
-        iy[t] = pix_ok[t] ? int((q / p.wc) * S + p.py) : 0;
-        ix[t] = pix_ok[t] ? int((q % p.wc) * S + p.px) : 0;
+        qy[t] = pix_ok[t] ? int(q / p.wc) : 0;
+        qx[t] = pix_ok[t] ? int(q % p.wc) : 0;
     }
 
     uint ci = m0 + lane;
@@ -156,16 +172,17 @@ void main() {
 
     uint ky0 = (p.py + uint(p.pad_top)) % S;
     uint kx0 = (p.px + uint(p.pad_left)) % S;
-    for (uint ky = ky0; ky < KH; ky += S) {
-        for (uint kx = kx0; kx < KW; kx += S) {
+    int cy = int((p.py + uint(p.pad_top)) / S);
+    int cx = int((p.px + uint(p.pad_left)) / S);
+    int jy = 0;
+    for (uint ky = ky0; ky < KH; ky += S, ++jy) {
+        int jx = 0;
+        for (uint kx = kx0; kx < KW; kx += S, ++jx) {
             bool ok[TN]; uint off[TN];
             for (uint t = 0u; t < TN; ++t) {
-                int ny = iy[t] + p.pad_top - int(ky);
-                int nx = ix[t] + p.pad_left - int(kx);
-                int oy = ny / int(S);
-                int ox = nx / int(S);
-                ok[t] = pix_ok[t] && ny >= 0 && nx >= 0 && oy * int(S) == ny && ox * int(S) == nx
-                        && oy < int(p.ho) && ox < int(p.wo);
+                int oy = qy[t] + cy - jy;
+                int ox = qx[t] + cx - jx;
+                ok[t] = pix_ok[t] && oy >= 0 && ox >= 0 && oy < int(p.ho) && ox < int(p.wo);
                 off[t] = ok[t] ? yb + uint(oy) * p.wo + uint(ox) : 0u;
             }
             uint wi = (p.co_base * p.cin_total + p.ci_base + (row_ok ? ci : 0u)) * ktaps + ky * KW + kx;
@@ -214,7 +231,7 @@ void main() {
         for (uint t = 0u; t < TN; ++t) {
             uint q = n0 + lane + SG * t;
             if (q < cpix) {
-                uint xi = xb + m * npix + uint(iy[t]) * p.w_ + uint(ix[t]);
+                uint xi = xb + m * npix + (uint(qy[t]) * S + p.py) * p.w_ + uint(qx[t]) * S + p.px;
                 float v = acc[r][t];
                 if (p.accumulate != 0u) v += float(dx.v[xi]);
                 dx.v[xi] = TO_STORE(v);

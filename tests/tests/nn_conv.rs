@@ -58,6 +58,16 @@ fn cases() -> Vec<Case> {
         Case { label: "3x3 s2 p1", conv: Conv2d::new(6, 9, 3, 2, 1), n: 2, h: 9, w: 10, bias: true },
         Case { label: "3x3 s2 vae pad (0,1,0,1)", conv: Conv2d::vae_down(7), n: 1, h: 10, w: 9, bias: true },
         Case { label: "1x1", conv: Conv2d::k1(13, 11), n: 3, h: 5, w: 7, bias: false },
+        // The portable kernels take the kernel size and stride as push constants: a shape
+        // no SD layer has (5x3, stride 3, nine input-gradient phases) runs the same pipeline.
+        Case {
+            label: "5x3 s3 pad (2,1,0,2)",
+            conv: Conv2d { cin: 4, cout: 6, k: [5, 3], stride: 3, pad: [2, 1, 0, 2] },
+            n: 2,
+            h: 11,
+            w: 10,
+            bias: true,
+        },
     ]
 }
 

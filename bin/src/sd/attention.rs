@@ -293,13 +293,13 @@ impl AttentionBlock {
         let n = net.group_norm(&format!("{name}.group_norm"), &self.norm, x)?;
         let t = net.to_tokens(&format!("{name}.tokens"), &n)?;
         let [q, k, v] = self.attn.qkv(net, name, &t)?;
-        // SD's single 512-wide head exceeds the flash kernels' head dims: the
-        // materialised path, whose GEMMs and softmax run f32.
-        let o = if q.shape()[3] > dstyle_kernels::nn::attention::MAX_HEAD_DIM {
-            in_f32(net, &format!("{name}.attention"), [&q, &k, &v], |net, nm, [q, k, v]| net.attention(nm, q, k, v))?
-        } else {
-            net.attention(&format!("{name}.attention"), &q, &k, &v)?
-        };
+        // The materialised path (GEMMs and a row softmax, in f32) for every VAE: SD's
+        // single 512-wide head exceeds the flash kernels' head dims, and a narrower one
+        // (the demo and test VAEs' 32) would cost a flash pipeline family of its own
+        // for one small attention per image: on lavapipe its first-use JIT was 32 s of
+        // the tiny multi-view probe's 60 s of compiles, where the GEMMs' pipelines are
+        // shared with the rest of the model.
+        let o = in_f32(net, &format!("{name}.attention"), [&q, &k, &v], |net, nm, [q, k, v]| net.attention_materialised(nm, q, k, v))?;
         let o = self.attn.project_out(net, name, &o)?;
         let o = net.to_nchw(&format!("{name}.nchw"), &o, h, w)?;
         Ok(net.add(&format!("{name}.residual"), &o, x)?)

@@ -346,6 +346,10 @@ struct GemmAddrPush {
     addr_a: u64,
     addr_b: u64,
     base: GemmPush,
+    // The transposes (push constants in these variants, specialisation constants in the
+    // others: one by-address pipeline serves every layout).
+    trans_a: u32,
+    trans_b: u32,
     pad: u32,
 }
 
@@ -434,12 +438,11 @@ impl Gemm {
         self.validate(g.device(), a, b, c)?;
         let dev = g.device().clone();
         let f16 = variant_for(&dev, a)? == "f16";
-        let mut spec = vec![
-            ("SG", Spec::U32(path.sg)),
-            ("TN", Spec::U32(path.tn)),
-            ("TRANS_A", Spec::Bool(self.trans_a)),
-            ("TRANS_B", Spec::Bool(self.trans_b)),
-        ];
+        let mut spec = vec![("SG", Spec::U32(path.sg)), ("TN", Spec::U32(path.tn))];
+        if path.loads == GemmLoads::Bound {
+            spec.push(("TRANS_A", Spec::Bool(self.trans_a)));
+            spec.push(("TRANS_B", Spec::Bool(self.trans_b)));
+        }
         let (variant, rows_per_group) = match path.loads {
             GemmLoads::Bound => (if f16 { "f16" } else { "" }, path.sg * path.nsub),
             GemmLoads::Address => (if f16 { "bda_f16" } else { "bda" }, path.sg * path.nsub),
@@ -463,7 +466,8 @@ impl Gemm {
         match path.loads {
             GemmLoads::Bound => g.dispatch(name, &k, groups, &push, &[("a", a.read()), ("b", b.read()), ("c", c.write())]),
             _ => {
-                let push = GemmAddrPush { addr_a: 0, addr_b: 0, base: push, pad: 0 };
+                let (trans_a, trans_b) = (u32::from(self.trans_a), u32::from(self.trans_b));
+                let push = GemmAddrPush { addr_a: 0, addr_b: 0, base: push, trans_a, trans_b, pad: 0 };
                 g.dispatch_addressed(name, &k, groups, &push, &[("c", c.write())], &[(0, a.read()), (8, b.read())])
             }
         }

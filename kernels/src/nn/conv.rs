@@ -110,16 +110,17 @@ impl Conv2d {
     }
     /// The kernel of `shader` for `plan` and the pixels × channels each workgroup covers.
     fn kernel(&self, dev: &Device, shader: &str, t: &Tensor, plan: ConvPlan) -> Result<(Arc<Kernel>, (usize, usize))> {
+        // The tile tiers specialise on the kernel size and stride; the portable variants
+        // read them from the push constants (one pipeline for every convolution shape).
         let shape = [("KH", Spec::U32(self.k[0] as u32)), ("KW", Spec::U32(self.k[1] as u32)), ("S", Spec::U32(self.stride as u32))];
         match plan {
             ConvPlan::Portable(path) => {
-                let mut spec = vec![
+                let spec = vec![
                     ("SG", Spec::U32(path.sg)),
                     ("NSUB", Spec::U32(path.nsub)),
                     ("TN", Spec::U32(path.tn)),
                     ("local_size_x", Spec::U32(path.sg * path.nsub)),
                 ];
-                spec.extend(shape);
                 let base = variant_for(dev, t)?;
                 let variant = match (Self::addressed(path), base) {
                     (true, "f16") => "bda_f16",
@@ -233,6 +234,9 @@ impl Conv2d {
                 y_img_stride: (self.cout * ho * wo) as u32,
                 has_bias: u32::from(bias.is_some() && first_in),
                 accumulate: u32::from(accumulate || !first_in),
+                kh: self.k[0] as u32,
+                kw: self.k[1] as u32,
+                s: self.stride as u32,
             };
             let xr = bound_chunk(x, c.n0, c.nb, self.cin, c.i0, c.ic, h * wd, Access::Read)?;
             let yr = bound_chunk(y, c.n0, c.nb, self.cout, c.o0, c.oc, ho * wo, Access::Write)?;
@@ -241,7 +245,7 @@ impl Conv2d {
             let bias_r = bias.unwrap_or(w).read();
             match plan {
                 ConvPlan::Portable(path) if Self::addressed(path) => {
-                    let push = ConvAddrPush { addr_x: 0, addr_w: 0, base: push, pad: 0 };
+                    let push = ConvAddrPush { addr_x: 0, addr_w: 0, base: push };
                     g.dispatch_addressed(&nm, &k, groups, &push, &[("bias", bias_r), ("y", yr)], &[(0, xr), (8, w.read())])?
                 }
                 _ => g.dispatch(&nm, &k, groups, &push, &[("x", xr), ("w", w.read()), ("bias", bias_r), ("y", yr)])?,
@@ -299,6 +303,9 @@ impl Conv2d {
                 px: 0,
                 hc: 0,
                 wc: 0,
+                kh: self.k[0] as u32,
+                kw: self.k[1] as u32,
+                s: self.stride as u32,
             };
             // One dispatch per pixel phase (see conv2d_bwd.comp): each writes its own
             // pixels, so the phases never overlap.
@@ -316,7 +323,7 @@ impl Conv2d {
                     }
                     match plan {
                         ConvPlan::Portable(path) if Self::addressed(path) => {
-                            let push = ConvBwdAddrPush { addr_dy: 0, addr_w: 0, base: push };
+                            let push = ConvBwdAddrPush { addr_dy: 0, addr_w: 0, base: push, pad: 0 };
                             g.dispatch_addressed(&nm, &k, groups, &push, &[("dx", dxr)], &[(0, dyr), (8, w.read())])?
                         }
                         _ => g.dispatch(&nm, &k, groups, &push, &[("dy", dyr), ("w", w.read()), ("dx", dxr)])?,
@@ -392,6 +399,10 @@ struct ConvPush {
     y_img_stride: u32,
     has_bias: u32,
     accumulate: u32,
+    // Kernel size and stride (read by the portable variants; the tile tiers specialise).
+    kh: u32,
+    kw: u32,
+    s: u32,
 }
 
 /// [`ConvPush`] with the addresses of x and w first (variants `bda*`).
@@ -401,7 +412,6 @@ struct ConvAddrPush {
     addr_x: u64,
     addr_w: u64,
     base: ConvPush,
-    pad: u32,
 }
 
 /// [`ConvBwdPush`] with the addresses of dy and w first (variants `bda*`).
@@ -411,6 +421,7 @@ struct ConvBwdAddrPush {
     addr_dy: u64,
     addr_w: u64,
     base: ConvBwdPush,
+    pad: u32,
 }
 
 #[repr(C)]
@@ -434,4 +445,7 @@ struct ConvBwdPush {
     px: u32,
     hc: u32,
     wc: u32,
+    kh: u32,
+    kw: u32,
+    s: u32,
 }
