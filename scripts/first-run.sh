@@ -8,9 +8,9 @@
 #             64², 4 views
 #
 # Usage: scripts/first-run.sh            (after `cargo build --release -p dstyle-vk`)
-#   COMPARE=1   also runs each first run with DSTYLE_WARMUP=on (the engine's kernel
-#               warm-up at graph build, off by default), for a comparison
-#   WARMUP=on   runs the first and second runs with the warm-up on (COMPARE then runs it off)
+#   COMPARE=1   also runs each first run with DSTYLE_WARMUP=off (the engine's kernel
+#               warm-up at graph build, on by default on CPU devices), for a comparison
+#   WARMUP=off  runs the first and second runs with the warm-up off (COMPARE then runs it on)
 #   DEMO_ITERS  iterations of the demo run (default 40, the demo's own)
 #   KEEP=1      keeps the work folder (logs, outputs)
 # Each log has DSTYLE_TRACE_PIPELINES=1 lines: with the warm-up, per kernel its compile time.
@@ -45,9 +45,9 @@ timed() {
 ratio() { awk -v a="$1" -v b="$2" 'BEGIN { printf "%.1fx", a / b }'; }
 
 iters=${DEMO_ITERS:-40}
-warm=${WARMUP:-off}
-other=on
-[ "$warm" = on ] && other=off
+warm=${WARMUP:-on}
+other=off
+[ "$warm" = off ] && other=on
 export DSTYLE_WARMUP=$warm
 echo "DSTYLE_WARMUP=$warm (COMPARE runs $other)"
 demo=(run --demo --iters "$iters")

@@ -24,6 +24,10 @@ args=("$@")
 # kernels (a tenth of the JIT; the unrolled ones are tested at SD1.5's head dims 40/80 by
 # tests/tests/attention*.rs either way). See DSTYLE_ATTN_ROLLED in the README.
 export DSTYLE_ATTN_ROLLED=${DSTYLE_ATTN_ROLLED:-small}
+# The kernel warm-up (on by default on CPU devices) spreads a cold graph's compiles over
+# the cores; here the binaries already run DSTYLE_TEST_JOBS at a time on them, so it stays
+# off (tests/tests/engine.rs tests it). See DSTYLE_WARMUP in the README.
+export DSTYLE_WARMUP=${DSTYLE_WARMUP:-off}
 if [ "${DSTYLE_HEAVY:-0}" = "1" ]; then args+=(--include-ignored); fi
 ncpu=$(nproc 2>/dev/null || echo 2)
 jobs=${DSTYLE_TEST_JOBS:-$(( ncpu < 4 ? ncpu : 4 ))}

@@ -20,14 +20,17 @@
 //!   mistaken for a hang by the replay's watchdog, and a compiler that hangs is an error
 //!   naming the kernel.
 //!
-//! **Off by default**: measured on the shared 2-core machine (load 7-13), the tiny
-//! multi-view probe's cold run took 91/141/155 s with the warm-up (2, 1, 2 compile
-//! threads) against 62/107/68 s without, and the demo's 344 s against 364 s: the
-//! replays after it were compile-free and the helpers' code loaded in milliseconds, but
-//! the compiles themselves took longer than at first dispatch, and a loaded machine gives
-//! a second compile thread no second core. Until `scripts/first-run.sh COMPARE=1` on a
-//! quiet machine shows a gain, `DSTYLE_WARMUP=on` (CPU devices only; GPU drivers compile
-//! at pipeline creation) turns it on;
+//! **On by default on CPU devices** (`DSTYLE_WARMUP=off` turns it off; GPU drivers
+//! compile at pipeline creation, so it never runs there). Measured with
+//! `scripts/first-run.sh COMPARE=1` on the quiet 2-core machine, two paired runs in
+//! opposite orders: the demo's cold first run (10 iterations) took 114.8 / 113.8 s with the
+//! warm-up against 147.2 / 136.0 s without, the tiny multi-view probe 18.7 / 20.5 s
+//! against 33.0 / 37.9 s; a warm run pays about 0.8 s more setup (the helper devices),
+//! its iterations the same. (On the shared machine loaded by other jobs, load 7–13, an
+//! earlier session measured the opposite: 91/141/155 s with the warm-up against
+//! 62/107/68 s without for the probe, as a loaded machine gives a second compile thread
+//! no second core.) The test suite (`scripts/test.sh`), which runs two test binaries at
+//! once on two cores, sets it off; `tests/tests/engine.rs` tests it.
 //! `DSTYLE_WARMUP_THREADS=n` sets how many compile at once (default: the CPU count; 1 =
 //! the main device only). `DSTYLE_TRACE_PIPELINES=1` prints one line per warmed kernel
 //! with its compile time.
@@ -48,13 +51,13 @@ pub(crate) struct WarmItem {
     pub push: Vec<u8>,
 }
 
-/// Whether graphs built on `dev` warm their new kernels: `DSTYLE_WARMUP=on` on CPU devices
-/// (off by default, see the module docs; GPU drivers compile at pipeline creation).
+/// Whether graphs built on `dev` warm their new kernels: on CPU devices unless
+/// `DSTYLE_WARMUP=off` (see the module docs; GPU drivers compile at pipeline creation).
 pub fn enabled(dev: &Device) -> bool {
-    env_choice().unwrap_or(false) && dev.info().device_type == vk::PhysicalDeviceType::CPU
+    env_choice().unwrap_or(true) && dev.info().device_type == vk::PhysicalDeviceType::CPU
 }
 
-/// `DSTYLE_WARMUP` as on (`Some(true)`), off, or unset (`None`: off).
+/// `DSTYLE_WARMUP` as on (`Some(true)`), off, or unset (`None`: on, on CPU devices).
 pub fn env_choice() -> Option<bool> {
     match std::env::var("DSTYLE_WARMUP").ok().as_deref().map(str::trim) {
         Some("off" | "0" | "false" | "no") => Some(false),

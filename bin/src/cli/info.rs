@@ -37,7 +37,7 @@ pub fn info(g: &Global, _a: &InfoArgs) -> anyhow::Result<()> {
             println!("  llvmpipe SIMD width    {}", dstyle_vk::engine::cpu::choose_vector_width());
             println!(
                 "  kernel warm-up         {} (compiles at graph build, {} at once; DSTYLE_WARMUP=on|off, DSTYLE_WARMUP_THREADS=n)",
-                if dstyle_vk::engine::warmup::env_choice() == Some(true) { "on" } else { "off: kernels compile at their first dispatch" },
+                if dstyle_vk::engine::warmup::env_choice() != Some(false) { "on" } else { "off: kernels compile at their first dispatch" },
                 dstyle_vk::engine::warmup::threads()
             );
         }

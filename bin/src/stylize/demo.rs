@@ -30,14 +30,18 @@ pub fn demo_style() -> Rgb {
 
 /// The configurations of the demo model: SD1.5's block layout (CrossAttnDown ×3 + Down,
 /// Up + CrossAttnUp ×3, 2 layers per block, 32 GroupNorm groups, GEGLU) with small
-/// widths (UNet 32/64/64/64 channels, 4 heads; VAE 32 channels; CLIP 32 wide, 2 layers).
+/// widths (UNet 32/64/64/64 channels; VAE 32 channels; CLIP 32 wide, 4 heads, 2 layers).
+/// The UNet and CLIP have one head dim, 8 (UNet: 4 heads at 32 channels, 8 at 64), where
+/// SD1.5 keeps 8 heads and varies the head dim: on a CPU driver every head dim is a
+/// family of attention pipelines to JIT-compile at first use, and head dim 16's guided
+/// kernels alone took about 54 s of a cold demo run, head dim 8's 17 s.
 pub fn demo_configs() -> (ClipConfig, VaeConfig, UNetConfig) {
-    let clip = ClipConfig { hidden_size: 32, intermediate_size: 64, num_attention_heads: 2, num_hidden_layers: 2, ..ClipConfig::default() };
+    let clip = ClipConfig { hidden_size: 32, intermediate_size: 64, num_attention_heads: 4, num_hidden_layers: 2, ..ClipConfig::default() };
     let vae = VaeConfig { block_out_channels: vec![32, 32, 32, 32], ..VaeConfig::default() };
     let unet = UNetConfig {
         block_out_channels: vec![32, 64, 64, 64],
         cross_attention_dim: 32,
-        attention_head_dim: PerBlock::One(4),
+        attention_head_dim: PerBlock::Many(vec![4, 8, 8, 8]),
         ..UNetConfig::default()
     };
     (clip, vae, unet)
