@@ -82,8 +82,8 @@ impl Net<'_> {
     /// Softmax attention with the probabilities materialised (`[B·H, Tq, Tk]` f32, kept
     /// for the backward): the path for head dims the flash kernels do not take (SD1.5's
     /// VAE's single 512-wide head), and the one every VAE's mid-block attention takes
-    /// (its GEMM pipelines are shared with the rest of the model). GEMMs and a row softmax, split over batch·heads so
-    /// that each binding fits one descriptor range.
+    /// (its GEMM pipelines are shared with the rest of the model). GEMMs and a row
+    /// softmax, split over batch·heads so that each binding fits one descriptor range.
     pub fn attention_materialised(&mut self, name: &str, q: &Tensor, k: &Tensor, v: &Tensor) -> Result<Tensor> {
         let [b, h, nq, d] = [q.shape()[0], q.shape()[1], q.shape()[2], q.shape()[3]];
         let nk = k.shape()[2];
