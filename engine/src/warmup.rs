@@ -54,11 +54,17 @@ pub(crate) struct WarmItem {
 /// Whether graphs built on `dev` warm their new kernels: on CPU devices unless
 /// `DSTYLE_WARMUP=off` (see the module docs; GPU drivers compile at pipeline creation).
 pub fn enabled(dev: &Device) -> bool {
-    env_choice().unwrap_or(true) && dev.info().device_type == vk::PhysicalDeviceType::CPU
+    on_for_cpu_devices() && dev.info().device_type == vk::PhysicalDeviceType::CPU
+}
+
+/// Whether the warm-up runs on CPU devices: unless `DSTYLE_WARMUP` turns it off (the
+/// default where [`enabled`] has no device to ask, as in `dstyle-vk info`).
+pub fn on_for_cpu_devices() -> bool {
+    env_choice().unwrap_or(true)
 }
 
 /// `DSTYLE_WARMUP` as on (`Some(true)`), off, or unset (`None`: on, on CPU devices).
-pub fn env_choice() -> Option<bool> {
+fn env_choice() -> Option<bool> {
     match std::env::var("DSTYLE_WARMUP").ok().as_deref().map(str::trim) {
         Some("off" | "0" | "false" | "no") => Some(false),
         Some("on" | "1" | "true" | "yes") => Some(true),

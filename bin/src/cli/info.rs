@@ -35,11 +35,12 @@ pub fn info(g: &Global, _a: &InfoArgs) -> anyhow::Result<()> {
         println!("  subgroup size          {} (range {}..{})", i.subgroup_size, i.subgroup_size_range.0, i.subgroup_size_range.1);
         if i.device_type == vk::PhysicalDeviceType::CPU {
             println!("  llvmpipe SIMD width    {}", dstyle_vk::engine::cpu::choose_vector_width());
-            println!(
-                "  kernel warm-up         {} (compiles at graph build, {} at once; DSTYLE_WARMUP=on|off, DSTYLE_WARMUP_THREADS=n)",
-                if dstyle_vk::engine::warmup::env_choice() != Some(false) { "on" } else { "off: kernels compile at their first dispatch" },
-                dstyle_vk::engine::warmup::threads()
-            );
+            let warmup = if dstyle_vk::engine::warmup::on_for_cpu_devices() {
+                format!("on: kernels compile at graph build, {} at once", dstyle_vk::engine::warmup::threads())
+            } else {
+                "off: kernels compile at their first dispatch".to_string()
+            };
+            println!("  kernel warm-up         {warmup} (DSTYLE_WARMUP=on|off, DSTYLE_WARMUP_THREADS=n)");
         }
         println!("  max storage range      {}", mib(i.max_storage_buffer_range));
         println!("  max allocation         {}", mib(i.max_allocation_size));
