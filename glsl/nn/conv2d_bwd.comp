@@ -24,9 +24,14 @@
 // @variant coopmat_f16: TILE_COOPMAT TILE_MMA_KHR STORAGE_F16
 // @variant bda: CONV_BDA
 // @variant bda_f16: CONV_BDA STORAGE_F16
+// @variant bda_pair3: CONV_BDA CONV_PAIR3
 //
 // CONV_BDA (`bda`): the portable tiling, dy and w read through buffer device addresses
 // in unrolled blocks of output channels (see conv2d.comp and core/gemm.comp).
+//
+// CONV_PAIR3 (`bda_pair3`, f32): 3x3, stride 1, one column of padding on each side, even
+// width: each lane owns pairs of adjacent input pixels and reads dy's rows as aligned
+// 64-bit pairs, three loads per pair and kernel row instead of six (see conv2d.comp).
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #include "common.glsl"
@@ -79,6 +84,11 @@ layout(push_constant) uniform Push {
 #ifdef CONV_BDA
 #define LOAD_DY(i_) float(Elems(p.addr_dy).v[i_])
 #define LOAD_W(i_) float(Elems(p.addr_w).v[i_])
+#ifdef CONV_PAIR3
+layout(buffer_reference, std430, buffer_reference_align = 8) readonly buffer Pairs { uint64_t v[]; };
+// Elements e and e + 1 of dy (e even: the op checks that every pair is 8-byte aligned).
+vec2 load_pair(uint e) { return uintBitsToFloat(unpackUint2x32(Pairs(p.addr_dy).v[e >> 1u])); }
+#endif
 #else
 #define LOAD_DY(i_) float(dy.v[i_])
 #define LOAD_W(i_) float(w.v[i_])
@@ -131,6 +141,88 @@ void main() {
     g_nkx = g_kx0 < KW ? (KW - g_kx0 + S - 1u) / S : 0u;
     g_nt = nky * g_nkx;
     tile_mma(gl_WorkGroupID.y * BM, gl_WorkGroupID.x * BN, p.cin, p.hc * p.wc, p.cout * g_nt);
+}
+#elif defined(CONV_PAIR3)
+void main() {
+    uint lane = gl_SubgroupInvocationID;
+    uint m0 = (gl_WorkGroupID.y * NSUB + gl_SubgroupID) * SG;
+    uint n0 = gl_WorkGroupID.x * (SG * TN);
+    if (m0 >= p.cin) return;  // uniform over the subgroup, no barrier
+    uint npix = p.h * p.w_;   // one phase (stride 1); wo == w, both even (the op checks)
+    uint onpix = p.ho * p.wo;
+    uint yb = gl_WorkGroupID.z * p.dy_img_stride;
+    const uint TP = TN / 2u;  // pixel pairs per lane; acc[r][2t + i] is pixel i of pair t
+
+    float acc[SG][TN];
+    [[unroll]] for (uint r = 0u; r < SG; ++r)
+        [[unroll]] for (uint t = 0u; t < TN; ++t) acc[r][t] = 0.0;
+
+    int iy[TP]; uint ix[TP]; bool pix_ok[TP], l_ok[TP], r_ok[TP];
+    [[unroll]] for (uint t = 0u; t < TP; ++t) {
+        uint q = n0 + 2u * (lane + SG * t);
+        pix_ok[t] = q < npix;
+        iy[t] = pix_ok[t] ? int(q / p.w_) : 0;
+        ix[t] = pix_ok[t] ? q % p.w_ : 0u;
+        l_ok[t] = ix[t] >= 2u;          // dy[ix - 1] exists
+        r_ok[t] = ix[t] + 2u < p.wo;    // dy[ix + 2] exists
+    }
+    // Rows past cin read the last row's weights and are never stored.
+    uint co_step = p.cin_total * 9u;
+    uint w_row = (p.co_base * p.cin_total + p.ci_base + min(m0 + lane, p.cin - 1u)) * 9u;
+
+    for (uint ky = 0u; ky < 3u; ++ky) {
+        bool ok[TP]; uint c_off[TP], l_off[TP], r_off[TP];
+        [[unroll]] for (uint t = 0u; t < TP; ++t) {
+            int oy = iy[t] + p.pad_top - int(ky);
+            ok[t] = pix_ok[t] && oy >= 0 && oy < int(p.ho);
+            uint row = yb + uint(clamp(oy, 0, int(p.ho) - 1)) * p.wo;
+            c_off[t] = row + ix[t];
+            l_off[t] = l_ok[t] ? c_off[t] - 2u : c_off[t];
+            r_off[t] = r_ok[t] ? c_off[t] + 2u : c_off[t];
+        }
+        uint wi = w_row + ky * 3u;
+        for (uint co = 0u; co < p.cout; ++co) {
+            float a0 = LOAD_W(wi), a1 = LOAD_W(wi + 1u), a2 = LOAD_W(wi + 2u);
+            wi += co_step;
+            // b[t][d + 1] = dy[ix + d] for d in -1..2, zero outside the image; input pixel
+            // ix + i takes dy[ix + i + 1 - kx] through tap kx.
+            float b[TP][4];
+            [[unroll]] for (uint t = 0u; t < TP; ++t) {
+                vec2 c = load_pair(c_off[t]);
+                vec2 l = load_pair(l_off[t]);
+                vec2 r = load_pair(r_off[t]);
+                b[t][0] = ok[t] && l_ok[t] ? l.y : 0.0;
+                b[t][1] = ok[t] ? c.x : 0.0;
+                b[t][2] = ok[t] ? c.y : 0.0;
+                b[t][3] = ok[t] && r_ok[t] ? r.x : 0.0;
+                c_off[t] += onpix; l_off[t] += onpix; r_off[t] += onpix;
+            }
+            [[unroll]] for (uint r = 0u; r < SG; ++r) {
+                float w0 = subgroupBroadcast(a0, r), w1 = subgroupBroadcast(a1, r), w2 = subgroupBroadcast(a2, r);
+                [[unroll]] for (uint t = 0u; t < TP; ++t) {
+                    acc[r][2u * t] = fma(w0, b[t][2], fma(w1, b[t][1], fma(w2, b[t][0], acc[r][2u * t])));
+                    acc[r][2u * t + 1u] = fma(w0, b[t][3], fma(w1, b[t][2], fma(w2, b[t][1], acc[r][2u * t + 1u])));
+                }
+            }
+        }
+    }
+
+    uint xb = gl_WorkGroupID.z * p.dx_img_stride;
+    for (uint r = 0u; r < SG; ++r) {
+        uint m = m0 + r;
+        if (m >= p.cin) break;
+        for (uint t = 0u; t < TP; ++t) {
+            for (uint i = 0u; i < 2u; ++i) {
+                uint q = n0 + 2u * (lane + SG * t) + i;
+                if (q < npix) {
+                    uint xi = xb + m * npix + q;
+                    float v = acc[r][2u * t + i];
+                    if (p.accumulate != 0u) v += float(dx.v[xi]);
+                    dx.v[xi] = TO_STORE(v);
+                }
+            }
+        }
+    }
 }
 #else
 void main() {

@@ -3,7 +3,7 @@
 //! be 9× the activation) in every kernel tier: `portable` in the register-tiled style of
 //! `core/gemm`, `tiled` and `coopmat` on the shared tile multiply of
 //! `glsl/include/tile_mma.glsl`.
-use super::{bound, chunks, dims4, expect_shape, max_elems};
+use super::{bound, chunks, dims4, expect_shape, max_elems, Chunk};
 use crate::autodiff::Net;
 use crate::core::gemm::{tile_plan, GemmLoads, GemmPath, TileCfg};
 use crate::{same_dtype, variant_for};
@@ -109,7 +109,7 @@ impl Conv2d {
         Ok(self.out_hw(h, w))
     }
     /// The kernel of `shader` for `plan` and the pixels × channels each workgroup covers.
-    fn kernel(&self, dev: &Device, shader: &str, t: &Tensor, plan: ConvPlan) -> Result<(Arc<Kernel>, (usize, usize))> {
+    fn kernel(&self, dev: &Device, shader: &str, t: &Tensor, plan: ConvPlan, pair3: bool) -> Result<(Arc<Kernel>, (usize, usize))> {
         // The tile tiers specialise on the kernel size and stride; the portable variants
         // read them from the push constants (one pipeline for every convolution shape).
         let shape = [("KH", Spec::U32(self.k[0] as u32)), ("KW", Spec::U32(self.k[1] as u32)), ("S", Spec::U32(self.stride as u32))];
@@ -124,6 +124,7 @@ impl Conv2d {
                 let base = variant_for(dev, t)?;
                 let variant = match (Self::addressed(path), base) {
                     (true, "f16") => "bda_f16",
+                    (true, _) if pair3 => "bda_pair3",
                     (true, _) => "bda",
                     (false, v) => v,
                 };
@@ -133,6 +134,31 @@ impl Conv2d {
             ConvPlan::Tiled(cfg) => self.tile_kernel(dev, shader, t, KernelTier::Tiled, cfg, shape),
             ConvPlan::Coopmat => self.tile_kernel(dev, shader, t, KernelTier::Coopmat, TileCfg::SMALL, shape),
         }
+    }
+
+    /// Whether the `bda_pair3` variants apply (see glsl/nn/conv2d.comp): a 3×3, stride-1
+    /// convolution with one column of padding on each side, f32 operands read by address,
+    /// an image width that is even, and every bound range of the pixel operand 8-byte
+    /// aligned (the kernels read it as aligned pairs of elements). `t` is that operand
+    /// (x, or dy for the input gradient), of `c` channels of `plane` pixels, bound per
+    /// chunk of `parts`. `DSTYLE_CONV_PAIR3=off` keeps the `bda` variants (for
+    /// side-by-side timings).
+    fn pair3(&self, plan: ConvPlan, t: &Tensor, w: usize, parts: &[Chunk], c: usize, plane: usize) -> Result<bool> {
+        let ConvPlan::Portable(path) = plan else { return Ok(false) };
+        let mut aligned = true;
+        for p in parts {
+            aligned &= bound_chunk(t, p.n0, p.nb, c, p.i0, p.ic, plane, Access::Read)?.range.offset % 8 == 0;
+        }
+        Ok(aligned
+            && Self::addressed(path)
+            && t.dtype() == dstyle_engine::DType::F32
+            && path.tn % 2 == 0
+            && self.k == [3, 3]
+            && self.stride == 1
+            && self.pad[2] == 1
+            && self.pad[3] == 1
+            && w % 2 == 0
+            && std::env::var("DSTYLE_CONV_PAIR3").as_deref() != Ok("off"))
     }
 
     /// Whether the portable kernels read the input (or dy) and the weights by device
@@ -213,9 +239,10 @@ impl Conv2d {
             same_dtype(&[x, b])?;
         }
         let dev = g.device().clone();
-        let (k, (tile_n, tile_m)) = self.kernel(&dev, "nn/conv2d", x, plan)?;
         let max = max_elems(&dev, x);
         let parts = chunks(n, self.cin, h * wd, self.cout, ho * wo, max, x.name())?;
+        let pair3 = self.pair3(plan, x, wd, &parts, self.cin, h * wd)?;
+        let (k, (tile_n, tile_m)) = self.kernel(&dev, "nn/conv2d", x, plan, pair3)?;
         for (i, c) in parts.iter().enumerate() {
             let first_in = c.i0 == 0;
             let push = ConvPush {
@@ -279,10 +306,11 @@ impl Conv2d {
         expect_shape(dy, &[n, self.cout, ho, wo], "conv2d output gradient")?;
         same_dtype(&[dy, w, dx])?;
         let dev = g.device().clone();
-        let (k, (tile_n, tile_m)) = self.kernel(&dev, "nn/conv2d_bwd", dy, plan)?;
         let max = max_elems(&dev, dy);
         // Here the reduction runs over output channels and dx is written.
         let parts = chunks(n, self.cout, ho * wo, self.cin, h * wd, max, dy.name())?;
+        let pair3 = self.pair3(plan, dy, wd, &parts, self.cout, ho * wo)?;
+        let (k, (tile_n, tile_m)) = self.kernel(&dev, "nn/conv2d_bwd", dy, plan, pair3)?;
         for (i, c) in parts.iter().enumerate() {
             let push = ConvBwdPush {
                 cin: c.oc as u32,
