@@ -71,6 +71,10 @@ fn groupnorm_forward_and_input_gradient() {
     gn_case(2, 64, 3, 5, 32, true, DType::F32, 2);
     gn_case(1, 12, 7, 9, 4, true, DType::F32, 3);
     gn_case(2, 64, 3, 5, 32, true, DType::F16, 4);
+    // Even pixel counts take the `pairs` variants in f32 where the portable kernels read
+    // by address (CPU devices): 12 pairs per channel against a 64-invocation workgroup.
+    gn_case(2, 64, 4, 6, 32, true, DType::F32, 6);
+    gn_case(1, 12, 2, 9, 4, false, DType::F32, 7);
     // Groups of 4 × 1200 = 4800 elements, above SMALL_GROUP: the 256-invocation
     // workgroup, channel boundaries not aligned with it.
     const { assert!(4 * 40 * 30 > dstyle_kernels::nn::norm::SMALL_GROUP) };

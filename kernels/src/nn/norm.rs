@@ -4,6 +4,7 @@
 //! frozen, so only the input gradient is computed.
 use super::{bound, dims4, expect_shape, max_elems};
 use crate::autodiff::Net;
+use crate::core::gemm::GemmLoads;
 use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{groups_1d, Access, DType, Device, EngineError, Graph, Result, Spec, Tensor};
@@ -35,7 +36,38 @@ struct GnPush {
     eps_or_acc: u32,
 }
 
+/// [`GnPush`] after the addresses of x and y (variant `pairs`).
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct GnPairsPush {
+    addr_x: u64,
+    addr_y: u64,
+    base: GnPush,
+}
+
+/// [`GnPush`] after the addresses of x, dy and dx, padded to 8 bytes (variant `pairs`).
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct GnPairsBwdPush {
+    addr_x: u64,
+    addr_dy: u64,
+    addr_dx: u64,
+    base: GnPush,
+}
+
 impl GroupNorm {
+    /// Whether the `pairs` variants apply (glsl/nn/group_norm.comp): f32 activations
+    /// that the portable kernels read by device address (CPU devices), an even number of
+    /// pixels per channel, and every range 8-byte aligned. `DSTYLE_GN_PAIRS=off` keeps the
+    /// bound variants (for side-by-side timings).
+    fn pairs(dev: &Device, x: &Tensor, hw: usize, ranges: &[&dstyle_engine::Bound]) -> bool {
+        x.dtype() == DType::F32
+            && GemmLoads::for_dtype(dev, x.dtype()) == GemmLoads::Address
+            && hw % 2 == 0
+            && ranges.iter().all(|b| b.range.offset % 8 == 0)
+            && std::env::var("DSTYLE_GN_PAIRS").as_deref() != Ok("off")
+    }
+
     /// The f32 stats tensor `[n, groups, 2]` the forward writes and the backward reads.
     pub fn stats(&self, device: &Device, name: &str, n: usize) -> Result<Tensor> {
         Tensor::new(device, name, &[n, self.groups, 2], DType::F32)
@@ -93,9 +125,14 @@ impl GroupNorm {
         same_dtype(&[x, y])?;
         let dev = g.device().clone();
         let per = (s[1] / self.groups) * s[2] * s[3];
-        let k = dev.kernel("nn/group_norm", variant_for(&dev, x)?, &self.spec(per))?;
         let parts = self.group_chunks(&dev, x, s)?;
-        for (i, &(g0, ng)) in parts.iter().enumerate() {
+        let mut ranges = vec![];
+        for &(g0, ng) in &parts {
+            ranges.push((bound(x, g0 * per, ng * per, Access::Read)?, bound(y, g0 * per, ng * per, Access::Write)?));
+        }
+        let pairs = Self::pairs(&dev, x, s[2] * s[3], &ranges.iter().flat_map(|(a, b)| [a, b]).collect::<Vec<_>>());
+        let k = dev.kernel("nn/group_norm", if pairs { "pairs" } else { variant_for(&dev, x)? }, &self.spec(per))?;
+        for (i, (&(g0, ng), (xr, yr))) in parts.iter().zip(ranges).enumerate() {
             let push = GnPush {
                 ngroups: ng as u32,
                 cpg: (s[1] / self.groups) as u32,
@@ -105,19 +142,19 @@ impl GroupNorm {
                 eps_or_acc: self.eps.to_bits(),
             };
             let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
-            g.dispatch(
-                &nm,
-                &k,
-                groups_1d(ng as u64),
-                &push,
-                &[
-                    ("x", bound(x, g0 * per, ng * per, Access::Read)?),
-                    ("gamma", gamma.read()),
-                    ("beta", beta.read()),
-                    ("y", bound(y, g0 * per, ng * per, Access::Write)?),
-                    ("stats", stats.write()),
-                ],
-            )?;
+            if pairs {
+                let push = GnPairsPush { addr_x: 0, addr_y: 0, base: push };
+                let bindings = [("gamma", gamma.read()), ("beta", beta.read()), ("stats", stats.write())];
+                g.dispatch_addressed(&nm, &k, groups_1d(ng as u64), &push, &bindings, &[(0, xr), (8, yr)])?;
+            } else {
+                g.dispatch(
+                    &nm,
+                    &k,
+                    groups_1d(ng as u64),
+                    &push,
+                    &[("x", xr), ("gamma", gamma.read()), ("beta", beta.read()), ("y", yr), ("stats", stats.write())],
+                )?;
+            }
         }
         Ok(())
     }
@@ -141,9 +178,18 @@ impl GroupNorm {
         same_dtype(&[x, dy, dx])?;
         let dev = g.device().clone();
         let per = (s[1] / self.groups) * s[2] * s[3];
-        let k = dev.kernel("nn/group_norm_bwd", variant_for(&dev, x)?, &self.spec(per))?;
         let parts = self.group_chunks(&dev, x, s)?;
-        for (i, &(g0, ng)) in parts.iter().enumerate() {
+        let mut ranges = vec![];
+        for &(g0, ng) in &parts {
+            ranges.push([
+                bound(x, g0 * per, ng * per, Access::Read)?,
+                bound(dy, g0 * per, ng * per, Access::Read)?,
+                bound(dx, g0 * per, ng * per, Access::Write)?,
+            ]);
+        }
+        let pairs = Self::pairs(&dev, x, s[2] * s[3], &ranges.iter().flatten().collect::<Vec<_>>());
+        let k = dev.kernel("nn/group_norm_bwd", if pairs { "pairs" } else { variant_for(&dev, x)? }, &self.spec(per))?;
+        for (i, (&(g0, ng), [xr, dyr, dxr])) in parts.iter().zip(ranges).enumerate() {
             let push = GnPush {
                 ngroups: ng as u32,
                 cpg: (s[1] / self.groups) as u32,
@@ -153,20 +199,26 @@ impl GroupNorm {
                 eps_or_acc: u32::from(accumulate),
             };
             let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
-            g.dispatch(
-                &nm,
-                &k,
-                groups_1d(ng as u64),
-                &push,
-                &[
-                    ("x", bound(x, g0 * per, ng * per, Access::Read)?),
-                    ("dy", bound(dy, g0 * per, ng * per, Access::Read)?),
-                    ("gamma", gamma.read()),
-                    ("beta", beta.read()),
-                    ("stats", stats.read()),
-                    ("dx", bound(dx, g0 * per, ng * per, Access::Write)?),
-                ],
-            )?;
+            if pairs {
+                let push = GnPairsBwdPush { addr_x: 0, addr_dy: 0, addr_dx: 0, base: push };
+                let bindings = [("gamma", gamma.read()), ("beta", beta.read()), ("stats", stats.read())];
+                g.dispatch_addressed(&nm, &k, groups_1d(ng as u64), &push, &bindings, &[(0, xr), (8, dyr), (16, dxr)])?;
+            } else {
+                g.dispatch(
+                    &nm,
+                    &k,
+                    groups_1d(ng as u64),
+                    &push,
+                    &[
+                        ("x", xr),
+                        ("dy", dyr),
+                        ("gamma", gamma.read()),
+                        ("beta", beta.read()),
+                        ("stats", stats.read()),
+                        ("dx", dxr),
+                    ],
+                )?;
+            }
         }
         Ok(())
     }
