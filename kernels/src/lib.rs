@@ -38,6 +38,14 @@ pub(crate) fn variant_for(device: &Device, t: &Tensor) -> Result<&'static str> {
     }
 }
 
+/// Whether `DSTYLE_PAIRS=off` turns off the pair kernels of CPU devices (the `pairs` /
+/// `bda_pair3` variants of the convolutions, GroupNorm and the binary ops, which read f32
+/// operands as aligned 64-bit pairs by device address), for side-by-side timings.
+pub(crate) fn pairs_off() -> bool {
+    static OFF: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *OFF.get_or_init(|| std::env::var("DSTYLE_PAIRS").is_ok_and(|v| v.trim() == "off"))
+}
+
 /// Fails unless all tensors share the first one's dtype.
 pub(crate) fn same_dtype(ts: &[&Tensor]) -> Result<()> {
     let d = ts[0].dtype();

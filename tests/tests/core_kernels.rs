@@ -85,7 +85,9 @@ fn elementwise_ops_match_the_math() {
     let d = device();
     let mut rng = Rng::new(2);
     for dtype in [DType::F32, DType::F16] {
-        for &n in &[1usize, 97, 1_000_003] {
+        // Even sizes take the `pairs` variants in f32 where the portable kernels read by
+        // address (CPU devices); odd ones the bound kernels.
+        for &n in &[1usize, 97, 98, 1_000_003, 1_000_002] {
             let a = stored(dtype, &rng.vec(n, -2.0, 2.0));
             let b = stored(dtype, &rng.vec(n, -2.0, 2.0));
             let ta = input("ew.a", &[n], dtype, &a);

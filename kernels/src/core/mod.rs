@@ -238,6 +238,17 @@ struct BinaryPush {
     beta: f32,
 }
 
+/// [`BinaryPush`] after the addresses of a, b and out (variant `pairs`), padded to 8 bytes.
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct BinaryPairsPush {
+    addr_a: u64,
+    addr_b: u64,
+    addr_out: u64,
+    base: BinaryPush,
+    pad: u32,
+}
+
 /// General binary op with broadcasting of `b` (`None`: same shape as `a`).
 pub fn binary(
     g: &mut Graph,
@@ -271,13 +282,23 @@ pub fn binary(
         BinaryOp::AddScaled => 0,
         BinaryOp::Mul => 1,
     };
-    let k = dev.kernel("core/binary", variant_for(&dev, a)?, &[("OP", Spec::U32(opc))])?;
     let n = a.len();
     let period = if broadcast { bc.len * bc.div } else { 1 };
-    let max = max_binding_elems(&dev, a.dtype(), period);
+    // The `pairs` variant (see glsl/core/binary.comp): f32 without broadcast where the
+    // portable kernels read by address, every range 8-byte aligned. `DSTYLE_PAIRS=off`
+    // keeps the bound variants ([`crate::pairs_off`]).
+    let pairs = !broadcast
+        && a.dtype() == DType::F32
+        && n % 2 == 0
+        && gemm::GemmLoads::for_dtype(&dev, a.dtype()) == gemm::GemmLoads::Address
+        && [a, b, out].iter().all(|t| t.byte_offset() % 8 == 0)
+        && !crate::pairs_off();
+    // Chunks start at even elements in the `pairs` variant.
+    let max = max_binding_elems(&dev, a.dtype(), period) & if pairs { !1 } else { !0 };
     if max == 0 {
         return Err(EngineError::Tensor { tensor: b.name().into(), reason: "broadcast period exceeds one binding's range".into() });
     }
+    let k = dev.kernel("core/binary", if pairs { "pairs" } else { variant_for(&dev, a)? }, &[("OP", Spec::U32(opc))])?;
     for (ci, start) in (0..n.max(1)).step_by(max).enumerate() {
         let len = max.min(n - start.min(n));
         let nm = if n > max { format!("{name}.{ci}") } else { name.to_string() };
@@ -289,13 +310,14 @@ pub fn binary(
             alpha,
             beta,
         };
-        g.dispatch(
-            &nm,
-            &k,
-            groups_1d((len as u64).div_ceil(WG)),
-            &push,
-            &[("a", bound_r(a, start, len)?), ("b", bb), ("out_", bound_w(out, start, len)?)],
-        )?;
+        let (ar, or) = (bound_r(a, start, len)?, bound_w(out, start, len)?);
+        if pairs {
+            let push = BinaryPairsPush { addr_a: 0, addr_b: 0, addr_out: 0, base: push, pad: 0 };
+            let groups = groups_1d((len as u64 / 2).div_ceil(WG));
+            g.dispatch_addressed(&nm, &k, groups, &push, &[], &[(0, ar), (8, bb), (16, or)])?;
+        } else {
+            g.dispatch(&nm, &k, groups_1d((len as u64).div_ceil(WG)), &push, &[("a", ar), ("b", bb), ("out_", or)])?;
+        }
     }
     Ok(())
 }

@@ -141,8 +141,7 @@ impl Conv2d {
     /// an image width that is even, and every bound range of the pixel operand 8-byte
     /// aligned (the kernels read it as aligned pairs of elements). `t` is that operand
     /// (x, or dy for the input gradient), of `c` channels of `plane` pixels, bound per
-    /// chunk of `parts`. `DSTYLE_CONV_PAIR3=off` keeps the `bda` variants (for
-    /// side-by-side timings).
+    /// chunk of `parts`. `DSTYLE_PAIRS=off` keeps the `bda` variants ([`crate::pairs_off`]).
     fn pair3(&self, plan: ConvPlan, t: &Tensor, w: usize, parts: &[Chunk], c: usize, plane: usize) -> Result<bool> {
         let ConvPlan::Portable(path) = plan else { return Ok(false) };
         let mut aligned = true;
@@ -158,7 +157,7 @@ impl Conv2d {
             && self.pad[2] == 1
             && self.pad[3] == 1
             && w % 2 == 0
-            && std::env::var("DSTYLE_CONV_PAIR3").as_deref() != Ok("off"))
+            && !crate::pairs_off())
     }
 
     /// Whether the portable kernels read the input (or dy) and the weights by device

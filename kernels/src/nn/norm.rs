@@ -58,14 +58,14 @@ struct GnPairsBwdPush {
 impl GroupNorm {
     /// Whether the `pairs` variants apply (glsl/nn/group_norm.comp): f32 activations
     /// that the portable kernels read by device address (CPU devices), an even number of
-    /// pixels per channel, and every range 8-byte aligned. `DSTYLE_GN_PAIRS=off` keeps the
-    /// bound variants (for side-by-side timings).
+    /// pixels per channel, and every range 8-byte aligned. `DSTYLE_PAIRS=off` keeps the
+    /// bound variants ([`crate::pairs_off`]).
     fn pairs(dev: &Device, x: &Tensor, hw: usize, ranges: &[&dstyle_engine::Bound]) -> bool {
         x.dtype() == DType::F32
             && GemmLoads::for_dtype(dev, x.dtype()) == GemmLoads::Address
             && hw % 2 == 0
             && ranges.iter().all(|b| b.range.offset % 8 == 0)
-            && std::env::var("DSTYLE_GN_PAIRS").as_deref() != Ok("off")
+            && !crate::pairs_off()
     }
 
     /// The f32 stats tensor `[n, groups, 2]` the forward writes and the backward reads.
@@ -209,14 +209,7 @@ impl GroupNorm {
                     &k,
                     groups_1d(ng as u64),
                     &push,
-                    &[
-                        ("x", xr),
-                        ("dy", dyr),
-                        ("gamma", gamma.read()),
-                        ("beta", beta.read()),
-                        ("stats", stats.read()),
-                        ("dx", dxr),
-                    ],
+                    &[("x", xr), ("dy", dyr), ("gamma", gamma.read()), ("beta", beta.read()), ("stats", stats.read()), ("dx", dxr)],
                 )?;
             }
         }
