@@ -34,11 +34,10 @@
 // outside the image load a valid element and are zeroed by a select, never a branch.
 //
 // CONV_PAIR3 (`bda_pair3`, f32): the 3x3, stride-1 convolutions with one column of padding
-// on each side (every 3x3 convolution of the VAE and the UNet), on images of even width.
-// Each lane owns pairs of horizontally adjacent output pixels, (ox, ox+1) with ox even, and
-// reads its input row as 64-bit pairs: the pair at ox gives x[ox] and x[ox+1], the pairs at
-// ox-2 and ox+2 give x[ox-1] and x[ox+2], so the three taps of a kernel row take three
-// loads per pair of pixels instead of six. On lavapipe every load whose address differs
+// on each side (every 3x3 convolution of the VAE and the UNet), on images whose width is a
+// multiple of TN. Each lane owns TN horizontally adjacent output pixels of one row and reads
+// the input row they need, x[ox0 - 1 .. ox0 + TN], as aligned 64-bit pairs: TN/2 + 2 loads
+// per input channel and kernel row for TN pixels and three taps, against 3*TN in `bda`. On lavapipe every load whose address differs
 // across lanes is a gather instruction, and on CPUs with the gather-data-sampling
 // microcode fix one costs about as much as 30-40 cycles whatever its width: the
 // portable convolution is bound by their count, not by its arithmetic.
@@ -151,78 +150,66 @@ void main() {
     uint m0 = (gl_WorkGroupID.y * NSUB + gl_SubgroupID) * SG;
     uint n0 = gl_WorkGroupID.x * (SG * TN);
     if (m0 >= p.cout) return;  // uniform over the subgroup, no barrier (see below)
-    uint npix = p.ho * p.wo;   // wo == w and both even (the op checks)
+    uint npix = p.ho * p.wo;   // wo == w, a multiple of TN (the op checks)
     uint hw = p.h * p.w_;
     uint xb = gl_WorkGroupID.z * p.x_img_stride;
-    const uint TP = TN / 2u;   // pixel pairs per lane; acc[r][2t + i] is pixel i of pair t
+    const uint TP = TN / 2u;   // pixel pairs per lane
 
     float acc[SG][TN];
     [[unroll]] for (uint r = 0u; r < SG; ++r)
         [[unroll]] for (uint t = 0u; t < TN; ++t) acc[r][t] = 0.0;
 
-    int oy[TP]; uint ox[TP]; bool pix_ok[TP], l_ok[TP], r_ok[TP];
-    [[unroll]] for (uint t = 0u; t < TP; ++t) {
-        uint q = n0 + 2u * (lane + SG * t);
-        pix_ok[t] = q < npix;
-        oy[t] = pix_ok[t] ? int(q / p.wo) : 0;
-        ox[t] = pix_ok[t] ? q % p.wo : 0u;
-        l_ok[t] = ox[t] >= 2u;           // x[ox - 1] exists (else it is the left padding)
-        r_ok[t] = ox[t] + 2u < p.w_;     // x[ox + 2] exists
-    }
+    // The lane's TN pixels q0 .. q0 + TN - 1 lie in one row (TN divides the width).
+    uint q0 = n0 + TN * lane;
+    bool pix_ok = q0 < npix;
+    int oy = pix_ok ? int(q0 / p.wo) : 0;
+    uint ox0 = pix_ok ? q0 % p.wo : 0u;
+    bool l_ok = ox0 > 0u;              // x[ox0 - 1] exists (else it is the left padding)
+    bool r_ok = ox0 + TN < p.w_;       // x[ox0 + TN] exists
     // Rows past cout read the last row: they feed only accumulators never stored.
     uint w_row = ((p.co_base + min(m0 + lane, p.cout - 1u)) * p.cin_total + p.ci_base) * 9u;
 
     for (uint ky = 0u; ky < 3u; ++ky) {
-        bool ok[TP]; uint c_off[TP], l_off[TP], r_off[TP];
-        [[unroll]] for (uint t = 0u; t < TP; ++t) {
-            int iy = oy[t] - p.pad_top + int(ky);
-            ok[t] = pix_ok[t] && iy >= 0 && iy < int(p.h);
-            uint row = xb + uint(clamp(iy, 0, int(p.h) - 1)) * p.w_;
-            c_off[t] = row + ox[t];
-            l_off[t] = l_ok[t] ? c_off[t] - 2u : c_off[t];
-            r_off[t] = r_ok[t] ? c_off[t] + 2u : c_off[t];
-        }
+        int iy = oy - p.pad_top + int(ky);
+        bool ok = pix_ok && iy >= 0 && iy < int(p.h);
+        uint c_off = xb + uint(clamp(iy, 0, int(p.h) - 1)) * p.w_ + ox0;
+        uint l_off = l_ok ? c_off - 2u : c_off;
+        uint r_off = r_ok ? c_off + TN : c_off;
         uint wi = w_row + ky * 3u;
         for (uint ci = 0u; ci < p.cin; ++ci) {
             float a0 = LOAD_W(wi), a1 = LOAD_W(wi + 1u), a2 = LOAD_W(wi + 2u);
             wi += 9u;
-            // b[t][d + 1] = x[ox + d] for d in -1..2, zero outside the image.
-            float b[TP][4];
+            // b[j] = x[ox0 + j - 1] for j in 0..TN+1, zero outside the image: TP + 2 pair
+            // loads for the lane's TN pixels and three taps.
+            float b[TN + 2u];
             [[unroll]] for (uint t = 0u; t < TP; ++t) {
-                vec2 c = load_pair(c_off[t]);
-                vec2 l = load_pair(l_off[t]);
-                vec2 r = load_pair(r_off[t]);
-                b[t][0] = ok[t] && l_ok[t] ? l.y : 0.0;
-                b[t][1] = ok[t] ? c.x : 0.0;
-                b[t][2] = ok[t] ? c.y : 0.0;
-                b[t][3] = ok[t] && r_ok[t] ? r.x : 0.0;
-                c_off[t] += hw; l_off[t] += hw; r_off[t] += hw;
+                vec2 c = load_pair(c_off + 2u * t);
+                b[1u + 2u * t] = ok ? c.x : 0.0;
+                b[2u + 2u * t] = ok ? c.y : 0.0;
             }
+            vec2 l = load_pair(l_off), r = load_pair(r_off);
+            b[0] = ok && l_ok ? l.y : 0.0;
+            b[TN + 1u] = ok && r_ok ? r.x : 0.0;
+            c_off += hw; l_off += hw; r_off += hw;
             [[unroll]] for (uint r = 0u; r < SG; ++r) {
                 float w0 = subgroupBroadcast(a0, r), w1 = subgroupBroadcast(a1, r), w2 = subgroupBroadcast(a2, r);
-                [[unroll]] for (uint t = 0u; t < TP; ++t) {
-                    acc[r][2u * t] = fma(w0, b[t][0], fma(w1, b[t][1], fma(w2, b[t][2], acc[r][2u * t])));
-                    acc[r][2u * t + 1u] = fma(w0, b[t][1], fma(w1, b[t][2], fma(w2, b[t][3], acc[r][2u * t + 1u])));
-                }
+                [[unroll]] for (uint i = 0u; i < TN; ++i)
+                    acc[r][i] = fma(w0, b[i], fma(w1, b[i + 1u], fma(w2, b[i + 2u], acc[r][i])));
             }
         }
     }
 
     uint yb = gl_WorkGroupID.z * p.y_img_stride;
+    if (!pix_ok) return;  // after the last subgroup operation
     for (uint r = 0u; r < SG; ++r) {
         uint m = m0 + r;
         if (m >= p.cout) break;
         float bsv = p.has_bias != 0u ? float(bias.v[p.co_base + m]) : 0.0;
-        for (uint t = 0u; t < TP; ++t) {
-            for (uint i = 0u; i < 2u; ++i) {
-                uint q = n0 + 2u * (lane + SG * t) + i;
-                if (q < npix) {
-                    uint yi = yb + m * npix + q;
-                    float v = acc[r][2u * t + i] + bsv;
-                    if (p.accumulate != 0u) v += float(y.v[yi]);
-                    y.v[yi] = TO_STORE(v);
-                }
-            }
+        for (uint i = 0u; i < TN; ++i) {
+            uint yi = yb + m * npix + q0 + i;
+            float v = acc[r][i] + bsv;
+            if (p.accumulate != 0u) v += float(y.v[yi]);
+            y.v[yi] = TO_STORE(v);
         }
     }
 }

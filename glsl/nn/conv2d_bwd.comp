@@ -29,9 +29,10 @@
 // CONV_BDA (`bda`): the portable tiling, dy and w read through buffer device addresses
 // in unrolled blocks of output channels (see conv2d.comp and core/gemm.comp).
 //
-// CONV_PAIR3 (`bda_pair3`, f32): 3x3, stride 1, one column of padding on each side, even
-// width: each lane owns pairs of adjacent input pixels and reads dy's rows as aligned
-// 64-bit pairs, three loads per pair and kernel row instead of six (see conv2d.comp).
+// CONV_PAIR3 (`bda_pair3`, f32): 3x3, stride 1, one column of padding on each side, a
+// width that TN divides: each lane owns TN adjacent input pixels of one row and reads the
+// dy row they need as aligned 64-bit pairs, TN/2 + 2 loads per output channel and kernel
+// row (see conv2d.comp).
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #include "common.glsl"
@@ -148,79 +149,66 @@ void main() {
     uint m0 = (gl_WorkGroupID.y * NSUB + gl_SubgroupID) * SG;
     uint n0 = gl_WorkGroupID.x * (SG * TN);
     if (m0 >= p.cin) return;  // uniform over the subgroup, no barrier
-    uint npix = p.h * p.w_;   // one phase (stride 1); wo == w, both even (the op checks)
+    uint npix = p.h * p.w_;   // one phase (stride 1); wo == w, a multiple of TN (the op checks)
     uint onpix = p.ho * p.wo;
     uint yb = gl_WorkGroupID.z * p.dy_img_stride;
-    const uint TP = TN / 2u;  // pixel pairs per lane; acc[r][2t + i] is pixel i of pair t
+    const uint TP = TN / 2u;  // pixel pairs per lane
 
     float acc[SG][TN];
     [[unroll]] for (uint r = 0u; r < SG; ++r)
         [[unroll]] for (uint t = 0u; t < TN; ++t) acc[r][t] = 0.0;
 
-    int iy[TP]; uint ix[TP]; bool pix_ok[TP], l_ok[TP], r_ok[TP];
-    [[unroll]] for (uint t = 0u; t < TP; ++t) {
-        uint q = n0 + 2u * (lane + SG * t);
-        pix_ok[t] = q < npix;
-        iy[t] = pix_ok[t] ? int(q / p.w_) : 0;
-        ix[t] = pix_ok[t] ? q % p.w_ : 0u;
-        l_ok[t] = ix[t] >= 2u;          // dy[ix - 1] exists
-        r_ok[t] = ix[t] + 2u < p.wo;    // dy[ix + 2] exists
-    }
+    // The lane's TN input pixels q0 .. q0 + TN - 1 lie in one row.
+    uint q0 = n0 + TN * lane;
+    bool pix_ok = q0 < npix;
+    int iy = pix_ok ? int(q0 / p.w_) : 0;
+    uint ix0 = pix_ok ? q0 % p.w_ : 0u;
+    bool l_ok = ix0 > 0u;            // dy[ix0 - 1] exists
+    bool r_ok = ix0 + TN < p.wo;     // dy[ix0 + TN] exists
     // Rows past cin read the last row's weights and are never stored.
     uint co_step = p.cin_total * 9u;
     uint w_row = (p.co_base * p.cin_total + p.ci_base + min(m0 + lane, p.cin - 1u)) * 9u;
 
     for (uint ky = 0u; ky < 3u; ++ky) {
-        bool ok[TP]; uint c_off[TP], l_off[TP], r_off[TP];
-        [[unroll]] for (uint t = 0u; t < TP; ++t) {
-            int oy = iy[t] + p.pad_top - int(ky);
-            ok[t] = pix_ok[t] && oy >= 0 && oy < int(p.ho);
-            uint row = yb + uint(clamp(oy, 0, int(p.ho) - 1)) * p.wo;
-            c_off[t] = row + ix[t];
-            l_off[t] = l_ok[t] ? c_off[t] - 2u : c_off[t];
-            r_off[t] = r_ok[t] ? c_off[t] + 2u : c_off[t];
-        }
+        int oy = iy + p.pad_top - int(ky);
+        bool ok = pix_ok && oy >= 0 && oy < int(p.ho);
+        uint c_off = yb + uint(clamp(oy, 0, int(p.ho) - 1)) * p.wo + ix0;
+        uint l_off = l_ok ? c_off - 2u : c_off;
+        uint r_off = r_ok ? c_off + TN : c_off;
         uint wi = w_row + ky * 3u;
         for (uint co = 0u; co < p.cout; ++co) {
             float a0 = LOAD_W(wi), a1 = LOAD_W(wi + 1u), a2 = LOAD_W(wi + 2u);
             wi += co_step;
-            // b[t][d + 1] = dy[ix + d] for d in -1..2, zero outside the image; input pixel
-            // ix + i takes dy[ix + i + 1 - kx] through tap kx.
-            float b[TP][4];
+            // b[j] = dy[ix0 + j - 1], zero outside the image; input pixel ix0 + i takes
+            // dy[ix0 + i + 1 - kx] = b[i + 2 - kx] through tap kx.
+            float b[TN + 2u];
             [[unroll]] for (uint t = 0u; t < TP; ++t) {
-                vec2 c = load_pair(c_off[t]);
-                vec2 l = load_pair(l_off[t]);
-                vec2 r = load_pair(r_off[t]);
-                b[t][0] = ok[t] && l_ok[t] ? l.y : 0.0;
-                b[t][1] = ok[t] ? c.x : 0.0;
-                b[t][2] = ok[t] ? c.y : 0.0;
-                b[t][3] = ok[t] && r_ok[t] ? r.x : 0.0;
-                c_off[t] += onpix; l_off[t] += onpix; r_off[t] += onpix;
+                vec2 c = load_pair(c_off + 2u * t);
+                b[1u + 2u * t] = ok ? c.x : 0.0;
+                b[2u + 2u * t] = ok ? c.y : 0.0;
             }
+            vec2 l = load_pair(l_off), r = load_pair(r_off);
+            b[0] = ok && l_ok ? l.y : 0.0;
+            b[TN + 1u] = ok && r_ok ? r.x : 0.0;
+            c_off += onpix; l_off += onpix; r_off += onpix;
             [[unroll]] for (uint r = 0u; r < SG; ++r) {
                 float w0 = subgroupBroadcast(a0, r), w1 = subgroupBroadcast(a1, r), w2 = subgroupBroadcast(a2, r);
-                [[unroll]] for (uint t = 0u; t < TP; ++t) {
-                    acc[r][2u * t] = fma(w0, b[t][2], fma(w1, b[t][1], fma(w2, b[t][0], acc[r][2u * t])));
-                    acc[r][2u * t + 1u] = fma(w0, b[t][3], fma(w1, b[t][2], fma(w2, b[t][1], acc[r][2u * t + 1u])));
-                }
+                [[unroll]] for (uint i = 0u; i < TN; ++i)
+                    acc[r][i] = fma(w0, b[i + 2u], fma(w1, b[i + 1u], fma(w2, b[i], acc[r][i])));
             }
         }
     }
 
     uint xb = gl_WorkGroupID.z * p.dx_img_stride;
+    if (!pix_ok) return;  // after the last subgroup operation
     for (uint r = 0u; r < SG; ++r) {
         uint m = m0 + r;
         if (m >= p.cin) break;
-        for (uint t = 0u; t < TP; ++t) {
-            for (uint i = 0u; i < 2u; ++i) {
-                uint q = n0 + 2u * (lane + SG * t) + i;
-                if (q < npix) {
-                    uint xi = xb + m * npix + q;
-                    float v = acc[r][2u * t + i];
-                    if (p.accumulate != 0u) v += float(dx.v[xi]);
-                    dx.v[xi] = TO_STORE(v);
-                }
-            }
+        for (uint i = 0u; i < TN; ++i) {
+            uint xi = xb + m * npix + q0 + i;
+            float v = acc[r][i];
+            if (p.accumulate != 0u) v += float(dx.v[xi]);
+            dx.v[xi] = TO_STORE(v);
         }
     }
 }

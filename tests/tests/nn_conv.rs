@@ -55,15 +55,17 @@ fn cases() -> Vec<Case> {
     vec![
         // 70 output channels and 9x11 pixels: neither fills the 64-row x 32-pixel tile.
         Case { label: "3x3 s1 p1", conv: Conv2d::k3(5, 70), n: 2, h: 9, w: 11, bias: true },
-        // Even widths take the pixel-pair kernels by address (`bda_pair3`) where f32 is
-        // read by address: tiles end mid-row, and the padding rows differ top and bottom.
-        Case { label: "3x3 s1 p1 even width", conv: Conv2d::k3(5, 70), n: 2, h: 9, w: 10, bias: true },
+        // Widths that PAIR3_TN (8) divides take the pixel-pair kernels (`bda_pair3`) where
+        // f32 is read by address: tiles end mid-row, and the padding rows differ top and
+        // bottom; 10 is even but not a multiple of 8 (the `bda` kernels).
+        Case { label: "3x3 s1 p1 width 16", conv: Conv2d::k3(5, 70), n: 2, h: 9, w: 16, bias: true },
+        Case { label: "3x3 s1 p1 width 10", conv: Conv2d::k3(5, 70), n: 2, h: 9, w: 10, bias: true },
         Case {
-            label: "3x3 s1 pad (0,2,1,1) even width",
+            label: "3x3 s1 pad (0,2,1,1) width 40",
             conv: Conv2d { cin: 3, cout: 9, k: [3, 3], stride: 1, pad: [0, 2, 1, 1] },
             n: 1,
             h: 7,
-            w: 34,
+            w: 40,
             bias: true,
         },
         Case { label: "3x3 s2 p1", conv: Conv2d::new(6, 9, 3, 2, 1), n: 2, h: 9, w: 10, bias: true },

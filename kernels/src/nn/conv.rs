@@ -115,6 +115,7 @@ impl Conv2d {
         let shape = [("KH", Spec::U32(self.k[0] as u32)), ("KW", Spec::U32(self.k[1] as u32)), ("S", Spec::U32(self.stride as u32))];
         match plan {
             ConvPlan::Portable(path) => {
+                let path = if pair3 { GemmPath { tn: PAIR3_TN, ..path } } else { path };
                 let spec = vec![
                     ("SG", Spec::U32(path.sg)),
                     ("NSUB", Spec::U32(path.nsub)),
@@ -138,8 +139,8 @@ impl Conv2d {
 
     /// Whether the `bda_pair3` variants apply (see glsl/nn/conv2d.comp): a 3×3, stride-1
     /// convolution with one column of padding on each side, f32 operands read by address,
-    /// an image width that is even, and every bound range of the pixel operand 8-byte
-    /// aligned (the kernels read it as aligned pairs of elements). `t` is that operand
+    /// an image width that [`PAIR3_TN`] divides, and every bound range of the pixel operand
+    /// 8-byte aligned (the kernels read it as aligned pairs of elements). `t` is that operand
     /// (x, or dy for the input gradient), of `c` channels of `plane` pixels, bound per
     /// chunk of `parts`. `DSTYLE_PAIRS=off` keeps the `bda` variants ([`crate::pairs_off`]).
     fn pair3(&self, plan: ConvPlan, t: &Tensor, w: usize, parts: &[Chunk], c: usize, plane: usize) -> Result<bool> {
@@ -151,12 +152,11 @@ impl Conv2d {
         Ok(aligned
             && Self::addressed(path)
             && t.dtype() == dstyle_engine::DType::F32
-            && path.tn % 2 == 0
             && self.k == [3, 3]
             && self.stride == 1
             && self.pad[2] == 1
             && self.pad[3] == 1
-            && w % 2 == 0
+            && w % PAIR3_TN as usize == 0
             && !crate::pairs_off())
     }
 
@@ -361,6 +361,11 @@ impl Conv2d {
         Ok(())
     }
 }
+
+/// Pixels per lane of the `bda_pair3` kernels (adjacent, in one row): 8 against 4 was
+/// 1.2–1.3× faster for 3×3 convolutions of 32 channels at 128² and 128 at 64² on lavapipe
+/// (`cargo bench --bench nn`, `DSTYLE_BENCH_CONV`).
+pub const PAIR3_TN: u32 = 8;
 
 /// A convolution with its frozen weights (what a model holds; [`Net::conv`] applies it).
 #[derive(Debug, Clone)]
