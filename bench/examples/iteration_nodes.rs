@@ -3,7 +3,8 @@
 //! taken out (so `unet.down.1.res.0.conv1` and `unet.down.2.res.1.conv1` are one row),
 //! with the count of dispatches each row stands for.
 //! `cargo run --release -p dstyle-bench --example iteration_nodes`
-//! (`DSTYLE_BENCH_ITER=SIZE,VIEWS,GAUSSIANS`, default 64,4,3000; demo model, f32).
+//! (`DSTYLE_BENCH_ITER=SIZE,VIEWS,GAUSSIANS`, default 64,4,3000; demo model, f32;
+//! `DSTYLE_BENCH_ROWS=n` rows, default 40).
 use dstyle_bench::device;
 use dstyle_vk::bench::iteration::{build, Model, Spec};
 use std::collections::HashMap;
@@ -33,7 +34,8 @@ fn main() {
         let sel: Vec<f64> = p.nodes.iter().map(|n| n.ms).filter(|&m| m >= lo && m < hi).collect();
         println!("nodes of {lo}..{hi} ms: {} of them, {:.1} ms", sel.len(), sel.iter().sum::<f64>());
     }
-    for (name, (ms, count)) in rows.iter().take(40) {
+    let top = std::env::var("DSTYLE_BENCH_ROWS").ok().and_then(|v| v.parse().ok()).unwrap_or(40);
+    for (name, (ms, count)) in rows.iter().take(top) {
         println!("{ms:>9.2} ms {:>5.1}% {count:>5}×  {name}", 100.0 * ms / total);
     }
 }
