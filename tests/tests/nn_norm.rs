@@ -158,6 +158,39 @@ fn layernorm_forward_and_input_gradient() {
     ln_case(77, 40, DType::F32, 1);
     ln_case(5, 200, DType::F32, 2);
     ln_case(9, 64, DType::F16, 3);
+    // Even f32 widths take the one-subgroup-per-row `rows` variants where the portable
+    // kernels read by address (CPU devices); an odd width the workgroup kernels.
+    ln_case(6, 33, DType::F32, 4);
+    assert_no_validation_errors();
+}
+
+#[test]
+fn layernorm_accumulates_into_an_existing_gradient() {
+    let (rows, c) = (11, 32);
+    let mut rng = Rng::new(10);
+    let xv = rng.vec(rows * c, -1.0, 1.0);
+    let gv = rng.vec(c, 0.5, 1.5);
+    let bv = rng.vec(c, -0.5, 0.5);
+    let dyv = rng.vec(rows * c, -1.0, 1.0);
+    let prev = rng.vec(rows * c, -1.0, 1.0);
+    let ln = LayerNorm { channels: c, eps: 1e-5 };
+    let x = inp("ln.x", &[rows, c], DType::F32, &xv);
+    let gamma = inp("ln.weight", &[c], DType::F32, &gv);
+    let beta = inp("ln.bias", &[c], DType::F32, &bv);
+    let dy = inp("ln.dy", &[rows, c], DType::F32, &dyv);
+    let y = out("ln.y", &[rows, c], DType::F32);
+    let dx = out("ln.dx", &[rows, c], DType::F32);
+    dx.t.upload_f32(device(), &prev).unwrap();
+    let stats = ln.stats(device(), "ln.stats", rows).unwrap();
+    run("ln.acc", |g| {
+        ln.forward(g, "ln", &x, &gamma, &beta, &y.t, &stats).unwrap();
+        ln.backward_input(g, "ln.bwd", &x, &dy, &gamma, &stats, &dx.t, true).unwrap();
+    });
+    let (gd, bd) = (f64s(&gv), f64s(&bv));
+    let f = |xx: &[f64]| ln_ref(xx, c, 1e-5, &gd, &bd);
+    let mut want = fd_grad(&f, &f64s(&xv), &f64s(&dyv), 1e-4);
+    want.iter_mut().zip(&prev).for_each(|(a, b)| *a += *b as f64);
+    assert_nmse("layernorm bwd accumulate", &dx.get(), &want, 1e-8);
     assert_no_validation_errors();
 }
 

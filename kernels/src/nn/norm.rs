@@ -7,7 +7,8 @@ use crate::autodiff::Net;
 use crate::core::gemm::GemmLoads;
 use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
-use dstyle_engine::{groups_1d, Access, DType, Device, EngineError, Graph, Result, Spec, Tensor};
+use dstyle_engine::{groups_1d, Access, Bound, DType, Device, EngineError, Graph, Kernel, Result, Spec, Tensor};
+use std::sync::Arc;
 
 /// Largest group (elements) that [`GroupNorm::workgroup`] gives 64 invocations.
 pub const SMALL_GROUP: usize = 4096;
@@ -60,7 +61,7 @@ impl GroupNorm {
     /// that the portable kernels read by device address (CPU devices), an even number of
     /// pixels per channel, and every range 8-byte aligned. `DSTYLE_PAIRS=off` keeps the
     /// bound variants ([`crate::pairs_off`]).
-    fn pairs(dev: &Device, x: &Tensor, hw: usize, ranges: &[&dstyle_engine::Bound]) -> bool {
+    fn pairs(dev: &Device, x: &Tensor, hw: usize, ranges: &[&Bound]) -> bool {
         x.dtype() == DType::F32
             && GemmLoads::for_dtype(dev, x.dtype()) == GemmLoads::Address
             && hw % 2 == 0
@@ -263,7 +264,58 @@ struct LnPush {
     eps_or_acc: u32,
 }
 
+/// [`LnPush`] after four addresses (variant `rows`: x, gamma, beta, y forward; x, dy,
+/// gamma, dx backward).
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct LnRowsPush {
+    addr: [u64; 4],
+    base: LnPush,
+}
+
+/// One LayerNorm dispatch of `nr` rows: by address in the `rows` variant (`sg` its
+/// subgroup size; `ops` in the order of its push block's addresses), else bound by name.
+#[allow(clippy::too_many_arguments)]
+fn ln_dispatch(
+    g: &mut Graph,
+    name: &str,
+    k: &Arc<Kernel>,
+    sg: Option<u32>,
+    nr: usize,
+    push: LnPush,
+    ops: [(&str, Bound); 4],
+    stats: Bound,
+) -> Result<()> {
+    match sg {
+        Some(sg) => {
+            let push = LnRowsPush { addr: [0; 4], base: push };
+            let groups = groups_1d((nr as u64).div_ceil(64 / sg as u64));
+            let addressed: Vec<(u32, Bound)> = ops.into_iter().enumerate().map(|(i, (_, b))| (8 * i as u32, b)).collect();
+            g.dispatch_addressed(name, k, groups, &push, &[("stats", stats)], &addressed)
+        }
+        None => {
+            let mut named = ops.to_vec();
+            named.push(("stats", stats));
+            g.dispatch(name, k, groups_1d(nr as u64), &push, &named)
+        }
+    }
+}
+
 impl LayerNorm {
+    /// The subgroup size of the `rows` variants (glsl/nn/layer_norm.comp: one subgroup per
+    /// row) when they apply: f32 that the portable kernels read by device address (CPU
+    /// devices), an even width, every range 8-byte aligned, `DSTYLE_PAIRS` not off.
+    fn rows_variant(&self, dev: &Device, x: &Tensor, ranges: &[&Bound]) -> Option<u32> {
+        let sg = dev.info().subgroup_size;
+        (x.dtype() == DType::F32
+            && GemmLoads::for_dtype(dev, x.dtype()) == GemmLoads::Address
+            && self.channels % 2 == 0
+            && (1..=64).contains(&sg)
+            && ranges.iter().all(|b| b.range.offset % 8 == 0)
+            && !crate::pairs_off())
+        .then_some(sg)
+    }
+
     /// The f32 stats tensor `[rows, 2]` for an input of `rows` rows.
     pub fn stats(&self, device: &Device, name: &str, rows: usize) -> Result<Tensor> {
         Tensor::new(device, name, &[rows, 2], DType::F32)
@@ -298,25 +350,23 @@ impl LayerNorm {
         expect_shape(y, x.shape(), "layer norm output")?;
         same_dtype(&[x, beta, y])?;
         let dev = g.device().clone();
-        let k = dev.kernel("nn/layer_norm", variant_for(&dev, x)?, &[])?;
         let c = self.channels;
         let parts = self.row_chunks(&dev, x, rows);
-        for (i, &(r0, nr)) in parts.iter().enumerate() {
+        let mut ranges = vec![];
+        for &(r0, nr) in &parts {
+            ranges.push((bound(x, r0 * c, nr * c, Access::Read)?, bound(y, r0 * c, nr * c, Access::Write)?));
+        }
+        let all: Vec<_> = ranges.iter().flat_map(|(a, b)| [a, b]).chain([&gamma.read(), &beta.read()]).cloned().collect();
+        let sg = self.rows_variant(&dev, x, &all.iter().collect::<Vec<_>>());
+        let k = match sg {
+            Some(sg) => dev.kernel_with("nn/layer_norm", "rows", &[], Some(sg))?,
+            None => dev.kernel("nn/layer_norm", variant_for(&dev, x)?, &[])?,
+        };
+        for (i, (&(r0, nr), (xr, yr))) in parts.iter().zip(ranges).enumerate() {
             let push = LnPush { rows: nr as u32, c: c as u32, row_base: r0 as u32, eps_or_acc: self.eps.to_bits() };
             let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
-            g.dispatch(
-                &nm,
-                &k,
-                groups_1d(nr as u64),
-                &push,
-                &[
-                    ("x", bound(x, r0 * c, nr * c, Access::Read)?),
-                    ("gamma", gamma.read()),
-                    ("beta", beta.read()),
-                    ("y", bound(y, r0 * c, nr * c, Access::Write)?),
-                    ("stats", stats.write()),
-                ],
-            )?;
+            let ops = [("x", xr), ("gamma", gamma.read()), ("beta", beta.read()), ("y", yr)];
+            ln_dispatch(g, &nm, &k, sg, nr, push, ops, stats.write())?;
         }
         Ok(())
     }
@@ -338,25 +388,27 @@ impl LayerNorm {
         expect_shape(dx, x.shape(), "layer norm input gradient")?;
         same_dtype(&[x, dy, dx])?;
         let dev = g.device().clone();
-        let k = dev.kernel("nn/layer_norm_bwd", variant_for(&dev, x)?, &[])?;
         let c = self.channels;
         let parts = self.row_chunks(&dev, x, rows);
-        for (i, &(r0, nr)) in parts.iter().enumerate() {
+        let mut ranges = vec![];
+        for &(r0, nr) in &parts {
+            ranges.push([
+                bound(x, r0 * c, nr * c, Access::Read)?,
+                bound(dy, r0 * c, nr * c, Access::Read)?,
+                bound(dx, r0 * c, nr * c, Access::Write)?,
+            ]);
+        }
+        let all: Vec<_> = ranges.iter().flatten().chain([&gamma.read()]).cloned().collect();
+        let sg = self.rows_variant(&dev, x, &all.iter().collect::<Vec<_>>());
+        let k = match sg {
+            Some(sg) => dev.kernel_with("nn/layer_norm_bwd", "rows", &[], Some(sg))?,
+            None => dev.kernel("nn/layer_norm_bwd", variant_for(&dev, x)?, &[])?,
+        };
+        for (i, (&(r0, nr), [xr, dyr, dxr])) in parts.iter().zip(ranges).enumerate() {
             let push = LnPush { rows: nr as u32, c: c as u32, row_base: r0 as u32, eps_or_acc: u32::from(accumulate) };
             let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
-            g.dispatch(
-                &nm,
-                &k,
-                groups_1d(nr as u64),
-                &push,
-                &[
-                    ("x", bound(x, r0 * c, nr * c, Access::Read)?),
-                    ("dy", bound(dy, r0 * c, nr * c, Access::Read)?),
-                    ("gamma", gamma.read()),
-                    ("stats", stats.read()),
-                    ("dx", bound(dx, r0 * c, nr * c, Access::Write)?),
-                ],
-            )?;
+            let ops = [("x", xr), ("dy", dyr), ("gamma", gamma.read()), ("dx", dxr)];
+            ln_dispatch(g, &nm, &k, sg, nr, push, ops, stats.read())?;
         }
         Ok(())
     }
