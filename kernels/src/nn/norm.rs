@@ -46,7 +46,7 @@ struct GnPairsPush {
     base: GnPush,
 }
 
-/// [`GnPush`] after the addresses of x, dy and dx, padded to 8 bytes (variant `pairs`).
+/// [`GnPush`] after the addresses of x, dy and dx (variant `pairs`).
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
 struct GnPairsBwdPush {
