@@ -23,7 +23,8 @@ pub mod optim;
 pub mod render;
 
 pub use dstyle_engine as engine;
-use dstyle_engine::{DType, Device, EngineError, Result, Tensor};
+use dstyle_engine::{Bound, DType, Device, EngineError, Graph, Kernel, Result, Tensor, TensorRange};
+use std::sync::Arc;
 
 /// The shader variant for a dtype on this device.
 pub(crate) fn variant_for(device: &Device, t: &Tensor) -> Result<&'static str> {
@@ -38,12 +39,49 @@ pub(crate) fn variant_for(device: &Device, t: &Tensor) -> Result<&'static str> {
     }
 }
 
-/// Whether `DSTYLE_PAIRS=off` turns off the pair kernels of CPU devices (the `pairs` /
-/// `bda_pair3` variants of the convolutions, GroupNorm and the binary ops, which read f32
-/// operands as aligned 64-bit pairs by device address), for side-by-side timings.
-pub(crate) fn pairs_off() -> bool {
+/// Whether `DSTYLE_PAIRS=off` turns off the pair kernels of CPU devices (side-by-side
+/// timings; see [`pair_loads`]).
+fn pairs_off() -> bool {
     static OFF: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *OFF.get_or_init(|| std::env::var("DSTYLE_PAIRS").is_ok_and(|v| v.trim() == "off"))
+}
+
+/// The condition every pair kernel shares (the `bda_pair3` variants of the 3×3
+/// convolutions, `pairs` of GroupNorm and the binary ops, `rows` of LayerNorm, which read
+/// f32 operands as aligned 64-bit pairs by device address): the op reads its operands by
+/// address (`addressed`: [`core::gemm::GemmLoads::Address`], the default on CPU devices),
+/// they are f32, every range it reads or writes that way starts 8-byte aligned, and
+/// `DSTYLE_PAIRS=off` is not set. Each op adds its own shape conditions.
+pub(crate) fn pair_loads<'a>(addressed: bool, dtype: DType, ranges: impl IntoIterator<Item = &'a TensorRange>) -> bool {
+    addressed && dtype == DType::F32 && !pairs_off() && ranges.into_iter().all(|r| r.offset % 8 == 0)
+}
+
+/// One dispatch of an op whose variants read `ops` either by device address or through
+/// bindings: with `addressed` (the address variant's push block, whose first fields are the
+/// addresses of `ops` in order, 8 bytes each) by address, else through the bindings named
+/// in `ops`, with `push`. `rest` is bound by name either way.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn dispatch_ops<A: bytemuck::Pod, P: bytemuck::Pod>(
+    g: &mut Graph,
+    name: &str,
+    kernel: &Arc<Kernel>,
+    groups: [u32; 3],
+    addressed: Option<&A>,
+    push: &P,
+    ops: &[(&str, Bound)],
+    rest: &[(&str, Bound)],
+) -> Result<()> {
+    match addressed {
+        Some(a) => {
+            let by_addr: Vec<(u32, Bound)> = ops.iter().enumerate().map(|(i, (_, b))| (8 * i as u32, b.clone())).collect();
+            g.dispatch_addressed(name, kernel, groups, a, rest, &by_addr)
+        }
+        None => {
+            let mut named = ops.to_vec();
+            named.extend_from_slice(rest);
+            g.dispatch(name, kernel, groups, push, &named)
+        }
+    }
 }
 
 /// Fails unless all tensors share the first one's dtype.

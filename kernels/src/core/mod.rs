@@ -284,15 +284,9 @@ pub fn binary(
     };
     let n = a.len();
     let period = if broadcast { bc.len * bc.div } else { 1 };
-    // The `pairs` variant (see glsl/core/binary.comp): f32 without broadcast where the
-    // portable kernels read by address, every range 8-byte aligned. `DSTYLE_PAIRS=off`
-    // keeps the bound variants ([`crate::pairs_off`]).
-    let pairs = !broadcast
-        && a.dtype() == DType::F32
-        && n % 2 == 0
-        && gemm::GemmLoads::for_dtype(&dev, a.dtype()) == gemm::GemmLoads::Address
-        && [a, b, out].iter().all(|t| t.byte_offset() % 8 == 0)
-        && !crate::pairs_off();
+    // The `pairs` variant (see glsl/core/binary.comp): no broadcast, an even size.
+    let addressed = gemm::GemmLoads::for_dtype(&dev, a.dtype()) == gemm::GemmLoads::Address;
+    let pairs = !broadcast && n % 2 == 0 && crate::pair_loads(addressed, a.dtype(), &[a.range(), b.range(), out.range()]);
     // Chunks start at even elements in the `pairs` variant.
     let max = max_binding_elems(&dev, a.dtype(), period) & if pairs { !1 } else { !0 };
     if max == 0 {
@@ -310,14 +304,10 @@ pub fn binary(
             alpha,
             beta,
         };
-        let (ar, or) = (bound_r(a, start, len)?, bound_w(out, start, len)?);
-        if pairs {
-            let push = BinaryPairsPush { addr_a: 0, addr_b: 0, addr_out: 0, base: push, pad: 0 };
-            let groups = groups_1d((len as u64 / 2).div_ceil(WG));
-            g.dispatch_addressed(&nm, &k, groups, &push, &[], &[(0, ar), (8, bb), (16, or)])?;
-        } else {
-            g.dispatch(&nm, &k, groups_1d((len as u64).div_ceil(WG)), &push, &[("a", ar), ("b", bb), ("out_", or)])?;
-        }
+        let ops = [("a", bound_r(a, start, len)?), ("b", bb), ("out_", bound_w(out, start, len)?)];
+        let pp = BinaryPairsPush { addr_a: 0, addr_b: 0, addr_out: 0, base: push, pad: 0 };
+        let groups = groups_1d((if pairs { len / 2 } else { len } as u64).div_ceil(WG));
+        crate::dispatch_ops(g, &nm, &k, groups, pairs.then_some(&pp), &push, &ops, &[])?;
     }
     Ok(())
 }

@@ -140,24 +140,21 @@ impl Conv2d {
     /// Whether the `bda_pair3` variants apply (see glsl/nn/conv2d.comp): a 3×3, stride-1
     /// convolution with one column of padding on each side, f32 operands read by address,
     /// an image width that [`PAIR3_TN`] divides, and every bound range of the pixel operand
-    /// 8-byte aligned (the kernels read it as aligned pairs of elements). `t` is that operand
-    /// (x, or dy for the input gradient), of `c` channels of `plane` pixels, bound per
-    /// chunk of `parts`. `DSTYLE_PAIRS=off` keeps the `bda` variants ([`crate::pairs_off`]).
+    /// 8-byte aligned (the kernels read it as aligned pairs of elements; [`crate::pair_loads`]).
+    /// `t` is that operand (x, or dy for the input gradient), of `c` channels of `plane`
+    /// pixels, bound per chunk of `parts`.
     fn pair3(&self, plan: ConvPlan, t: &Tensor, w: usize, parts: &[Chunk], c: usize, plane: usize) -> Result<bool> {
         let ConvPlan::Portable(path) = plan else { return Ok(false) };
-        let mut aligned = true;
+        let mut ranges = vec![];
         for p in parts {
-            aligned &= bound_chunk(t, p.n0, p.nb, c, p.i0, p.ic, plane, Access::Read)?.range.offset % 8 == 0;
+            ranges.push(bound_chunk(t, p.n0, p.nb, c, p.i0, p.ic, plane, Access::Read)?.range);
         }
-        Ok(aligned
-            && Self::addressed(path)
-            && t.dtype() == dstyle_engine::DType::F32
+        Ok(crate::pair_loads(Self::addressed(path), t.dtype(), &ranges)
             && self.k == [3, 3]
             && self.stride == 1
             && self.pad[2] == 1
             && self.pad[3] == 1
-            && w % PAIR3_TN as usize == 0
-            && !crate::pairs_off())
+            && w % PAIR3_TN as usize == 0)
     }
 
     /// Whether the portable kernels read the input (or dy) and the weights by device

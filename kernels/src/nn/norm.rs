@@ -7,8 +7,7 @@ use crate::autodiff::Net;
 use crate::core::gemm::GemmLoads;
 use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
-use dstyle_engine::{groups_1d, Access, Bound, DType, Device, EngineError, Graph, Kernel, Result, Spec, Tensor};
-use std::sync::Arc;
+use dstyle_engine::{groups_1d, Access, Bound, DType, Device, EngineError, Graph, Result, Spec, Tensor};
 
 /// Largest group (elements) that [`GroupNorm::workgroup`] gives 64 invocations.
 pub const SMALL_GROUP: usize = 4096;
@@ -57,16 +56,11 @@ struct GnPairsBwdPush {
 }
 
 impl GroupNorm {
-    /// Whether the `pairs` variants apply (glsl/nn/group_norm.comp): f32 activations
-    /// that the portable kernels read by device address (CPU devices), an even number of
-    /// pixels per channel, and every range 8-byte aligned. `DSTYLE_PAIRS=off` keeps the
-    /// bound variants ([`crate::pairs_off`]).
-    fn pairs(dev: &Device, x: &Tensor, hw: usize, ranges: &[&Bound]) -> bool {
-        x.dtype() == DType::F32
-            && GemmLoads::for_dtype(dev, x.dtype()) == GemmLoads::Address
-            && hw % 2 == 0
-            && ranges.iter().all(|b| b.range.offset % 8 == 0)
-            && !crate::pairs_off()
+    /// Whether the `pairs` variants apply (glsl/nn/group_norm.comp): [`crate::pair_loads`]
+    /// for `ranges` and an even number of pixels per channel.
+    fn pairs<'a>(dev: &Device, x: &Tensor, hw: usize, ranges: impl IntoIterator<Item = &'a Bound>) -> bool {
+        let addressed = GemmLoads::for_dtype(dev, x.dtype()) == GemmLoads::Address;
+        hw % 2 == 0 && crate::pair_loads(addressed, x.dtype(), ranges.into_iter().map(|b| &b.range))
     }
 
     /// The f32 stats tensor `[n, groups, 2]` the forward writes and the backward reads.
@@ -131,7 +125,7 @@ impl GroupNorm {
         for &(g0, ng) in &parts {
             ranges.push((bound(x, g0 * per, ng * per, Access::Read)?, bound(y, g0 * per, ng * per, Access::Write)?));
         }
-        let pairs = Self::pairs(&dev, x, s[2] * s[3], &ranges.iter().flat_map(|(a, b)| [a, b]).collect::<Vec<_>>());
+        let pairs = Self::pairs(&dev, x, s[2] * s[3], ranges.iter().flat_map(|(a, b)| [a, b]));
         let k = dev.kernel("nn/group_norm", if pairs { "pairs" } else { variant_for(&dev, x)? }, &self.spec(per))?;
         for (i, (&(g0, ng), (xr, yr))) in parts.iter().zip(ranges).enumerate() {
             let push = GnPush {
@@ -143,19 +137,9 @@ impl GroupNorm {
                 eps_or_acc: self.eps.to_bits(),
             };
             let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
-            if pairs {
-                let push = GnPairsPush { addr_x: 0, addr_y: 0, base: push };
-                let bindings = [("gamma", gamma.read()), ("beta", beta.read()), ("stats", stats.write())];
-                g.dispatch_addressed(&nm, &k, groups_1d(ng as u64), &push, &bindings, &[(0, xr), (8, yr)])?;
-            } else {
-                g.dispatch(
-                    &nm,
-                    &k,
-                    groups_1d(ng as u64),
-                    &push,
-                    &[("x", xr), ("gamma", gamma.read()), ("beta", beta.read()), ("y", yr), ("stats", stats.write())],
-                )?;
-            }
+            let pp = GnPairsPush { addr_x: 0, addr_y: 0, base: push };
+            let rest = [("gamma", gamma.read()), ("beta", beta.read()), ("stats", stats.write())];
+            crate::dispatch_ops(g, &nm, &k, groups_1d(ng as u64), pairs.then_some(&pp), &push, &[("x", xr), ("y", yr)], &rest)?;
         }
         Ok(())
     }
@@ -188,7 +172,7 @@ impl GroupNorm {
                 bound(dx, g0 * per, ng * per, Access::Write)?,
             ]);
         }
-        let pairs = Self::pairs(&dev, x, s[2] * s[3], &ranges.iter().flatten().collect::<Vec<_>>());
+        let pairs = Self::pairs(&dev, x, s[2] * s[3], ranges.iter().flatten());
         let k = dev.kernel("nn/group_norm_bwd", if pairs { "pairs" } else { variant_for(&dev, x)? }, &self.spec(per))?;
         for (i, (&(g0, ng), [xr, dyr, dxr])) in parts.iter().zip(ranges).enumerate() {
             let push = GnPush {
@@ -200,19 +184,10 @@ impl GroupNorm {
                 eps_or_acc: u32::from(accumulate),
             };
             let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
-            if pairs {
-                let push = GnPairsBwdPush { addr_x: 0, addr_dy: 0, addr_dx: 0, base: push };
-                let bindings = [("gamma", gamma.read()), ("beta", beta.read()), ("stats", stats.read())];
-                g.dispatch_addressed(&nm, &k, groups_1d(ng as u64), &push, &bindings, &[(0, xr), (8, dyr), (16, dxr)])?;
-            } else {
-                g.dispatch(
-                    &nm,
-                    &k,
-                    groups_1d(ng as u64),
-                    &push,
-                    &[("x", xr), ("dy", dyr), ("gamma", gamma.read()), ("beta", beta.read()), ("stats", stats.read()), ("dx", dxr)],
-                )?;
-            }
+            let pp = GnPairsBwdPush { addr_x: 0, addr_dy: 0, addr_dx: 0, base: push };
+            let ops = [("x", xr), ("dy", dyr), ("dx", dxr)];
+            let rest = [("gamma", gamma.read()), ("beta", beta.read()), ("stats", stats.read())];
+            crate::dispatch_ops(g, &nm, &k, groups_1d(ng as u64), pairs.then_some(&pp), &push, &ops, &rest)?;
         }
         Ok(())
     }
@@ -273,47 +248,22 @@ struct LnRowsPush {
     base: LnPush,
 }
 
-/// One LayerNorm dispatch of `nr` rows: by address in the `rows` variant (`sg` its
-/// subgroup size; `ops` in the order of its push block's addresses), else bound by name.
-#[allow(clippy::too_many_arguments)]
-fn ln_dispatch(
-    g: &mut Graph,
-    name: &str,
-    k: &Arc<Kernel>,
-    sg: Option<u32>,
-    nr: usize,
-    push: LnPush,
-    ops: [(&str, Bound); 4],
-    stats: Bound,
-) -> Result<()> {
-    match sg {
-        Some(sg) => {
-            let push = LnRowsPush { addr: [0; 4], base: push };
-            let groups = groups_1d((nr as u64).div_ceil(64 / sg as u64));
-            let addressed: Vec<(u32, Bound)> = ops.into_iter().enumerate().map(|(i, (_, b))| (8 * i as u32, b)).collect();
-            g.dispatch_addressed(name, k, groups, &push, &[("stats", stats)], &addressed)
-        }
-        None => {
-            let mut named = ops.to_vec();
-            named.push(("stats", stats));
-            g.dispatch(name, k, groups_1d(nr as u64), &push, &named)
-        }
-    }
-}
-
 impl LayerNorm {
     /// The subgroup size of the `rows` variants (glsl/nn/layer_norm.comp: one subgroup per
-    /// row) when they apply: f32 that the portable kernels read by device address (CPU
-    /// devices), an even width, every range 8-byte aligned, `DSTYLE_PAIRS` not off.
-    fn rows_variant(&self, dev: &Device, x: &Tensor, ranges: &[&Bound]) -> Option<u32> {
+    /// row) when they apply: [`crate::pair_loads`] for `ranges` and an even width.
+    fn rows_variant<'a>(&self, dev: &Device, x: &Tensor, ranges: impl IntoIterator<Item = &'a Bound>) -> Option<u32> {
         let sg = dev.info().subgroup_size;
-        (x.dtype() == DType::F32
-            && GemmLoads::for_dtype(dev, x.dtype()) == GemmLoads::Address
-            && self.channels % 2 == 0
-            && (1..=64).contains(&sg)
-            && ranges.iter().all(|b| b.range.offset % 8 == 0)
-            && !crate::pairs_off())
-        .then_some(sg)
+        let addressed = GemmLoads::for_dtype(dev, x.dtype()) == GemmLoads::Address;
+        (self.channels % 2 == 0 && (1..=64).contains(&sg) && crate::pair_loads(addressed, x.dtype(), ranges.into_iter().map(|b| &b.range)))
+            .then_some(sg)
+    }
+
+    /// Workgroups for `nr` rows: one per row, or `64 / sg` rows each in the `rows` variants.
+    fn groups(nr: usize, sg: Option<u32>) -> [u32; 3] {
+        groups_1d(match sg {
+            Some(sg) => (nr as u64).div_ceil(64 / sg as u64),
+            None => nr as u64,
+        })
     }
 
     /// The f32 stats tensor `[rows, 2]` for an input of `rows` rows.
@@ -356,8 +306,8 @@ impl LayerNorm {
         for &(r0, nr) in &parts {
             ranges.push((bound(x, r0 * c, nr * c, Access::Read)?, bound(y, r0 * c, nr * c, Access::Write)?));
         }
-        let all: Vec<_> = ranges.iter().flat_map(|(a, b)| [a, b]).chain([&gamma.read(), &beta.read()]).cloned().collect();
-        let sg = self.rows_variant(&dev, x, &all.iter().collect::<Vec<_>>());
+        let weights = [gamma.read(), beta.read()];
+        let sg = self.rows_variant(&dev, x, ranges.iter().flat_map(|(a, b)| [a, b]).chain(&weights));
         let k = match sg {
             Some(sg) => dev.kernel_with("nn/layer_norm", "rows", &[], Some(sg))?,
             None => dev.kernel("nn/layer_norm", variant_for(&dev, x)?, &[])?,
@@ -365,8 +315,9 @@ impl LayerNorm {
         for (i, (&(r0, nr), (xr, yr))) in parts.iter().zip(ranges).enumerate() {
             let push = LnPush { rows: nr as u32, c: c as u32, row_base: r0 as u32, eps_or_acc: self.eps.to_bits() };
             let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
+            let pp = LnRowsPush { addr: [0; 4], base: push };
             let ops = [("x", xr), ("gamma", gamma.read()), ("beta", beta.read()), ("y", yr)];
-            ln_dispatch(g, &nm, &k, sg, nr, push, ops, stats.write())?;
+            crate::dispatch_ops(g, &nm, &k, Self::groups(nr, sg), sg.map(|_| &pp), &push, &ops, &[("stats", stats.write())])?;
         }
         Ok(())
     }
@@ -398,8 +349,8 @@ impl LayerNorm {
                 bound(dx, r0 * c, nr * c, Access::Write)?,
             ]);
         }
-        let all: Vec<_> = ranges.iter().flatten().chain([&gamma.read()]).cloned().collect();
-        let sg = self.rows_variant(&dev, x, &all.iter().collect::<Vec<_>>());
+        let weights = [gamma.read()];
+        let sg = self.rows_variant(&dev, x, ranges.iter().flatten().chain(&weights));
         let k = match sg {
             Some(sg) => dev.kernel_with("nn/layer_norm_bwd", "rows", &[], Some(sg))?,
             None => dev.kernel("nn/layer_norm_bwd", variant_for(&dev, x)?, &[])?,
@@ -407,8 +358,9 @@ impl LayerNorm {
         for (i, (&(r0, nr), [xr, dyr, dxr])) in parts.iter().zip(ranges).enumerate() {
             let push = LnPush { rows: nr as u32, c: c as u32, row_base: r0 as u32, eps_or_acc: u32::from(accumulate) };
             let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
+            let pp = LnRowsPush { addr: [0; 4], base: push };
             let ops = [("x", xr), ("dy", dyr), ("gamma", gamma.read()), ("dx", dxr)];
-            ln_dispatch(g, &nm, &k, sg, nr, push, ops, stats.read())?;
+            crate::dispatch_ops(g, &nm, &k, Self::groups(nr, sg), sg.map(|_| &pp), &push, &ops, &[("stats", stats.read())])?;
         }
         Ok(())
     }
