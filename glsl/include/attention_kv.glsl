@@ -79,7 +79,25 @@ const float ATTN_NEG_HALF = -5.0e29;
 #include "attention_kv_guided.glsl"
 #else
 
+#ifdef ATTN_PAIRS
+// Pairs (plain keys, f32, even head_dim; CPU devices, see `pairs` in
+// kernels/src/nn/attention/mod.rs): K, V (and Q, dO where a kernel reads them per tile)
+// by device address as aligned 64-bit pairs of elements. On lavapipe every load whose
+// address differs across lanes is a gather or a per-lane loop costing about the same
+// whatever it carries, so pairs halve the loads of every key tile (nn/conv2d.comp's
+// CONV_PAIR3 has the measurements). The addresses lead the push block: k, v, q, dO (a
+// kernel without dO gets Q's address there and never reads it).
+#extension GL_EXT_buffer_reference : require
+#extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
+layout(buffer_reference, std430, buffer_reference_align = 8) readonly buffer AttnPairs { uint64_t v[]; };
+// Elements e, e + 1 (e even) of the f32 tensor at `base`.
+vec2 attn_pair(uint64_t base, uint e) { return uintBitsToFloat(unpackUint2x32(AttnPairs(base).v[e >> 1u])); }
+#endif
+
 layout(push_constant) uniform Push {
+#ifdef ATTN_PAIRS
+    uint64_t addr_k; uint64_t addr_v; uint64_t addr_q; uint64_t addr_g;
+#endif
     ATTN_PUSH_HEADER
     uint bias_batch_stride; // elements between the bias rows of consecutive batches
     uint has_bias;          // 0: no bias tensor (the binding is bound to a stand-in, never read)
@@ -89,8 +107,10 @@ layout(push_constant) uniform Push {
 } p;
 #define HAS_BIAS (p.has_bias != 0u)
 
+#ifndef ATTN_PAIRS
 layout(binding = 16) readonly buffer K { STORE_T v[]; } k;
 layout(binding = 17) readonly buffer V { STORE_T v[]; } v;
+#endif
 // Bound to a stand-in buffer when has_bias is 0 (never read then).
 layout(binding = 18) readonly buffer Bias { float v[]; } bias;
 #ifdef ATTN_KV_GRAD
@@ -119,8 +139,10 @@ AttnKey attn_key(uint b, uint h, uint heads, uint j) {
 
 // Out-of-range keys read row 0 of their (batch, head): always a valid address, so the
 // loads need no branch; such keys are masked, so the values never count.
+#ifndef ATTN_PAIRS
 float attn_k(AttnKey key, uint d) { return float(k.v[key.row + d]); }
 float attn_v(AttnKey key, uint d) { return float(v.v[key.row + d]); }
+#endif
 
 #if defined(ATTN_KV_GRAD) && !defined(ATTN_HEAD_DIM_DYNAMIC)
 // The complete gradients of this key's row (each key is owned by one lane of the
@@ -141,12 +163,29 @@ void attn_store_grads(AttnKey key, float gk[HEAD_DIM], float gv[HEAD_DIM]) {
 // Loads this lane's resolved key of a tile (key key0 + lane): its key row into `kt`, its
 // value row into `vt`. Out-of-range keys are masked and their values never count. The
 // kernels then read element (c, d) of the tile with subgroupBroadcast(kt[d], c).
+#ifdef ATTN_PAIRS
+void attn_load_k_row(AttnKey key, out float kt[HEAD_DIM]) {
+    D_UNROLL for (uint d = 0u; d < HEAD_DIM; d += 2u) {
+        vec2 x = attn_pair(p.addr_k, key.row + d);
+        kt[d] = x.x;
+        kt[d + 1u] = x.y;
+    }
+}
+void attn_load_v_row(AttnKey key, out float vt[HEAD_DIM]) {
+    D_UNROLL for (uint d = 0u; d < HEAD_DIM; d += 2u) {
+        vec2 x = attn_pair(p.addr_v, key.row + d);
+        vt[d] = x.x;
+        vt[d + 1u] = x.y;
+    }
+}
+#else
 void attn_load_k_row(AttnKey key, out float kt[HEAD_DIM]) {
     D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) kt[d] = attn_k(key, d);
 }
 void attn_load_v_row(AttnKey key, out float vt[HEAD_DIM]) {
     D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) vt[d] = attn_v(key, d);
 }
+#endif
 #endif
 
 #endif

@@ -13,6 +13,9 @@
 // @variant rolled_guided: ATTN_ROLLED ATTN_KEYS_GUIDED
 // @variant guided_f16: ATTN_KEYS_GUIDED STORAGE_F16
 // @variant rolled_guided_f16: ATTN_ROLLED ATTN_KEYS_GUIDED STORAGE_F16
+// @variant pairs: ATTN_PAIRS
+// @variant rolled_pairs: ATTN_ROLLED ATTN_PAIRS
+// (pairs: K, V and the per-tile Q and dO rows by address as 64-bit pairs; attention_kv.glsl)
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_KHR_shader_subgroup_vote : require
@@ -27,8 +30,10 @@ layout(local_size_x_id = 5) in;
 #define ATTN_KV_GRAD
 #include "attention_kv.glsl" // push block p, K/V side, CAUSAL
 
+#ifndef ATTN_PAIRS
 layout(binding = 0) readonly buffer Q { STORE_T v[]; } q;
 layout(binding = 1) readonly buffer DOut { STORE_T v[]; } dout;
+#endif
 layout(binding = 2) readonly buffer Lse { float v[]; } lse;
 layout(binding = 3) readonly buffer Delta { float v[]; } delta;
 
@@ -45,12 +50,22 @@ void main() {
     float vr[HEAD_DIM];
     float dk_acc[HEAD_DIM];
     float dv_acc[HEAD_DIM];
+#ifdef ATTN_PAIRS
+    attn_load_k_row(key, kr);
+    attn_load_v_row(key, vr);
+    D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) {
+        kr[d] *= p.scale;
+        dk_acc[d] = 0.0;
+        dv_acc[d] = 0.0;
+    }
+#else
     D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) {
         kr[d] = attn_k(key, d) * p.scale;
         vr[d] = attn_v(key, d);
         dk_acc[d] = 0.0;
         dv_acc[d] = 0.0;
     }
+#endif
 
     // Causal: query i sees key j iff j ≤ i, so this subgroup's keys need queries ≥ k_first.
     uint qstart = CAUSAL ? (k_first / SG) * SG : 0u;
@@ -62,6 +77,15 @@ void main() {
         uint qrow = (bh * p.nq + (q_ok ? qi : 0u)) * HEAD_DIM;
         float qt[HEAD_DIM];
         float dot_[HEAD_DIM];
+#ifdef ATTN_PAIRS
+        D_UNROLL for (uint d = 0u; d < HEAD_DIM; d += 2u) {
+            vec2 x = attn_pair(p.addr_q, qrow + d), g = attn_pair(p.addr_g, qrow + d);
+            qt[d] = q_ok ? x.x : 0.0;
+            qt[d + 1u] = q_ok ? x.y : 0.0;
+            dot_[d] = q_ok ? g.x : 0.0;
+            dot_[d + 1u] = q_ok ? g.y : 0.0;
+        }
+#else
         D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) {
             // Loads of a valid row, then selects (no branch per element: JIT time, see
             // attention_fwd.comp).
@@ -69,6 +93,7 @@ void main() {
             qt[d] = q_ok ? x : 0.0;
             dot_[d] = q_ok ? g : 0.0;
         }
+#endif
         uint ri = bh * p.nq + (q_ok ? qi : 0u);
         float lse_v = lse.v[ri], delta_v = delta.v[ri];
         float lse_c = q_ok ? lse_v : ATTN_NEG;

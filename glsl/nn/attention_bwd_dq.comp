@@ -15,6 +15,9 @@
 // @variant rolled_guided: ATTN_ROLLED ATTN_KEYS_GUIDED
 // @variant guided_f16: ATTN_KEYS_GUIDED STORAGE_F16
 // @variant rolled_guided_f16: ATTN_ROLLED ATTN_KEYS_GUIDED STORAGE_F16
+// @variant pairs: ATTN_PAIRS
+// @variant rolled_pairs: ATTN_ROLLED ATTN_PAIRS
+// (pairs: the key tiles' K and V rows by address as 64-bit pairs; attention_kv.glsl)
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_KHR_shader_subgroup_vote : require

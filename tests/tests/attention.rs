@@ -8,10 +8,10 @@
 mod attention_common;
 use attention_common::{
     bare, check_gpu_finite_differences, check_gpu_finite_differences_in, check_lse, check_lse_tol, forward_error, lse_tol, run_gpu,
-    run_gpu_in, GpuOut, HostIo, HostKeys,
+    run_gpu_in, run_gpu_nodes, run_gpu_path, GpuOut, HostIo, HostKeys,
 };
 use dstyle_engine::{DType, Graph, KernelTier};
-use dstyle_kernels::nn::attention::{Attention, AttentionIo, Keys};
+use dstyle_kernels::nn::attention::{Attention, AttentionIo, AttentionPath, Keys};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, round_f16, Rng};
 
 // ---------------------------------------------------------------- CPU reference (f64)
@@ -218,6 +218,30 @@ fn sd_head_dims_match_the_reference() {
     check_case(Attention::new(1, 2, 37, 27, 40), DType::F32, true, 3);
     check_case(Attention::new(2, 1, 19, 21, 80), DType::F32, true, 4);
     check_case(Attention::new(1, 1, 13, 17, 160), DType::F32, false, 6);
+    assert_no_validation_errors();
+}
+
+/// The plain kernels with and without the CPU pair forms (`pairs` variants: K, V, Q, dO
+/// by address as 64-bit pairs, dQ with TQ queries per lane) on the same cases: both
+/// against the reference, and the pair kernels chosen where the device takes them.
+#[test]
+fn pair_and_bound_kernels_match_the_reference() {
+    let bound = AttentionPath { pairs: false, ..AttentionPath::for_device(device()) };
+    for (a, bias, seed) in [(Attention::new(2, 3, 13, 29, 8), true, 1), (Attention::new(1, 2, 37, 27, 40), true, 3)] {
+        let case = format!("{a:?}");
+        let x = Inputs::random(&a, seed, bias);
+        let want = ref_forward(&a, &x.q, &x.k, &x.v, x.bias.as_deref());
+        let [dq, dk, dv] = ref_backward(&a, &x.q, &x.k, &x.v, x.bias.as_deref(), &x.dout);
+        let (pairs, _) = run_gpu_nodes(&a, DType::F32, &x.io(), &format!("attn.pairs{seed}"));
+        let (plain, _) = run_gpu_path(&a, DType::F32, &x.io(), &format!("attn.bound{seed}"), bound);
+        for (form, got) in [("pairs", &pairs), ("bound", &plain)] {
+            assert_nmse(&format!("{case} {form}: O"), &got.o, &want.o, tol(DType::F32));
+            check_lse(&format!("{case} {form}"), &got.lse, &want.lse);
+            assert_nmse(&format!("{case} {form}: dQ"), &got.dq, &dq, tol(DType::F32));
+            assert_nmse(&format!("{case} {form}: dK"), &got.dk, &dk, tol(DType::F32));
+            assert_nmse(&format!("{case} {form}: dV"), &got.dv, &dv, tol(DType::F32));
+        }
+    }
     assert_no_validation_errors();
 }
 

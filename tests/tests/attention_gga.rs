@@ -9,10 +9,10 @@
 mod attention_common;
 use attention_common::{
     bare, check_gpu_finite_differences, check_gpu_finite_differences_in, check_lse, check_lse_tol, lse_tol, res_of, run_gpu, run_gpu_in,
-    GpuOut, HostIo, HostKeys,
+    run_gpu_nodes, run_gpu_path, sampled_keys_expected, GpuOut, HostIo, HostKeys,
 };
 use dstyle_engine::{DType, Graph, KernelTier};
-use dstyle_kernels::nn::attention::{Attention, AttentionGrads, AttentionIo, Keys};
+use dstyle_kernels::nn::attention::{Attention, AttentionGrads, AttentionIo, AttentionPath, Keys};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, round_f16, Rng};
 
 // ---------------------------------------------------------------- CPU reference (f64)
@@ -435,6 +435,39 @@ fn sd_head_dim_40() {
 #[test]
 fn sd_head_dim_160() {
     check_case(Attention::guided(2, 1, 3, 160), Geometry::Partial, 53);
+    assert_no_validation_errors();
+}
+
+/// On CPU devices the guided keys run materialised (sampled K', V' and a mask bias,
+/// the plain pair kernels, then the bilinear scatter of dK', dV'); elsewhere, and with
+/// the CPU forms off, the fused kernels sample inside every key tile. Both against the
+/// reference on partial, border and disjoint geometry (head dims 8 and 12, tiles that
+/// straddle views), and the nodes of each graph show which form ran.
+#[test]
+fn materialised_and_fused_guided_keys_match_the_reference() {
+    let fused = AttentionPath { pairs: false, ..AttentionPath::for_device(device()) };
+    for (a, geom, seed) in [
+        (Attention::guided(3, 2, 5, 8), Geometry::Partial, 31),
+        (Attention::guided(4, 1, 4, 12), Geometry::Border, 41),
+        (Attention::guided(2, 2, 5, 12), Geometry::Disjoint, 2),
+    ] {
+        let case = format!("{a:?} {geom:?}");
+        let x = inputs(&a, geom, seed);
+        let want = reference(&a, &x);
+        let (mat, mat_nodes) = run_gpu_nodes(&a, DType::F32, &x.io(), &format!("gga.mat{seed}"));
+        let (fus, fus_nodes) = run_gpu_path(&a, DType::F32, &x.io(), &format!("gga.fused{seed}"), fused);
+        let sampled =
+            |nodes: &[String]| nodes.iter().any(|n| n.ends_with(".fwd.keys")) && nodes.iter().any(|n| n.ends_with(".bwd.scatter"));
+        assert_eq!(sampled(&mat_nodes), sampled_keys_expected(), "{case}: materialised keys where the device takes them: {mat_nodes:?}");
+        assert!(!sampled(&fus_nodes), "{case}: the fused kernels without the CPU forms: {fus_nodes:?}");
+        for (form, got) in [("materialised", &mat), ("fused", &fus)] {
+            assert_nmse(&format!("{case} {form}: O"), &got.o, &want.o, TOL);
+            check_lse(&format!("{case} {form}"), &got.lse, &want.lse);
+            assert_nmse(&format!("{case} {form}: dQ"), &got.dq, &want.dq, TOL);
+            assert_nmse(&format!("{case} {form}: dK"), &got.dk, &want.dk, TOL);
+            assert_nmse(&format!("{case} {form}: dV"), &got.dv, &want.dv, TOL);
+        }
+    }
     assert_no_validation_errors();
 }
 

@@ -3,7 +3,7 @@
 //! differences of the GPU forward, and the shape-error checks of one op.
 #![allow(dead_code)]
 use dstyle_engine::{DType, Graph, KernelTier, Tensor};
-use dstyle_kernels::nn::attention::{Attention, AttentionGrads, AttentionIo, Keys};
+use dstyle_kernels::nn::attention::{Attention, AttentionGrads, AttentionIo, AttentionPath, Keys};
 use dstyle_tests::{device, input, Guarded, Rng};
 
 /// Host data of one case: Q, dO `(batch, heads, nq, d)`, K, V per the key kind.
@@ -74,8 +74,36 @@ pub fn run_gpu(a: &Attention, dtype: DType, x: &HostIo<'_>, name: &str) -> GpuOu
 
 /// [`run_gpu`] in an explicit kernel tier (`None`: the device's).
 pub fn run_gpu_in(a: &Attention, dtype: DType, x: &HostIo<'_>, name: &str, tier: Option<KernelTier>) -> GpuOut {
+    let tier = tier.unwrap_or_else(|| device().kernel_tier());
+    run_gpu_how(a, dtype, x, name, How::Tier(tier)).0
+}
+
+/// [`run_gpu`] on the portable tier with an explicit path (e.g. without the CPU pair
+/// forms), and the graph's node names.
+pub fn run_gpu_path(a: &Attention, dtype: DType, x: &HostIo<'_>, name: &str, path: AttentionPath) -> (GpuOut, Vec<String>) {
+    run_gpu_how(a, dtype, x, name, How::Path(path))
+}
+
+/// The graph's node names of [`run_gpu`] (which kernels the op chose).
+pub fn run_gpu_nodes(a: &Attention, dtype: DType, x: &HostIo<'_>, name: &str) -> (GpuOut, Vec<String>) {
+    run_gpu_how(a, dtype, x, name, How::Tier(device().kernel_tier()))
+}
+
+/// Whether this device runs f32 guided keys materialised and plain attention in the pair
+/// kernels at even head dims (CPU devices, which read by address; not with
+/// `DSTYLE_PAIRS=off`).
+pub fn sampled_keys_expected() -> bool {
+    use dstyle_kernels::core::gemm::GemmLoads;
+    GemmLoads::for_dtype(device(), DType::F32) == GemmLoads::Address && std::env::var("DSTYLE_PAIRS").map_or(true, |v| v.trim() != "off")
+}
+
+enum How {
+    Tier(KernelTier),
+    Path(AttentionPath),
+}
+
+fn run_gpu_how(a: &Attention, dtype: DType, x: &HostIo<'_>, name: &str, how: How) -> (GpuOut, Vec<String>) {
     let dev = device();
-    let tier = tier.unwrap_or_else(|| dev.kernel_tier());
     let kt = KeyTensors::upload(a, x.keys, name);
     let keys = kt.keys();
     let (qs, ks) = (a.qshape(), a.kshape(&keys));
@@ -91,12 +119,22 @@ pub fn run_gpu_in(a: &Attention, dtype: DType, x: &HostIo<'_>, name: &str, tier:
     let dv = Guarded::new(&format!("{name}.dv"), &ks, dtype);
     let mut g = Graph::new(dev, name);
     let io = AttentionIo { q: &q, k: &k, v: &v, keys, o: &o.t, lse: &lse.t };
-    a.forward_tier(&mut g, &format!("{name}.fwd"), &io, tier).unwrap();
     let grads = AttentionGrads { dout: &dout, delta: &delta.t, dq: &dq.t, dk: &dk.t, dv: &dv.t };
-    a.backward_tier(&mut g, &format!("{name}.bwd"), &io, grads, tier).unwrap();
-    g.build().unwrap().run().unwrap();
+    match how {
+        How::Tier(tier) => {
+            a.forward_tier(&mut g, &format!("{name}.fwd"), &io, tier).unwrap();
+            a.backward_tier(&mut g, &format!("{name}.bwd"), &io, grads, tier).unwrap();
+        }
+        How::Path(path) => {
+            a.forward_with(&mut g, &format!("{name}.fwd"), &io, path).unwrap();
+            a.backward_with(&mut g, &format!("{name}.bwd"), &io, grads, path).unwrap();
+        }
+    }
+    let exec = g.build().unwrap();
+    exec.run().unwrap();
     delta.check_guards();
-    GpuOut { o: o.get(), lse: lse.get(), dq: dq.get(), dk: dk.get(), dv: dv.get() }
+    let nodes = exec.node_names().to_vec();
+    (GpuOut { o: o.get(), lse: lse.get(), dq: dq.get(), dk: dk.get(), dv: dv.get() }, nodes)
 }
 
 /// LSE within 1e-4 relative; a fully masked row (−∞ wanted) must be exactly −∞.

@@ -117,6 +117,81 @@ impl<'a> Geometry<'a> {
     }
 }
 
+/// The materialised form of guided keys (`glsl/nn/attention_guided_keys.comp`): on CPU
+/// devices a guided call runs as plain attention over sampled keys K', V' (batch, heads,
+/// nk, head_dim) with a bias that masks the invisible ones, then scatters the plain
+/// backward's dK', dV' into dK, dV. The fused kernels read 4 bilinear taps per key element
+/// for every tile of queries, and on lavapipe each of those loads is a gather or a per-lane
+/// loop; sampled once, a tile is one row per lane, read as pairs by the plain `pairs`
+/// kernels. The same sampling, masks, deterministic scatter and results (the blend is the
+/// same expression); N times K's memory for K', V' and their gradients (transient).
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct KeysPush {
+    base: GuidedPush,
+    head_dim: u32,
+}
+
+/// Sampled keys of one call: K', V' and the mask bias.
+pub(super) struct Sampled {
+    pub(super) k: Tensor,
+    pub(super) v: Tensor,
+    pub(super) bias: Tensor,
+}
+
+impl Geometry<'_> {
+    /// Whether K' fits one binding (the sampling writes it, the scatter reads dK', both
+    /// through bindings).
+    pub(super) fn fits(&self, dev: &Device, a: &Attention) -> bool {
+        let bytes = (a.batch * a.heads * a.nk * a.head_dim * 4) as u64;
+        bytes <= dev.info().max_storage_buffer_range
+    }
+
+    /// One dispatch of `nn/attention_guided_keys` (`variant`): a lane per (view, head,
+    /// key), the geometry bound besides `own`.
+    fn keys_dispatch(
+        &self,
+        g: &mut Graph,
+        a: &Attention,
+        header: AttnPushHeader,
+        node: &str,
+        variant: &str,
+        own: &[(&str, Bound)],
+    ) -> Result<()> {
+        let kern = g.device().kernel("nn/attention_guided_keys", variant, &[])?;
+        let mut bindings = self.bindings().to_vec();
+        bindings.extend_from_slice(own);
+        let push = KeysPush { base: self.push(header), head_dim: a.head_dim as u32 };
+        g.dispatch(node, &kern, [a.nk.div_ceil(64) as u32, (a.batch * a.heads) as u32, 1], &push, &bindings)
+    }
+
+    /// Adds node `{name}.keys`: samples K', V' and the bias from `io`'s K and V.
+    pub(super) fn sample(&self, g: &mut Graph, a: &Attention, header: AttnPushHeader, name: &str, io: &AttentionIo<'_>) -> Result<Sampled> {
+        let shape = [a.batch, a.heads, a.nk, a.head_dim];
+        let dev = g.device().clone();
+        let t = |w: &str, s: &[usize]| Tensor::transient(&dev, &format!("{name}.keys.{w}"), s, DType::F32);
+        let out = Sampled { k: t("k", &shape), v: t("v", &shape), bias: t("bias", &[a.batch, a.nk]) };
+        let own = [("k", io.k.read()), ("v", io.v.read()), ("ks", out.k.write()), ("vs", out.v.write()), ("bias", out.bias.write())];
+        self.keys_dispatch(g, a, header, &format!("{name}.keys"), "", &own)?;
+        Ok(out)
+    }
+
+    /// Adds node `{name}.scatter`: dK', dV' of the sampled keys into the accumulators of
+    /// dK, dV (zeroed by [`Geometry::accumulators`]), through this geometry.
+    pub(super) fn scatter(
+        &self,
+        g: &mut Graph,
+        a: &Attention,
+        header: AttnPushHeader,
+        name: &str,
+        d: [&Tensor; 2],
+        acc: &[Tensor; 2],
+    ) -> Result<()> {
+        let own = [("dks", d[0].read()), ("dvs", d[1].read()), ("dk_fixed", acc[0].write()), ("dv_fixed", acc[1].write())];
+        self.keys_dispatch(g, a, header, &format!("{name}.scatter"), "scatter", &own)
+    }
+}
+
 /// Converts the filled accumulators into the gradients (f32, or f16 storage).
 pub(super) fn convert(g: &mut Graph, dev: &Device, name: &str, acc: &[Tensor; 2], dk: &Tensor, dv: &Tensor) -> Result<()> {
     let kc = dev.kernel("core/fixed_to_f32", variant_for(dev, dk)?, &[])?;

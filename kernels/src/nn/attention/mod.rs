@@ -58,6 +58,24 @@
 //! ([`AttentionPath`]), head_dim too (it sizes the per-lane register rows); the bias, causal and geometry sizes are push constants, so one pipeline serves every mask
 //! and view count of a head_dim and dtype.
 //!
+//! ## CPU forms (portable tier, [`AttentionPath::pairs`])
+//! On CPU devices (which read by device address, [`crate::pair_loads`]) f32 calls at even
+//! head dims take two forms that fit lavapipe, where every load whose address differs
+//! across lanes is a gather or a per-lane loop of about the same cost whatever it carries:
+//! - plain keys run the `pairs` variants: K and V rows of every key tile, and the dK/dV
+//!   kernel's per-tile Q and dO rows, by address as aligned 64-bit pairs; dQ takes TQ
+//!   queries per lane like the forward;
+//! - guided keys run *materialised* (`guided::Sampled`): K', V' sampled once into
+//!   transient `(N, heads, N·nq, head_dim)` tensors with a bias that masks the invisible
+//!   keys, the plain pair kernels over them, and the plain backward's dK', dV' scattered
+//!   back through the same bilinear weights into the deterministic fixed-point sums
+//!   (`glsl/nn/attention_guided_keys.comp`). The fused kernels read 4 taps per key element
+//!   for every tile of queries instead. Where K' would not fit one binding the fused
+//!   kernels run.
+//!
+//! One demo iteration at 128², N = 4 (`iteration_nodes`, `DSTYLE_PAIRS` off / on / off /
+//! on): the guided attention's rows 726 / 410 / 819 / 397 ms.
+//!
 //! ## Kernel tiers
 //! The above is the `portable` tier. [`Attention::forward`] / [`Attention::backward`] run
 //! the device's tier ([`Device::kernel_tier`]; `forward_tier` / `backward_tier` take one
@@ -79,6 +97,7 @@ mod guided;
 mod rules;
 mod tiles;
 
+use crate::core::gemm::GemmLoads;
 use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{groups_1d, Bound, DType, Device, EngineError, Graph, Kernel, KernelTier, Result, Spec, Tensor};
@@ -141,6 +160,7 @@ pub fn portable_variant(variant: &'static str, head_dim: usize) -> &'static str 
         "f16" => "rolled_f16",
         "guided" => "rolled_guided",
         "guided_f16" => "rolled_guided_f16",
+        "pairs" => "rolled_pairs",
         other => other, // no rolled form: the kernel's own variant
     }
 }
@@ -174,6 +194,11 @@ pub struct AttentionPath {
     /// Forward: queries per lane at head_dim ≤ 64 (each K/V broadcast feeds this many
     /// FMAs; halved at head_dim ≤ 128 and 1 above, to bound registers and JIT time).
     pub tq: u32,
+    /// The CPU forms where they apply: the plain `pairs` kernels (K, V, and in the
+    /// backward Q, dO, by address as 64-bit pairs) and guided keys materialised
+    /// (`guided::Sampled`), see [`crate::pair_loads`]. `for_device` sets it; tests clear
+    /// it to run the other kernels on the same device.
+    pub pairs: bool,
 }
 
 impl AttentionPath {
@@ -186,7 +211,7 @@ impl AttentionPath {
         // Measured on llvmpipe (1×8×1024×1024×40 forward): 4 queries per lane is 4× faster
         // than 1. 32-wide GPUs keep 1 (register pressure) until a dedicated variant exists.
         let tq = if sg <= 16 { 4 } else { 1 };
-        AttentionPath { sg, nsub, tq }
+        AttentionPath { sg, nsub, tq, pairs: true }
     }
 
     /// Queries per lane of the forward for a head dimension.
@@ -288,6 +313,16 @@ struct TileTail {
 struct PlainTilePush {
     base: PlainPush,
     tail: TileTail,
+}
+
+/// Plain keys' push block behind the addresses of K, V, Q and dO (the `pairs` variants;
+/// filled in by the graph, 8 bytes each; u32 words so that the struct has the shader
+/// block's size, which has no padding after its last u32).
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct PairsPush {
+    addr: [u32; 8],
+    base: PlainPush,
 }
 
 /// Guided keys' push block followed by the tile tail.
@@ -426,7 +461,7 @@ impl Attention {
 
     /// Loads kernel `name` for this key side with TQ queries per lane (`None`: a kernel
     /// without a TQ constant).
-    fn kernel(&self, dev: &Device, name: &str, side: &Side<'_>, path: AttentionPath, tq: Option<u32>) -> Result<Arc<Kernel>> {
+    fn kernel(&self, dev: &Device, name: &str, side: &Side<'_>, path: AttentionPath, tq: Option<u32>, pairs: bool) -> Result<Arc<Kernel>> {
         let mut spec = vec![
             ("SG", Spec::U32(path.sg)),
             ("NSUB", Spec::U32(path.nsub)),
@@ -437,14 +472,38 @@ impl Attention {
             spec.push(("TQ", Spec::U32(tq)));
         }
         let variant = match side {
+            _ if pairs => "pairs",
             Side::Plain { variant, .. } => variant,
             Side::Guided(geo) => guided::variant(geo.f16),
         };
         dev.kernel_with(name, portable_variant(variant, self.head_dim), &spec, Some(path.sg))
     }
 
+    /// Whether the portable kernels of this call run the `pairs` variants (plain keys, an
+    /// even head dim, and [`crate::pair_loads`] for Q, K, V and, in the backward, dO).
+    fn pairs(&self, dev: &Device, path: AttentionPath, io: &AttentionIo<'_>, side: &Side<'_>, dout: Option<&Tensor>) -> bool {
+        path.pairs && matches!(side, Side::Plain { .. }) && self.pair_operands(dev, io, dout)
+    }
+
+    /// The operand conditions of [`Attention::pairs`]: an even head dim and
+    /// [`crate::pair_loads`] for Q, K, V and dO.
+    fn pair_operands(&self, dev: &Device, io: &AttentionIo<'_>, dout: Option<&Tensor>) -> bool {
+        let addressed = GemmLoads::for_dtype(dev, io.q.dtype()) == GemmLoads::Address;
+        let mut ranges = vec![io.q.range(), io.k.range(), io.v.range()];
+        ranges.extend(dout.map(|t| t.range()));
+        self.head_dim % 2 == 0 && crate::pair_loads(addressed, io.q.dtype(), ranges.iter())
+    }
+
+    /// Whether a guided call on the portable tier runs materialised ([`guided::Sampled`]):
+    /// where the plain pair kernels apply to it and K' fits a binding.
+    fn materialised(&self, dev: &Device, path: AttentionPath, io: &AttentionIo<'_>, side: &Side<'_>, dout: Option<&Tensor>) -> bool {
+        path.pairs && matches!(side, Side::Guided(geo) if geo.fits(dev, self)) && self.pair_operands(dev, io, dout)
+    }
+
     /// The one dispatch path of the fwd/dq/dkdv kernels: the kernel's own bindings plus
-    /// K, V and the key side's, with the header + key-side push constants.
+    /// K, V and the key side's, with the header + key-side push constants. `pairs`: a
+    /// `pairs` kernel, which reads K, V, Q and this tensor (dO; the forward passes Q) by
+    /// address.
     fn dispatch(
         &self,
         g: &mut Graph,
@@ -455,14 +514,21 @@ impl Attention {
         side: &Side<'_>,
         mut bindings: Vec<(&'static str, Bound)>,
         tail: Option<TileTail>,
+        pairs: Option<&Tensor>,
     ) -> Result<()> {
-        bindings.push(("k", io.k.read()));
-        bindings.push(("v", io.v.read()));
+        if pairs.is_none() {
+            bindings.push(("k", io.k.read()));
+            bindings.push(("v", io.v.read()));
+        }
         match side {
             Side::Plain { bias, stride, .. } => {
                 // Without a bias tensor the binding is never read; K stands in for it.
                 bindings.push(("bias", bias.unwrap_or(io.k).read()));
                 let push = PlainPush { header: self.header(), bias_batch_stride: *stride, has_bias: u32::from(bias.is_some()) };
+                if let Some(g2) = pairs {
+                    let addr = [(0, io.k.read()), (8, io.v.read()), (16, io.q.read()), (24, g2.read())];
+                    return g.dispatch_addressed(node, kernel, groups, &PairsPush { addr: [0; 8], base: push }, &bindings, &addr);
+                }
                 match tail {
                     None => g.dispatch(node, kernel, groups, &push, &bindings),
                     Some(tail) => g.dispatch(node, kernel, groups, &PlainTilePush { base: push, tail }, &bindings),
@@ -499,7 +565,17 @@ impl Attention {
         }
         let (kern, chunks, tail) = self.tile_kernel(&dev, io, &side, tier, tiles::Pass::Forward)?;
         let groups = [self.nq.div_ceil(tiles::AT as usize) as u32, (self.batch * self.heads) as u32, chunks];
-        self.dispatch(g, name, &kern, groups, io, &side, vec![("q", io.q.read()), ("o", io.o.write()), ("lse", io.lse.write())], Some(tail))
+        self.dispatch(
+            g,
+            name,
+            &kern,
+            groups,
+            io,
+            &side,
+            vec![("q", io.q.read()), ("o", io.o.write()), ("lse", io.lse.write())],
+            Some(tail),
+            None,
+        )
     }
 
     /// A tile kernel of `pass` for this call in `tier`, its workgroups along z and its push
@@ -526,10 +602,17 @@ impl Attention {
         if self.batch * self.heads * self.nq == 0 {
             return Ok(());
         }
+        if let (true, Side::Guided(geo)) = (self.materialised(&dev, path, io, &side, None), &side) {
+            let keys = geo.sample(g, self, self.header(), name, io)?;
+            let plain = AttentionIo { k: &keys.k, v: &keys.v, keys: Keys::Plain { bias: Some(&keys.bias) }, ..*io };
+            return self.forward_with(g, name, &plain, path);
+        }
         let tq = path.tq_for(self.head_dim);
-        let kern = self.kernel(&dev, "nn/attention_fwd", &side, path, Some(tq))?;
+        let pairs = self.pairs(&dev, path, io, &side, None);
+        let kern = self.kernel(&dev, "nn/attention_fwd", &side, path, Some(tq), pairs)?;
         let groups = [self.nq.div_ceil((path.sg * path.nsub * tq) as usize) as u32, (self.batch * self.heads) as u32, 1];
-        self.dispatch(g, name, &kern, groups, io, &side, vec![("q", io.q.read()), ("o", io.o.write()), ("lse", io.lse.write())], None)
+        let own = vec![("q", io.q.read()), ("o", io.o.write()), ("lse", io.lse.write())];
+        self.dispatch(g, name, &kern, groups, io, &side, own, None, pairs.then_some(io.q))
     }
 
     /// Adds the backward: given the forward's `o`, `lse` and `grads.dout`, writes dQ, dK and
@@ -587,10 +670,23 @@ impl Attention {
         expect(grads.delta, "delta", &self.row_shape(), DType::F32)?;
         if let Side::Guided(geo) = &side {
             geo.check_backward(&dev, &grads)?;
+            if tier == KernelTier::Portable && self.materialised(&dev, path, io, &side, Some(grads.dout)) {
+                // The forward's sampling again (transient, cheap), the plain backward into
+                // dK', dV', and their scatter.
+                let keys = geo.sample(g, self, self.header(), name, io)?;
+                let plain = AttentionIo { k: &keys.k, v: &keys.v, keys: Keys::Plain { bias: Some(&keys.bias) }, ..*io };
+                let t = |w: &str| Tensor::transient(&dev, &format!("{name}.keys.{w}"), keys.k.shape(), DType::F32);
+                let (dks, dvs) = (t("dk"), t("dv"));
+                self.backward_exec(g, name, &plain, AttentionGrads { dk: &dks, dv: &dvs, ..grads }, path, tier)?;
+                let acc = geo.accumulators(g, &dev, name, grads.dk)?;
+                geo.scatter(g, self, self.header(), name, [&dks, &dvs], &acc)?;
+                return guided::convert(g, &dev, name, &acc, grads.dk, grads.dv);
+            }
         }
         let bh = (self.batch * self.heads) as u32;
         let lanes = (path.sg * path.nsub) as usize;
         let rows = self.batch * self.heads * self.nq;
+        let pairs = tier == KernelTier::Portable && self.pairs(&dev, path, io, &side, Some(grads.dout));
         if rows > 0 {
             let variant = variant_for(&dev, io.q)?;
             let kd = dev.kernel("nn/attention_bwd_delta", variant, &[])?;
@@ -603,13 +699,14 @@ impl Attention {
             )?;
             // Guided keys: dQ with TQ queries per lane like the forward, so that every
             // sampled K/V element (a 4-tap gather) feeds TQ queries (on llvmpipe TQ = 1 made
-            // their dQ 3× the forward). Plain keys keep one query per lane.
+            // their dQ 3× the forward); the pair kernels too (CPU devices, where every load
+            // costs a gather). Other plain keys keep one query per lane.
             let tq = match side {
-                Side::Plain { .. } => 1,
-                Side::Guided(_) => path.tq_for(self.head_dim),
+                Side::Plain { .. } if !pairs => 1,
+                _ => path.tq_for(self.head_dim),
             };
             let (kq, groups, tail) = if tier == KernelTier::Portable {
-                let kq = self.kernel(&dev, "nn/attention_bwd_dq", &side, path, Some(tq))?;
+                let kq = self.kernel(&dev, "nn/attention_bwd_dq", &side, path, Some(tq), pairs)?;
                 (kq, [self.nq.div_ceil(lanes * tq as usize) as u32, bh, 1], None)
             } else {
                 let (kq, chunks, tail) = self.tile_kernel(&dev, io, &side, tier, tiles::Pass::Dq)?;
@@ -622,7 +719,7 @@ impl Attention {
                 ("delta", grads.delta.read()),
                 ("dq", grads.dq.write()),
             ];
-            self.dispatch(g, &format!("{name}.dq"), &kq, groups, io, &side, own, tail)?;
+            self.dispatch(g, &format!("{name}.dq"), &kq, groups, io, &side, own, tail, pairs.then_some(grads.dout))?;
         }
         if self.nq == 0 || self.nk == 0 {
             // No query sees any key: the key gradients are zero.
@@ -636,25 +733,29 @@ impl Attention {
             return Ok(());
         }
         let (kk, groups, tail) = if tier == KernelTier::Portable {
-            (self.kernel(&dev, "nn/attention_bwd_dkdv", &side, path, None)?, [self.nk.div_ceil(lanes) as u32, bh, 1], None)
+            (self.kernel(&dev, "nn/attention_bwd_dkdv", &side, path, None, pairs)?, [self.nk.div_ceil(lanes) as u32, bh, 1], None)
         } else {
             let (kk, chunks, tail) = self.tile_kernel(&dev, io, &side, tier, tiles::Pass::Dkdv)?;
             (kk, [self.nk.div_ceil(tiles::AT as usize) as u32, bh, chunks], Some(tail))
         };
-        let own = vec![("q", io.q.read()), ("dout", grads.dout.read()), ("lse", io.lse.read()), ("delta", grads.delta.read())];
+        let mut own = vec![("lse", io.lse.read()), ("delta", grads.delta.read())];
+        if !pairs {
+            // The pair kernel reads Q and dO by address.
+            own.extend([("q", io.q.read()), ("dout", grads.dout.read())]);
+        }
         match &side {
             Side::Plain { .. } => {
                 let mut own = own;
                 own.push(("dk", grads.dk.write()));
                 own.push(("dv", grads.dv.write()));
-                self.dispatch(g, &format!("{name}.dkdv"), &kk, groups, io, &side, own, tail)
+                self.dispatch(g, &format!("{name}.dkdv"), &kk, groups, io, &side, own, tail, pairs.then_some(grads.dout))
             }
             Side::Guided(geo) => {
                 let acc = geo.accumulators(g, &dev, name, grads.dk)?;
                 let mut own = own;
                 own.push(("dk_fixed", acc[0].write()));
                 own.push(("dv_fixed", acc[1].write()));
-                self.dispatch(g, &format!("{name}.dkdv"), &kk, groups, io, &side, own, tail)?;
+                self.dispatch(g, &format!("{name}.dkdv"), &kk, groups, io, &side, own, tail, None)?;
                 guided::convert(g, &dev, name, &acc, grads.dk, grads.dv)
             }
         }
