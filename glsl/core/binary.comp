@@ -4,10 +4,12 @@
 //   OP 0 (add / axpy): out[i] = alpha * a[i] + beta * b[j]
 //   OP 1 (mul):        out[i] = alpha * a[i] * b[j]
 // `out` may alias `b` only when b is not broadcast (axpy: y = alpha*x + y).
-// BIN_PAIRS (`pairs`, f32, no broadcast, even n; CPU devices): a, b and out by device
-// address as aligned 64-bit pairs, one pair per invocation: on lavapipe a load or store
-// whose address differs across lanes costs about the same whatever it carries (see
-// nn/conv2d.comp's CONV_PAIR3).
+// BIN_PAIRS (`pairs`, f32, even n; CPU devices): a, b and out by device address as
+// aligned 64-bit pairs, one pair per invocation: on lavapipe a load or store whose address
+// differs across lanes costs about the same whatever it carries (see nn/conv2d.comp's
+// CONV_PAIR3). Broadcasts of an even b_len whose pair of elements maps to a pair of b
+// (b_div 1: a linear layer's bias) or to one element of b (b_div even: a per-channel value
+// over even planes) take it too, with one modulo per pair.
 // @variant f16: STORAGE_F16
 // @variant pairs: BIN_PAIRS
 #include "common.glsl"
@@ -25,7 +27,18 @@ vec2 load2(uint64_t addr, uint i) { return uintBitsToFloat(unpackUint2x32(Pairs(
 void main() {
     uint i = linear_group() * 256u + gl_LocalInvocationID.x;   // pair index
     if (i >= p.n / 2u) return;
-    vec2 x = load2(p.addr_a, i), y = load2(p.addr_b, i);
+    vec2 x = load2(p.addr_a, i), y;
+    if (p.b_len == 0u) {
+        y = load2(p.addr_b, i);  // no broadcast (the op passes b_len 0)
+    } else if (p.b_div == 1u) {
+        // Elements 2i, 2i + 1 of the period b_len (even): pair (i mod b_len/2) of b.
+        y = load2(p.addr_b, i % (p.b_len / 2u));
+    } else {
+        // b_div even: both elements share b[j]; read the pair that holds it.
+        uint j = ((2u * i) / p.b_div) % p.b_len;
+        vec2 t = load2(p.addr_b, j / 2u);
+        y = vec2((j & 1u) != 0u ? t.y : t.x);
+    }
     vec2 r = (OP == 0u) ? (p.alpha * x + p.beta * y) : (p.alpha * x * y);
     Pairs(p.addr_out).v[i] = packUint2x32(floatBitsToUint(r));
 }

@@ -129,6 +129,37 @@ fn broadcast_bias_per_channel() {
     run(g);
     let want: Vec<f64> = (0..x.len()).map(|i| x[i] as f64 + bias[(i / hw) % c] as f64).collect();
     assert_nmse("bias", &out.get(), &want, 1e-12);
+    // The broadcasts the pair kernel takes on CPU devices (even planes of an even channel
+    // count; a linear layer's bias over an even width, rows ending mid-workgroup) and the
+    // ones it leaves to the elementwise kernel (odd lengths), add and mul.
+    for (rows, len, div, op) in [
+        (3usize, 4usize, 12usize, BinaryOp::AddScaled),
+        (2, 4, 2, BinaryOp::Mul),
+        (2, 3, 2, BinaryOp::Mul),
+        (37, 6, 1, BinaryOp::AddScaled),
+        (41, 10, 1, BinaryOp::Mul),
+        (4, 5, 1, BinaryOp::AddScaled),
+    ] {
+        let n = rows * len * div;
+        let x = rng.vec(n, -1.0, 1.0);
+        let bias = rng.vec(len, -1.0, 1.0);
+        let tx = input("bc2.x", &[n], DType::F32, &x);
+        let tb = input("bc2.b", &[len], DType::F32, &bias);
+        let out = Guarded::new("bc2.out", &[n], DType::F32);
+        let mut g = Graph::new(d, "broadcast2");
+        core::binary(&mut g, "bc2", op, &tx, &tb, &out.t, 0.5, 2.0, Some(Broadcast { len, div })).unwrap();
+        run(g);
+        let want: Vec<f64> = (0..n)
+            .map(|i| {
+                let (a, b) = (x[i] as f64, bias[(i / div) % len] as f64);
+                match op {
+                    BinaryOp::AddScaled => 0.5 * a + 2.0 * b,
+                    BinaryOp::Mul => 0.5 * a * b,
+                }
+            })
+            .collect();
+        assert_nmse(&format!("broadcast rows {rows} len {len} div {div} {op:?}"), &out.get(), &want, 1e-12);
+    }
     let mut g = Graph::new(d, "broadcast.bad");
     let e = core::binary(&mut g, "bc.bad", BinaryOp::AddScaled, &tx, &tb, &out.t, 1.0, 1.0, Some(Broadcast { len: 4, div: hw }))
         .unwrap_err()

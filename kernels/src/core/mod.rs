@@ -284,9 +284,12 @@ pub fn binary(
     };
     let n = a.len();
     let period = if broadcast { bc.len * bc.div } else { 1 };
-    // The `pairs` variant (see glsl/core/binary.comp): no broadcast, an even size.
+    // The `pairs` variant (see glsl/core/binary.comp): an even size, and a broadcast (if
+    // any) of an even length (b is read as whole pairs) that maps each pair of elements
+    // to a pair of b (b_div 1) or to one element of it (b_div even).
     let addressed = gemm::GemmLoads::for_dtype(&dev, a.dtype()) == gemm::GemmLoads::Address;
-    let pairs = !broadcast && n % 2 == 0 && crate::pair_loads(addressed, a.dtype(), &[a.range(), b.range(), out.range()]);
+    let pairs_bc = !broadcast || (bc.len % 2 == 0 && (bc.div == 1 || bc.div % 2 == 0));
+    let pairs = pairs_bc && n % 2 == 0 && crate::pair_loads(addressed, a.dtype(), &[a.range(), b.range(), out.range()]);
     // Chunks start at even elements in the `pairs` variant.
     let max = max_binding_elems(&dev, a.dtype(), period) & if pairs { !1 } else { !0 };
     if max == 0 {
@@ -305,7 +308,9 @@ pub fn binary(
             beta,
         };
         let ops = [("a", bound_r(a, start, len)?), ("b", bb), ("out_", bound_w(out, start, len)?)];
-        let pp = BinaryPairsPush { addr_a: 0, addr_b: 0, addr_out: 0, base: push, pad: 0 };
+        // The pair kernel takes b_len 0 for "no broadcast" (no modulo per pair then).
+        let pbase = if broadcast { push } else { BinaryPush { b_len: 0, ..push } };
+        let pp = BinaryPairsPush { addr_a: 0, addr_b: 0, addr_out: 0, base: pbase, pad: 0 };
         let groups = groups_1d((if pairs { len / 2 } else { len } as u64).div_ceil(WG));
         crate::dispatch_ops(g, &nm, &k, groups, pairs.then_some(&pp), &push, &ops, &[])?;
     }
