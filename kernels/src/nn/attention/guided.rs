@@ -132,6 +132,15 @@ struct KeysPush {
     head_dim: u32,
 }
 
+/// The sampling's push block: [`KeysPush`] and the addresses of K, V, K', V' (filled in
+/// by the graph; u32 words, so that the struct has the shader block's size).
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct SamplePush {
+    keys: KeysPush,
+    addr: [u32; 8],
+}
+
 /// Sampled keys of one call: K', V' and the mask bias.
 pub(super) struct Sampled {
     pub(super) k: Tensor,
@@ -148,7 +157,8 @@ impl Geometry<'_> {
     }
 
     /// One dispatch of `nn/attention_guided_keys` (`variant`): a lane per (view, head,
-    /// key), the geometry bound besides `own`.
+    /// key), the geometry bound besides `own`; `addressed`: the sampling's K, V, K', V'.
+    #[allow(clippy::too_many_arguments)]
     fn keys_dispatch(
         &self,
         g: &mut Graph,
@@ -157,12 +167,20 @@ impl Geometry<'_> {
         node: &str,
         variant: &str,
         own: &[(&str, Bound)],
+        addressed: Option<[Bound; 4]>,
     ) -> Result<()> {
         let kern = g.device().kernel("nn/attention_guided_keys", variant, &[])?;
         let mut bindings = self.bindings().to_vec();
         bindings.extend_from_slice(own);
         let push = KeysPush { base: self.push(header), head_dim: a.head_dim as u32 };
-        g.dispatch(node, &kern, [a.nk.div_ceil(64) as u32, (a.batch * a.heads) as u32, 1], &push, &bindings)
+        let groups = [a.nk.div_ceil(64) as u32, (a.batch * a.heads) as u32, 1];
+        match addressed {
+            None => g.dispatch(node, &kern, groups, &push, &bindings),
+            Some(ops) => {
+                let at: Vec<(u32, Bound)> = ops.into_iter().enumerate().map(|(i, b)| (32 + 8 * i as u32, b)).collect();
+                g.dispatch_addressed(node, &kern, groups, &SamplePush { keys: push, addr: [0; 8] }, &bindings, &at)
+            }
+        }
     }
 
     /// Adds node `{name}.keys`: samples K', V' and the bias from `io`'s K and V.
@@ -171,8 +189,8 @@ impl Geometry<'_> {
         let dev = g.device().clone();
         let t = |w: &str, s: &[usize]| Tensor::transient(&dev, &format!("{name}.keys.{w}"), s, DType::F32);
         let out = Sampled { k: t("k", &shape), v: t("v", &shape), bias: t("bias", &[a.batch, a.nk]) };
-        let own = [("k", io.k.read()), ("v", io.v.read()), ("ks", out.k.write()), ("vs", out.v.write()), ("bias", out.bias.write())];
-        self.keys_dispatch(g, a, header, &format!("{name}.keys"), "", &own)?;
+        let addressed = [io.k.read(), io.v.read(), out.k.write(), out.v.write()];
+        self.keys_dispatch(g, a, header, &format!("{name}.keys"), "", &[("bias", out.bias.write())], Some(addressed))?;
         Ok(out)
     }
 
@@ -188,7 +206,7 @@ impl Geometry<'_> {
         acc: &[Tensor; 2],
     ) -> Result<()> {
         let own = [("dks", d[0].read()), ("dvs", d[1].read()), ("dk_fixed", acc[0].write()), ("dv_fixed", acc[1].write())];
-        self.keys_dispatch(g, a, header, &format!("{name}.scatter"), "scatter", &own)
+        self.keys_dispatch(g, a, header, &format!("{name}.scatter"), "scatter", &own, None)
     }
 }
 
