@@ -46,6 +46,13 @@ fn pairs_off() -> bool {
     *OFF.get_or_init(|| std::env::var("DSTYLE_PAIRS").is_ok_and(|v| v.trim() == "off"))
 }
 
+/// Whether the CPU forms of ops without pair operands apply on `dev` (the splatting's
+/// `bcast` raster kernels): a CPU device, and `DSTYLE_PAIRS=off` not set (the one switch
+/// for every CPU form, for side-by-side timings).
+pub(crate) fn cpu_forms(dev: &Device) -> bool {
+    dev.info().device_type == dstyle_engine::vk::PhysicalDeviceType::CPU && !pairs_off()
+}
+
 /// The condition every pair kernel shares (the `bda_pair3` variants of the 3×3
 /// convolutions, `pairs` of GroupNorm and the binary ops, `rows` of LayerNorm, which read
 /// f32 operands as aligned 64-bit pairs by device address): the op reads its operands by

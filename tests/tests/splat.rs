@@ -269,7 +269,8 @@ fn compare_aa(case: &str, s: &GaussianScene, cam: &Camera, img: &[f32], t: &[f32
 
 #[test]
 fn render_matches_cpu_reference_every_degree() {
-    for degree in 0..=3 {
+    // Degree 2 twice: with and without the CPU devices' broadcast raster kernel.
+    for (degree, cpu_forms) in [(0, true), (1, true), (2, true), (3, true), (2, false)] {
         let s = random_scene(300, degree, 10 + degree as u64);
         // Odd size: partial tiles on the right and bottom.
         let cams = demo_cameras(5, 61, 47);
@@ -277,13 +278,13 @@ fn render_matches_cpu_reference_every_degree() {
         // Degrees 1 and 3 bind the SH in chunks of 64 Gaussians (the path scenes beyond
         // one binding take).
         let sh_chunk = (degree % 2 == 1).then_some(64);
-        let cfg = SplatConfig { background: bg.map(|v| v as f32), sh_chunk, ..SplatConfig::new(61, 47) };
+        let cfg = SplatConfig { background: bg.map(|v| v as f32), sh_chunk, cpu_forms, ..SplatConfig::new(61, 47) };
         let views = [3u32, 0, 4];
         let (img, t, dep) = gpu_render(&s, &cams, &views, cfg);
         let hw = 61 * 47;
         for (slot, &v) in views.iter().enumerate() {
             let cam = &cams[v as usize];
-            let case = format!("degree {degree} slot {slot} camera {v}");
+            let case = format!("degree {degree} slot {slot} camera {v} cpu_forms={cpu_forms}");
             compare(
                 &case,
                 &s,
@@ -427,7 +428,7 @@ fn key_overflow_is_reported_not_silently_rendered() {
 
 /// L = Σ w ⊙ image over two views; GPU dL/dsh against central differences of the f64
 /// CPU reference (colour is smooth in SH away from the clamp, which the reference shares).
-fn check_sh_gradient(degree: u32, deterministic: bool, portable: bool) {
+fn check_sh_gradient(degree: u32, deterministic: bool, portable: bool, cpu_forms: bool) {
     let d = device();
     // 100 Gaussians: two SH chunks of 64 for degree 1.
     let mut s = random_scene(100, degree, 100 + degree as u64);
@@ -447,6 +448,7 @@ fn check_sh_gradient(degree: u32, deterministic: bool, portable: bool) {
         slots: 2,
         deterministic,
         portable_atomics: portable,
+        cpu_forms,
         sh_chunk: Some(if degree == 1 { 1 } else { 1 << 20 }),
         ..SplatConfig::new(w, h)
     };
@@ -496,7 +498,12 @@ fn check_sh_gradient(degree: u32, deterministic: bool, portable: bool) {
     }
     // f32 accumulation of hundreds of pixel terms against f64 central differences
     // (the colour is linear in SH, so the difference quotient is exact up to rounding).
-    assert_nmse(&format!("dL/dsh degree {degree} deterministic={deterministic} portable={portable}"), &got, &want, 1e-6);
+    assert_nmse(
+        &format!("dL/dsh degree {degree} deterministic={deterministic} portable={portable} cpu_forms={cpu_forms}"),
+        &got,
+        &want,
+        1e-6,
+    );
     for c in 0..3 {
         assert_eq!(got[5 * k * 3 + c], 0.0, "clamped channel {c} of Gaussian 5 got a gradient");
     }
@@ -507,11 +514,13 @@ fn check_sh_gradient(degree: u32, deterministic: bool, portable: bool) {
 #[test]
 fn sh_gradient_matches_finite_differences_every_degree() {
     for degree in 0..=3 {
-        check_sh_gradient(degree, true, false);
+        check_sh_gradient(degree, true, false, true);
     }
-    // The float-atomic and compare-and-swap accumulations.
-    check_sh_gradient(1, false, false);
-    check_sh_gradient(2, false, true);
+    // The per-pixel fixed-point kernel (GPUs), the float-atomic and compare-and-swap
+    // accumulations.
+    check_sh_gradient(2, true, false, false);
+    check_sh_gradient(1, false, false, true);
+    check_sh_gradient(2, false, true, true);
     assert_no_validation_errors();
 }
 

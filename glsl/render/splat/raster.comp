@@ -6,7 +6,21 @@
 // background·T (planar [views, 3, H, W]), final T, last contributor, and expected
 // z-depth Σ zαT / (1−T), 0 where 1−T < 0.5 (invalid: valid depths exceed the 0.2 near
 // plane; not NaN, which fast-math compilers may fold away in the consumers' tests).
+//
+// RASTER_BCAST (`bcast`, CPU devices; SplatConfig::cpu_forms): the batch's colours and
+// depths are staged in shared memory too, and each subgroup walks the batch in chunks of
+// its size: lane c reads Gaussian k0 + c from shared memory once, and every lane takes it
+// by subgroupBroadcast. On lavapipe every shared or storage load inside the loop is a
+// gather (its index is a loop counter), so the per-Gaussian loads of the portable loop
+// (position, conic, and colour and depth of each contributor) cost far more than its
+// arithmetic; per pixel the same Gaussians, in the same order, with the same arithmetic.
+// @variant bcast: RASTER_BCAST
 #include "common.glsl"
+#ifdef RASTER_BCAST
+#extension GL_KHR_shader_subgroup_basic : require
+#extension GL_KHR_shader_subgroup_ballot : require
+#extension GL_KHR_shader_subgroup_vote : require
+#endif
 layout(local_size_x = 16, local_size_y = 16) in;
 layout(binding = 0) readonly buffer Ranges { uvec2 v[]; } ranges;
 layout(binding = 1) readonly buffer Vals { uint v[]; } vals;
@@ -26,6 +40,9 @@ shared uint s_id[256];
 shared vec2 s_xy[256];
 shared vec4 s_co[256];
 shared uint s_done;
+#ifdef RASTER_BCAST
+shared vec4 s_cd[256];  // colour (rgb) and depth of the batch's Gaussians
+#endif
 
 void main() {
     uint tile = gl_WorkGroupID.y * p.tiles_x + gl_WorkGroupID.x;
@@ -51,10 +68,48 @@ void main() {
             s_id[rank] = id;
             s_xy[rank] = xy.v[base + id];
             s_co[rank] = conic_opacity.v[base + id];
+#ifdef RASTER_BCAST
+            uint g = base + id;
+            s_cd[rank] = vec4(rgb.v[3u * g], rgb.v[3u * g + 1u], rgb.v[3u * g + 2u], depth.v[g]);
+#endif
         }
         barrier();
         if (s_done == 256u) break;  // every pixel of the tile is saturated
         uint cnt = min(256u, range.y - start);
+#ifdef RASTER_BCAST
+        uint sg = gl_SubgroupSize, lane = gl_SubgroupInvocationID;
+        for (uint k0 = 0u; k0 < cnt && subgroupAny(!done); k0 += sg) {
+            uint kk = min(k0 + lane, cnt - 1u);
+            vec2 mxy = s_xy[kk];
+            vec4 mco = s_co[kk];
+            vec4 mcd = s_cd[kk];
+            uint m = min(sg, cnt - k0);
+            // Every lane reaches the broadcasts (no lane leaves this loop early): the lane
+            // index c is subgroup-uniform.
+            for (uint c = 0u; c < m; ++c) {
+                vec2 gxy = subgroupBroadcast(mxy, c);
+                vec4 co = subgroupBroadcast(mco, c);
+                vec4 cd = subgroupBroadcast(mcd, c);
+                if (done) continue;
+                contributor++;
+                vec2 d = gxy - pixf;
+                float power = -0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) - co.y * d.x * d.y;
+                if (power > 0.0) continue;
+                float alpha = min(0.99, co.w * exp(power));
+                if (alpha < 1.0 / 255.0) continue;
+                float test_t = T * (1.0 - alpha);
+                if (test_t < 0.0001) {
+                    done = true;
+                    continue;
+                }
+                float w = alpha * T;
+                C += w * cd.rgb;
+                D += w * cd.w;
+                T = test_t;
+                last = contributor;
+            }
+        }
+#else
         for (uint k = 0u; !done && k < cnt; ++k) {
             contributor++;
             vec2 d = s_xy[k] - pixf;
@@ -75,6 +130,7 @@ void main() {
             T = test_t;
             last = contributor;
         }
+#endif
         barrier();
     }
     if (!inside) return;

@@ -6,9 +6,22 @@
 // fixed-point sum (FIXED_ACCUM variant, fixed_accum.glsl: two u32 words per value,
 // order-independent), or an atomic float add (ATOMIC_FLOAT), or a compare-and-swap loop
 // on the float bits (no variant define).
+//
+// RASTER_BCAST (`fixed_bcast`, CPU devices; SplatConfig::cpu_forms): each subgroup walks
+// a batch in chunks of its size, lane c reading Gaussian k0 + c from shared memory once and
+// every lane taking it by subgroupBroadcast (raster.comp's RASTER_BCAST); the per-pixel
+// fixed-point adds are those of `fixed`, so the sums are bit-equal to it. (Summing a
+// Gaussian's terms over the subgroup with subgroupAdd before one lane's add was 2x slower
+// than `fixed` on lavapipe: a reduction per Gaussian for every pixel, mostly of zeros.)
 // @variant atomic_float: ATOMIC_FLOAT
 // @variant fixed: FIXED_ACCUM
+// @variant fixed_bcast: FIXED_ACCUM RASTER_BCAST
 #include "common.glsl"
+#ifdef RASTER_BCAST
+#extension GL_KHR_shader_subgroup_basic : require
+#extension GL_KHR_shader_subgroup_ballot : require
+#extension GL_KHR_shader_subgroup_vote : require
+#endif
 #ifdef ATOMIC_FLOAT
 #extension GL_EXT_shader_atomic_float : require
 #endif
@@ -84,6 +97,40 @@ void main() {
         }
         barrier();
         uint cnt = min(256u, todo - done_n);
+#ifdef RASTER_BCAST
+        uint sg = gl_SubgroupSize, lane = gl_SubgroupInvocationID;
+        for (uint k0 = 0u; k0 < cnt && subgroupAny(!done); k0 += sg) {
+            uint kk = min(k0 + lane, cnt - 1u);
+            vec2 mxy = s_xy[kk];
+            vec4 mco = s_co[kk];
+            uint mid = s_id[kk];
+            uint m = min(sg, cnt - k0);
+            for (uint c = 0u; c < m; ++c) {
+                // Uniform control flow to the subgroup operations: the skips of the
+                // portable loop are flags here.
+                vec2 gxy = subgroupBroadcast(mxy, c);
+                vec4 co = subgroupBroadcast(mco, c);
+                uint id = subgroupBroadcast(mid, c);
+                bool act = !done;
+                if (act) contributor--;
+                act = act && contributor < last;
+                vec2 d = gxy - pixf;
+                float power = -0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) - co.y * d.x * d.y;
+                act = act && power <= 0.0;
+                float alpha = min(0.99, co.w * exp(power));
+                act = act && alpha >= 1.0 / 255.0;
+                if (act) {
+                    T = T / (1.0 - alpha);
+                    float w = alpha * T;
+                    uint g = (base + id) * 3u;
+                    add(g, w * dpix.r);
+                    add(g + 1u, w * dpix.g);
+                    add(g + 2u, w * dpix.b);
+                    if (contributor == 0u) done = true;
+                }
+            }
+        }
+#else
         for (uint k = 0u; !done && k < cnt; ++k) {
             contributor--;
             if (contributor >= last) continue;
@@ -101,5 +148,6 @@ void main() {
             add(g + 2u, w * dpix.b);
             if (contributor == 0u) done = true;
         }
+#endif
     }
 }

@@ -56,6 +56,13 @@ pub struct SplatConfig {
     /// Gaussians per SH binding (rounded up to a multiple of 64); `None`: as many as one
     /// binding holds. Small values exercise the chunked path in tests.
     pub sh_chunk: Option<usize>,
+    /// On CPU devices, the `bcast` raster kernels (`glsl/render/splat/raster.comp`,
+    /// `raster_backward.comp` `fixed_bcast`): each subgroup reads a batch's Gaussians once
+    /// per chunk of its size and hands them on by broadcast (the backward's fixed-point
+    /// sums bit-equal to `fixed`). On by default (not with `DSTYLE_PAIRS=off`); GPUs and
+    /// float-atomic backwards keep the per-pixel loads. Tests clear it to run those on the
+    /// same device.
+    pub cpu_forms: bool,
 }
 
 impl SplatConfig {
@@ -71,6 +78,7 @@ impl SplatConfig {
             deterministic: true,
             portable_atomics: false,
             sh_chunk: None,
+            cpu_forms: true,
         }
     }
 }
@@ -358,7 +366,8 @@ impl Splat {
         let pre = dev.kernel("render/splat/preprocess", "", &[])?;
         let dup = dev.kernel("render/splat/duplicate", "", &[])?;
         let rng = dev.kernel("render/splat/ranges", "", &[])?;
-        let ras = dev.kernel("render/splat/raster", "", &[])?;
+        let bcast = self.cfg.cpu_forms && crate::cpu_forms(&dev);
+        let ras = dev.kernel("render/splat/raster", if bcast { "bcast" } else { "" }, &[])?;
         let n = self.n as u32;
         let tiles = self.tiles_x * self.tiles_y;
         let tile_bits = 32 - (tiles.max(2) as u32 - 1).leading_zeros();
@@ -493,7 +502,9 @@ impl Splat {
                 what: "64-bit integers in shaders (deterministic gradient sums; set SplatConfig::deterministic = false)".into(),
             });
         }
-        let variant = if self.cfg.deterministic {
+        let variant = if self.cfg.deterministic && self.cfg.cpu_forms && crate::cpu_forms(&dev) {
+            "fixed_bcast"
+        } else if self.cfg.deterministic {
             "fixed"
         } else if dev.features().atomic_float_add && !self.cfg.portable_atomics {
             "atomic_float"
