@@ -42,13 +42,18 @@ fn run(shape: [usize; 4], nk: usize, materialise: bool, seed: u64) -> (Vec<f32>,
 
 #[test]
 fn materialised_equals_flash_forward_and_backward() {
-    let (of, gf) = run([2, 3, 37, 16], 29, false, 1);
-    let (om, gm) = run([2, 3, 37, 16], 29, true, 1);
-    let f = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<_>>();
-    // Two f32 evaluations of the same math in different orders.
-    assert_nmse("output", &om, &f(&of), 1e-10);
-    for (i, w) in ["dq", "dk", "dv"].iter().enumerate() {
-        assert_nmse(w, &gm[i], &f(&gf[i]), 1e-9);
+    // 29 keys: the workgroup softmax; 30 and 40: on CPU devices the one-subgroup-per-row
+    // `rows` kernels (pairs; 15 and 20 pairs a row, so lanes take one or several), with
+    // 222 rows ending mid-workgroup.
+    for nk in [29, 30, 40] {
+        let (of, gf) = run([2, 3, 37, 16], nk, false, 1);
+        let (om, gm) = run([2, 3, 37, 16], nk, true, 1);
+        let f = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<_>>();
+        // Two f32 evaluations of the same math in different orders.
+        assert_nmse(&format!("output, {nk} keys"), &om, &f(&of), 1e-10);
+        for (i, w) in ["dq", "dk", "dv"].iter().enumerate() {
+            assert_nmse(&format!("{w}, {nk} keys"), &gm[i], &f(&gf[i]), 1e-9);
+        }
     }
     assert_no_validation_errors();
 }
