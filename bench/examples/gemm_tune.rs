@@ -3,8 +3,9 @@
 //! each: `cargo run -p dstyle-bench --example gemm_tune --release`.
 //! `DSTYLE_BENCH_GEMM=MxNxK` sets the shape (default 1024³), `DSTYLE_TUNE=8x4,4x4` the
 //! tilings (NSUBxTN), `DSTYLE_TUNE_TRANS=tn` the transposes (A, B: t or n),
-//! `DSTYLE_TUNE_LOADS=bound|addr|rows` how A and B are read ([`GemmLoads`]; with `rows`
-//! a tiling is ROWSxTN).
+//! `DSTYLE_TUNE_LOADS=bound|addr|elems|rows` how A and B are read ([`GemmLoads`]; with
+//! `rows` a tiling is ROWSxTN; `addr` takes the pairs where they apply, with 8 columns
+//! per lane whatever TN says).
 use dstyle_bench::{device, time_exec};
 use dstyle_engine::{DType, Graph, Tensor};
 use dstyle_kernels::core::fill;
@@ -42,6 +43,7 @@ fn main() {
     for (tm, tn) in tiles {
         let loads = match mode.as_str() {
             "addr" => GemmLoads::Address,
+            "elems" => GemmLoads::AddressElems,
             "rows" => GemmLoads::AddressRows(tm),
             _ => GemmLoads::Bound,
         };

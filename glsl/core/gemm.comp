@@ -26,6 +26,7 @@
 // @variant bda_f16: GEMM_BDA STORAGE_F16
 // @variant bda_rows: GEMM_BDA GEMM_ROWS
 // @variant bda_rows_f16: GEMM_BDA GEMM_ROWS STORAGE_F16
+// @variant bda_pairs: GEMM_BDA GEMM_PAIRS
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #include "common.glsl"
@@ -46,6 +47,16 @@ layout(constant_id = 2) const uint TN = 4;        // columns per lane
 #extension GL_EXT_control_flow_attributes : require
 #extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
 layout(buffer_reference, std430, buffer_reference_align = 2) readonly buffer Elems { STORE_T v[]; };
+#ifdef GEMM_PAIRS
+// GEMM_PAIRS (`bda_pairs`, f32; ldb and the batch stride even, B 8-byte aligned, N even
+// where B is stored K x N: the op checks): each lane owns TN adjacent columns and reads B
+// as aligned 64-bit pairs (one gather each on lavapipe, whatever it carries): per two k's,
+// TN/2 pairs of each of the two rows (B stored K x N) or one pair (k, k + 1) of each of its
+// TN columns (B stored N x K, a linear layer's weight), where the base tiling gathers each
+// element. A as in the base tiling: one element per lane and k, shared by
+// subgroupBroadcast.
+layout(buffer_reference, std430, buffer_reference_align = 8) readonly buffer Pairs { uint64_t v[]; };
+#endif
 #ifdef GEMM_ROWS
 // Each workgroup is one subgroup owning ROWS rows, and all lanes read the same A element
 // (one load broadcast to the lanes); without GEMM_ROWS, the subgroupBroadcast tiling of
@@ -143,10 +154,81 @@ void main() {
     uint sbk = p.trans_b != 0u ? 1u : p.ldb;
     uint sbn = p.trans_b != 0u ? p.ldb : 1u;
     uint n0 = gl_WorkGroupID.x * (SG * TN);
+#ifndef GEMM_PAIRS
     uint bcol[TN];   // B's offset of this lane's column t (clamped to the last)
     for (uint t = 0u; t < TN; ++t) bcol[t] = base_b + min(n0 + lane + SG * t, p.N - 1u) * sbn;
+#endif
 
-#ifdef GEMM_ROWS
+#if defined(GEMM_PAIRS)
+    {
+        uint m0 = (gl_WorkGroupID.y * NSUB + gl_SubgroupID) * SG;
+        if (m0 >= p.M) return;  // uniform over the subgroup; no barrier here
+        const uint TP = TN / 2u;
+        uint q0 = n0 + TN * lane;  // the lane's first column
+        // B stored K x N (N even): the lane's columns of row k are pairs bq[j] of the row
+        // (clamped to the row's last pair). B stored N x K: column q0 + t's elements k and
+        // k + 1 are pair bc[t] + k / 2 (columns clamped to the last). Clamped columns feed
+        // only accumulators that are never stored.
+        uint bq[TP];
+        [[unroll]] for (uint j = 0u; j < TP; ++j) bq[j] = base_b / 2u + min(q0 / 2u + j, p.N / 2u - 1u);
+        uint bc[TN];
+        [[unroll]] for (uint t = 0u; t < TN; ++t) bc[t] = (base_b + min(q0 + t, p.N - 1u) * p.ldb) / 2u;
+        bool tb = p.trans_b != 0u;
+        uint ldp = p.ldb / 2u;
+        float acc[SG][TN];
+        [[unroll]] for (uint r = 0u; r < SG; ++r)
+            [[unroll]] for (uint t = 0u; t < TN; ++t) acc[r][t] = 0.0;
+        // Rows past M read the last row and are never stored.
+        uint ai = base_a + min(m0 + lane, p.M - 1u) * sam;
+        uint rowp = 0u;  // pair offset of row k of B (stored K x N)
+        // Two k's per step: TN pairs of B either way.
+        for (uint kp = 0u; kp < p.K / 2u; ++kp) {
+            float a0 = ld_a(ai), a1 = ld_a(ai + sak);
+            ai += 2u * sak;
+            float b0[TN], b1[TN];
+            if (tb) {
+                [[unroll]] for (uint t = 0u; t < TN; ++t) {
+                    vec2 v = uintBitsToFloat(unpackUint2x32(Pairs(p.addr_b).v[bc[t] + kp]));
+                    b0[t] = v.x;
+                    b1[t] = v.y;
+                }
+            } else {
+                [[unroll]] for (uint j = 0u; j < TP; ++j) {
+                    vec2 v = uintBitsToFloat(unpackUint2x32(Pairs(p.addr_b).v[rowp + bq[j]]));
+                    vec2 w = uintBitsToFloat(unpackUint2x32(Pairs(p.addr_b).v[rowp + ldp + bq[j]]));
+                    b0[2u * j] = v.x;
+                    b0[2u * j + 1u] = v.y;
+                    b1[2u * j] = w.x;
+                    b1[2u * j + 1u] = w.y;
+                }
+                rowp += 2u * ldp;
+            }
+            [[unroll]] for (uint r = 0u; r < SG; ++r) {
+                float ar0 = subgroupBroadcast(a0, r), ar1 = subgroupBroadcast(a1, r);
+                [[unroll]] for (uint t = 0u; t < TN; ++t) acc[r][t] = fma(ar1, b1[t], fma(ar0, b0[t], acc[r][t]));
+            }
+        }
+        if ((p.K & 1u) != 0u) {  // the last k of an odd K, by elements
+            uint k = p.K - 1u;
+            float a0 = ld_a(ai);
+            float b0[TN];
+            [[unroll]] for (uint t = 0u; t < TN; ++t)
+                b0[t] = tb ? ld_b(2u * bc[t] + k) : ld_b(2u * (rowp + bq[t / 2u]) + (t & 1u));
+            [[unroll]] for (uint r = 0u; r < SG; ++r) {
+                float ar0 = subgroupBroadcast(a0, r);
+                [[unroll]] for (uint t = 0u; t < TN; ++t) acc[r][t] = fma(ar0, b0[t], acc[r][t]);
+            }
+        }
+        for (uint r = 0u; r < SG; ++r) {
+            uint m = m0 + r;
+            if (m >= p.M) break;
+            for (uint t = 0u; t < TN; ++t) {
+                uint n = q0 + t;
+                if (n < p.N) store_c(base_c, m, n, acc[r][t]);
+            }
+        }
+    }
+#elif defined(GEMM_ROWS)
     {
         uint m0 = gl_WorkGroupID.y * ROWS;
         uint arow0[ROWS];

@@ -285,21 +285,33 @@ fn check_gemm_with(p: Gemm, dtype: DType, seed: u64, loads: Option<GemmLoads>) {
 
 /// The portable GEMM each way it reads A and B: storage-buffer bindings (every device)
 /// and, where the device has buffer device addresses, the `bda` variants (the default on
-/// CPU devices) and the one-subgroup-per-rows tiling; whichever the default is.
+/// CPU devices) with and without B as pairs, and the one-subgroup-per-rows tiling;
+/// whichever the default is. `Address` takes the pairs where ldb is even and, with B
+/// stored K × N, N too (130 columns: the last workgroup's first lane holds 2 of its 8;
+/// 67 k's: the last one by elements); an odd ldb or batch stride the element loads.
 #[test]
 fn gemm_storage_buffer_and_address_loads() {
     let mut modes = vec![GemmLoads::Bound];
     if device().features().buffer_device_address {
-        modes.extend([GemmLoads::Address, GemmLoads::AddressRows(8), GemmLoads::AddressRows(3)]);
+        modes.extend([GemmLoads::Address, GemmLoads::AddressElems, GemmLoads::AddressRows(8), GemmLoads::AddressRows(3)]);
     }
     let mut seed = 200;
     for loads in modes {
         for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
-            seed += 1;
-            check_gemm_with(Gemm::new(97, 131, 67).transposed(ta, tb), DType::F32, seed, Some(loads));
+            for (n, k) in [(131, 67), (130, 67), (131, 66)] {
+                seed += 1;
+                check_gemm_with(Gemm::new(97, n, k).transposed(ta, tb), DType::F32, seed, Some(loads));
+            }
         }
         let p = padded_batched();
         check_gemm_with(p, DType::F32, seed + 10, Some(loads));
+        // Even ldb and batch strides: pairs across a batch with gaps, alpha and beta; B
+        // stored K x N with an even N, and N x K with an odd K (the last k by elements)
+        // and an odd N.
+        let p = Gemm { n: 46, stride_b: 29 * 50 + 4, ..padded_batched() };
+        check_gemm_with(p, DType::F32, seed + 13, Some(loads));
+        let p = Gemm { trans_b: true, stride_b: 45 * 50 + 2, ..padded_batched() };
+        check_gemm_with(p, DType::F32, seed + 14, Some(loads));
         check_gemm_with(Gemm::new(1, 1, 1), DType::F32, seed + 11, Some(loads));
         check_gemm_with(Gemm::new(50, 70, 33).transposed(true, true).batched(2), DType::F16, seed + 12, Some(loads));
     }

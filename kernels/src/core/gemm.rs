@@ -114,7 +114,7 @@ pub struct GemmPath {
 impl GemmLoads {
     /// The default for a device: [`GemmLoads::Address`] on CPU devices (lavapipe) whose
     /// buffers have device addresses, [`GemmLoads::Bound`] elsewhere.
-    /// `DSTYLE_GEMM_LOADS=bound|addr|rows` (read once) overrides it; `addr`/`rows` only
+    /// `DSTYLE_GEMM_LOADS=bound|addr|elems|rows` (read once) overrides it; all but `bound` only
     /// where buffers have device addresses.
     ///
     /// Why addresses on lavapipe (Mesa 25.0, `GALLIVM_DEBUG=asm`): a storage-buffer load
@@ -144,6 +144,7 @@ impl GemmLoads {
             "bound" => GemmLoads::Bound,
             "addr" => GemmLoads::Address,
             "rows" => GemmLoads::AddressRows(8),
+            "elems" => GemmLoads::AddressElems,
             _ if dtype == DType::F32 && device.info().device_type == dstyle_engine::vk::PhysicalDeviceType::CPU => GemmLoads::Address,
             _ => GemmLoads::Bound,
         }
@@ -156,8 +157,14 @@ pub enum GemmLoads {
     /// Storage-buffer bindings (every device).
     Bound,
     /// Buffer device addresses, with the subgroup-broadcast tiling of `Bound`
-    /// (variant `bda`): vector gathers on lavapipe.
+    /// (variant `bda`): vector gathers on lavapipe. Where B's layout allows (f32, ldb and
+    /// the batch stride even, 8-byte aligned, N even if B is stored K × N; `DSTYLE_PAIRS`
+    /// not off), B is read as aligned 64-bit pairs, 8 adjacent columns per lane (variant
+    /// `bda_pairs`): a quarter of the gathers per multiply-add.
     Address,
+    /// [`GemmLoads::Address`] without the pairs (variant `bda` for every layout): for
+    /// tests and side-by-side timings.
+    AddressElems,
     /// Buffer device addresses, one subgroup per workgroup owning this many rows, every
     /// lane reading the same A element (variant `bda_rows`).
     AddressRows(u32),
@@ -179,6 +186,9 @@ impl GemmPath {
         GemmPath { sg, nsub, tn, loads: GemmLoads::for_device(device) }
     }
 }
+
+/// Columns per lane of the `bda_pairs` GEMM (4 pairs of B per k).
+const PAIRS_TN: u32 = 8;
 
 /// Workgroup tile of the `tiled` tier (`glsl/include/tile_mma.glsl`, SIMT backend): a
 /// BM × BN tile of C per workgroup, K staged through shared memory BK at a time, each
@@ -443,9 +453,17 @@ impl Gemm {
             spec.push(("TRANS_A", Spec::Bool(self.trans_a)));
             spec.push(("TRANS_B", Spec::Bool(self.trans_b)));
         }
+        let pairs = path.loads == GemmLoads::Address
+            && (self.trans_b || self.n % 2 == 0)
+            && self.ldb % 2 == 0
+            && (self.stride_b % 2 == 0 || self.batch == 1)
+            && crate::pair_loads(true, a.dtype(), [&b.read().range]);
+        let path = if pairs { GemmPath { tn: PAIRS_TN, ..path } } else { path };
+        spec[1] = ("TN", Spec::U32(path.tn));
         let (variant, rows_per_group) = match path.loads {
             GemmLoads::Bound => (if f16 { "f16" } else { "" }, path.sg * path.nsub),
-            GemmLoads::Address => (if f16 { "bda_f16" } else { "bda" }, path.sg * path.nsub),
+            _ if pairs => ("bda_pairs", path.sg * path.nsub),
+            GemmLoads::Address | GemmLoads::AddressElems => (if f16 { "bda_f16" } else { "bda" }, path.sg * path.nsub),
             GemmLoads::AddressRows(rows) => (if f16 { "bda_rows_f16" } else { "bda_rows" }, rows),
         };
         match path.loads {
