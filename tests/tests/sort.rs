@@ -131,6 +131,37 @@ fn sort_of_partial_key_bits_tile_depth_keys() {
     assert_no_validation_errors();
 }
 
+/// A sort by the high word's low bits only (`record_bits` from bit 32, the renderer's
+/// tile-only sort of keys emitted in depth order): stable, so among equal tiles the pairs
+/// keep their input order, low words included, whatever those hold. 10 tile bits: 3
+/// digits, one identity pass added; and a first bit that leaves no zero digit above an
+/// odd digit count is refused.
+#[test]
+fn sort_by_high_bits_only_is_stable() {
+    let d = device();
+    let mut rng = Rng::new(21);
+    let n = 30_001;
+    let keys: Vec<u64> = (0..n).map(|_| ((rng.next_u64() % 700) << 32) | (rng.next_u64() & 0xFFFF_FFFF)).collect();
+    for variant in [ScatterVariant::Serial, ScatterVariant::Subgroup] {
+        let (lo, hi, vals) = upload_keys("sort.bits", &keys, 0);
+        let count = Tensor::new(d, "sort.bits.n", &[1], DType::U32).unwrap();
+        count.upload_u32(d, &[n as u32]).unwrap();
+        let sort = RadixSort::new(d, "sort.bits", n).unwrap().with_variant(variant);
+        let mut g = Graph::new(d, "sort.bits");
+        sort.record_bits(&mut g, "sort.bits", &lo, &hi, &vals, &count, 32, 42).unwrap();
+        assert!(sort.record_bits(&mut g, "sort.bad", &lo, &hi, &vals, &count, 4, 64).is_err());
+        g.build().unwrap().run().unwrap();
+        let mut want: Vec<(u64, u32)> = keys.iter().copied().zip(0u32..).collect();
+        want.sort_by_key(|&(k, _)| k >> 32);
+        let (glo, ghi, gv) = (lo.download_u32(d).unwrap(), hi.download_u32(d).unwrap(), vals.download_u32(d).unwrap());
+        for (i, &(k, v)) in want.iter().enumerate() {
+            let got = ((ghi[i] as u64) << 32) | glo[i] as u64;
+            assert!(got == k && gv[i] == v, "{variant:?}: element {i}: got ({got:#x}, {}), want ({k:#x}, {v})", gv[i]);
+        }
+    }
+    assert_no_validation_errors();
+}
+
 /// The count is read on the device: pairs past it stay untouched, and a count beyond the
 /// capacity is clamped to it.
 #[test]

@@ -1,7 +1,9 @@
 #version 450
 // Splatting, step 3: one key per (Gaussian, touched tile), written at the Gaussian's
 // exclusive prefix offset: key = tile id << 32 | depth bits (positive floats order like
-// their bits), value = Gaussian index. Keys past the fixed capacity are not written;
+// their bits), value = Gaussian index. Thread i emits the keys of Gaussian order[i], the
+// view's depth order (depth_order.comp; `offsets` is the scan in that order), so the keys
+// come out depth-sorted and need sorting by tile only. Keys past the fixed capacity are not written;
 // the last thread records the count to sort (clamped) and, in `needed`, the full count,
 // which the host compares with the capacity to report an overflow.
 #include "common.glsl"
@@ -15,6 +17,7 @@ layout(binding = 5) writeonly buffer KeysHi { uint v[]; } keys_hi;
 layout(binding = 6) writeonly buffer Vals { uint v[]; } vals;
 layout(binding = 7) writeonly buffer Count { uint v[]; } count;
 layout(binding = 8) writeonly buffer Needed { uint v[]; } needed;
+layout(binding = 9) readonly buffer Order { uint v[]; } order;
 layout(push_constant) uniform Push { uint n; uint capacity; uint tiles_x; uint tiles_y; uint slot; } p;
 const float TILEF = 16.0;
 
@@ -26,7 +29,7 @@ void main() {
         count.v[0] = min(total, p.capacity);
         needed.v[p.slot] = total;
     }
-    uint o = i;  // per-view state is bound per slot
+    uint o = order.v[i];  // per-view state is bound per slot
     uint rad = radii.v[o];
     if (rad == 0u) return;
     float radius = float(rad);
@@ -42,7 +45,7 @@ void main() {
             if (dst < p.capacity) {
                 keys_lo.v[dst] = dbits;
                 keys_hi.v[dst] = uint(ty) * p.tiles_x + uint(tx);
-                vals.v[dst] = i;
+                vals.v[dst] = o;
             }
             dst++;
         }

@@ -218,8 +218,26 @@ impl RadixSort {
     /// (`hi << 32 | lo`, `vals`) in place, by the low `key_bits` bits of the key (1..=64;
     /// higher bits must be zero). Pairs past the count are left alone.
     pub fn record(&self, g: &mut Graph, name: &str, lo: &Tensor, hi: &Tensor, vals: &Tensor, count: &Tensor, key_bits: u32) -> Result<()> {
-        if !(1..=64).contains(&key_bits) {
-            return Err(tensor_err(lo, format!("the sort handles 1 to 64 key bits, {key_bits} asked for")));
+        self.record_bits(g, name, lo, hi, vals, count, 0, key_bits)
+    }
+
+    /// [`RadixSort::record`] by the key's bits `first_bit..key_bits` only (`first_bit` a
+    /// multiple of 4): being stable, it keeps the pairs' order among equal such bits (the
+    /// renderer sorts its instances by tile alone, having emitted them in depth order).
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_bits(
+        &self,
+        g: &mut Graph,
+        name: &str,
+        lo: &Tensor,
+        hi: &Tensor,
+        vals: &Tensor,
+        count: &Tensor,
+        first_bit: u32,
+        key_bits: u32,
+    ) -> Result<()> {
+        if !(1..=64).contains(&key_bits) || first_bit % 4 != 0 || first_bit >= key_bits {
+            return Err(tensor_err(lo, format!("the sort handles key bits {first_bit}..{key_bits} within 0..64, from a multiple of 4")));
         }
         for t in [lo, hi, vals] {
             check_u32(t, self.capacity)?;
@@ -244,11 +262,17 @@ impl RadixSort {
         // more pass over zero bits (an identity permutation, being stable) rather than a
         // copy back, which would have to cover the whole capacity (the count lives on
         // the device) and clobber pairs past the count.
-        let passes = key_bits.div_ceil(4).next_multiple_of(2);
+        let passes = (key_bits - first_bit).div_ceil(4).next_multiple_of(2);
+        if first_bit + 4 * passes > 64 {
+            return Err(tensor_err(
+                lo,
+                format!("an odd number of digits in key bits {first_bit}..{key_bits} needs a zero digit above them"),
+            ));
+        }
         let groups = groups_1d(self.blocks as u64);
         for pass in 0..passes {
             let (src, dst) = if pass % 2 == 0 { (&user, &scratch) } else { (&scratch, &user) };
-            let bit = pass * 4;
+            let bit = first_bit + pass * 4;
             let push = PassPush { capacity: cap as u32, blocks: self.blocks as u32, word: bit / 32, shift: bit % 32 };
             let pn = format!("{name}.pass.{pass}");
             g.dispatch(

@@ -1,8 +1,10 @@
 //! Differentiable Gaussian splatting (docs/method.md §2), Inria-compatible, as graph nodes.
 //!
-//! Per view slot: preprocess → inclusive scan of tiles touched → key duplication →
-//! radix sort by (tile << 32 | depth bits), only the bits needed → tile ranges →
-//! rasterisation per 16×16 tile. Backward: raster backward to dL/dcolour per view, then
+//! Per view slot: preprocess → the Gaussians sorted by depth → inclusive scan of tiles
+//! touched in that order → key duplication in that order → radix sort of the keys by
+//! tile alone (stable, so each tile's keys stay in depth order: the order of a sort by
+//! (tile << 32 | depth bits), in 2 passes of 4 bits for up to 256 tiles instead of 10) →
+//! tile ranges → rasterisation per 16×16 tile. Backward: raster backward to dL/dcolour per view, then
 //! one pass to every SH coefficient summed over the views.
 //!
 //! Static graph: kernels read camera parameters from a camera table tensor
@@ -156,6 +158,12 @@ struct PreprocessPush {
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
+struct OrderPush {
+    n: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
 struct DuplicatePush {
     n: u32,
     capacity: u32,
@@ -231,6 +239,15 @@ pub struct Splat {
     tiles: Tensor,
     clamped: Tensor,
     offsets: Tensor,
+    /// The depth order of one view's Gaussians: sort keys (`order_lo` depth bits,
+    /// `order_hi` zero), the permutation `order`, the tiles touched in that order, and the
+    /// count to sort (n).
+    order_lo: Tensor,
+    order_hi: Tensor,
+    order: Tensor,
+    tiles_sorted: Tensor,
+    order_count: Tensor,
+    depth_sort: RadixSort,
     keys_lo: Tensor,
     keys_hi: Tensor,
     vals: Tensor,
@@ -313,6 +330,16 @@ impl Splat {
             tiles: mk("tiles_touched", &[n], DType::U32)?,
             clamped: mk("clamped", &[s, np], DType::U32)?,
             offsets: mk("tile_offsets", &[n], DType::U32)?,
+            order_lo: mk("order_keys_lo", &[n], DType::U32)?,
+            order_hi: mk("order_keys_hi", &[n], DType::U32)?,
+            order: mk("order", &[n], DType::U32)?,
+            tiles_sorted: mk("tiles_sorted", &[n], DType::U32)?,
+            order_count: {
+                let t = mk("order_count", &[1], DType::U32)?;
+                t.upload_u32(dev, &[n as u32])?;
+                t
+            },
+            depth_sort: RadixSort::new(dev, &format!("{name}.depth_sort"), n)?,
             keys_lo: mk("keys_lo", &[s, capacity], DType::U32)?,
             keys_hi: mk("keys_hi", &[s, capacity], DType::U32)?,
             vals: mk("vals", &[s, capacity], DType::U32)?,
@@ -366,6 +393,8 @@ impl Splat {
         let pre = dev.kernel("render/splat/preprocess", "", &[])?;
         let dup = dev.kernel("render/splat/duplicate", "", &[])?;
         let rng = dev.kernel("render/splat/ranges", "", &[])?;
+        let ord = dev.kernel("render/splat/depth_order", "", &[])?;
+        let gat = dev.kernel("render/splat/depth_order", "gather", &[])?;
         let bcast = self.cfg.cpu_forms && crate::cpu_forms(&dev);
         let ras = dev.kernel("render/splat/raster", if bcast { "bcast" } else { "" }, &[])?;
         let n = self.n as u32;
@@ -418,7 +447,29 @@ impl Splat {
                     ],
                 )?;
             }
-            self.scan.record(g, &format!("{nm}.scan"), &self.tiles, &self.offsets, true)?;
+            let n_groups = groups_1d(self.n.div_ceil(256) as u64);
+            g.dispatch(
+                &format!("{nm}.order.keys"),
+                &ord,
+                n_groups,
+                &OrderPush { n },
+                &[
+                    ("depth", depth.read()),
+                    ("radii", radii.read()),
+                    ("keys_lo", self.order_lo.write()),
+                    ("keys_hi", self.order_hi.write()),
+                    ("vals", self.order.write()),
+                ],
+            )?;
+            self.depth_sort.record(g, &format!("{nm}.order.sort"), &self.order_lo, &self.order_hi, &self.order, &self.order_count, 32)?;
+            g.dispatch(
+                &format!("{nm}.order.gather"),
+                &gat,
+                n_groups,
+                &OrderPush { n },
+                &[("order", self.order.read()), ("tiles", self.tiles.read()), ("sorted", self.tiles_sorted.write())],
+            )?;
+            self.scan.record(g, &format!("{nm}.scan"), &self.tiles_sorted, &self.offsets, true)?;
             let lo = self.slot_view(&self.keys_lo, slot, self.capacity)?;
             let hi = self.slot_view(&self.keys_hi, slot, self.capacity)?;
             let vals = self.slot_view(&self.vals, slot, self.capacity)?;
@@ -444,9 +495,11 @@ impl Splat {
                     ("vals", vals.write()),
                     ("count", count.write()),
                     ("needed", self.needed.write()),
+                    ("order", self.order.read()),
                 ],
             )?;
-            self.sort.record(g, &format!("{nm}.sort"), &lo, &hi, &vals, &count, 32 + tile_bits)?;
+            // By tile alone: the keys were emitted in depth order (see the module docs).
+            self.sort.record_bits(g, &format!("{nm}.sort"), &lo, &hi, &vals, &count, 32, 32 + tile_bits)?;
             let ranges = self.slot_view(&self.ranges, slot, tiles * 2)?;
             g.fill(&format!("{nm}.ranges.clear"), ranges.range(), 0)?;
             g.dispatch(
