@@ -8,7 +8,8 @@
 # DSTYLE_MODEL=path), the run uses a small RANDOMLY INITIALISED model of the SD1.5
 # layout: the result shows the machinery (loss, gradients, geometry guidance, outputs),
 # not artistic quality. Outputs land in demo-out/ (stylised PLY, before/after renders,
-# contact sheet, loss curve, run.json); DEMO_ITERS overrides the iteration count.
+# contact sheet, loss curve, run.json); DEMO_ITERS overrides the iteration count,
+# DEMO_SELFCHECK=quick|full|off the self-check before the run (default quick).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -20,7 +21,14 @@ cargo build --release -p dstyle-vk
 bin=./target/release/dstyle-vk
 out=demo-out
 $bin info
-$bin selfcheck
+# Small shapes by default: the SD1.5-sized self-check of every tier takes about 11 minutes
+# on a 2-core CPU device (lavapipe), against about a minute for these.
+# DEMO_SELFCHECK=full runs the full-size one, DEMO_SELFCHECK=off none.
+case "${DEMO_SELFCHECK:-quick}" in
+  full) $bin selfcheck ;;
+  off) ;;
+  *) $bin selfcheck --quick ;;
+esac
 model=()
 if [ -n "${DSTYLE_MODEL:-}" ]; then model=(--model "$DSTYLE_MODEL"); fi
 $bin run --demo "${model[@]}" --iters "${DEMO_ITERS:-40}" --out "$out/run"
