@@ -101,15 +101,22 @@ layout(push_constant) uniform Push {
     // The by-address variants read the transposes here instead of specialising on them
     // (one pipeline for every layout; on lavapipe each is over a second of JIT at first
     // use): their loads go through element strides, whose choice is uniform.
-    uint trans_a; uint trans_b; uint pad_;
+    uint trans_a; uint trans_b;
+    // A bias per column of C added after the product (a linear layer's; has_bias != 0),
+    // by address: one pass over C fewer than a separate add.
+    uint has_bias; uint64_t addr_bias;
 #endif
 } p;
 
 // The alpha/beta epilogue of every variant: C[base_c + m * ldc + n] from an accumulator.
-void store_c(uint base_c, uint m, uint n, float acc) {
+// The by-address variants add `bias_v` (column n's bias, 0 without one) last.
+void store_c(uint base_c, uint m, uint n, float acc, float bias_v) {
     uint ci = base_c + m * p.ldc + n;
     float v = p.alpha * acc;
     if (p.beta != 0.0) v += p.beta * float(c.v[ci]);
+#ifdef GEMM_BDA
+    v += bias_v;
+#endif
     c.v[ci] = TO_STORE(v);
 }
 
@@ -128,7 +135,7 @@ bool tile_a4_ok(uint m, uint k) { return (tile_a_index(m, k) & 3u) == 0u; }
 bool tile_b4_ok(uint k, uint n) { return (tile_b_index(k, n) & 3u) == 0u; }
 vec4 tile_load_a4(uint m, uint k) { return vec4(a.v[tile_a_index(m, k) >> 2u]); }
 vec4 tile_load_b4(uint k, uint n) { return vec4(b.v[tile_b_index(k, n) >> 2u]); }
-void tile_store_c(uint m, uint n, float acc) { store_c(g_base_c, m, n, acc); }
+void tile_store_c(uint m, uint n, float acc) { store_c(g_base_c, m, n, acc, 0.0); }
 #include "tile_mma.glsl"
 
 void main() {
@@ -141,6 +148,15 @@ void main() {
 #elif defined(GEMM_BDA)
 float ld_a(uint i) { return float(Elems(p.addr_a).v[i]); }
 float ld_b(uint i) { return float(Elems(p.addr_b).v[i]); }
+// The biases of the lane's TN columns n0 + step * t (clamped to the last; 0 without a
+// bias), loaded once before the stores rather than per stored element.
+// A branch, not a select: without a bias the address is 0 and must not be read.
+void col_bias(out float bb[TN], uint n0, uint step) {
+    [[unroll]] for (uint t = 0u; t < TN; ++t) bb[t] = 0.0;
+    if (p.has_bias != 0u) {
+        [[unroll]] for (uint t = 0u; t < TN; ++t) bb[t] = float(Elems(p.addr_bias).v[min(n0 + step * t, p.N - 1u)]);
+    }
+}
 
 void main() {
     uint lane = gl_SubgroupInvocationID;
@@ -219,12 +235,14 @@ void main() {
                 [[unroll]] for (uint t = 0u; t < TN; ++t) acc[r][t] = fma(ar0, b0[t], acc[r][t]);
             }
         }
+        float bb[TN];
+        col_bias(bb, q0, 1u);
         for (uint r = 0u; r < SG; ++r) {
             uint m = m0 + r;
             if (m >= p.M) break;
             for (uint t = 0u; t < TN; ++t) {
                 uint n = q0 + t;
-                if (n < p.N) store_c(base_c, m, n, acc[r][t]);
+                if (n < p.N) store_c(base_c, m, n, acc[r][t], bb[t]);
             }
         }
     }
@@ -244,11 +262,13 @@ void main() {
                 for (uint t = 0u; t < TN; ++t) acc[r][t] = fma(ar, bv[t], acc[r][t]);
             }
         }
+        float bb[TN];
+        col_bias(bb, n0 + lane, SG);
         for (uint r = 0u; r < ROWS; ++r) {
             if (m0 + r >= p.M) break;
             for (uint t = 0u; t < TN; ++t) {
                 uint n = n0 + lane + SG * t;
-                if (n < p.N) store_c(base_c, m0 + r, n, acc[r][t]);
+                if (n < p.N) store_c(base_c, m0 + r, n, acc[r][t], bb[t]);
             }
         }
     }
@@ -284,12 +304,14 @@ void main() {
         [[unroll]] for (uint r = 0u; r < SG; ++r)
             [[unroll]] for (uint t = 0u; t < TN; ++t) acc[r][t] += part[r][t];
     }
+    float bb[TN];
+    col_bias(bb, n0 + lane, SG);
     for (uint r = 0u; r < SG; ++r) {
         uint m = m0 + r;
         if (m >= p.M) break;
         for (uint t = 0u; t < TN; ++t) {
             uint n = n0 + lane + SG * t;
-            if (n < p.N) store_c(base_c, m, n, acc[r][t]);
+            if (n < p.N) store_c(base_c, m, n, acc[r][t], bb[t]);
         }
     }
 #endif
@@ -360,7 +382,7 @@ void main() {
         if (m >= p.M) break;
         for (uint t = 0u; t < TN; ++t) {
             uint n = n0 + lane + SG * t;
-            if (n < p.N) store_c(base_c, m, n, acc[r][t]);
+            if (n < p.N) store_c(base_c, m, n, acc[r][t], 0.0);
         }
     }
 }

@@ -121,9 +121,11 @@ fn geglu_forward_and_gradient() {
 
 #[test]
 fn linear_forward_and_gradient() {
-    // 37 rows and 70 outputs: not multiples of the GEMM tile.
-    for dtype in [DType::F32, DType::F16] {
-        let (rows, fin, fout) = (37, 29, 70);
+    // 37 rows and 70 outputs: not multiples of the GEMM tile. 29 inputs: the element-load
+    // GEMM on CPU devices, 30: its pair variant (the weight's rows even); both add the
+    // bias in their epilogue there (f16 keeps the separate add).
+    for (dtype, fin) in [(DType::F32, 29), (DType::F16, 29), (DType::F32, 30)] {
+        let (rows, fout) = (37, 70);
         let mut rng = Rng::new(4);
         let round = |v: Vec<f32>| if dtype == DType::F16 { round_f16(&v) } else { v };
         let xv = round(rng.vec(rows * fin, -1.0, 1.0));

@@ -360,7 +360,9 @@ struct GemmAddrPush {
     // others: one by-address pipeline serves every layout).
     trans_a: u32,
     trans_b: u32,
-    pad: u32,
+    /// A bias per column of C, by address (`addr_bias`), added after the product.
+    has_bias: u32,
+    addr_bias: u64,
 }
 
 impl Gemm {
@@ -368,6 +370,24 @@ impl Gemm {
     pub fn record(&self, g: &mut Graph, name: &str, a: &Tensor, b: &Tensor, c: &Tensor) -> Result<()> {
         let tier = g.device().kernel_tier();
         self.record_tier(g, name, a, b, c, tier)
+    }
+
+    /// [`Gemm::record`] with `C[b][m, n] += bias[n]` after the product where the kernel
+    /// can add it (the portable by-address variants, CPU devices; `bias` of C's dtype with
+    /// N elements); returns whether it did. When it did not, only the GEMM was recorded
+    /// and the caller adds the bias.
+    pub fn record_bias(&self, g: &mut Graph, name: &str, a: &Tensor, b: &Tensor, c: &Tensor, bias: &Tensor) -> Result<bool> {
+        let path = GemmPath { loads: GemmLoads::for_dtype(g.device(), a.dtype()), ..GemmPath::for_device(g.device()) };
+        let fuse = g.device().kernel_tier() == KernelTier::Portable
+            && path.loads != GemmLoads::Bound
+            && bias.dtype() == c.dtype()
+            && bias.len() == self.n;
+        if fuse {
+            self.record_path(g, name, a, b, c, path, Some(bias))?;
+        } else {
+            self.record(g, name, a, b, c)?;
+        }
+        Ok(fuse)
     }
 
     /// Adds the GEMM in an explicit tier (tests, benchmarks; `tiled` with the device's
@@ -445,6 +465,20 @@ impl Gemm {
     /// Adds the GEMM in the portable tier with an explicit register tiling (benchmarks
     /// and variant tests).
     pub fn record_with(&self, g: &mut Graph, name: &str, a: &Tensor, b: &Tensor, c: &Tensor, path: GemmPath) -> Result<()> {
+        self.record_path(g, name, a, b, c, path, None)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn record_path(
+        &self,
+        g: &mut Graph,
+        name: &str,
+        a: &Tensor,
+        b: &Tensor,
+        c: &Tensor,
+        path: GemmPath,
+        bias: Option<&Tensor>,
+    ) -> Result<()> {
         self.validate(g.device(), a, b, c)?;
         let dev = g.device().clone();
         let f16 = variant_for(&dev, a)? == "f16";
@@ -485,8 +519,13 @@ impl Gemm {
             GemmLoads::Bound => g.dispatch(name, &k, groups, &push, &[("a", a.read()), ("b", b.read()), ("c", c.write())]),
             _ => {
                 let (trans_a, trans_b) = (u32::from(self.trans_a), u32::from(self.trans_b));
-                let push = GemmAddrPush { addr_a: 0, addr_b: 0, base: push, trans_a, trans_b, pad: 0 };
-                g.dispatch_addressed(name, &k, groups, &push, &[("c", c.write())], &[(0, a.read()), (8, b.read())])
+                let has_bias = u32::from(bias.is_some());
+                let push = GemmAddrPush { addr_a: 0, addr_b: 0, base: push, trans_a, trans_b, has_bias, addr_bias: 0 };
+                let mut addr = vec![(0, a.read()), (8, b.read())];
+                if let Some(bias) = bias {
+                    addr.push((std::mem::offset_of!(GemmAddrPush, addr_bias) as u32, bias.read()));
+                }
+                g.dispatch_addressed(name, &k, groups, &push, &[("c", c.write())], &addr)
             }
         }
     }

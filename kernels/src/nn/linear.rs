@@ -54,16 +54,25 @@ impl Linear {
         }
         expect_shape(w, &[self.out, self.inp], "linear weight")?;
         same_dtype(&[x, w, y])?;
+        if let Some(b) = bias {
+            expect_shape(b, &[self.out], "linear bias")?;
+            same_dtype(&[x, b])?;
+        }
+        // The bias goes into the GEMM's epilogue where the kernel takes one (the portable
+        // by-address GEMM of CPU devices), else into one broadcast add over y.
+        let mut fused = true;
         for (i, (r0, nr)) in row_chunks(g, x, rows, self.inp.max(self.out)).into_iter().enumerate() {
             let mut gm = Gemm::new(nr, self.out, self.inp).transposed(false, true);
             gm.beta = if accumulate { 1.0 } else { 0.0 };
             let xv = x.view(x.name(), r0 * self.inp, &[nr, self.inp])?;
             let yv = y.view(y.name(), r0 * self.out, &[nr, self.out])?;
-            gm.record(g, &chunk_name(name, i, rows, nr), &xv, w, &yv)?;
+            let nm = chunk_name(name, i, rows, nr);
+            match bias {
+                Some(b) => fused &= gm.record_bias(g, &nm, &xv, w, &yv, b)?,
+                None => gm.record(g, &nm, &xv, w, &yv)?,
+            }
         }
-        if let Some(b) = bias {
-            expect_shape(b, &[self.out], "linear bias")?;
-            same_dtype(&[x, b])?;
+        if let (Some(b), false) = (bias, fused) {
             binary(g, &format!("{name}.bias"), BinaryOp::AddScaled, y, b, y, 1.0, 1.0, Some(Broadcast { len: self.out, div: 1 }))?;
         }
         Ok(())
