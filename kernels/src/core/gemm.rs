@@ -171,6 +171,12 @@ pub enum GemmLoads {
 }
 
 impl GemmPath {
+    /// [`GemmPath::for_device`] with the loads for operands of `dtype`
+    /// ([`GemmLoads::for_dtype`]): the path [`Gemm::record`] takes in the portable tier.
+    pub fn for_dtype(device: &Device, dtype: DType) -> GemmPath {
+        GemmPath { loads: GemmLoads::for_dtype(device, dtype), ..GemmPath::for_device(device) }
+    }
+
     /// The portable register-tiled path for this device.
     pub fn for_device(device: &Device) -> GemmPath {
         let sg = device.info().subgroup_size.clamp(4, 64);
@@ -377,7 +383,7 @@ impl Gemm {
     /// N elements); returns whether it did. When it did not, only the GEMM was recorded
     /// and the caller adds the bias.
     pub fn record_bias(&self, g: &mut Graph, name: &str, a: &Tensor, b: &Tensor, c: &Tensor, bias: &Tensor) -> Result<bool> {
-        let path = GemmPath { loads: GemmLoads::for_dtype(g.device(), a.dtype()), ..GemmPath::for_device(g.device()) };
+        let path = GemmPath::for_dtype(g.device(), a.dtype());
         let fuse = g.device().kernel_tier() == KernelTier::Portable
             && path.loads != GemmLoads::Bound
             && bias.dtype() == c.dtype()
@@ -395,7 +401,7 @@ impl Gemm {
     pub fn record_tier(&self, g: &mut Graph, name: &str, a: &Tensor, b: &Tensor, c: &Tensor, tier: KernelTier) -> Result<()> {
         match tier {
             KernelTier::Portable => {
-                let path = GemmPath { loads: GemmLoads::for_dtype(g.device(), a.dtype()), ..GemmPath::for_device(g.device()) };
+                let path = GemmPath::for_dtype(g.device(), a.dtype());
                 self.record_with(g, name, a, b, c, path)
             }
             _ => {
