@@ -237,13 +237,17 @@ void main() {
         }
         float bb[TN];
         col_bias(bb, q0, 1u);
-        for (uint r = 0u; r < SG; ++r) {
-            uint m = m0 + r;
-            if (m >= p.M) break;
-            for (uint t = 0u; t < TN; ++t) {
-                uint n = q0 + t;
-                if (n < p.N) store_c(base_c, m, n, acc[r][t], bb[t]);
+        // Rolled (see TILE_SHIFT_ROWS in common.glsl): row r's values are at acc[0].
+        uint rows = min(SG, p.M - m0);
+        [[dont_unroll]] for (uint r = 0u; r < rows; ++r) {
+            float v[TN], vb[TN];
+            [[unroll]] for (uint t = 0u; t < TN; ++t) { v[t] = acc[0][t]; vb[t] = bb[t]; }
+            [[dont_unroll]] for (uint t = 0u; t < TN; ++t) {
+                if (q0 + t < p.N) store_c(base_c, m0 + r, q0 + t, v[0], vb[0]);
+                TILE_SHIFT(v, TN);
+                TILE_SHIFT(vb, TN);
             }
+            TILE_SHIFT_ROWS(acc, SG, TN);
         }
     }
 #elif defined(GEMM_ROWS)
@@ -264,12 +268,17 @@ void main() {
         }
         float bb[TN];
         col_bias(bb, n0 + lane, SG);
-        for (uint r = 0u; r < ROWS; ++r) {
-            if (m0 + r >= p.M) break;
-            for (uint t = 0u; t < TN; ++t) {
+        uint rows = min(ROWS, p.M - m0);
+        [[dont_unroll]] for (uint r = 0u; r < rows; ++r) {
+            float v[TN], vb[TN];
+            [[unroll]] for (uint t = 0u; t < TN; ++t) { v[t] = acc[0][t]; vb[t] = bb[t]; }
+            [[dont_unroll]] for (uint t = 0u; t < TN; ++t) {
                 uint n = n0 + lane + SG * t;
-                if (n < p.N) store_c(base_c, m0 + r, n, acc[r][t], bb[t]);
+                if (n < p.N) store_c(base_c, m0 + r, n, v[0], vb[0]);
+                TILE_SHIFT(v, TN);
+                TILE_SHIFT(vb, TN);
             }
+            TILE_SHIFT_ROWS(acc, ROWS, TN);
         }
     }
 #else
@@ -306,13 +315,17 @@ void main() {
     }
     float bb[TN];
     col_bias(bb, n0 + lane, SG);
-    for (uint r = 0u; r < SG; ++r) {
-        uint m = m0 + r;
-        if (m >= p.M) break;
-        for (uint t = 0u; t < TN; ++t) {
+    uint rows = min(SG, p.M - m0);
+    [[dont_unroll]] for (uint r = 0u; r < rows; ++r) {
+        float v[TN], vb[TN];
+        [[unroll]] for (uint t = 0u; t < TN; ++t) { v[t] = acc[0][t]; vb[t] = bb[t]; }
+        [[dont_unroll]] for (uint t = 0u; t < TN; ++t) {
             uint n = n0 + lane + SG * t;
-            if (n < p.N) store_c(base_c, m, n, acc[r][t], bb[t]);
+            if (n < p.N) store_c(base_c, m0 + r, n, v[0], vb[0]);
+            TILE_SHIFT(v, TN);
+            TILE_SHIFT(vb, TN);
         }
+        TILE_SHIFT_ROWS(acc, SG, TN);
     }
 #endif
 }
@@ -377,13 +390,16 @@ void main() {
         }
     }
 
-    for (uint r = 0u; r < SG; ++r) {
-        uint m = m0 + r;
-        if (m >= p.M) break;
-        for (uint t = 0u; t < TN; ++t) {
+    uint rows = min(SG, p.M - m0);
+    [[dont_unroll]] for (uint r = 0u; r < rows; ++r) {
+        float v[TN];
+        [[unroll]] for (uint t = 0u; t < TN; ++t) v[t] = acc[0][t];
+        [[dont_unroll]] for (uint t = 0u; t < TN; ++t) {
             uint n = n0 + lane + SG * t;
-            if (n < p.N) store_c(base_c, m, n, acc[r][t], 0.0);
+            if (n < p.N) store_c(base_c, m0 + r, n, v[0], 0.0);
+            TILE_SHIFT(v, TN);
         }
+        TILE_SHIFT_ROWS(acc, SG, TN);
     }
 }
 #endif

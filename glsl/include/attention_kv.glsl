@@ -57,6 +57,39 @@
 #define D_UNROLL [[unroll]]
 #endif
 
+// A lane's row of HEAD_DIM values loaded or stored once per kernel (the query-side rows,
+// the outputs). In the unrolled kernels the loop over d stays rolled, ATTN_RB elements a
+// trip, the row moving down ATTN_RB places after each (common.glsl's TILE_SHIFT_BY): on
+// lavapipe each element's storage-buffer access is a checked scalar access per lane, and
+// unrolled they were most of a small kernel's code and JIT time at first use; the moves
+// cost HEAD_DIM²/ATTN_RB register moves per row, once per kernel.
+// ATTN_LOAD_ROW(row, ok, x): row[d] = ok ? x : 0, x an expression of d_.
+// ATTN_STORE_ROW(buf, base, row): buf.v[base + d] = row[d]; the row is consumed.
+#ifndef ATTN_HEAD_DIM_DYNAMIC
+const uint ATTN_RB = HEAD_DIM % 4u == 0u ? 4u : (HEAD_DIM % 2u == 0u ? 2u : 1u);
+#endif
+#ifdef ATTN_ROLLED
+#define ATTN_LOAD_ROW(row_, ok_, x_) \
+    for (uint d_ = 0u; d_ < HEAD_DIM; ++d_) { float x__ = (x_); row_[d_] = (ok_) ? x__ : 0.0; }
+#define ATTN_STORE_ROW(buf_, base_, row_) \
+    for (uint d_ = 0u; d_ < HEAD_DIM; ++d_) buf_.v[(base_) + d_] = TO_STORE(row_[d_])
+#else
+#define ATTN_LOAD_ROW(row_, ok_, x_) \
+    [[dont_unroll]] for (uint d0_ = 0u; d0_ < HEAD_DIM; d0_ += ATTN_RB) { \
+        TILE_SHIFT_BY(row_, HEAD_DIM, ATTN_RB); \
+        [[unroll]] for (uint j_ = 0u; j_ < ATTN_RB; ++j_) { \
+            uint d_ = d0_ + j_; \
+            float x__ = (x_); \
+            row_[HEAD_DIM - ATTN_RB + j_] = (ok_) ? x__ : 0.0; \
+        } \
+    }
+#define ATTN_STORE_ROW(buf_, base_, row_) \
+    [[dont_unroll]] for (uint d0_ = 0u; d0_ < HEAD_DIM; d0_ += ATTN_RB) { \
+        [[unroll]] for (uint j_ = 0u; j_ < ATTN_RB; ++j_) buf_.v[(base_) + d0_ + j_] = TO_STORE(row_[j_]); \
+        TILE_SHIFT_BY(row_, HEAD_DIM, ATTN_RB); \
+    }
+#endif
+
 // Logits of masked keys. Finite on purpose: llvmpipe compiles with fast-math flags in
 // places, and exp(NEG − m) must be an ordinary 0, never exp(−∞ + ∞).
 const float ATTN_NEG = -1.0e30;
@@ -92,6 +125,14 @@ const float ATTN_NEG_HALF = -5.0e29;
 layout(buffer_reference, std430, buffer_reference_align = 8) readonly buffer AttnPairs { uint64_t v[]; };
 // Elements e, e + 1 (e even) of the f32 tensor at `base`.
 vec2 attn_pair(uint64_t base, uint e) { return uintBitsToFloat(unpackUint2x32(AttnPairs(base).v[e >> 1u])); }
+// row[d] = ok ? scale * t[e + d] : 0 for the f32 tensor t at `base` (a query-side row, by
+// address: gathers, where its storage-buffer loads would be scalar loads per lane).
+#define ATTN_LOAD_PAIRS(row_, ok_, base_, e_, scale_) \
+    D_UNROLL for (uint d_ = 0u; d_ < HEAD_DIM; d_ += 2u) { \
+        vec2 x__ = attn_pair((base_), (e_) + d_) * (scale_); \
+        row_[d_] = (ok_) ? x__.x : 0.0; \
+        row_[d_ + 1u] = (ok_) ? x__.y : 0.0; \
+    }
 #endif
 
 layout(push_constant) uniform Push {
@@ -150,10 +191,8 @@ float attn_v(AttnKey key, uint d) { return float(v.v[key.row + d]); }
 // atomically).
 void attn_store_grads(AttnKey key, float gk[HEAD_DIM], float gv[HEAD_DIM]) {
     if (!key.in_range) return;
-    D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) {
-        dk.v[key.row + d] = TO_STORE(gk[d]);
-        dv.v[key.row + d] = TO_STORE(gv[d]);
-    }
+    ATTN_STORE_ROW(dk, key.row, gk);
+    ATTN_STORE_ROW(dv, key.row, gv);
 }
 #endif
 

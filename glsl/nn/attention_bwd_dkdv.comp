@@ -59,9 +59,9 @@ void main() {
         dv_acc[d] = 0.0;
     }
 #else
+    ATTN_LOAD_ROW(kr, true, attn_k(key, d_) * p.scale);
+    ATTN_LOAD_ROW(vr, true, attn_v(key, d_));
     D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) {
-        kr[d] = attn_k(key, d) * p.scale;
-        vr[d] = attn_v(key, d);
         dk_acc[d] = 0.0;
         dv_acc[d] = 0.0;
     }

@@ -57,14 +57,16 @@ void main() {
         qi[t] = q_first + t * SG + lane;
         q_ok[t] = qi[t] < p.nq;
         qrow[t] = (bh * p.nq + (q_ok[t] ? qi[t] : 0u)) * HEAD_DIM;
-        D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) {
-            // Loads of a valid row, then selects (no branch per element: JIT time, see
-            // attention_fwd.comp).
-            float x = float(q.v[qrow[t] + d]) * p.scale, g = float(dout.v[qrow[t] + d]);
-            qr[t][d] = q_ok[t] ? x : 0.0;
-            dor[t][d] = q_ok[t] ? g : 0.0;
-            acc[t][d] = 0.0;
-        }
+        // Loads of a valid row, then selects (no branch per element: JIT time, see
+        // attention_fwd.comp).
+#ifdef ATTN_PAIRS
+        ATTN_LOAD_PAIRS(qr[t], q_ok[t], p.addr_q, qrow[t], p.scale);
+        ATTN_LOAD_PAIRS(dor[t], q_ok[t], p.addr_g, qrow[t], 1.0);
+#else
+        ATTN_LOAD_ROW(qr[t], q_ok[t], float(q.v[qrow[t] + d_]) * p.scale);
+        ATTN_LOAD_ROW(dor[t], q_ok[t], float(dout.v[qrow[t] + d_]));
+#endif
+        D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) acc[t][d] = 0.0;
         uint ri = bh * p.nq + (q_ok[t] ? qi[t] : 0u);
         float lse_v = lse.v[ri], delta_v = delta.v[ri];
         lse_i[t] = q_ok[t] ? lse_v : ATTN_NEG;
@@ -113,7 +115,9 @@ void main() {
         }
     }
     [[unroll]] for (uint t = 0u; t < TQ; ++t) {
-        if (q_ok[t])
-            D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) dq.v[qrow[t] + d] = TO_STORE(acc[t][d] * p.scale);
+        if (q_ok[t]) {
+            D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) acc[t][d] *= p.scale;
+            ATTN_STORE_ROW(dq, qrow[t], acc[t]);
+        }
     }
 }

@@ -74,11 +74,12 @@ void main() {
         // nq load row 0 (a valid address) and select 0: a select, where a conditional load
         // would be one branch per element, and lavapipe's JIT time grows with the square
         // of the basic blocks (LLVM's coroutine split of every compute shader).
-        D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) {
-            float x = float(q.v[qrow[t] + d]) * p.scale;
-            qr[t][d] = ok ? x : 0.0;
-            acc[t][d] = 0.0;
-        }
+#ifdef ATTN_PAIRS
+        ATTN_LOAD_PAIRS(qr[t], ok, p.addr_q, qrow[t], p.scale);
+#else
+        ATTN_LOAD_ROW(qr[t], ok, float(q.v[qrow[t] + d_]) * p.scale);
+#endif
+        D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) acc[t][d] = 0.0;
         m[t] = ATTN_NEG;
         l[t] = 0.0;
     }
@@ -143,7 +144,8 @@ void main() {
     [[unroll]] for (uint t = 0u; t < TQ; ++t) {
         if (qi[t] < p.nq) {
             float inv = l[t] > 0.0 ? 1.0 / l[t] : 0.0;
-            D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) o.v[qrow[t] + d] = TO_STORE(acc[t][d] * inv);
+            D_UNROLL for (uint d = 0u; d < HEAD_DIM; ++d) acc[t][d] *= inv;
+            ATTN_STORE_ROW(o, qrow[t], acc[t]);
             lse.v[bh * p.nq + qi[t]] = l[t] > 0.0 ? m[t] + log(l[t]) : uintBitsToFloat(0xff800000u);
         }
     }

@@ -201,16 +201,21 @@ void main() {
 
     uint yb = gl_WorkGroupID.z * p.y_img_stride;
     if (!pix_ok) return;  // after the last subgroup operation
-    for (uint r = 0u; r < SG; ++r) {
+    // Rolled (see TILE_SHIFT_ROWS in common.glsl): row r's values are at acc[0].
+    uint rows = min(SG, p.cout - m0);
+    [[dont_unroll]] for (uint r = 0u; r < rows; ++r) {
         uint m = m0 + r;
-        if (m >= p.cout) break;
         float bsv = p.has_bias != 0u ? float(bias.v[p.co_base + m]) : 0.0;
-        for (uint i = 0u; i < TN; ++i) {
-            uint yi = yb + m * npix + q0 + i;
-            float v = acc[r][i] + bsv;
-            if (p.accumulate != 0u) v += float(y.v[yi]);
-            y.v[yi] = TO_STORE(v);
+        float v[TN];
+        [[unroll]] for (uint i = 0u; i < TN; ++i) v[i] = acc[0][i];
+        uint yi = yb + m * npix + q0;
+        [[dont_unroll]] for (uint i = 0u; i < TN; ++i) {
+            float o = v[0] + bsv;
+            if (p.accumulate != 0u) o += float(y.v[yi + i]);
+            y.v[yi + i] = TO_STORE(o);
+            TILE_SHIFT(v, TN);
         }
+        TILE_SHIFT_ROWS(acc, SG, TN);
     }
 }
 #else
@@ -305,19 +310,23 @@ void main() {
     }
 
     uint yb = img * p.y_img_stride;
-    for (uint r = 0u; r < SG; ++r) {
+    uint rows = min(SG, p.cout - m0);
+    [[dont_unroll]] for (uint r = 0u; r < rows; ++r) {
         uint m = m0 + r;
-        if (m >= p.cout) break;
         float bsv = p.has_bias != 0u ? float(bias.v[p.co_base + m]) : 0.0;
-        for (uint t = 0u; t < TN; ++t) {
+        float v[TN];
+        [[unroll]] for (uint t = 0u; t < TN; ++t) v[t] = acc[0][t];
+        [[dont_unroll]] for (uint t = 0u; t < TN; ++t) {
             uint q = n0 + lane + SG * t;
             if (q < npix) {
                 uint yi = yb + m * npix + q;
-                float v = acc[r][t] + bsv;
-                if (p.accumulate != 0u) v += float(y.v[yi]);
-                y.v[yi] = TO_STORE(v);
+                float o = v[0] + bsv;
+                if (p.accumulate != 0u) o += float(y.v[yi]);
+                y.v[yi] = TO_STORE(o);
             }
+            TILE_SHIFT(v, TN);
         }
+        TILE_SHIFT_ROWS(acc, SG, TN);
     }
 }
 #endif

@@ -201,15 +201,19 @@ void main() {
 
     uint xb = gl_WorkGroupID.z * p.dx_img_stride;
     if (!pix_ok) return;  // after the last subgroup operation
-    for (uint r = 0u; r < SG; ++r) {
-        uint m = m0 + r;
-        if (m >= p.cin) break;
-        for (uint i = 0u; i < TN; ++i) {
-            uint xi = xb + m * npix + q0 + i;
-            float v = acc[r][i];
-            if (p.accumulate != 0u) v += float(dx.v[xi]);
-            dx.v[xi] = TO_STORE(v);
+    // Rolled (see TILE_SHIFT_ROWS in common.glsl): row r's values are at acc[0].
+    uint rows = min(SG, p.cin - m0);
+    [[dont_unroll]] for (uint r = 0u; r < rows; ++r) {
+        float v[TN];
+        [[unroll]] for (uint i = 0u; i < TN; ++i) v[i] = acc[0][i];
+        uint xi = xb + (m0 + r) * npix + q0;
+        [[dont_unroll]] for (uint i = 0u; i < TN; ++i) {
+            float o = v[0];
+            if (p.accumulate != 0u) o += float(dx.v[xi + i]);
+            dx.v[xi + i] = TO_STORE(o);
+            TILE_SHIFT(v, TN);
         }
+        TILE_SHIFT_ROWS(acc, SG, TN);
     }
 }
 #else
@@ -305,18 +309,25 @@ void main() {
     }
 
     uint xb = img * p.dx_img_stride;
-    for (uint r = 0u; r < SG; ++r) {
+    uint rows = min(SG, p.cin - m0);
+    [[dont_unroll]] for (uint r = 0u; r < rows; ++r) {
         uint m = m0 + r;
-        if (m >= p.cin) break;
-        for (uint t = 0u; t < TN; ++t) {
+        float v[TN];
+        int vy[TN], vx[TN];
+        [[unroll]] for (uint t = 0u; t < TN; ++t) { v[t] = acc[0][t]; vy[t] = qy[t]; vx[t] = qx[t]; }
+        [[dont_unroll]] for (uint t = 0u; t < TN; ++t) {
             uint q = n0 + lane + SG * t;
             if (q < cpix) {
-                uint xi = xb + m * npix + (uint(qy[t]) * S + p.py) * p.w_ + uint(qx[t]) * S + p.px;
-                float v = acc[r][t];
-                if (p.accumulate != 0u) v += float(dx.v[xi]);
-                dx.v[xi] = TO_STORE(v);
+                uint xi = xb + m * npix + (uint(vy[0]) * S + p.py) * p.w_ + uint(vx[0]) * S + p.px;
+                float o = v[0];
+                if (p.accumulate != 0u) o += float(dx.v[xi]);
+                dx.v[xi] = TO_STORE(o);
             }
+            TILE_SHIFT(v, TN);
+            TILE_SHIFT(vy, TN);
+            TILE_SHIFT(vx, TN);
         }
+        TILE_SHIFT_ROWS(acc, SG, TN);
     }
 }
 #endif

@@ -611,7 +611,11 @@ impl Attention {
         let pairs = self.pairs(&dev, path, io, &side, None);
         let kern = self.kernel(&dev, "nn/attention_fwd", &side, path, Some(tq), pairs)?;
         let groups = [self.nq.div_ceil((path.sg * path.nsub * tq) as usize) as u32, (self.batch * self.heads) as u32, 1];
-        let own = vec![("q", io.q.read()), ("o", io.o.write()), ("lse", io.lse.write())];
+        let mut own = vec![("o", io.o.write()), ("lse", io.lse.write())];
+        if !pairs {
+            // The pair kernel reads Q by address.
+            own.push(("q", io.q.read()));
+        }
         self.dispatch(g, name, &kern, groups, io, &side, own, None, pairs.then_some(io.q))
     }
 
@@ -712,13 +716,11 @@ impl Attention {
                 let (kq, chunks, tail) = self.tile_kernel(&dev, io, &side, tier, tiles::Pass::Dq)?;
                 (kq, [self.nq.div_ceil(tiles::AT as usize) as u32, bh, chunks], Some(tail))
             };
-            let own = vec![
-                ("q", io.q.read()),
-                ("dout", grads.dout.read()),
-                ("lse", io.lse.read()),
-                ("delta", grads.delta.read()),
-                ("dq", grads.dq.write()),
-            ];
+            let mut own = vec![("lse", io.lse.read()), ("delta", grads.delta.read()), ("dq", grads.dq.write())];
+            if !pairs {
+                // The pair kernel reads Q and dO by address.
+                own.extend([("q", io.q.read()), ("dout", grads.dout.read())]);
+            }
             self.dispatch(g, &format!("{name}.dq"), &kq, groups, io, &side, own, tail, pairs.then_some(grads.dout))?;
         }
         if self.nq == 0 || self.nk == 0 {
