@@ -10,22 +10,24 @@
 // for groups of a million elements with a large mean. Saves (mean, rstd) per group for
 // the backward. x and y bind a chunk of whole groups starting at global group g_base.
 //
-// GN_PAIRS (`pairs`, f32, even hw; CPU devices): x and y by device address as aligned
-// 64-bit pairs of elements, and the normalising pass one channel at a time (gamma and beta
-// loaded once per channel, no division per element). On lavapipe each load or store whose
-// address differs across lanes is a gather (or a per-lane loop) costing about the same
-// whatever it carries: pairs halve their count (see nn/conv2d.comp's CONV_PAIR3).
+// GN_PAIRS (`pairs`, f32; CPU devices): x and y by device address as aligned 64-bit pairs
+// of elements, and the normalising pass one channel at a time (gamma and beta loaded once
+// per channel, no division per element). On lavapipe each load or store whose address
+// differs across lanes is a gather (or a per-lane loop) costing about the same whatever it
+// carries: pairs halve their count (see nn/conv2d.comp's CONV_PAIR3). A range that starts
+// or ends between the elements of a pair (an odd hw: the UNet's 1x1 level) takes its first
+// and last element singly (gn_span), so one pipeline serves every shape.
 // @variant f16: STORAGE_F16
 // @variant pairs: GN_PAIRS
 #include "common.glsl"
 #include "nn_common.glsl"
 layout(local_size_x_id = 1) in;
-layout(constant_id = 0) const uint ACT = 3;   // 0: fused SiLU, 3: none
 layout(constant_id = 1) const uint WG = 256;
 #ifdef GN_PAIRS
 #extension GL_EXT_buffer_reference : require
 #extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
 layout(buffer_reference, std430, buffer_reference_align = 8) buffer Pairs { uint64_t v[]; };
+layout(buffer_reference, std430, buffer_reference_align = 4) buffer Elems { float v[]; };
 #else
 layout(binding = 0) readonly buffer X { STORE_T v[]; } x;
 layout(binding = 3) writeonly buffer Y { STORE_T v[]; } y;
@@ -38,33 +40,57 @@ layout(push_constant) uniform Push {
     uint64_t addr_x; uint64_t addr_y;
 #endif
     uint ngroups; uint cpg; uint hw; uint groups; uint g_base; float eps;
+    // 1: fused SiLU. A push constant, not a specialisation: one pipeline for both (on
+    // lavapipe each is JIT-compiled at first use, ~0.2 s for this kernel).
+    uint silu; uint pad_;
 } p;
+float gn_act(float v) { return p.silu != 0u ? act_f(0u, v) : v; }
 #ifdef GN_PAIRS
 vec2 load_x(uint i) { return uintBitsToFloat(unpackUint2x32(Pairs(p.addr_x).v[i])); }
+float load_x1(uint e) { return Elems(p.addr_x).v[e]; }
+// Elements [e, e + len) as a single head element (e odd), pairs [p0, p0 + np), and a
+// single tail element.
+struct GnSpan { bool head; uint p0; uint np; bool tail; };
+GnSpan gn_span(uint e, uint len) {
+    GnSpan s;
+    uint h = e & 1u;
+    s.head = h != 0u && len > 0u;
+    s.p0 = (e + h) / 2u;
+    s.np = (len - min(h, len)) / 2u;
+    s.tail = ((len - min(h, len)) & 1u) != 0u;
+    return s;
+}
 void main() {
     uint gi = linear_group();
     if (gi >= p.ngroups) return;      // uniform per workgroup
     uint tid = gl_LocalInvocationID.x;
     uint n = p.cpg * p.hw;
-    uint hw2 = p.hw / 2u, n2 = n / 2u;
-    uint base = gi * n2;              // in pairs
+    uint e0 = gi * n;                 // the group's first element
+    GnSpan gs = gn_span(e0, n);
     float s = 0.0;
-    for (uint i = tid; i < n2; i += WG) { vec2 v = load_x(base + i); s += v.x + v.y; }
+    for (uint i = tid; i < gs.np; i += WG) { vec2 v = load_x(gs.p0 + i); s += v.x + v.y; }
+    if (tid == 0u && gs.head) s += load_x1(e0);
+    if (tid == 1u && gs.tail) s += load_x1(e0 + n - 1u);
     float mean = wg_sum(s) / float(n);
     float q = 0.0;
-    for (uint i = tid; i < n2; i += WG) { vec2 d = load_x(base + i) - mean; q += dot(d, d); }
+    for (uint i = tid; i < gs.np; i += WG) { vec2 d = load_x(gs.p0 + i) - mean; q += dot(d, d); }
+    if (tid == 0u && gs.head) { float d = load_x1(e0) - mean; q += d * d; }
+    if (tid == 1u && gs.tail) { float d = load_x1(e0 + n - 1u) - mean; q += d * d; }
     float rstd = inversesqrt(wg_sum(q) / float(n) + p.eps);
     uint gg = p.g_base + gi;
     uint c0 = (gg % p.groups) * p.cpg;
     for (uint c = 0u; c < p.cpg; ++c) {
         float a = rstd * float(gamma.v[c0 + c]);
         float b = float(beta.v[c0 + c]) - mean * a;
-        uint cb = base + c * hw2;
-        for (uint j = tid; j < hw2; j += WG) {
-            vec2 v = load_x(cb + j);
-            vec2 r = vec2(act_f(ACT, v.x * a + b), act_f(ACT, v.y * a + b));
-            Pairs(p.addr_y).v[cb + j] = packUint2x32(floatBitsToUint(r));
+        uint ce = e0 + c * p.hw;
+        GnSpan cs = gn_span(ce, p.hw);
+        for (uint j = tid; j < cs.np; j += WG) {
+            vec2 v = load_x(cs.p0 + j);
+            vec2 r = vec2(gn_act(v.x * a + b), gn_act(v.y * a + b));
+            Pairs(p.addr_y).v[cs.p0 + j] = packUint2x32(floatBitsToUint(r));
         }
+        if (tid == 0u && cs.head) Elems(p.addr_y).v[ce] = gn_act(load_x1(ce) * a + b);
+        if (tid == 1u && cs.tail) Elems(p.addr_y).v[ce + p.hw - 1u] = gn_act(load_x1(ce + p.hw - 1u) * a + b);
     }
     if (tid == 0u) { stats.v[2u * gg] = mean; stats.v[2u * gg + 1u] = rstd; }
 }
@@ -87,7 +113,7 @@ void main() {
         uint c = c0 + i / p.hw;
         float a = rstd * float(gamma.v[c]);
         float b = float(beta.v[c]) - mean * a;
-        y.v[base + i] = TO_STORE(act_f(ACT, float(x.v[base + i]) * a + b));
+        y.v[base + i] = TO_STORE(gn_act(float(x.v[base + i]) * a + b));
     }
     if (tid == 0u) { stats.v[2u * gg] = mean; stats.v[2u * gg + 1u] = rstd; }
 }

@@ -6,19 +6,20 @@
 // group), walking it as one flat range (see group_norm.comp); mean and rstd come from
 // the forward's stats.
 //
-// GN_PAIRS (`pairs`, f32, even hw; CPU devices): x, dy and dx by device address as
-// aligned 64-bit pairs, one channel at a time (see group_norm.comp).
+// GN_PAIRS (`pairs`, f32; CPU devices): x, dy and dx by device address as aligned 64-bit
+// pairs, one channel at a time, a channel's odd first or last element singly (see
+// group_norm.comp).
 // @variant f16: STORAGE_F16
 // @variant pairs: GN_PAIRS
 #include "common.glsl"
 #include "nn_common.glsl"
 layout(local_size_x_id = 1) in;
-layout(constant_id = 0) const uint ACT = 3;
 layout(constant_id = 1) const uint WG = 256;
 #ifdef GN_PAIRS
 #extension GL_EXT_buffer_reference : require
 #extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
 layout(buffer_reference, std430, buffer_reference_align = 8) buffer Pairs { uint64_t v[]; };
+layout(buffer_reference, std430, buffer_reference_align = 4) buffer Elems { float v[]; };
 #else
 layout(binding = 0) readonly buffer X { STORE_T v[]; } x;
 layout(binding = 1) readonly buffer DY { STORE_T v[]; } dy;
@@ -32,42 +33,75 @@ layout(push_constant) uniform Push {
     uint64_t addr_x; uint64_t addr_dy; uint64_t addr_dx;
 #endif
     uint ngroups; uint cpg; uint hw; uint groups; uint g_base; uint accumulate;
+    uint silu; uint pad_;  // 1: through a fused SiLU (a push constant: see group_norm.comp)
 } p;
 #ifdef GN_PAIRS
 vec2 load2(uint64_t a, uint i) { return uintBitsToFloat(unpackUint2x32(Pairs(a).v[i])); }
+// As gn_span in group_norm.comp: [e, e + len) as a head element, pairs, a tail element.
+struct GnSpan { bool head; uint p0; uint np; bool tail; };
+GnSpan gn_span(uint e, uint len) {
+    GnSpan s;
+    uint h = e & 1u;
+    s.head = h != 0u && len > 0u;
+    s.p0 = (e + h) / 2u;
+    s.np = (len - min(h, len)) / 2u;
+    s.tail = ((len - min(h, len)) & 1u) != 0u;
+    return s;
+}
+// Element e's scaled gradient gd (through the SiLU) and normalised input xh.
+void gn_elem(uint e, float mean, float rstd, float ga, float be, out float gd, out float xh) {
+    xh = (Elems(p.addr_x).v[e] - mean) * rstd;
+    gd = Elems(p.addr_dy).v[e] * ga;
+    if (p.silu != 0u) gd *= act_grad(0u, xh * ga + be);
+}
 void main() {
     uint gi = linear_group();
     if (gi >= p.ngroups) return;
     uint tid = gl_LocalInvocationID.x;
     uint n = p.cpg * p.hw;
-    uint hw2 = p.hw / 2u;
-    uint base = gi * (n / 2u);        // in pairs
+    uint e0 = gi * n;                 // the group's first element
     uint gg = p.g_base + gi;
     float mean = stats.v[2u * gg], rstd = stats.v[2u * gg + 1u];
     uint c0 = (gg % p.groups) * p.cpg;
     float s1 = 0.0, s2 = 0.0;
     for (uint c = 0u; c < p.cpg; ++c) {
         float ga = float(gamma.v[c0 + c]), be = float(beta.v[c0 + c]);
-        uint cb = base + c * hw2;
-        for (uint j = tid; j < hw2; j += WG) {
-            vec2 xh = (load2(p.addr_x, cb + j) - mean) * rstd;
-            vec2 gd = load2(p.addr_dy, cb + j) * ga;
-            if (ACT != 3u) gd *= vec2(act_grad(ACT, xh.x * ga + be), act_grad(ACT, xh.y * ga + be));
+        uint ce = e0 + c * p.hw;
+        GnSpan cs = gn_span(ce, p.hw);
+        for (uint j = tid; j < cs.np; j += WG) {
+            vec2 xh = (load2(p.addr_x, cs.p0 + j) - mean) * rstd;
+            vec2 gd = load2(p.addr_dy, cs.p0 + j) * ga;
+            if (p.silu != 0u) gd *= vec2(act_grad(0u, xh.x * ga + be), act_grad(0u, xh.y * ga + be));
             s1 += gd.x + gd.y; s2 += dot(gd, xh);
         }
+        float gd1, xh1;
+        if (tid == 0u && cs.head) { gn_elem(ce, mean, rstd, ga, be, gd1, xh1); s1 += gd1; s2 += gd1 * xh1; }
+        if (tid == 1u && cs.tail) { gn_elem(ce + p.hw - 1u, mean, rstd, ga, be, gd1, xh1); s1 += gd1; s2 += gd1 * xh1; }
     }
     float m1 = wg_sum(s1) / float(n);
     float m2 = wg_sum(s2) / float(n);
     for (uint c = 0u; c < p.cpg; ++c) {
         float ga = float(gamma.v[c0 + c]), be = float(beta.v[c0 + c]);
-        uint cb = base + c * hw2;
-        for (uint j = tid; j < hw2; j += WG) {
-            vec2 xh = (load2(p.addr_x, cb + j) - mean) * rstd;
-            vec2 gd = load2(p.addr_dy, cb + j) * ga;
-            if (ACT != 3u) gd *= vec2(act_grad(ACT, xh.x * ga + be), act_grad(ACT, xh.y * ga + be));
+        uint ce = e0 + c * p.hw;
+        GnSpan cs = gn_span(ce, p.hw);
+        for (uint j = tid; j < cs.np; j += WG) {
+            vec2 xh = (load2(p.addr_x, cs.p0 + j) - mean) * rstd;
+            vec2 gd = load2(p.addr_dy, cs.p0 + j) * ga;
+            if (p.silu != 0u) gd *= vec2(act_grad(0u, xh.x * ga + be), act_grad(0u, xh.y * ga + be));
             vec2 r = rstd * (gd - m1 - xh * m2);
-            if (p.accumulate != 0u) r += load2(p.addr_dx, cb + j);
-            Pairs(p.addr_dx).v[cb + j] = packUint2x32(floatBitsToUint(r));
+            if (p.accumulate != 0u) r += load2(p.addr_dx, cs.p0 + j);
+            Pairs(p.addr_dx).v[cs.p0 + j] = packUint2x32(floatBitsToUint(r));
+        }
+        for (uint k = 0u; k < 2u; ++k) {  // the single head (lane 0) and tail (lane 1) elements
+            bool mine = k == 0u ? cs.head : cs.tail;
+            if (tid == k && mine) {
+                uint e = k == 0u ? ce : ce + p.hw - 1u;
+                float gd1, xh1;
+                gn_elem(e, mean, rstd, ga, be, gd1, xh1);
+                float r = rstd * (gd1 - m1 - xh1 * m2);
+                if (p.accumulate != 0u) r += Elems(p.addr_dx).v[e];
+                Elems(p.addr_dx).v[e] = r;
+            }
         }
     }
 }
@@ -87,7 +121,7 @@ void main() {
         float ga = float(gamma.v[c]), be = float(beta.v[c]);
         float xh = (float(x.v[base + i]) - mean) * rstd;
         float gd = float(dy.v[base + i]) * ga;
-        if (ACT != 3u) gd *= act_grad(ACT, xh * ga + be);
+        if (p.silu != 0u) gd *= act_grad(0u, xh * ga + be);
         s1 += gd; s2 += gd * xh;
     }
     float m1 = wg_sum(s1) / float(n);
@@ -97,7 +131,7 @@ void main() {
         float ga = float(gamma.v[c]), be = float(beta.v[c]);
         float xh = (float(x.v[base + i]) - mean) * rstd;
         float gd = float(dy.v[base + i]) * ga;
-        if (ACT != 3u) gd *= act_grad(ACT, xh * ga + be);
+        if (p.silu != 0u) gd *= act_grad(0u, xh * ga + be);
         float r = rstd * (gd - m1 - xh * m2);
         if (p.accumulate != 0u) r += float(dx.v[base + i]);
         dx.v[base + i] = TO_STORE(r);

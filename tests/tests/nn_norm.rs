@@ -67,7 +67,12 @@ fn gn_case(n: usize, c: usize, h: usize, w: usize, groups: usize, silu_on: bool,
 #[test]
 fn groupnorm_forward_and_input_gradient() {
     // 64 channels in 32 groups (2 per group), odd spatial sizes; and 4 groups of 3 channels.
+    // In f32 on CPU devices these take the `pairs` variants too, a channel that starts or
+    // ends inside a pair reading that element singly; 1x1 images (the UNet's last level at
+    // a small latent) have a single element per channel.
     gn_case(2, 64, 3, 5, 32, false, DType::F32, 1);
+    gn_case(2, 64, 1, 1, 8, true, DType::F32, 8);
+    gn_case(1, 12, 1, 1, 4, false, DType::F32, 9);
     gn_case(2, 64, 3, 5, 32, true, DType::F32, 2);
     gn_case(1, 12, 7, 9, 4, true, DType::F32, 3);
     gn_case(2, 64, 3, 5, 32, true, DType::F16, 4);

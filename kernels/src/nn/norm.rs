@@ -34,6 +34,9 @@ struct GnPush {
     groups: u32,
     g_base: u32,
     eps_or_acc: u32,
+    /// 1: the fused SiLU (a push constant, so both forms share one pipeline).
+    silu: u32,
+    pad: u32,
 }
 
 /// [`GnPush`] after the addresses of x and y (variant `pairs`).
@@ -57,10 +60,10 @@ struct GnPairsBwdPush {
 
 impl GroupNorm {
     /// Whether the `pairs` variants apply (glsl/nn/group_norm.comp): [`crate::pair_loads`]
-    /// for `ranges` and an even number of pixels per channel.
-    fn pairs<'a>(dev: &Device, x: &Tensor, hw: usize, ranges: impl IntoIterator<Item = &'a Bound>) -> bool {
+    /// for `ranges` (any number of pixels per channel: odd ends are read singly).
+    fn pairs<'a>(dev: &Device, x: &Tensor, ranges: impl IntoIterator<Item = &'a Bound>) -> bool {
         let addressed = GemmLoads::for_dtype(dev, x.dtype()) == GemmLoads::Address;
-        hw % 2 == 0 && crate::pair_loads(addressed, x.dtype(), ranges.into_iter().map(|b| &b.range))
+        crate::pair_loads(addressed, x.dtype(), ranges.into_iter().map(|b| &b.range))
     }
 
     /// The f32 stats tensor `[n, groups, 2]` the forward writes and the backward reads.
@@ -95,8 +98,8 @@ impl GroupNorm {
         }
     }
 
-    fn spec(&self, per: usize) -> [(&'static str, Spec); 2] {
-        [("ACT", Spec::U32(if self.silu { 0 } else { 3 })), ("WG", Spec::U32(Self::workgroup(per)))]
+    fn spec(&self, per: usize) -> [(&'static str, Spec); 1] {
+        [("WG", Spec::U32(Self::workgroup(per)))]
     }
 
     /// Whole groups per dispatch so that each binding fits one descriptor range.
@@ -125,7 +128,7 @@ impl GroupNorm {
         for &(g0, ng) in &parts {
             ranges.push((bound(x, g0 * per, ng * per, Access::Read)?, bound(y, g0 * per, ng * per, Access::Write)?));
         }
-        let pairs = Self::pairs(&dev, x, s[2] * s[3], ranges.iter().flat_map(|(a, b)| [a, b]));
+        let pairs = Self::pairs(&dev, x, ranges.iter().flat_map(|(a, b)| [a, b]));
         let k = dev.kernel("nn/group_norm", if pairs { "pairs" } else { variant_for(&dev, x)? }, &self.spec(per))?;
         for (i, (&(g0, ng), (xr, yr))) in parts.iter().zip(ranges).enumerate() {
             let push = GnPush {
@@ -135,6 +138,8 @@ impl GroupNorm {
                 groups: self.groups as u32,
                 g_base: g0 as u32,
                 eps_or_acc: self.eps.to_bits(),
+                silu: u32::from(self.silu),
+                pad: 0,
             };
             let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
             let pp = GnPairsPush { addr_x: 0, addr_y: 0, base: push };
@@ -172,7 +177,7 @@ impl GroupNorm {
                 bound(dx, g0 * per, ng * per, Access::Write)?,
             ]);
         }
-        let pairs = Self::pairs(&dev, x, s[2] * s[3], ranges.iter().flatten());
+        let pairs = Self::pairs(&dev, x, ranges.iter().flatten());
         let k = dev.kernel("nn/group_norm_bwd", if pairs { "pairs" } else { variant_for(&dev, x)? }, &self.spec(per))?;
         for (i, (&(g0, ng), [xr, dyr, dxr])) in parts.iter().zip(ranges).enumerate() {
             let push = GnPush {
@@ -182,6 +187,8 @@ impl GroupNorm {
                 groups: self.groups as u32,
                 g_base: g0 as u32,
                 eps_or_acc: u32::from(accumulate),
+                silu: u32::from(self.silu),
+                pad: 0,
             };
             let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
             let pp = GnPairsBwdPush { addr_x: 0, addr_dy: 0, addr_dx: 0, base: push };
