@@ -7,15 +7,41 @@
 // Culled Gaussians get radius 0 and touch no tiles.
 // Per-view state is bound per slot (index i); `sh` is bound for Gaussians
 // [first, first + n) only, so that scenes whose SH exceed one binding run in chunks.
+//
+// PRE_BDA (`bda`, CPU devices; SplatConfig::cpu_forms): the Gaussians' parameters, their
+// SH chunk and the camera table read by device address. On lavapipe a storage-buffer load
+// whose address differs across lanes is a checked scalar load per lane, and the camera
+// loads count as such too (their index comes from a buffer); a pointer load is one
+// gather. The 30-odd loads were most of this kernel's code and of its JIT time at first
+// use.
+// @variant bda: PRE_BDA
 #include "common.glsl"
 #include "splat_common.glsl"
 layout(local_size_x = 256) in;
+#ifdef PRE_BDA
+#extension GL_EXT_buffer_reference : require
+#extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
+layout(buffer_reference, std430, buffer_reference_align = 4) readonly buffer Floats { float v[]; };
+#define MEANS(i_) Floats(p.addr_means).v[i_]
+#define OPACITY(i_) Floats(p.addr_opacity).v[i_]
+#define SCALES(i_) Floats(p.addr_scales).v[i_]
+#define ROTS(i_) Floats(p.addr_rots).v[i_]
+#define SH(i_) Floats(p.addr_sh).v[i_]
+#define CAMS(i_) Floats(p.addr_cameras).v[i_]
+#else
 layout(binding = 0) readonly buffer Means { float v[]; } means;
 layout(binding = 1) readonly buffer Opacity { float v[]; } opacity;
 layout(binding = 2) readonly buffer Scales { float v[]; } scales;
 layout(binding = 3) readonly buffer Rots { float v[]; } rots;
 layout(binding = 4) readonly buffer Sh { float v[]; } sh;
 layout(binding = 5) readonly buffer Cameras { float v[]; } cameras;
+#define MEANS(i_) means.v[i_]
+#define OPACITY(i_) opacity.v[i_]
+#define SCALES(i_) scales.v[i_]
+#define ROTS(i_) rots.v[i_]
+#define SH(i_) sh.v[i_]
+#define CAMS(i_) cameras.v[i_]
+#endif
 layout(binding = 6) readonly buffer Views { uint v[]; } views;
 layout(binding = 7) writeonly buffer Xy { vec2 v[]; } xy;
 layout(binding = 8) writeonly buffer ConicOpacity { vec4 v[]; } conic_opacity;
@@ -25,8 +51,15 @@ layout(binding = 11) writeonly buffer Radii { uint v[]; } radii;
 layout(binding = 12) writeonly buffer Tiles { uint v[]; } tiles;
 layout(binding = 13) writeonly buffer Clamped { uint v[]; } clamped;
 layout(push_constant) uniform Push {
+#ifdef PRE_BDA
+    uint64_t addr_means; uint64_t addr_opacity; uint64_t addr_scales; uint64_t addr_rots;
+    uint64_t addr_sh; uint64_t addr_cameras;
+#endif
     uint n; uint first; uint coeffs; uint degree; uint width; uint height;
     uint tiles_x; uint tiles_y; uint slot; uint antialias; uint num_cameras;
+#ifdef PRE_BDA
+    uint pad_;
+#endif
 } p;
 
 void main() {
@@ -43,26 +76,26 @@ void main() {
     for (uint c = 0u; c < 3u; ++c) rgb.v[o * 3u + c] = 0.0;
     uint cam = min(views.v[p.slot], p.num_cameras - 1u) * CAM_STRIDE;
     uint cv = cam + CAM_VIEW, cc = cam + CAM_CENTRE;
-    mat3 W = mat3(cameras.v[cv + 0u], cameras.v[cv + 4u], cameras.v[cv + 8u],
-                  cameras.v[cv + 1u], cameras.v[cv + 5u], cameras.v[cv + 9u],
-                  cameras.v[cv + 2u], cameras.v[cv + 6u], cameras.v[cv + 10u]);  // columns
-    vec3 tw = vec3(cameras.v[cv + 3u], cameras.v[cv + 7u], cameras.v[cv + 11u]);
-    vec3 campos = vec3(cameras.v[cc], cameras.v[cc + 1u], cameras.v[cc + 2u]);
-    float fx = cameras.v[cam + CAM_FOCAL], fy = cameras.v[cam + CAM_FOCAL + 1u];
-    float tanx = cameras.v[cam + CAM_TAN_FOV], tany = cameras.v[cam + CAM_TAN_FOV + 1u];
+    mat3 W = mat3(CAMS(cv + 0u), CAMS(cv + 4u), CAMS(cv + 8u),
+                  CAMS(cv + 1u), CAMS(cv + 5u), CAMS(cv + 9u),
+                  CAMS(cv + 2u), CAMS(cv + 6u), CAMS(cv + 10u));  // columns
+    vec3 tw = vec3(CAMS(cv + 3u), CAMS(cv + 7u), CAMS(cv + 11u));
+    vec3 campos = vec3(CAMS(cc), CAMS(cc + 1u), CAMS(cc + 2u));
+    float fx = CAMS(cam + CAM_FOCAL), fy = CAMS(cam + CAM_FOCAL + 1u);
+    float tanx = CAMS(cam + CAM_TAN_FOV), tany = CAMS(cam + CAM_TAN_FOV + 1u);
 
-    vec3 m = vec3(means.v[3u * i], means.v[3u * i + 1u], means.v[3u * i + 2u]);
+    vec3 m = vec3(MEANS(3u * i), MEANS(3u * i + 1u), MEANS(3u * i + 2u));
     vec3 t = W * m + tw;
     if (t.z <= 0.2) return;
 
-    vec4 q = vec4(rots.v[4u * i], rots.v[4u * i + 1u], rots.v[4u * i + 2u], rots.v[4u * i + 3u]);
+    vec4 q = vec4(ROTS(4u * i), ROTS(4u * i + 1u), ROTS(4u * i + 2u), ROTS(4u * i + 3u));
     q /= length(q);
     float r = q.x, x = q.y, y = q.z, z = q.w;
     // Standard rotation matrix of the quaternion (w, x, y, z), given by columns.
     mat3 R = mat3(1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + r * z), 2.0 * (x * z - r * y),
                   2.0 * (x * y - r * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z + r * x),
                   2.0 * (x * z + r * y), 2.0 * (y * z - r * x), 1.0 - 2.0 * (x * x + y * y));
-    vec3 s = exp(vec3(scales.v[3u * i], scales.v[3u * i + 1u], scales.v[3u * i + 2u]));
+    vec3 s = exp(vec3(SCALES(3u * i), SCALES(3u * i + 1u), SCALES(3u * i + 2u)));
     mat3 M = R * mat3(s.x, 0.0, 0.0, 0.0, s.y, 0.0, 0.0, 0.0, s.z);
     mat3 Sigma = M * transpose(M);
 
@@ -103,12 +136,12 @@ void main() {
     uint flags = 0u;
     for (uint ch = 0u; ch < 3u; ++ch) {
         float col = 0.0;
-        for (uint k = 0u; k < p.coeffs; ++k) col += basis[k] * sh.v[(il * p.coeffs + k) * 3u + ch];
+        for (uint k = 0u; k < p.coeffs; ++k) col += basis[k] * SH((il * p.coeffs + k) * 3u + ch);
         col += 0.5;
         if (col < 0.0) flags |= 1u << ch;
         rgb.v[o * 3u + ch] = max(col, 0.0);
     }
-    float op = 1.0 / (1.0 + exp(-opacity.v[i]));
+    float op = 1.0 / (1.0 + exp(-OPACITY(i)));
     clamped.v[o] = flags;
     depth.v[o] = t.z;
     radii.v[o] = uint(radius);

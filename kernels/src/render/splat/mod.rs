@@ -156,6 +156,16 @@ struct PreprocessPush {
     num_cameras: u32,
 }
 
+/// [`PreprocessPush`] after the addresses of the means, opacities, scales, rotations, the
+/// SH chunk and the camera table (variant `bda`).
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct PreprocessBdaPush {
+    addr: [u64; 6],
+    base: PreprocessPush,
+    pad: u32,
+}
+
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
 struct OrderPush {
@@ -390,12 +400,14 @@ impl Splat {
     /// Records the forward pass of every slot.
     pub fn record_forward(&self, g: &mut Graph) -> Result<()> {
         let dev = g.device().clone();
-        let pre = dev.kernel("render/splat/preprocess", "", &[])?;
+        let bcast = self.cfg.cpu_forms && crate::cpu_forms(&dev);
+        // The preprocess reads its inputs by address where the raster takes its CPU form.
+        let pre_bda = bcast && dev.addressable_buffers();
+        let pre = dev.kernel("render/splat/preprocess", if pre_bda { "bda" } else { "" }, &[])?;
         let dup = dev.kernel("render/splat/duplicate", "", &[])?;
         let rng = dev.kernel("render/splat/ranges", "", &[])?;
         let ord = dev.kernel("render/splat/depth_order", "", &[])?;
         let gat = dev.kernel("render/splat/depth_order", "gather", &[])?;
-        let bcast = self.cfg.cpu_forms && crate::cpu_forms(&dev);
         let ras = dev.kernel("render/splat/raster", if bcast { "bcast" } else { "" }, &[])?;
         let n = self.n as u32;
         let tiles = self.tiles_x * self.tiles_y;
@@ -424,28 +436,34 @@ impl Splat {
                 let k3 = self.coeffs * 3;
                 let sh = dstyle_engine::Bound { range: sc.sh.elem_range(first * k3, count * k3)?, access: dstyle_engine::Access::Read };
                 let node = if chunks.len() > 1 { format!("{nm}.preprocess.{ci}") } else { format!("{nm}.preprocess") };
-                g.dispatch(
-                    &node,
-                    &pre,
-                    groups_1d(count.div_ceil(256) as u64),
-                    &push,
-                    &[
-                        ("means", sc.means.read()),
-                        ("opacity", sc.opacity.read()),
-                        ("scales", sc.scales.read()),
-                        ("rots", sc.rotations.read()),
-                        ("sh", sh),
-                        ("cameras", self.cameras.read()),
-                        ("views", self.views.read()),
-                        ("xy", xy.write()),
-                        ("conic_opacity", conic.write()),
-                        ("rgb", rgb.write()),
-                        ("depth", depth.write()),
-                        ("radii", radii.write()),
-                        ("tiles", self.tiles.write()),
-                        ("clamped", clamped.write()),
-                    ],
-                )?;
+                let groups = groups_1d(count.div_ceil(256) as u64);
+                let inputs = [
+                    ("means", sc.means.read()),
+                    ("opacity", sc.opacity.read()),
+                    ("scales", sc.scales.read()),
+                    ("rots", sc.rotations.read()),
+                    ("sh", sh),
+                    ("cameras", self.cameras.read()),
+                ];
+                let mut bindings = vec![
+                    ("views", self.views.read()),
+                    ("xy", xy.write()),
+                    ("conic_opacity", conic.write()),
+                    ("rgb", rgb.write()),
+                    ("depth", depth.write()),
+                    ("radii", radii.write()),
+                    ("tiles", self.tiles.write()),
+                    ("clamped", clamped.write()),
+                ];
+                if pre_bda {
+                    let addressed: Vec<(u32, dstyle_engine::Bound)> =
+                        inputs.into_iter().enumerate().map(|(i, (_, b))| (8 * i as u32, b)).collect();
+                    let bp = PreprocessBdaPush { addr: [0; 6], base: push, pad: 0 };
+                    g.dispatch_addressed(&node, &pre, groups, &bp, &bindings, &addressed)?;
+                } else {
+                    bindings.extend(inputs);
+                    g.dispatch(&node, &pre, groups, &push, &bindings)?;
+                }
             }
             let n_groups = groups_1d(self.n.div_ceil(256) as u64);
             g.dispatch(
