@@ -18,35 +18,61 @@
 #include "../../render/splat/splat_common.glsl"
 layout(local_size_x = 64) in;
 
+//
+// GEO_BDA (`bda`, CPU devices): the cameras, the view indices and the depths read by device
+// address. On lavapipe a storage-buffer load whose address differs across lanes (or whose
+// index comes from a buffer, as the camera rows' does) is a checked scalar load per lane;
+// a pointer load is one gather. The two camera rows were most of this kernel's code and of
+// its JIT time at first use.
+// @variant bda: GEO_BDA
+#ifdef GEO_BDA
+#extension GL_EXT_buffer_reference : require
+#extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
+layout(buffer_reference, std430, buffer_reference_align = 4) readonly buffer Floats { float v[]; };
+layout(buffer_reference, std430, buffer_reference_align = 4) readonly buffer Uints { uint v[]; };
+#define CAMS(i_) Floats(p.addr_cams).v[i_]
+#define VIEWS(i_) Uints(p.addr_views).v[i_]
+#define DEPTH(i_) Floats(p.addr_depth).v[i_]
+#else
 layout(binding = 0) readonly buffer Cameras { float v[]; } cams;
 layout(binding = 1) readonly buffer Views { uint v[]; } views;
 layout(binding = 2) readonly buffer Depth { float v[]; } depth;   // [N, H, W]
+#define CAMS(i_) cams.v[i_]
+#define VIEWS(i_) views.v[i_]
+#define DEPTH(i_) depth.v[i_]
+#endif
 layout(binding = 3) writeonly buffer Grid { float v[]; } grid;    // [N, N, r, r, 2]
 layout(binding = 4) writeonly buffer Visible { float v[]; } vis;  // [N, N, r, r]
 
 layout(push_constant) uniform Push {
+#ifdef GEO_BDA
+    uint64_t addr_cams; uint64_t addr_views; uint64_t addr_depth;
+#endif
     uint n_views;
     uint res;
     uint height;    // render (depth) size, shared by the views
     uint width;
     uint occlusion; // 1: also require the depth test against view j
+#ifdef GEO_BDA
+    uint pad_;
+#endif
 } p;
 
 struct Cam { mat3 r; vec3 t; float fx, fy, cx, cy, w, h; };
 
 Cam camera(uint view) {
-    uint base = views.v[view] * CAM_STRIDE;
+    uint base = VIEWS(view) * CAM_STRIDE;
     uint bv = base + CAM_VIEW;
     Cam c;
     // GLSL matrices are column-major: column k holds R[·][k].
-    c.r = mat3(cams.v[bv + 0u], cams.v[bv + 4u], cams.v[bv + 8u],
-               cams.v[bv + 1u], cams.v[bv + 5u], cams.v[bv + 9u],
-               cams.v[bv + 2u], cams.v[bv + 6u], cams.v[bv + 10u]);
-    c.t = vec3(cams.v[bv + 3u], cams.v[bv + 7u], cams.v[bv + 11u]);
-    c.fx = cams.v[base + CAM_FOCAL];
-    c.fy = cams.v[base + CAM_FOCAL + 1u];
-    c.w = cams.v[base + CAM_SIZE];
-    c.h = cams.v[base + CAM_SIZE + 1u];
+    c.r = mat3(CAMS(bv + 0u), CAMS(bv + 4u), CAMS(bv + 8u),
+               CAMS(bv + 1u), CAMS(bv + 5u), CAMS(bv + 9u),
+               CAMS(bv + 2u), CAMS(bv + 6u), CAMS(bv + 10u));
+    c.t = vec3(CAMS(bv + 3u), CAMS(bv + 7u), CAMS(bv + 11u));
+    c.fx = CAMS(base + CAM_FOCAL);
+    c.fy = CAMS(base + CAM_FOCAL + 1u);
+    c.w = CAMS(base + CAM_SIZE);
+    c.h = CAMS(base + CAM_SIZE + 1u);
     c.cx = (c.w - 1.0) * 0.5;
     c.cy = (c.h - 1.0) * 0.5;
     return c;
@@ -55,7 +81,7 @@ Cam camera(uint view) {
 float depth_at(uint view, vec2 px) {
     int x = clamp(int(floor(px.x + 0.5)), 0, int(p.width) - 1);
     int y = clamp(int(floor(px.y + 0.5)), 0, int(p.height) - 1);
-    return depth.v[(view * p.height + uint(y)) * p.width + uint(x)];
+    return DEPTH((view * p.height + uint(y)) * p.width + uint(x));
 }
 
 void main() {

@@ -17,6 +17,16 @@ struct GeometryPush {
     occlusion: u32,
 }
 
+/// [`GeometryPush`] after the addresses of the cameras, the view indices and the depths
+/// (variant `bda`).
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct GeometryBdaPush {
+    addr: [u64; 3],
+    base: GeometryPush,
+    pad: u32,
+}
+
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
 struct MaskPush {
@@ -99,22 +109,23 @@ impl Correspondences {
         check(&self.visible, &[n, n, res, res], DType::F32)?;
         check(&self.mask, &[n, res, res], DType::F32)?;
         let (h, w) = (depth.shape()[1], depth.shape()[2]);
-        let k = dev.kernel("method/gga/geometry", "", &[])?;
+        // On CPU devices the inputs are read by address (see the shader's GEO_BDA).
+        let bda = crate::cpu_forms(&dev) && dev.addressable_buffers();
+        let k = dev.kernel("method/gga/geometry", if bda { "bda" } else { "" }, &[])?;
         let push = GeometryPush { n_views: n as u32, res: res as u32, height: h as u32, width: w as u32, occlusion: u32::from(occlusion) };
         let total = (n * n * res * res) as u64;
-        g.dispatch(
-            &format!("{name}.geometry"),
-            &k,
-            groups_1d(total.div_ceil(64)),
-            &push,
-            &[
-                ("cams", cameras.read()),
-                ("views", views.read()),
-                ("depth", depth.read()),
-                ("grid", self.grid.write()),
-                ("vis", self.visible.write()),
-            ],
-        )?;
+        let node = format!("{name}.geometry");
+        let groups = groups_1d(total.div_ceil(64));
+        let outs = [("grid", self.grid.write()), ("vis", self.visible.write())];
+        let ins = [("cams", cameras.read()), ("views", views.read()), ("depth", depth.read())];
+        if bda {
+            let addressed: Vec<(u32, dstyle_engine::Bound)> = ins.into_iter().enumerate().map(|(i, (_, b))| (8 * i as u32, b)).collect();
+            g.dispatch_addressed(&node, &k, groups, &GeometryBdaPush { addr: [0; 3], base: push, pad: 0 }, &outs, &addressed)?;
+        } else {
+            let mut all = ins.to_vec();
+            all.extend(outs);
+            g.dispatch(&node, &k, groups, &push, &all)?;
+        }
         let km = dev.kernel("method/gga/mask", "", &[])?;
         let mp = MaskPush { n_views: n as u32, res: res as u32 };
         g.dispatch(
