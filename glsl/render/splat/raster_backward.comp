@@ -63,6 +63,13 @@ void add(uint idx, float x) {
 #endif
 }
 
+// The three channels' adds through a rolled loop: on lavapipe every atomic is a scalar
+// atomic per lane (the fixed-point add two of them), and three unrolled copies were most
+// of this kernel's code and of its JIT time at first use.
+void add_rgb(uint g, vec3 v) {
+    [[dont_unroll]] for (uint c = 0u; c < 3u; ++c) add(g + c, v[c]);
+}
+
 void main() {
     uint tile = gl_WorkGroupID.y * p.tiles_x + gl_WorkGroupID.x;
     uint tiles = p.tiles_x * gl_NumWorkGroups.y;
@@ -123,9 +130,7 @@ void main() {
                     T = T / (1.0 - alpha);
                     float w = alpha * T;
                     uint g = (base + id) * 3u;
-                    add(g, w * dpix.r);
-                    add(g + 1u, w * dpix.g);
-                    add(g + 2u, w * dpix.b);
+                    add_rgb(g, w * dpix);
                     if (contributor == 0u) done = true;
                 }
             }
@@ -143,9 +148,7 @@ void main() {
             T = T / (1.0 - alpha);
             float w = alpha * T;
             uint g = (base + s_id[k]) * 3u;
-            add(g, w * dpix.r);
-            add(g + 1u, w * dpix.g);
-            add(g + 2u, w * dpix.b);
+            add_rgb(g, w * dpix);
             if (contributor == 0u) done = true;
         }
 #endif

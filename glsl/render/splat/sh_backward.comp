@@ -46,15 +46,12 @@ void main() {
         vec3 campos = vec3(cameras.v[cc], cameras.v[cc + 1u], cameras.v[cc + 2u]);
         sh_basis(p.degree, normalize(m - campos), basis);
     }
-    // Rolled over the coefficients, basis[] read at constant index 0 and shifted down one
-    // place per trip (common.glsl's TILE_SHIFT): never indexed dynamically, and one copy of
-    // the stores instead of 48 unrolled per-lane checked ones (JIT time).
-    [[dont_unroll]] for (uint k = 0u; k < p.coeffs; ++k) {
-        [[unroll]] for (uint c = 0u; c < 3u; ++c) {
-            float v = basis[0] * g[c];
+    // Constant trip count with a guard, so basis[] is indexed by constants (see preprocess.comp).
+    for (uint k = 0u; k < 16u; ++k)
+        for (uint c = 0u; c < 3u; ++c) {
+            if (k >= p.coeffs) continue;
+            float v = basis[k] * g[c];
             uint j = out0 + k * 3u + c;
             d_sh.v[j] = p.accumulate != 0u ? d_sh.v[j] + v : v;
         }
-        TILE_SHIFT(basis, 16u);
-    }
 }
