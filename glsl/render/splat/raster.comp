@@ -7,19 +7,27 @@
 // z-depth Σ zαT / (1−T), 0 where 1−T < 0.5 (invalid: valid depths exceed the 0.2 near
 // plane; not NaN, which fast-math compilers may fold away in the consumers' tests).
 //
-// RASTER_BCAST (`bcast`, CPU devices; SplatConfig::cpu_forms): the batch's colours and
-// depths are staged in shared memory too, and each subgroup walks the batch in chunks of
-// its size: lane c reads Gaussian k0 + c from shared memory once, and every lane takes it
-// by subgroupBroadcast. On lavapipe every shared or storage load inside the loop is a
-// gather (its index is a loop counter), so the per-Gaussian loads of the portable loop
-// (position, conic, and colour and depth of each contributor) cost far more than its
-// arithmetic; per pixel the same Gaussians, in the same order, with the same arithmetic.
+// RASTER_BCAST (`bcast`, CPU devices; SplatConfig::cpu_forms): each subgroup walks the
+// tile's range in chunks of its size: lane c reads Gaussian k0 + c once, and every lane
+// takes it by subgroupBroadcast. On lavapipe every shared or storage load inside the loop
+// is a gather or worse (its index is a loop counter), so the per-Gaussian loads of the
+// portable loop (position, conic, and colour and depth of each contributor) cost far more
+// than its arithmetic; per pixel the same Gaussians, in the same order, with the same
+// arithmetic. The bcast form reads the range and the Gaussians by device address (a
+// pointer load is one gather there, a storage-buffer or shared load a checked scalar load
+// per lane): no shared-memory staging, no barrier, and each subgroup stops on its own
+// once its pixels are saturated.
 // @variant bcast: RASTER_BCAST
 #include "common.glsl"
 #ifdef RASTER_BCAST
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_KHR_shader_subgroup_vote : require
+#extension GL_EXT_buffer_reference : require
+#extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
+layout(buffer_reference, std430, buffer_reference_align = 8) readonly buffer U64s { uint64_t v[]; };
+layout(buffer_reference, std430, buffer_reference_align = 4) readonly buffer U32s { uint v[]; };
+layout(buffer_reference, std430, buffer_reference_align = 4) readonly buffer F32s { float v[]; };
 #endif
 layout(local_size_x = 16, local_size_y = 16) in;
 layout(binding = 0) readonly buffer Ranges { uvec2 v[]; } ranges;
@@ -33,6 +41,10 @@ layout(binding = 7) writeonly buffer FinalT { float v[]; } final_t;
 layout(binding = 8) writeonly buffer NContrib { uint v[]; } n_contrib;
 layout(binding = 9) writeonly buffer DepthOut { float v[]; } depth_out;
 layout(push_constant) uniform Push {
+#ifdef RASTER_BCAST
+    // ranges (all slots), and this slot's vals, xy, conic_opacity, rgb and depth
+    uint64_t addr_ranges; uint64_t addr_vals; uint64_t addr_xy; uint64_t addr_co; uint64_t addr_rgb; uint64_t addr_depth;
+#endif
     uint n; uint width; uint height; uint tiles_x; uint slot; float bg_r; float bg_g; float bg_b;
 } p;
 
@@ -40,9 +52,6 @@ shared uint s_id[256];
 shared vec2 s_xy[256];
 shared vec4 s_co[256];
 shared uint s_done;
-#ifdef RASTER_BCAST
-shared vec4 s_cd[256];  // colour (rgb) and depth of the batch's Gaussians
-#endif
 
 void main() {
     uint tile = gl_WorkGroupID.y * p.tiles_x + gl_WorkGroupID.x;
@@ -50,7 +59,11 @@ void main() {
     uvec2 px = gl_WorkGroupID.xy * 16u + gl_LocalInvocationID.xy;
     bool inside = px.x < p.width && px.y < p.height;
     vec2 pixf = vec2(px);
+#ifdef RASTER_BCAST
+    uvec2 range = unpackUint2x32(U64s(p.addr_ranges).v[p.slot * tiles + tile]);
+#else
     uvec2 range = ranges.v[p.slot * tiles + tile];
+#endif
     uint rank = gl_LocalInvocationIndex;
     uint base = 0u;  // per-view state is bound per slot
     bool done = !inside;
@@ -58,6 +71,44 @@ void main() {
     vec3 C = vec3(0.0);
     float D = 0.0;
     uint contributor = 0u, last = 0u;
+#ifdef RASTER_BCAST
+    uint sg = gl_SubgroupSize, lane = gl_SubgroupInvocationID;
+    for (uint k0 = range.x; k0 < range.y && subgroupAny(!done); k0 += sg) {
+        // Lane c reads Gaussian k0 + c (the last one past the range's end).
+        uint id = U32s(p.addr_vals).v[min(k0 + lane, range.y - 1u)];
+        uint g = base + id;
+        vec2 mxy = uintBitsToFloat(unpackUint2x32(U64s(p.addr_xy).v[g]));
+        vec4 mco = vec4(uintBitsToFloat(unpackUint2x32(U64s(p.addr_co).v[2u * g])),
+                        uintBitsToFloat(unpackUint2x32(U64s(p.addr_co).v[2u * g + 1u])));
+        vec4 mcd = vec4(F32s(p.addr_rgb).v[3u * g], F32s(p.addr_rgb).v[3u * g + 1u], F32s(p.addr_rgb).v[3u * g + 2u],
+                        F32s(p.addr_depth).v[g]);
+        uint m = min(sg, range.y - k0);
+        // Every lane reaches the broadcasts (no lane leaves this loop early): the lane
+        // index c is subgroup-uniform.
+        for (uint c = 0u; c < m; ++c) {
+            vec2 gxy = subgroupBroadcast(mxy, c);
+            vec4 co = subgroupBroadcast(mco, c);
+            vec4 cd = subgroupBroadcast(mcd, c);
+            if (done) continue;
+            contributor++;
+            vec2 d = gxy - pixf;
+            float power = -0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) - co.y * d.x * d.y;
+            if (power > 0.0) continue;
+            float alpha = min(0.99, co.w * exp(power));
+            if (alpha < 1.0 / 255.0) continue;
+            float test_t = T * (1.0 - alpha);
+            if (test_t < 0.0001) {
+                done = true;
+                continue;
+            }
+            float w = alpha * T;
+            C += w * cd.rgb;
+            D += w * cd.w;
+            T = test_t;
+            last = contributor;
+        }
+    }
+#else
     for (uint start = range.x; start < range.y; start += 256u) {
         if (rank == 0u) s_done = 0u;
         barrier();
@@ -68,48 +119,10 @@ void main() {
             s_id[rank] = id;
             s_xy[rank] = xy.v[base + id];
             s_co[rank] = conic_opacity.v[base + id];
-#ifdef RASTER_BCAST
-            uint g = base + id;
-            s_cd[rank] = vec4(rgb.v[3u * g], rgb.v[3u * g + 1u], rgb.v[3u * g + 2u], depth.v[g]);
-#endif
         }
         barrier();
         if (s_done == 256u) break;  // every pixel of the tile is saturated
         uint cnt = min(256u, range.y - start);
-#ifdef RASTER_BCAST
-        uint sg = gl_SubgroupSize, lane = gl_SubgroupInvocationID;
-        for (uint k0 = 0u; k0 < cnt && subgroupAny(!done); k0 += sg) {
-            uint kk = min(k0 + lane, cnt - 1u);
-            vec2 mxy = s_xy[kk];
-            vec4 mco = s_co[kk];
-            vec4 mcd = s_cd[kk];
-            uint m = min(sg, cnt - k0);
-            // Every lane reaches the broadcasts (no lane leaves this loop early): the lane
-            // index c is subgroup-uniform.
-            for (uint c = 0u; c < m; ++c) {
-                vec2 gxy = subgroupBroadcast(mxy, c);
-                vec4 co = subgroupBroadcast(mco, c);
-                vec4 cd = subgroupBroadcast(mcd, c);
-                if (done) continue;
-                contributor++;
-                vec2 d = gxy - pixf;
-                float power = -0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) - co.y * d.x * d.y;
-                if (power > 0.0) continue;
-                float alpha = min(0.99, co.w * exp(power));
-                if (alpha < 1.0 / 255.0) continue;
-                float test_t = T * (1.0 - alpha);
-                if (test_t < 0.0001) {
-                    done = true;
-                    continue;
-                }
-                float w = alpha * T;
-                C += w * cd.rgb;
-                D += w * cd.w;
-                T = test_t;
-                last = contributor;
-            }
-        }
-#else
         for (uint k = 0u; !done && k < cnt; ++k) {
             contributor++;
             vec2 d = s_xy[k] - pixf;
@@ -130,9 +143,9 @@ void main() {
             T = test_t;
             last = contributor;
         }
-#endif
         barrier();
     }
+#endif
     if (!inside) return;
     uint hw = p.width * p.height;
     uint pix = px.y * p.width + px.x;

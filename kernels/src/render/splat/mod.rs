@@ -201,6 +201,15 @@ struct RasterPush {
     bg: [f32; 3],
 }
 
+/// [`RasterPush`] after the addresses of the ranges, and of the slot's vals, xy,
+/// conic_opacity, rgb and depth (variant `bcast`).
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct RasterBcastPush {
+    addr: [u64; 6],
+    base: RasterPush,
+}
+
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
 struct RasterBackwardPush {
@@ -400,9 +409,9 @@ impl Splat {
     /// Records the forward pass of every slot.
     pub fn record_forward(&self, g: &mut Graph) -> Result<()> {
         let dev = g.device().clone();
-        let bcast = self.cfg.cpu_forms && crate::cpu_forms(&dev);
+        let bcast = self.cfg.cpu_forms && crate::cpu_forms(&dev) && dev.addressable_buffers();
         // The preprocess reads its inputs by address where the raster takes its CPU form.
-        let pre_bda = bcast && dev.addressable_buffers();
+        let pre_bda = bcast;
         let pre = dev.kernel("render/splat/preprocess", if pre_bda { "bda" } else { "" }, &[])?;
         let dup = dev.kernel("render/splat/duplicate", "", &[])?;
         let rng = dev.kernel("render/splat/ranges", "", &[])?;
@@ -528,24 +537,39 @@ impl Splat {
                 &[("keys_hi", hi.read()), ("count", count.read()), ("ranges", self.ranges.write())],
             )?;
             let bg = self.cfg.background;
-            g.dispatch(
-                &format!("{nm}.raster"),
-                &ras,
-                [self.tiles_x as u32, self.tiles_y as u32, 1],
-                &RasterPush { n, width: self.cfg.width, height: self.cfg.height, tiles_x: self.tiles_x as u32, slot: slot as u32, bg },
-                &[
-                    ("ranges", self.ranges.read()),
-                    ("vals", vals.read()),
-                    ("xy", xy.read()),
-                    ("conic_opacity", conic.read()),
-                    ("rgb", rgb.read()),
-                    ("depth", depth.read()),
-                    ("image", self.image.write()),
-                    ("final_t", self.final_t.write()),
-                    ("n_contrib", self.n_contrib.write()),
-                    ("depth_out", self.depth_map.write()),
-                ],
-            )?;
+            let push =
+                RasterPush { n, width: self.cfg.width, height: self.cfg.height, tiles_x: self.tiles_x as u32, slot: slot as u32, bg };
+            let groups = [self.tiles_x as u32, self.tiles_y as u32, 1];
+            let ins = [
+                ("ranges", self.ranges.read()),
+                ("vals", vals.read()),
+                ("xy", xy.read()),
+                ("conic_opacity", conic.read()),
+                ("rgb", rgb.read()),
+                ("depth", depth.read()),
+            ];
+            let mut bindings = vec![
+                ("image", self.image.write()),
+                ("final_t", self.final_t.write()),
+                ("n_contrib", self.n_contrib.write()),
+                ("depth_out", self.depth_map.write()),
+            ];
+            if bcast {
+                // The bcast form reads its inputs by address (see the shader).
+                let addressed: Vec<(u32, dstyle_engine::Bound)> =
+                    ins.into_iter().enumerate().map(|(i, (_, b))| (8 * i as u32, b)).collect();
+                g.dispatch_addressed(
+                    &format!("{nm}.raster"),
+                    &ras,
+                    groups,
+                    &RasterBcastPush { addr: [0; 6], base: push },
+                    &bindings,
+                    &addressed,
+                )?;
+            } else {
+                bindings.extend(ins);
+                g.dispatch(&format!("{nm}.raster"), &ras, groups, &push, &bindings)?;
+            }
         }
         Ok(())
     }
