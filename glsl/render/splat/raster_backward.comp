@@ -13,6 +13,8 @@
 // fixed-point adds are those of `fixed`, so the sums are bit-equal to it. (Summing a
 // Gaussian's terms over the subgroup with subgroupAdd before one lane's add was 2x slower
 // than `fixed` on lavapipe: a reduction per Gaussian for every pixel, mostly of zeros.)
+// As in raster.comp's bcast form, the range and the Gaussians are read by device address,
+// each lane its chunk's Gaussian, without shared-memory staging or barriers.
 // @variant atomic_float: ATOMIC_FLOAT
 // @variant fixed: FIXED_ACCUM
 // @variant fixed_bcast: FIXED_ACCUM RASTER_BCAST
@@ -21,6 +23,10 @@
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_KHR_shader_subgroup_vote : require
+#extension GL_EXT_buffer_reference : require
+#extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
+layout(buffer_reference, std430, buffer_reference_align = 8) readonly buffer U64s { uint64_t v[]; };
+layout(buffer_reference, std430, buffer_reference_align = 4) readonly buffer U32s { uint v[]; };
 #endif
 #ifdef ATOMIC_FLOAT
 #extension GL_EXT_shader_atomic_float : require
@@ -41,7 +47,15 @@ layout(binding = 7) buffer DRgb { float v[]; } d_rgb;
 #else
 layout(binding = 7) buffer DRgb { uint v[]; } d_rgb;
 #endif
-layout(push_constant) uniform Push { uint n; uint width; uint height; uint tiles_x; uint slot; } p;
+layout(push_constant) uniform Push {
+#ifdef RASTER_BCAST
+    uint64_t addr_ranges; uint64_t addr_vals; uint64_t addr_xy; uint64_t addr_co;  // as raster.comp
+#endif
+    uint n; uint width; uint height; uint tiles_x; uint slot;
+#ifdef RASTER_BCAST
+    uint pad_;
+#endif
+} p;
 
 shared uint s_id[256];
 shared vec2 s_xy[256];
@@ -76,7 +90,11 @@ void main() {
     uvec2 px = gl_WorkGroupID.xy * 16u + gl_LocalInvocationID.xy;
     bool inside = px.x < p.width && px.y < p.height;
     vec2 pixf = vec2(px);
+#ifdef RASTER_BCAST
+    uvec2 range = unpackUint2x32(U64s(p.addr_ranges).v[p.slot * tiles + tile]);
+#else
     uvec2 range = ranges.v[p.slot * tiles + tile];
+#endif
     uint rank = gl_LocalInvocationIndex;
     uint base = 0u;  // per-view state and d_rgb are bound per slot
     uint hw = p.width * p.height;
@@ -93,6 +111,39 @@ void main() {
     bool done = !inside;
     uint todo = range.y - range.x;
     uint contributor = todo;
+#ifdef RASTER_BCAST
+    uint sg = gl_SubgroupSize, lane = gl_SubgroupInvocationID;
+    for (uint k0 = 0u; k0 < todo && subgroupAny(!done); k0 += sg) {
+        // Lane c reads the (k0 + c)-th Gaussian from the back (the first one past the end).
+        uint mid = U32s(p.addr_vals).v[range.y - min(k0 + lane, todo - 1u) - 1u];
+        vec2 mxy = uintBitsToFloat(unpackUint2x32(U64s(p.addr_xy).v[base + mid]));
+        vec4 mco = vec4(uintBitsToFloat(unpackUint2x32(U64s(p.addr_co).v[2u * (base + mid)])),
+                        uintBitsToFloat(unpackUint2x32(U64s(p.addr_co).v[2u * (base + mid) + 1u])));
+        uint m = min(sg, todo - k0);
+        for (uint c = 0u; c < m; ++c) {
+            // Uniform control flow to the subgroup operations: the skips of the
+            // portable loop are flags here.
+            vec2 gxy = subgroupBroadcast(mxy, c);
+            vec4 co = subgroupBroadcast(mco, c);
+            uint id = subgroupBroadcast(mid, c);
+            bool act = !done;
+            if (act) contributor--;
+            act = act && contributor < last;
+            vec2 d = gxy - pixf;
+            float power = -0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) - co.y * d.x * d.y;
+            act = act && power <= 0.0;
+            float alpha = min(0.99, co.w * exp(power));
+            act = act && alpha >= 1.0 / 255.0;
+            if (act) {
+                T = T / (1.0 - alpha);
+                float w = alpha * T;
+                uint g = (base + id) * 3u;
+                add_rgb(g, w * dpix);
+                if (contributor == 0u) done = true;
+            }
+        }
+    }
+#else
     for (uint done_n = 0u; done_n < todo; done_n += 256u) {
         barrier();
         uint j = done_n + rank;
@@ -104,38 +155,6 @@ void main() {
         }
         barrier();
         uint cnt = min(256u, todo - done_n);
-#ifdef RASTER_BCAST
-        uint sg = gl_SubgroupSize, lane = gl_SubgroupInvocationID;
-        for (uint k0 = 0u; k0 < cnt && subgroupAny(!done); k0 += sg) {
-            uint kk = min(k0 + lane, cnt - 1u);
-            vec2 mxy = s_xy[kk];
-            vec4 mco = s_co[kk];
-            uint mid = s_id[kk];
-            uint m = min(sg, cnt - k0);
-            for (uint c = 0u; c < m; ++c) {
-                // Uniform control flow to the subgroup operations: the skips of the
-                // portable loop are flags here.
-                vec2 gxy = subgroupBroadcast(mxy, c);
-                vec4 co = subgroupBroadcast(mco, c);
-                uint id = subgroupBroadcast(mid, c);
-                bool act = !done;
-                if (act) contributor--;
-                act = act && contributor < last;
-                vec2 d = gxy - pixf;
-                float power = -0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) - co.y * d.x * d.y;
-                act = act && power <= 0.0;
-                float alpha = min(0.99, co.w * exp(power));
-                act = act && alpha >= 1.0 / 255.0;
-                if (act) {
-                    T = T / (1.0 - alpha);
-                    float w = alpha * T;
-                    uint g = (base + id) * 3u;
-                    add_rgb(g, w * dpix);
-                    if (contributor == 0u) done = true;
-                }
-            }
-        }
-#else
         for (uint k = 0u; !done && k < cnt; ++k) {
             contributor--;
             if (contributor >= last) continue;
@@ -151,6 +170,6 @@ void main() {
             add_rgb(g, w * dpix);
             if (contributor == 0u) done = true;
         }
-#endif
     }
+#endif
 }

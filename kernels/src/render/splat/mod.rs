@@ -220,6 +220,16 @@ struct RasterBackwardPush {
     slot: u32,
 }
 
+/// [`RasterBackwardPush`] after the addresses of the ranges, and of the slot's vals, xy and
+/// conic_opacity (variant `fixed_bcast`).
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct RasterBackwardBcastPush {
+    addr: [u64; 4],
+    base: RasterBackwardPush,
+    pad: u32,
+}
+
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
 struct ShBackwardPush {
@@ -597,7 +607,8 @@ impl Splat {
                 what: "64-bit integers in shaders (deterministic gradient sums; set SplatConfig::deterministic = false)".into(),
             });
         }
-        let variant = if self.cfg.deterministic && self.cfg.cpu_forms && crate::cpu_forms(&dev) {
+        let bcast = self.cfg.deterministic && self.cfg.cpu_forms && crate::cpu_forms(&dev) && dev.addressable_buffers();
+        let variant = if bcast {
             "fixed_bcast"
         } else if self.cfg.deterministic {
             "fixed"
@@ -612,22 +623,32 @@ impl Splat {
         g.fill(&format!("{}.backward.d_rgb.clear", self.name), self.d_rgb.range(), 0)?;
         for slot in 0..self.cfg.slots {
             let vals = self.slot_view(&self.vals, slot, self.capacity)?;
-            g.dispatch(
-                &format!("{}.view.{slot}.raster_backward", self.name),
-                &rb,
-                [self.tiles_x as u32, self.tiles_y as u32, 1],
-                &RasterBackwardPush { n, width: self.cfg.width, height: self.cfg.height, tiles_x: self.tiles_x as u32, slot: slot as u32 },
-                &[
-                    ("ranges", self.ranges.read()),
-                    ("vals", vals.read()),
-                    ("xy", self.state(&self.xy, slot)?.read()),
-                    ("conic_opacity", self.state(&self.conic, slot)?.read()),
-                    ("final_t", self.final_t.read()),
-                    ("n_contrib", self.n_contrib.read()),
-                    ("d_image", d_image.read()),
-                    ("d_rgb", self.state(&self.d_rgb, slot)?.write()),
-                ],
-            )?;
+            let node = format!("{}.view.{slot}.raster_backward", self.name);
+            let groups = [self.tiles_x as u32, self.tiles_y as u32, 1];
+            let push =
+                RasterBackwardPush { n, width: self.cfg.width, height: self.cfg.height, tiles_x: self.tiles_x as u32, slot: slot as u32 };
+            let ins = [
+                ("ranges", self.ranges.read()),
+                ("vals", vals.read()),
+                ("xy", self.state(&self.xy, slot)?.read()),
+                ("conic_opacity", self.state(&self.conic, slot)?.read()),
+            ];
+            let mut bindings = vec![
+                ("final_t", self.final_t.read()),
+                ("n_contrib", self.n_contrib.read()),
+                ("d_image", d_image.read()),
+                ("d_rgb", self.state(&self.d_rgb, slot)?.write()),
+            ];
+            if bcast {
+                // The bcast form reads the range and the Gaussians by address (see the shader).
+                let addressed: Vec<(u32, dstyle_engine::Bound)> =
+                    ins.into_iter().enumerate().map(|(i, (_, b))| (8 * i as u32, b)).collect();
+                let bp = RasterBackwardBcastPush { addr: [0; 4], base: push, pad: 0 };
+                g.dispatch_addressed(&node, &rb, groups, &bp, &bindings, &addressed)?;
+            } else {
+                bindings.extend(ins);
+                g.dispatch(&node, &rb, groups, &push, &bindings)?;
+            }
         }
         let chunks = self.sh_chunks();
         for slot in 0..self.cfg.slots {
