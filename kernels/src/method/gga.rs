@@ -118,14 +118,8 @@ impl Correspondences {
         let groups = groups_1d(total.div_ceil(64));
         let outs = [("grid", self.grid.write()), ("vis", self.visible.write())];
         let ins = [("cams", cameras.read()), ("views", views.read()), ("depth", depth.read())];
-        if bda {
-            let addressed: Vec<(u32, dstyle_engine::Bound)> = ins.into_iter().enumerate().map(|(i, (_, b))| (8 * i as u32, b)).collect();
-            g.dispatch_addressed(&node, &k, groups, &GeometryBdaPush { addr: [0; 3], base: push, pad: 0 }, &outs, &addressed)?;
-        } else {
-            let mut all = ins.to_vec();
-            all.extend(outs);
-            g.dispatch(&node, &k, groups, &push, &all)?;
-        }
+        let bp = GeometryBdaPush { addr: [0; 3], base: push, pad: 0 };
+        crate::dispatch_ops(g, &node, &k, groups, bda.then_some(&bp), &push, &ins, &outs)?;
         let km = dev.kernel("method/gga/mask", "", &[])?;
         let mp = MaskPush { n_views: n as u32, res: res as u32 };
         g.dispatch(

@@ -464,7 +464,7 @@ impl Splat {
                     ("sh", sh),
                     ("cameras", self.cameras.read()),
                 ];
-                let mut bindings = vec![
+                let rest = [
                     ("views", self.views.read()),
                     ("xy", xy.write()),
                     ("conic_opacity", conic.write()),
@@ -474,15 +474,8 @@ impl Splat {
                     ("tiles", self.tiles.write()),
                     ("clamped", clamped.write()),
                 ];
-                if pre_bda {
-                    let addressed: Vec<(u32, dstyle_engine::Bound)> =
-                        inputs.into_iter().enumerate().map(|(i, (_, b))| (8 * i as u32, b)).collect();
-                    let bp = PreprocessBdaPush { addr: [0; 6], base: push, pad: 0 };
-                    g.dispatch_addressed(&node, &pre, groups, &bp, &bindings, &addressed)?;
-                } else {
-                    bindings.extend(inputs);
-                    g.dispatch(&node, &pre, groups, &push, &bindings)?;
-                }
+                let bp = PreprocessBdaPush { addr: [0; 6], base: push, pad: 0 };
+                crate::dispatch_ops(g, &node, &pre, groups, pre_bda.then_some(&bp), &push, &inputs, &rest)?;
             }
             let n_groups = groups_1d(self.n.div_ceil(256) as u64);
             g.dispatch(
@@ -558,28 +551,14 @@ impl Splat {
                 ("rgb", rgb.read()),
                 ("depth", depth.read()),
             ];
-            let mut bindings = vec![
+            let rest = [
                 ("image", self.image.write()),
                 ("final_t", self.final_t.write()),
                 ("n_contrib", self.n_contrib.write()),
                 ("depth_out", self.depth_map.write()),
             ];
-            if bcast {
-                // The bcast form reads its inputs by address (see the shader).
-                let addressed: Vec<(u32, dstyle_engine::Bound)> =
-                    ins.into_iter().enumerate().map(|(i, (_, b))| (8 * i as u32, b)).collect();
-                g.dispatch_addressed(
-                    &format!("{nm}.raster"),
-                    &ras,
-                    groups,
-                    &RasterBcastPush { addr: [0; 6], base: push },
-                    &bindings,
-                    &addressed,
-                )?;
-            } else {
-                bindings.extend(ins);
-                g.dispatch(&format!("{nm}.raster"), &ras, groups, &push, &bindings)?;
-            }
+            let bp = RasterBcastPush { addr: [0; 6], base: push };
+            crate::dispatch_ops(g, &format!("{nm}.raster"), &ras, groups, bcast.then_some(&bp), &push, &ins, &rest)?;
         }
         Ok(())
     }
@@ -633,22 +612,14 @@ impl Splat {
                 ("xy", self.state(&self.xy, slot)?.read()),
                 ("conic_opacity", self.state(&self.conic, slot)?.read()),
             ];
-            let mut bindings = vec![
+            let rest = [
                 ("final_t", self.final_t.read()),
                 ("n_contrib", self.n_contrib.read()),
                 ("d_image", d_image.read()),
                 ("d_rgb", self.state(&self.d_rgb, slot)?.write()),
             ];
-            if bcast {
-                // The bcast form reads the range and the Gaussians by address (see the shader).
-                let addressed: Vec<(u32, dstyle_engine::Bound)> =
-                    ins.into_iter().enumerate().map(|(i, (_, b))| (8 * i as u32, b)).collect();
-                let bp = RasterBackwardBcastPush { addr: [0; 4], base: push, pad: 0 };
-                g.dispatch_addressed(&node, &rb, groups, &bp, &bindings, &addressed)?;
-            } else {
-                bindings.extend(ins);
-                g.dispatch(&node, &rb, groups, &push, &bindings)?;
-            }
+            let bp = RasterBackwardBcastPush { addr: [0; 4], base: push, pad: 0 };
+            crate::dispatch_ops(g, &node, &rb, groups, bcast.then_some(&bp), &push, &ins, &rest)?;
         }
         let chunks = self.sh_chunks();
         for slot in 0..self.cfg.slots {
