@@ -75,6 +75,22 @@ run_one() {
   else
     (cd "$dir" && exec "$exe" "$@") > "$work/$name.log" 2>&1 || rc=$?
   fi
+  if [ "$rc" -gt 128 ]; then
+    # Killed by a signal (a crash in the driver or in our code): libtest runs the tests on
+    # several threads and prints a test's name only when it ends, so the log cannot say
+    # which one died. Run the binary again, one test at a time (the name comes first),
+    # under gdb when there is one, for the test's name and a backtrace. The binary has
+    # failed whatever the second run does.
+    {
+      echo "---- $name died of signal $((rc - 128)); again with --test-threads=1 to name the test"
+      if command -v gdb >/dev/null 2>&1; then
+        (cd "$dir" && exec gdb -q -batch -ex "handle SIGPIPE nostop noprint" -ex run -ex "thread apply all bt 12" \
+          --args "$exe" "$@" --test-threads=1) 2>&1 | grep -v -E '^\[(New|Thread) .*(LWP|exited)' | tail -n 400
+      else
+        (cd "$dir" && exec "$exe" "$@" --test-threads=1) 2>&1 | tail -n 100
+      fi
+    } >> "$work/$name.log" 2>&1 || true
+  fi
   local rel=${dir#"$PWD"}; rel=${rel#/}; rel=${rel:-.}
   printf '%s %s %s\n' "$rc" "$(( SECONDS - t0 ))" "$rel/$name" > "$work/$name.rc"
   { printf '==== %s %s (exit %s, %s s)\n' "$rel" "$name" "$rc" "$(( SECONDS - t0 ))"
