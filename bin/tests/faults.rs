@@ -52,7 +52,7 @@ fn scene() -> &'static PathBuf {
     S.get_or_init(|| {
         let d = tmp("scene");
         let o = dstyle("", &["demo-scene", "--out", p(&d), "--gaussians", "3000", "--cameras", "4", "--size", "96x96"]);
-        assert!(o.status.success(), "demo-scene failed");
+        assert!(o.status.success(), "demo-scene failed ({})", o.status);
         d
     })
 }
@@ -94,7 +94,7 @@ fn reference() -> &'static PathBuf {
         let out = tmp("reference");
         let a = run_args(&out);
         let o = dstyle("", &with(&a, &["--checkpoint-every", "0"]));
-        assert!(o.status.success(), "the reference run failed");
+        assert!(o.status.success(), "the reference run failed ({})", o.status);
         out
     })
 }

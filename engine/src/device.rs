@@ -12,7 +12,24 @@ use ash::vk;
 use gpu_allocator::vulkan::{Allocator, AllocatorCreateDesc};
 use std::ffi::{c_void, CStr, CString};
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, MutexGuard};
+
+/// Serialises the calls that make the Khronos validation layer touch its table of
+/// command-buffer debug labels. The layer (at least Debian 12's 1.3.239) erases a command
+/// buffer's labels, when the command buffer is freed, without the lock that guards the
+/// table while labels are added (newer layers take it): a command pool destroyed on one
+/// thread while another thread records labels can corrupt the table, and the process then
+/// dies in the layer (seen in a test binary whose tests share one device: a null pointer
+/// inside an unordered_map lookup in the layer's command-buffer Destroy). So every label
+/// begin/end, command-buffer begin, and destruction of a command pool or a device goes
+/// through this one process-wide lock (devices on one instance share the layer's table).
+/// Uncontended, it costs nothing measurable next to the calls it guards.
+static CB_LABELS: Mutex<()> = Mutex::new(());
+
+/// The guard of [`CB_LABELS`].
+pub(crate) fn cb_labels_lock() -> MutexGuard<'static, ()> {
+    CB_LABELS.lock().unwrap_or_else(|e| e.into_inner())
+}
 use std::time::{Duration, Instant};
 
 const VALIDATION_LAYER: &CStr = c"VK_LAYER_KHRONOS_validation";
@@ -1212,6 +1229,7 @@ impl Drop for DeviceInner {
             self.raw.destroy_semaphore(self.timeline_sem, None);
             drop(self.allocator.lock().unwrap().take());
             if self.owned {
+                let _labels = cb_labels_lock();
                 self.raw.destroy_device(None);
                 if let Some((du, m)) = self.debug_instance.take() {
                     du.destroy_debug_utils_messenger(m, None);

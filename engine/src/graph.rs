@@ -559,8 +559,11 @@ impl Graph {
                 .vk(|| gerr("allocating the command buffer"))?[0];
             dev.set_name(exec.cb, &self.name);
             let cb = exec.cb;
-            raw.begin_command_buffer(cb, &vk::CommandBufferBeginInfo::default().flags(vk::CommandBufferUsageFlags::SIMULTANEOUS_USE))
-                .vk(|| gerr("beginning the command buffer"))?;
+            {
+                let _labels = crate::device::cb_labels_lock();
+                raw.begin_command_buffer(cb, &vk::CommandBufferBeginInfo::default().flags(vk::CommandBufferUsageFlags::SIMULTANEOUS_USE))
+                    .vk(|| gerr("beginning the command buffer"))?;
+            }
             if timestamps {
                 raw.cmd_reset_query_pool(cb, exec.query_pool, 0, self.nodes.len() as u32 + 1);
             }
@@ -603,6 +606,7 @@ impl Graph {
                 }
                 let label = dev.debug_utils.as_ref().and_then(|du| CString::new(node.name.replace('\0', " ")).ok().map(|c| (du, c)));
                 if let Some((du, c)) = &label {
+                    let _labels = crate::device::cb_labels_lock();
                     du.cmd_begin_debug_utils_label(cb, &vk::DebugUtilsLabelEXT::default().label_name(c));
                 }
                 match &node.op {
@@ -661,6 +665,7 @@ impl Graph {
                     }
                 }
                 if let Some((du, _)) = &label {
+                    let _labels = crate::device::cb_labels_lock();
                     du.cmd_end_debug_utils_label(cb);
                 }
                 if timestamps {
@@ -1085,6 +1090,7 @@ impl Drop for Exec {
         unsafe {
             let live = &self.device.live;
             if self.pool != vk::CommandPool::null() {
+                let _labels = crate::device::cb_labels_lock();
                 raw.destroy_command_pool(self.pool, None);
                 live.command_pools.fetch_sub(1, Ordering::SeqCst);
             }

@@ -411,7 +411,10 @@ fn record_one_shot(device: &Device, what: &str, record: impl FnOnce(vk::CommandB
         let bi = vk::CommandBufferBeginInfo::default().flags(vk::CommandBufferUsageFlags::ONE_TIME_SUBMIT);
         // SAFETY: recording into a fresh command buffer.
         unsafe {
-            raw.begin_command_buffer(cb, &bi).vk(|| format!("beginning {what}"))?;
+            {
+                let _labels = crate::device::cb_labels_lock();
+                raw.begin_command_buffer(cb, &bi).vk(|| format!("beginning {what}"))?;
+            }
             // Make earlier submissions' writes visible to this work, and its writes
             // visible to later submissions and the host.
             record_barrier(raw, cb);
@@ -432,6 +435,7 @@ fn record_one_shot(device: &Device, what: &str, record: impl FnOnce(vk::CommandB
 
 /// Destroys a pool made by [`record_one_shot`] whose work is done or was never submitted.
 fn destroy_pool(device: &Device, pool: vk::CommandPool) {
+    let _labels = crate::device::cb_labels_lock();
     // SAFETY: the pool is idle (its work completed or was never submitted).
     unsafe { device.raw.destroy_command_pool(pool, None) };
     device.live.command_pools.fetch_sub(1, Ordering::SeqCst);

@@ -119,7 +119,10 @@ impl Batch {
             let cb = raw.allocate_command_buffers(&ai).vk(|| format!("allocating the command buffer of {what}"))?[0];
             batch.cb = cb;
             let bi = vk::CommandBufferBeginInfo::default().flags(vk::CommandBufferUsageFlags::ONE_TIME_SUBMIT);
-            raw.begin_command_buffer(cb, &bi).vk(|| format!("beginning {what}"))?;
+            {
+                let _labels = crate::device::cb_labels_lock();
+                raw.begin_command_buffer(cb, &bi).vk(|| format!("beginning {what}"))?;
+            }
             for (i, (k, set, push)) in items.iter().enumerate() {
                 raw.cmd_bind_pipeline(cb, vk::PipelineBindPoint::COMPUTE, k.pipeline);
                 raw.cmd_bind_descriptor_sets(cb, vk::PipelineBindPoint::COMPUTE, k.layout, 0, &[*set], &[]);
@@ -183,6 +186,7 @@ impl Drop for Batch {
         // whose wait failed is still in flight and is waited for here (bounded).
         let v = self.submitted.get();
         if v == 0 || self.dev.wait_value(v, Duration::from_secs(5), "a warm-up batch").is_ok() {
+            let _labels = crate::device::cb_labels_lock();
             // SAFETY: no submitted work uses the pool any more.
             unsafe { self.dev.raw.destroy_command_pool(self.pool, None) };
         }

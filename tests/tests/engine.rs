@@ -453,3 +453,37 @@ fn work_queued_behind_a_compiling_first_replay_outlasts_a_short_timeout() {
     assert_eq!(warm_t.download_f32(d).unwrap(), vec![2.0; 64]);
     assert_eq!(d.validation().error_count(), 0, "{:#?}", d.validation().messages());
 }
+
+/// Graphs recorded and dropped on four threads at once, on one device, with the
+/// validation layer on: the layer's table of command-buffer debug labels is guarded by
+/// the engine (see `cb_labels_lock` in engine/src/device.rs). Without that guard this
+/// crashed the process (a segfault in the layer or a corrupted heap) in 3 runs of 10.
+#[test]
+fn graphs_recorded_and_dropped_on_four_threads_at_once() {
+    let d = device();
+    let x = Tensor::new(d, "threads.x", &[64], DType::F32).unwrap();
+    std::thread::scope(|s| {
+        for t in 0..4usize {
+            let x = &x;
+            s.spawn(move || {
+                // A window of live graphs, different per thread, so that command buffers
+                // are freed while others are being recorded.
+                let mut live = std::collections::VecDeque::new();
+                for i in 0..6000 {
+                    let mut g = Graph::new(d, &format!("threads.{t}.{i}"));
+                    fill(&mut g, "fill", x, i as f32).unwrap();
+                    live.push_back(g.build().unwrap());
+                    if live.len() > 50 + 20 * t {
+                        live.pop_front();
+                    }
+                }
+            });
+        }
+    });
+    // The device still works.
+    let mut g = Graph::new(d, "threads.after");
+    fill(&mut g, "fill", &x, 7.0).unwrap();
+    g.build().unwrap().run().unwrap();
+    assert!(x.download_f32(d).unwrap().iter().all(|&v| v == 7.0));
+    assert_no_validation_errors();
+}
