@@ -30,8 +30,10 @@ void main() {
     if (lid < 16u) h[lid] = 0u;
     barrier();
     // (Counting in a per-thread array first was slower on lavapipe: dynamically indexed
-    // per-lane arrays go through memory.)
-    for (uint c = 0u; c < CHUNKS; ++c) {
+    // per-lane arrays go through memory.) Kept rolled: on lavapipe each trip's key load
+    // and shared atomic are a scalar access per lane, and CHUNKS unrolled copies of them
+    // were most of this kernel's JIT time at first use.
+    [[dont_unroll]] for (uint c = 0u; c < CHUNKS; ++c) {
         uint i = base + c * 256u + lid;
         if (i < n) {
             uint k = p.word == 0u ? keys_lo.v[i] : keys_hi.v[i];

@@ -32,10 +32,13 @@ void main() {
     uint per = 4u * CHUNKS;
     uint seg = b * 256u * CHUNKS + lid * per;
     uint end = min(seg + per, n);
+    // c[] is indexed by digit, so it lives in memory anyway: the loops over the 16 digits
+    // stay rolled (unrolled, their shared-memory accesses were 16 scalar accesses per lane
+    // each on lavapipe, most of the kernel's JIT time at first use).
     uint c[16];
-    for (uint d = 0u; d < 16u; ++d) c[d] = 0u;
+    [[dont_unroll]] for (uint d = 0u; d < 16u; ++d) c[d] = 0u;
     for (uint i = seg; i < end; ++i) c[digit(i)]++;
-    for (uint d = 0u; d < 16u; ++d) cnt[d * 64u + lid] = c[d];
+    [[dont_unroll]] for (uint d = 0u; d < 16u; ++d) cnt[d * 64u + lid] = c[d];
     barrier();
     if (lid < 16u) {
         uint run = offsets.v[lid * p.blocks + b];
@@ -46,7 +49,7 @@ void main() {
         }
     }
     barrier();
-    for (uint d = 0u; d < 16u; ++d) c[d] = cnt[d * 64u + lid];
+    [[dont_unroll]] for (uint d = 0u; d < 16u; ++d) c[d] = cnt[d * 64u + lid];
     for (uint i = seg; i < end; ++i) {
         uint klo = keys_lo_in.v[i], khi = keys_hi_in.v[i];
         uint d = ((p.word == 0u ? klo : khi) >> p.shift) & 15u;
