@@ -4,7 +4,8 @@
 //! with the count of dispatches each row stands for.
 //! `cargo run --release -p dstyle-bench --example iteration_nodes`
 //! (`DSTYLE_BENCH_ITER=SIZE,VIEWS,GAUSSIANS`, default 64,4,3000; demo model, f32;
-//! `DSTYLE_BENCH_ROWS=n` rows, default 40).
+//! `DSTYLE_BENCH_ROWS=n` rows, default 40; `DSTYLE_BENCH_SORT=count` orders the rows by
+//! their dispatch count instead of their time, to find where dispatches add up).
 use dstyle_bench::device;
 use dstyle_vk::bench::iteration::{build, Model, Spec};
 use std::collections::HashMap;
@@ -28,7 +29,11 @@ fn main() {
         e.1 += 1;
     }
     let mut rows: Vec<_> = rows.into_iter().collect();
-    rows.sort_by(|a, b| b.1 .0.total_cmp(&a.1 .0));
+    if std::env::var("DSTYLE_BENCH_SORT").is_ok_and(|v| v == "count") {
+        rows.sort_by(|a, b| b.1 .1.cmp(&a.1 .1).then(b.1 .0.total_cmp(&a.1 .0)));
+    } else {
+        rows.sort_by(|a, b| b.1 .0.total_cmp(&a.1 .0));
+    }
     println!("{model}, {}², N = {}, {} Gaussians: {total:.1} ms in {} dispatches", spec.size, spec.views, spec.gaussians, p.nodes.len());
     for (lo, hi) in [(0.0, 0.1), (0.1, 0.5), (0.5, 2.0), (2.0, 10.0), (10.0, 1e9)] {
         let sel: Vec<f64> = p.nodes.iter().map(|n| n.ms).filter(|&m| m >= lo && m < hi).collect();
@@ -36,6 +41,6 @@ fn main() {
     }
     let top = std::env::var("DSTYLE_BENCH_ROWS").ok().and_then(|v| v.parse().ok()).unwrap_or(40);
     for (name, (ms, count)) in rows.iter().take(top) {
-        println!("{ms:>9.2} ms {:>5.1}% {count:>5}×  {name}", 100.0 * ms / total);
+        println!("{ms:>9.2} ms {:>5.1}% {count:>5}× {:>7.1} µs each  {name}", 100.0 * ms / total, 1e3 * ms / *count as f64);
     }
 }
