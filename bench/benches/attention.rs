@@ -17,6 +17,7 @@ use dstyle_kernels::nn::attention::{Attention, AttentionGrads, AttentionIo, Keys
 use dstyle_kernels::nn::sample::{grid_sample, grid_sample_backward};
 
 fn main() {
+    dstyle_bench::per_node_timestamps();
     let dev = device();
     println!("device: {} ({})", dev.info().name, dev.info().driver);
     let raw: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with("--")).collect();

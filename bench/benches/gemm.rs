@@ -7,12 +7,12 @@
 //! `cargo bench -p dstyle-bench --bench gemm`; `DSTYLE_BENCH_GEMM=MxNxK` runs one shape,
 //! `DSTYLE_BENCH_TIERS=portable,tiled` some tiers, `DSTYLE_PEAK_GFLOPS` sets the peak.
 use dstyle_bench::{bench_tiers, device, peak_gflops, peer, peer_value, time_exec};
-use dstyle_engine::{DType, Graph, Tensor};
+use dstyle_engine::{DType, Graph, Tensor, Timestamps};
 use dstyle_kernels::core::fill;
 use dstyle_kernels::core::gemm::Gemm;
-use std::time::Instant;
 
 fn main() {
+    dstyle_bench::per_node_timestamps();
     let dev = device();
     println!("device: {} ({}), default tier {}", dev.info().name, dev.info().driver, dev.kernel_tier());
     let peak = peak_gflops(&dev);
@@ -77,24 +77,27 @@ fn main() {
     }
 
     // Overheads: an empty-ish graph (one tiny dispatch) submit-to-completion, and the
-    // per-dispatch cost from a graph of 1000 tiny independent dispatches.
+    // per-dispatch cost from a graph of 1000 tiny independent dispatches, with a timestamp
+    // after every node and with timestamps per stage (one here: the graph has no stages).
     let t = Tensor::new(&dev, "tiny", &[64 * 1000], DType::F32).unwrap();
-    let mut g = Graph::new(&dev, "bench.submit");
-    fill(&mut g, "tiny.0", &t.view("v", 0, &[64]).unwrap(), 1.0).unwrap();
-    let one = g.build().unwrap();
-    let submit = time_exec(&one, 3, 50);
-    let mut g = Graph::new(&dev, "bench.dispatch");
-    for i in 0..1000 {
-        fill(&mut g, &format!("tiny.{i}"), &t.view("v", i * 64, &[64]).unwrap(), 1.0).unwrap();
+    for ts in [Timestamps::Nodes, Timestamps::Stages] {
+        let mut g = Graph::new(&dev, "bench.submit");
+        g.set_timestamps(ts);
+        fill(&mut g, "tiny.0", &t.view("v", 0, &[64]).unwrap(), 1.0).unwrap();
+        let one = g.build().unwrap();
+        let submit = time_exec(&one, 3, 50);
+        let mut g = Graph::new(&dev, "bench.dispatch");
+        g.set_timestamps(ts);
+        for i in 0..1000 {
+            fill(&mut g, &format!("tiny.{i}"), &t.view("v", i * 64, &[64]).unwrap(), 1.0).unwrap();
+        }
+        let many = g.build().unwrap();
+        let disp = time_exec(&many, 2, 10);
+        println!("timestamps {ts:?}: submit + wait of a 1-dispatch graph: {:.1} µs (wall)", submit.wall_ms * 1e3);
+        println!(
+            "timestamps {ts:?}: per dispatch (1000 independent tiny dispatches): {:.2} µs (wall), {:.2} µs (device timestamps)",
+            (disp.wall_ms - submit.wall_ms) * 1e3 / 999.0,
+            disp.device_ms * 1e3 / 1000.0
+        );
     }
-    let many = g.build().unwrap();
-    let t0 = Instant::now();
-    let disp = time_exec(&many, 2, 10);
-    let _ = t0;
-    println!("submit + wait of a 1-dispatch graph: {:.1} µs (wall)", submit.wall_ms * 1e3);
-    println!(
-        "per dispatch (1000 independent tiny dispatches): {:.2} µs (wall), {:.2} µs (device timestamps)",
-        (disp.wall_ms - submit.wall_ms) * 1e3 / 999.0,
-        disp.device_ms * 1e3 / 1000.0
-    );
 }

@@ -13,6 +13,7 @@ use dstyle_kernels::core::fill;
 use dstyle_kernels::nn::{Conv2d, ConvPlan, GroupNorm};
 
 fn main() {
+    dstyle_bench::per_node_timestamps();
     let dev = device();
     println!("device: {} ({}), default tier {}", dev.info().name, dev.info().driver, dev.kernel_tier());
     let peak = peak_gflops(&dev);

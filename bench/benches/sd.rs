@@ -109,6 +109,7 @@ fn vae_times(dev: &dstyle_engine::Device, cfg: VaeConfig, s: usize, reps: usize)
 }
 
 fn main() {
+    dstyle_bench::per_node_timestamps();
     let dev = device();
     println!("device: {} ({})", dev.info().name, dev.info().driver);
     let mut cases: Vec<(String, usize)> = match std::env::var("DSTYLE_BENCH_SD") {

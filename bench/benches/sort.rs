@@ -28,6 +28,7 @@ fn keys(n: usize, bits: u32, seed: u64) -> Vec<u64> {
 }
 
 fn main() {
+    dstyle_bench::per_node_timestamps();
     let dev = device();
     println!("device: {} ({})", dev.info().name, dev.info().driver);
     let max: usize = std::env::var("DSTYLE_BENCH_MAX").ok().and_then(|v| v.parse().ok()).unwrap_or(10_000_000);

@@ -51,6 +51,7 @@ fn run(dev: &dstyle_engine::Device, n: usize, w: u32, h: u32) -> Row {
 }
 
 fn main() {
+    dstyle_bench::per_node_timestamps();
     let dev = device();
     println!("device: {} ({})", dev.info().name, dev.info().driver);
     let max: usize = std::env::var("DSTYLE_BENCH_MAX").ok().and_then(|v| v.parse().ok()).unwrap_or(3_000_000);

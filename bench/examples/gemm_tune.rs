@@ -25,6 +25,7 @@ fn cpu_s() -> f64 {
 }
 
 fn main() {
+    dstyle_bench::per_node_timestamps();
     let dev = device();
     let shape = std::env::var("DSTYLE_BENCH_GEMM").map(|v| dims(&v, 'x')).unwrap_or_else(|_| vec![1024, 1024, 1024]);
     let (m, n, k) = (shape[0] as usize, shape[1] as usize, shape[2] as usize);

@@ -11,6 +11,7 @@ use dstyle_vk::bench::iteration::{build, Model, Spec};
 use std::collections::HashMap;
 
 fn main() {
+    dstyle_bench::per_node_timestamps();
     let dev = device();
     let arg = std::env::var("DSTYLE_BENCH_ITER").unwrap_or_else(|_| "64,4,3000".into());
     let v: Vec<usize> = arg.split(',').map(|s| s.trim().parse().expect("a number")).collect();

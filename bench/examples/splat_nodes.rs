@@ -15,6 +15,7 @@ use dstyle_vk::render::{camera_table_row, upload_scene};
 use dstyle_vk::scene::demo::{demo_cameras, demo_scene};
 
 fn main() {
+    dstyle_bench::per_node_timestamps();
     let dev = device();
     let arg = std::env::var("DSTYLE_BENCH_SPLAT").unwrap_or_else(|_| "100000,64,64,4".into());
     let v: Vec<usize> = arg.split(',').map(|s| s.trim().parse().expect("a number")).collect();

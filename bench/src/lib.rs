@@ -12,6 +12,16 @@ pub fn device() -> Device {
     Device::new(&DeviceOptions { validation: Some(false), ..Default::default() }).unwrap_or_else(|e| panic!("no Vulkan device: {e}"))
 }
 
+/// For benchmarks that report per-node times: every graph of the process writes a
+/// timestamp after each node (`DSTYLE_TIMESTAMPS=nodes`, unless the variable is set).
+/// CPU devices time only stages by default, where a timestamp per node costs 20–45 µs
+/// (see `dstyle_engine::Timestamps`). Call it first thing in `main`.
+pub fn per_node_timestamps() {
+    if std::env::var_os("DSTYLE_TIMESTAMPS").is_none() {
+        std::env::set_var("DSTYLE_TIMESTAMPS", "nodes");
+    }
+}
+
 /// Timing of a replayed graph.
 #[derive(Debug, Clone, Copy)]
 pub struct Timing {

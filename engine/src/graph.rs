@@ -84,6 +84,42 @@ pub struct Graph {
     stage: Option<Arc<str>>,
     /// [`Graph::set_warmup`].
     warmup: Option<bool>,
+    /// [`Graph::set_timestamps`].
+    timestamps: Option<Timestamps>,
+}
+
+/// Where a graph writes timestamp queries, and so how fine its [`Profile`] is.
+///
+/// On lavapipe a timestamp waits for all earlier work to drain before it reads the clock:
+/// one after every node cost 20–45 µs per dispatch (`bench/benches/gemm.rs`'s 1000 tiny
+/// dispatches: 47–69 µs each with them, 23–37 µs without), several percent of an iteration
+/// of 2,000 dispatches. So CPU devices time stages by default; GPUs, where a timestamp
+/// costs next to nothing, time every node. `DSTYLE_TIMESTAMPS=nodes|stages|off` overrides
+/// the default, [`Graph::set_timestamps`] overrides both for one graph.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Timestamps {
+    /// After every node: per-node times.
+    Nodes,
+    /// After the last node of each run of nodes with the same stage tag
+    /// ([`Graph::set_stage`]): exact per-stage and total times; within a run the whole time
+    /// is reported on its last node and 0 on the others.
+    Stages,
+    /// None: profiles are empty.
+    Off,
+}
+
+impl Timestamps {
+    /// The default for `device`: `DSTYLE_TIMESTAMPS` when set, else [`Timestamps::Stages`]
+    /// on CPU devices and [`Timestamps::Nodes`] on others.
+    pub fn for_device(device: &Device) -> Timestamps {
+        match std::env::var("DSTYLE_TIMESTAMPS").ok().as_deref().map(str::trim) {
+            Some("nodes") => Timestamps::Nodes,
+            Some("stages") => Timestamps::Stages,
+            Some("off") => Timestamps::Off,
+            _ if device.info().device_type == vk::PhysicalDeviceType::CPU => Timestamps::Stages,
+            _ => Timestamps::Nodes,
+        }
+    }
 }
 
 impl fmt::Debug for Graph {
@@ -109,7 +145,21 @@ pub fn groups_1d(groups: u64) -> [u32; 3] {
 impl Graph {
     /// An empty graph.
     pub fn new(device: &Device, name: &str) -> Graph {
-        Graph { device: device.clone(), name: name.to_string(), nodes: vec![], replay_counter: None, stage: None, warmup: None }
+        Graph {
+            device: device.clone(),
+            name: name.to_string(),
+            nodes: vec![],
+            replay_counter: None,
+            stage: None,
+            warmup: None,
+            timestamps: None,
+        }
+    }
+
+    /// Overrides [`Timestamps::for_device`] for this graph (benchmarks that report
+    /// per-node times ask for [`Timestamps::Nodes`]).
+    pub fn set_timestamps(&mut self, t: Timestamps) {
+        self.timestamps = Some(t);
     }
 
     /// Overrides `DSTYLE_WARMUP` for this graph's build: `Some(true)` warms its new kernels
@@ -448,6 +498,8 @@ impl Graph {
             query_pool: vk::QueryPool::null(),
             node_names: self.nodes.iter().map(|n| n.name.clone()).collect(),
             node_stages: self.nodes.iter().map(|n| n.tag.clone()).collect(),
+            node_query: vec![],
+            queries: 0,
             barrier_before: barriers.iter().map(|b| b.is_some()).collect(),
             last_submit: AtomicU64::new(0),
             replays: AtomicU64::new(0),
@@ -538,9 +590,27 @@ impl Graph {
                 raw.update_descriptor_sets(&writes, &[]);
             }
 
-            let timestamps = dev.features().timestamps && !self.nodes.is_empty();
+            let granularity = self.timestamps.unwrap_or_else(|| Timestamps::for_device(&dev));
+            let timestamps = dev.features().timestamps && !self.nodes.is_empty() && granularity != Timestamps::Off;
+            // The query written after node i (0 is the start), or none.
+            let mut next_query = 1u32;
+            exec.node_query = (0..self.nodes.len())
+                .map(|i| {
+                    let mark = timestamps
+                        && match granularity {
+                            Timestamps::Nodes => true,
+                            Timestamps::Stages => i + 1 == self.nodes.len() || self.nodes[i + 1].tag != self.nodes[i].tag,
+                            Timestamps::Off => false,
+                        };
+                    mark.then(|| {
+                        next_query += 1;
+                        next_query - 1
+                    })
+                })
+                .collect();
+            exec.queries = next_query;
             if timestamps {
-                let qci = vk::QueryPoolCreateInfo::default().query_type(vk::QueryType::TIMESTAMP).query_count(self.nodes.len() as u32 + 1);
+                let qci = vk::QueryPoolCreateInfo::default().query_type(vk::QueryType::TIMESTAMP).query_count(next_query);
                 exec.query_pool = raw.create_query_pool(&qci, None).vk(|| gerr("creating the timestamp query pool"))?;
                 dev.live.query_pools.fetch_add(1, Ordering::SeqCst);
                 dev.set_name(exec.query_pool, &format!("{}.timestamps", self.name));
@@ -565,7 +635,7 @@ impl Graph {
                     .vk(|| gerr("beginning the command buffer"))?;
             }
             if timestamps {
-                raw.cmd_reset_query_pool(cb, exec.query_pool, 0, self.nodes.len() as u32 + 1);
+                raw.cmd_reset_query_pool(cb, exec.query_pool, 0, exec.queries);
             }
             let all_dst_stage = vk::PipelineStageFlags2::COMPUTE_SHADER | vk::PipelineStageFlags2::TRANSFER;
             let all_dst_access = vk::AccessFlags2::SHADER_STORAGE_READ
@@ -668,8 +738,8 @@ impl Graph {
                     let _labels = crate::device::cb_labels_lock();
                     du.cmd_end_debug_utils_label(cb);
                 }
-                if timestamps {
-                    raw.cmd_write_timestamp2(cb, vk::PipelineStageFlags2::ALL_COMMANDS, exec.query_pool, i as u32 + 1);
+                if let Some(q) = exec.node_query[i] {
+                    raw.cmd_write_timestamp2(cb, vk::PipelineStageFlags2::ALL_COMMANDS, exec.query_pool, q);
                 }
                 if (i + 1) % progress_stride == 0 || i + 1 == self.nodes.len() {
                     raw.cmd_fill_buffer(cb, exec.progress.raw, 0, 4, i as u32 + 1);
@@ -734,6 +804,10 @@ pub struct Exec {
     query_pool: vk::QueryPool,
     node_names: Vec<String>,
     node_stages: Vec<Option<Arc<str>>>,
+    /// The timestamp query written after each node, if any ([`Timestamps`]).
+    node_query: Vec<Option<u32>>,
+    /// Timestamp queries per replay (the start one included).
+    queries: u32,
     barrier_before: Vec<bool>,
     last_submit: AtomicU64,
     /// Replays submitted so far (fault injection counts them).
@@ -1015,7 +1089,7 @@ impl Exec {
         if self.query_pool == vk::QueryPool::null() {
             return "unknown (no timestamp queries on this device)".into();
         }
-        let n = self.node_names.len() + 1;
+        let n = self.queries as usize;
         let mut data = vec![[0u64; 2]; n];
         // SAFETY: valid pool; results with availability are 2 u64 per query.
         let r = unsafe {
@@ -1031,7 +1105,10 @@ impl Exec {
         }
         match data.iter().rposition(|d| d[1] != 0) {
             Some(0) | None => "none yet".into(),
-            Some(i) => self.node_names[i - 1].clone(),
+            Some(q) => match self.node_query.iter().position(|&nq| nq == Some(q as u32)) {
+                Some(i) => self.node_names[i].clone(),
+                None => "unknown".into(),
+            },
         }
     }
 
@@ -1040,7 +1117,7 @@ impl Exec {
         if self.query_pool == vk::QueryPool::null() {
             return Ok(Profile::default());
         }
-        let n = self.node_names.len() + 1;
+        let n = self.queries as usize;
         let mut data = vec![0u64; n];
         // SAFETY: valid pool; the replay completed.
         unsafe {
@@ -1053,14 +1130,23 @@ impl Exec {
         }
         .vk(|| format!("reading timestamps of graph '{}'", self.name))?;
         let period = self.device.info().timestamp_period_ns as f64;
+        // A node with a timestamp after it gets the time since the previous one (its own
+        // with per-node timestamps, its run's with per-stage ones); the others 0.
+        let mut prev = 0usize;
         let nodes = self
             .node_names
             .iter()
             .enumerate()
-            .map(|(i, name)| NodeTime {
-                name: name.clone(),
-                stage: self.node_stages[i].clone(),
-                ms: data[i + 1].saturating_sub(data[i]) as f64 * period * 1e-6,
+            .map(|(i, name)| {
+                let ms = match self.node_query[i] {
+                    Some(q) => {
+                        let d = data[q as usize].saturating_sub(data[prev]) as f64 * period * 1e-6;
+                        prev = q as usize;
+                        d
+                    }
+                    None => 0.0,
+                };
+                NodeTime { name: name.clone(), stage: self.node_stages[i].clone(), ms }
             })
             .collect();
         Ok(Profile { nodes })

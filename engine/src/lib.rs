@@ -32,7 +32,7 @@ pub use device::{
 /// The embedded shaders (ops check which variants were compiled).
 pub use dstyle_glsl as shaders;
 pub use error::{EngineError, Result};
-pub use graph::{groups_1d, Exec, Graph, NodeTime, Profile};
+pub use graph::{groups_1d, Exec, Graph, NodeTime, Profile, Timestamps};
 pub use interop::{requirements, HostEnabled, QueueLock, Requirements, SemaphoreSignal, SemaphoreWait};
 pub use kernel::{Kernel, Spec};
 pub use memory::{Buffer, ExportedMemory, MemoryKind, PendingCopy};

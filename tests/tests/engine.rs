@@ -487,3 +487,42 @@ fn graphs_recorded_and_dropped_on_four_threads_at_once() {
     assert!(x.download_f32(d).unwrap().iter().all(|&v| v == 7.0));
     assert_no_validation_errors();
 }
+
+/// Timestamps per node, per stage and none: the same nodes either way; per stage, a run
+/// of nodes with one tag reports its whole time on its last node (the others 0), so the
+/// stage sums and the total stay whole; off, the profile is empty.
+#[test]
+fn timestamps_per_node_per_stage_or_none() {
+    use dstyle_engine::Timestamps;
+    let d = device();
+    let t = Tensor::new(d, "ts.t", &[4096], DType::F32).unwrap();
+    let build = |ts: Timestamps| {
+        let mut g = Graph::new(d, "ts");
+        g.set_timestamps(ts);
+        g.set_stage(Some("a"));
+        fill(&mut g, "a.0", &t, 1.0).unwrap();
+        scale(&mut g, "a.1", &t, &t, 2.0, 0.0).unwrap();
+        g.set_stage(Some("b"));
+        scale(&mut g, "b.0", &t, &t, 2.0, 0.0).unwrap();
+        scale(&mut g, "b.1", &t, &t, 2.0, 0.0).unwrap();
+        g.set_stage(None);
+        scale(&mut g, "c.0", &t, &t, 2.0, 0.0).unwrap();
+        let exec = g.build().unwrap();
+        exec.run().unwrap();
+        assert_eq!(t.download_f32(d).unwrap()[7], 16.0);
+        exec.profile().unwrap()
+    };
+    let names = |p: &dstyle_engine::Profile| p.nodes.iter().map(|n| n.name.clone()).collect::<Vec<_>>();
+    let nodes = build(Timestamps::Nodes);
+    let stages = build(Timestamps::Stages);
+    assert_eq!(names(&nodes), ["a.0", "a.1", "b.0", "b.1", "c.0"]);
+    assert_eq!(names(&stages), names(&nodes));
+    assert!(nodes.nodes.iter().all(|n| n.ms >= 0.0 && n.ms.is_finite()));
+    // Per stage: only each run's last node carries time.
+    let ms: Vec<f64> = stages.nodes.iter().map(|n| n.ms).collect();
+    assert_eq!((ms[0], ms[2]), (0.0, 0.0), "{ms:?}");
+    assert!(ms.iter().all(|m| *m >= 0.0 && m.is_finite()), "{ms:?}");
+    assert!(ms[1] + ms[3] + ms[4] > 0.0, "the stages' times must be read: {ms:?}");
+    assert!(build(Timestamps::Off).nodes.is_empty());
+    assert_no_validation_errors();
+}
