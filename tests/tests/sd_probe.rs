@@ -83,6 +83,8 @@ fn full_size_sd15_runs_forward_and_backward_at_64() {
     let img = |name: &str, rng: &mut dstyle_tests::Rng| dstyle_tests::input(name, &[3, s, s], DType::F32, &rng.vec(3 * s * s, 0.0, 1.0));
     let (r, c, st) = (img("full.render", &mut rng), img("full.content", &mut rng), img("full.style", &mut rng));
     let mut g = Graph::new(d, "probe.full");
+    // Its slowest nodes are printed: a timestamp after every node.
+    g.set_timestamps(dstyle_engine::Timestamps::Nodes);
     let out = build_probe(&mut g, &sd, &r, &c, &st, &(0..16).collect::<Vec<_>>(), 0.1).unwrap();
     let exec = g.build().unwrap();
     // Far longer than the default host-wait timeout on a CPU device.
