@@ -56,6 +56,9 @@ layout(buffer_reference, std430, buffer_reference_align = 2) readonly buffer Ele
 // element. A as in the base tiling: one element per lane and k, shared by
 // subgroupBroadcast.
 layout(buffer_reference, std430, buffer_reference_align = 8) readonly buffer Pairs { uint64_t v[]; };
+// Rows per lane: each lane reads RPL elements of A per k (rows lane, SG + lane, ...), so a
+// subgroup owns SG * RPL rows and every B pair feeds RPL times as many multiply-adds.
+layout(constant_id = 7) const uint RPL = 1;
 #endif
 #ifdef GEMM_ROWS
 // Each workgroup is one subgroup owning ROWS rows, and all lanes read the same A element
@@ -177,7 +180,8 @@ void main() {
 
 #if defined(GEMM_PAIRS)
     {
-        uint m0 = (gl_WorkGroupID.y * NSUB + gl_SubgroupID) * SG;
+        const uint ROWS_SG = SG * RPL;
+        uint m0 = (gl_WorkGroupID.y * NSUB + gl_SubgroupID) * ROWS_SG;
         if (m0 >= p.M) return;  // uniform over the subgroup; no barrier here
         const uint TP = TN / 2u;
         uint q0 = n0 + TN * lane;  // the lane's first column
@@ -191,16 +195,21 @@ void main() {
         [[unroll]] for (uint t = 0u; t < TN; ++t) bc[t] = (base_b + min(q0 + t, p.N - 1u) * p.ldb) / 2u;
         bool tb = p.trans_b != 0u;
         uint ldp = p.ldb / 2u;
-        float acc[SG][TN];
-        [[unroll]] for (uint r = 0u; r < SG; ++r)
+        float acc[ROWS_SG][TN];
+        [[unroll]] for (uint r = 0u; r < ROWS_SG; ++r)
             [[unroll]] for (uint t = 0u; t < TN; ++t) acc[r][t] = 0.0;
         // Rows past M read the last row and are never stored.
-        uint ai = base_a + min(m0 + lane, p.M - 1u) * sam;
+        uint ai[RPL];
+        [[unroll]] for (uint q = 0u; q < RPL; ++q) ai[q] = base_a + min(m0 + q * SG + lane, p.M - 1u) * sam;
         uint rowp = 0u;  // pair offset of row k of B (stored K x N)
         // Two k's per step: TN pairs of B either way.
         for (uint kp = 0u; kp < p.K / 2u; ++kp) {
-            float a0 = ld_a(ai), a1 = ld_a(ai + sak);
-            ai += 2u * sak;
+            float a0[RPL], a1[RPL];
+            [[unroll]] for (uint q = 0u; q < RPL; ++q) {
+                a0[q] = ld_a(ai[q]);
+                a1[q] = ld_a(ai[q] + sak);
+                ai[q] += 2u * sak;
+            }
             float b0[TN], b1[TN];
             if (tb) {
                 [[unroll]] for (uint t = 0u; t < TN; ++t) {
@@ -219,26 +228,30 @@ void main() {
                 }
                 rowp += 2u * ldp;
             }
-            [[unroll]] for (uint r = 0u; r < SG; ++r) {
-                float ar0 = subgroupBroadcast(a0, r), ar1 = subgroupBroadcast(a1, r);
-                [[unroll]] for (uint t = 0u; t < TN; ++t) acc[r][t] = fma(ar1, b1[t], fma(ar0, b0[t], acc[r][t]));
-            }
+            [[unroll]] for (uint q = 0u; q < RPL; ++q)
+                [[unroll]] for (uint r = 0u; r < SG; ++r) {
+                    float ar0 = subgroupBroadcast(a0[q], r), ar1 = subgroupBroadcast(a1[q], r);
+                    [[unroll]] for (uint t = 0u; t < TN; ++t)
+                        acc[q * SG + r][t] = fma(ar1, b1[t], fma(ar0, b0[t], acc[q * SG + r][t]));
+                }
         }
         if ((p.K & 1u) != 0u) {  // the last k of an odd K, by elements
             uint k = p.K - 1u;
-            float a0 = ld_a(ai);
+            float a0[RPL];
+            [[unroll]] for (uint q = 0u; q < RPL; ++q) a0[q] = ld_a(ai[q]);
             float b0[TN];
             [[unroll]] for (uint t = 0u; t < TN; ++t)
                 b0[t] = tb ? ld_b(2u * bc[t] + k) : ld_b(2u * (rowp + bq[t / 2u]) + (t & 1u));
-            [[unroll]] for (uint r = 0u; r < SG; ++r) {
-                float ar0 = subgroupBroadcast(a0, r);
-                [[unroll]] for (uint t = 0u; t < TN; ++t) acc[r][t] = fma(ar0, b0[t], acc[r][t]);
-            }
+            [[unroll]] for (uint q = 0u; q < RPL; ++q)
+                [[unroll]] for (uint r = 0u; r < SG; ++r) {
+                    float ar0 = subgroupBroadcast(a0[q], r);
+                    [[unroll]] for (uint t = 0u; t < TN; ++t) acc[q * SG + r][t] = fma(ar0, b0[t], acc[q * SG + r][t]);
+                }
         }
         float bb[TN];
         col_bias(bb, q0, 1u);
         // Rolled (see TILE_SHIFT_ROWS in common.glsl): row r's values are at acc[0].
-        uint rows = min(SG, p.M - m0);
+        uint rows = min(ROWS_SG, p.M - m0);
         [[dont_unroll]] for (uint r = 0u; r < rows; ++r) {
             float v[TN], vb[TN];
             [[unroll]] for (uint t = 0u; t < TN; ++t) { v[t] = acc[0][t]; vb[t] = bb[t]; }
@@ -247,7 +260,7 @@ void main() {
                 TILE_SHIFT(v, TN);
                 TILE_SHIFT(vb, TN);
             }
-            TILE_SHIFT_ROWS(acc, SG, TN);
+            TILE_SHIFT_ROWS(acc, ROWS_SG, TN);
         }
     }
 #elif defined(GEMM_ROWS)

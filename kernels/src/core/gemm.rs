@@ -193,6 +193,20 @@ impl GemmPath {
     }
 }
 
+/// Rows of A per lane of the `bda_pairs` GEMM (`RPL`): two at subgroup size 8, so that each
+/// B pair, a gather on lavapipe, feeds twice the multiply-adds (16 rows per subgroup, 128
+/// accumulators, spilled). On the AMD Zen 3 VM, 1024³ f32: 5.51 → 4.21 G instructions of
+/// JIT code (callgrind, 1.31× fewer), 36–37 → 40–41 GFLOPS (best runs of six pairs; the
+/// VM's timings are bimodal). At subgroup 16 (512-bit llvmpipe) the tile would be 256
+/// accumulators of 16 lanes: one row per lane there.
+fn pairs_rows_per_lane(sg: u32) -> u32 {
+    if sg <= 8 {
+        2
+    } else {
+        1
+    }
+}
+
 /// Columns per lane of the `bda_pairs` GEMM (4 pairs of B per k).
 const PAIRS_TN: u32 = 8;
 
@@ -502,7 +516,7 @@ impl Gemm {
         spec[1] = ("TN", Spec::U32(path.tn));
         let (variant, rows_per_group) = match path.loads {
             GemmLoads::Bound => (if f16 { "f16" } else { "" }, path.sg * path.nsub),
-            _ if pairs => ("bda_pairs", path.sg * path.nsub),
+            _ if pairs => ("bda_pairs", path.sg * path.nsub * pairs_rows_per_lane(path.sg)),
             GemmLoads::Address | GemmLoads::AddressElems => (if f16 { "bda_f16" } else { "bda" }, path.sg * path.nsub),
             GemmLoads::AddressRows(rows) => (if f16 { "bda_rows_f16" } else { "bda_rows" }, rows),
         };
@@ -510,6 +524,11 @@ impl Gemm {
             GemmLoads::AddressRows(rows) => {
                 spec.push(("ROWS", Spec::U32(rows)));
                 spec.push(("local_size_x", Spec::U32(path.sg)));
+            }
+            _ if pairs => {
+                spec.push(("NSUB", Spec::U32(path.nsub)));
+                spec.push(("local_size_x", Spec::U32(path.sg * path.nsub)));
+                spec.push(("RPL", Spec::U32(pairs_rows_per_lane(path.sg))));
             }
             _ => {
                 spec.push(("NSUB", Spec::U32(path.nsub)));
