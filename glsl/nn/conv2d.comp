@@ -145,9 +145,14 @@ void main() {
     tile_mma(gl_WorkGroupID.y * BM, gl_WorkGroupID.x * BN, p.cout, p.ho * p.wo, p.cin * KTAPS);
 }
 #elif defined(CONV_PAIR3)
+// Output channels per lane: each lane reads the weights of RPL channels (lane, SG + lane,
+// ...), so a subgroup owns SG * RPL channels and every input pair feeds RPL times the
+// multiply-adds (see core/gemm.comp's RPL).
+layout(constant_id = 7) const uint RPL = 1;
 void main() {
     uint lane = gl_SubgroupInvocationID;
-    uint m0 = (gl_WorkGroupID.y * NSUB + gl_SubgroupID) * SG;
+    const uint ROWS_SG = SG * RPL;
+    uint m0 = (gl_WorkGroupID.y * NSUB + gl_SubgroupID) * ROWS_SG;
     uint n0 = gl_WorkGroupID.x * (SG * TN);
     if (m0 >= p.cout) return;  // uniform over the subgroup, no barrier (see below)
     uint npix = p.ho * p.wo;   // wo == w, a multiple of TN (the op checks)
@@ -155,8 +160,8 @@ void main() {
     uint xb = gl_WorkGroupID.z * p.x_img_stride;
     const uint TP = TN / 2u;   // pixel pairs per lane
 
-    float acc[SG][TN];
-    [[unroll]] for (uint r = 0u; r < SG; ++r)
+    float acc[ROWS_SG][TN];
+    [[unroll]] for (uint r = 0u; r < ROWS_SG; ++r)
         [[unroll]] for (uint t = 0u; t < TN; ++t) acc[r][t] = 0.0;
 
     // The lane's TN pixels q0 .. q0 + TN - 1 lie in one row (TN divides the width).
@@ -167,7 +172,9 @@ void main() {
     bool l_ok = ox0 > 0u;              // x[ox0 - 1] exists (else it is the left padding)
     bool r_ok = ox0 + TN < p.w_;       // x[ox0 + TN] exists
     // Rows past cout read the last row: they feed only accumulators never stored.
-    uint w_row = ((p.co_base + min(m0 + lane, p.cout - 1u)) * p.cin_total + p.ci_base) * 9u;
+    uint w_row[RPL];
+    [[unroll]] for (uint q = 0u; q < RPL; ++q)
+        w_row[q] = ((p.co_base + min(m0 + q * SG + lane, p.cout - 1u)) * p.cin_total + p.ci_base) * 9u;
 
     for (uint ky = 0u; ky < 3u; ++ky) {
         int iy = oy - p.pad_top + int(ky);
@@ -175,10 +182,16 @@ void main() {
         uint c_off = xb + uint(clamp(iy, 0, int(p.h) - 1)) * p.w_ + ox0;
         uint l_off = l_ok ? c_off - 2u : c_off;
         uint r_off = r_ok ? c_off + TN : c_off;
-        uint wi = w_row + ky * 3u;
+        uint wi[RPL];
+        [[unroll]] for (uint q = 0u; q < RPL; ++q) wi[q] = w_row[q] + ky * 3u;
         for (uint ci = 0u; ci < p.cin; ++ci) {
-            float a0 = LOAD_W(wi), a1 = LOAD_W(wi + 1u), a2 = LOAD_W(wi + 2u);
-            wi += 9u;
+            float a0[RPL], a1[RPL], a2[RPL];
+            [[unroll]] for (uint q = 0u; q < RPL; ++q) {
+                a0[q] = LOAD_W(wi[q]);
+                a1[q] = LOAD_W(wi[q] + 1u);
+                a2[q] = LOAD_W(wi[q] + 2u);
+                wi[q] += 9u;
+            }
             // b[j] = x[ox0 + j - 1] for j in 0..TN+1, zero outside the image: TP + 2 pair
             // loads for the lane's TN pixels and three taps.
             float b[TN + 2u];
@@ -191,18 +204,19 @@ void main() {
             b[0] = ok && l_ok ? l.y : 0.0;
             b[TN + 1u] = ok && r_ok ? r.x : 0.0;
             c_off += hw; l_off += hw; r_off += hw;
-            [[unroll]] for (uint r = 0u; r < SG; ++r) {
-                float w0 = subgroupBroadcast(a0, r), w1 = subgroupBroadcast(a1, r), w2 = subgroupBroadcast(a2, r);
-                [[unroll]] for (uint i = 0u; i < TN; ++i)
-                    acc[r][i] = fma(w0, b[i], fma(w1, b[i + 1u], fma(w2, b[i + 2u], acc[r][i])));
-            }
+            [[unroll]] for (uint q = 0u; q < RPL; ++q)
+                [[unroll]] for (uint r = 0u; r < SG; ++r) {
+                    float w0 = subgroupBroadcast(a0[q], r), w1 = subgroupBroadcast(a1[q], r), w2 = subgroupBroadcast(a2[q], r);
+                    [[unroll]] for (uint i = 0u; i < TN; ++i)
+                        acc[q * SG + r][i] = fma(w0, b[i], fma(w1, b[i + 1u], fma(w2, b[i + 2u], acc[q * SG + r][i])));
+                }
         }
     }
 
     uint yb = gl_WorkGroupID.z * p.y_img_stride;
     if (!pix_ok) return;  // after the last subgroup operation
     // Rolled (see TILE_SHIFT_ROWS in common.glsl): row r's values are at acc[0].
-    uint rows = min(SG, p.cout - m0);
+    uint rows = min(ROWS_SG, p.cout - m0);
     [[dont_unroll]] for (uint r = 0u; r < rows; ++r) {
         uint m = m0 + r;
         float bsv = p.has_bias != 0u ? float(bias.v[p.co_base + m]) : 0.0;
@@ -215,7 +229,7 @@ void main() {
             y.v[yi + i] = TO_STORE(o);
             TILE_SHIFT(v, TN);
         }
-        TILE_SHIFT_ROWS(acc, SG, TN);
+        TILE_SHIFT_ROWS(acc, ROWS_SG, TN);
     }
 }
 #else

@@ -116,12 +116,17 @@ impl Conv2d {
         match plan {
             ConvPlan::Portable(path) => {
                 let path = if pair3 { GemmPath { tn: PAIR3_TN, ..path } } else { path };
-                let spec = vec![
+                let mut spec = vec![
                     ("SG", Spec::U32(path.sg)),
                     ("NSUB", Spec::U32(path.nsub)),
                     ("TN", Spec::U32(path.tn)),
                     ("local_size_x", Spec::U32(path.sg * path.nsub)),
                 ];
+                // The forward pair kernel's output channels per lane (RPL).
+                let rpl = if pair3 && shader == "nn/conv2d" { pair3_rows_per_lane(path.sg) } else { 1 };
+                if rpl > 1 {
+                    spec.push(("RPL", Spec::U32(rpl)));
+                }
                 let base = variant_for(dev, t)?;
                 let variant = match (Self::addressed(path), base) {
                     (true, "f16") => "bda_f16",
@@ -130,7 +135,7 @@ impl Conv2d {
                     (false, v) => v,
                 };
                 let k = dev.kernel_with(shader, variant, &spec, Some(path.sg))?;
-                Ok((k, ((path.sg * path.tn) as usize, (path.sg * path.nsub) as usize)))
+                Ok((k, ((path.sg * path.tn) as usize, (path.sg * path.nsub * rpl) as usize)))
             }
             ConvPlan::Tiled(cfg) => self.tile_kernel(dev, shader, t, KernelTier::Tiled, cfg, shape),
             ConvPlan::Coopmat => self.tile_kernel(dev, shader, t, KernelTier::Coopmat, TileCfg::SMALL, shape),
@@ -356,6 +361,20 @@ impl Conv2d {
             }
         }
         Ok(())
+    }
+}
+
+/// Output channels per lane of the forward `bda_pair3` kernel (`RPL`): two at subgroup size
+/// 8, so each input pair, a gather on lavapipe, feeds twice the multiply-adds (16 channels
+/// per subgroup, as the pair GEMM's rows). On the AMD Zen 3 VM, f32 forward, best of two
+/// interleaved runs (`cargo bench --bench nn`, `DSTYLE_BENCH_CONV`): 128→128 at 128² 56.0 →
+/// 66.3 GFLOPS, 64→64 at 256² 54.1 → 63.3, 512→512 at 32² 58.7 → 67.1, 320→320 at 64²
+/// 58.0 / 56.8 (even); its JIT 120 → 194 ms. At subgroup 16 one channel per lane stays.
+fn pair3_rows_per_lane(sg: u32) -> u32 {
+    if sg <= 8 {
+        2
+    } else {
+        1
     }
 }
 
