@@ -144,9 +144,14 @@ void main() {
     tile_mma(gl_WorkGroupID.y * BM, gl_WorkGroupID.x * BN, p.cin, p.hc * p.wc, p.cout * g_nt);
 }
 #elif defined(CONV_PAIR3)
+// Input channels per lane: each lane reads the weights of RPL channels (lane, SG + lane,
+// ...), so a subgroup owns SG * RPL channels and every dy pair feeds RPL times the
+// multiply-adds (see nn/conv2d.comp's RPL).
+layout(constant_id = 7) const uint RPL = 1;
 void main() {
     uint lane = gl_SubgroupInvocationID;
-    uint m0 = (gl_WorkGroupID.y * NSUB + gl_SubgroupID) * SG;
+    const uint ROWS_SG = SG * RPL;
+    uint m0 = (gl_WorkGroupID.y * NSUB + gl_SubgroupID) * ROWS_SG;
     uint n0 = gl_WorkGroupID.x * (SG * TN);
     if (m0 >= p.cin) return;  // uniform over the subgroup, no barrier
     uint npix = p.h * p.w_;   // one phase (stride 1); wo == w, a multiple of TN (the op checks)
@@ -154,8 +159,8 @@ void main() {
     uint yb = gl_WorkGroupID.z * p.dy_img_stride;
     const uint TP = TN / 2u;  // pixel pairs per lane
 
-    float acc[SG][TN];
-    [[unroll]] for (uint r = 0u; r < SG; ++r)
+    float acc[ROWS_SG][TN];
+    [[unroll]] for (uint r = 0u; r < ROWS_SG; ++r)
         [[unroll]] for (uint t = 0u; t < TN; ++t) acc[r][t] = 0.0;
 
     // The lane's TN input pixels q0 .. q0 + TN - 1 lie in one row.
@@ -167,7 +172,9 @@ void main() {
     bool r_ok = ix0 + TN < p.wo;     // dy[ix0 + TN] exists
     // Rows past cin read the last row's weights and are never stored.
     uint co_step = p.cin_total * 9u;
-    uint w_row = (p.co_base * p.cin_total + p.ci_base + min(m0 + lane, p.cin - 1u)) * 9u;
+    uint w_row[RPL];
+    [[unroll]] for (uint q = 0u; q < RPL; ++q)
+        w_row[q] = (p.co_base * p.cin_total + p.ci_base + min(m0 + q * SG + lane, p.cin - 1u)) * 9u;
 
     for (uint ky = 0u; ky < 3u; ++ky) {
         int oy = iy + p.pad_top - int(ky);
@@ -175,10 +182,16 @@ void main() {
         uint c_off = yb + uint(clamp(oy, 0, int(p.ho) - 1)) * p.wo + ix0;
         uint l_off = l_ok ? c_off - 2u : c_off;
         uint r_off = r_ok ? c_off + TN : c_off;
-        uint wi = w_row + ky * 3u;
+        uint wi[RPL];
+        [[unroll]] for (uint q = 0u; q < RPL; ++q) wi[q] = w_row[q] + ky * 3u;
         for (uint co = 0u; co < p.cout; ++co) {
-            float a0 = LOAD_W(wi), a1 = LOAD_W(wi + 1u), a2 = LOAD_W(wi + 2u);
-            wi += co_step;
+            float a0[RPL], a1[RPL], a2[RPL];
+            [[unroll]] for (uint q = 0u; q < RPL; ++q) {
+                a0[q] = LOAD_W(wi[q]);
+                a1[q] = LOAD_W(wi[q] + 1u);
+                a2[q] = LOAD_W(wi[q] + 2u);
+                wi[q] += co_step;
+            }
             // b[j] = dy[ix0 + j - 1], zero outside the image; input pixel ix0 + i takes
             // dy[ix0 + i + 1 - kx] = b[i + 2 - kx] through tap kx.
             float b[TN + 2u];
@@ -191,18 +204,19 @@ void main() {
             b[0] = ok && l_ok ? l.y : 0.0;
             b[TN + 1u] = ok && r_ok ? r.x : 0.0;
             c_off += onpix; l_off += onpix; r_off += onpix;
-            [[unroll]] for (uint r = 0u; r < SG; ++r) {
-                float w0 = subgroupBroadcast(a0, r), w1 = subgroupBroadcast(a1, r), w2 = subgroupBroadcast(a2, r);
-                [[unroll]] for (uint i = 0u; i < TN; ++i)
-                    acc[r][i] = fma(w0, b[i + 2u], fma(w1, b[i + 1u], fma(w2, b[i], acc[r][i])));
-            }
+            [[unroll]] for (uint q = 0u; q < RPL; ++q)
+                [[unroll]] for (uint r = 0u; r < SG; ++r) {
+                    float w0 = subgroupBroadcast(a0[q], r), w1 = subgroupBroadcast(a1[q], r), w2 = subgroupBroadcast(a2[q], r);
+                    [[unroll]] for (uint i = 0u; i < TN; ++i)
+                        acc[q * SG + r][i] = fma(w0, b[i + 2u], fma(w1, b[i + 1u], fma(w2, b[i], acc[q * SG + r][i])));
+                }
         }
     }
 
     uint xb = gl_WorkGroupID.z * p.dx_img_stride;
     if (!pix_ok) return;  // after the last subgroup operation
     // Rolled (see TILE_SHIFT_ROWS in common.glsl): row r's values are at acc[0].
-    uint rows = min(SG, p.cin - m0);
+    uint rows = min(ROWS_SG, p.cin - m0);
     [[dont_unroll]] for (uint r = 0u; r < rows; ++r) {
         float v[TN];
         [[unroll]] for (uint i = 0u; i < TN; ++i) v[i] = acc[0][i];
@@ -213,7 +227,7 @@ void main() {
             dx.v[xi + i] = TO_STORE(o);
             TILE_SHIFT(v, TN);
         }
-        TILE_SHIFT_ROWS(acc, SG, TN);
+        TILE_SHIFT_ROWS(acc, ROWS_SG, TN);
     }
 }
 #else

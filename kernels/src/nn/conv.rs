@@ -122,8 +122,8 @@ impl Conv2d {
                     ("TN", Spec::U32(path.tn)),
                     ("local_size_x", Spec::U32(path.sg * path.nsub)),
                 ];
-                // The forward pair kernel's output channels per lane (RPL).
-                let rpl = if pair3 && shader == "nn/conv2d" { pair3_rows_per_lane(path.sg) } else { 1 };
+                // The pair kernels' output (forward) or input (gradient) channels per lane.
+                let rpl = if pair3 { pair3_rows_per_lane(path.sg) } else { 1 };
                 if rpl > 1 {
                     spec.push(("RPL", Spec::U32(rpl)));
                 }
@@ -364,12 +364,14 @@ impl Conv2d {
     }
 }
 
-/// Output channels per lane of the forward `bda_pair3` kernel (`RPL`): two at subgroup size
-/// 8, so each input pair, a gather on lavapipe, feeds twice the multiply-adds (16 channels
-/// per subgroup, as the pair GEMM's rows). On the AMD Zen 3 VM, f32 forward, best of two
-/// interleaved runs (`cargo bench --bench nn`, `DSTYLE_BENCH_CONV`): 128→128 at 128² 56.0 →
-/// 66.3 GFLOPS, 64→64 at 256² 54.1 → 63.3, 512→512 at 32² 58.7 → 67.1, 320→320 at 64²
-/// 58.0 / 56.8 (even); its JIT 120 → 194 ms. At subgroup 16 one channel per lane stays.
+/// Channels per lane of the `bda_pair3` kernels (`RPL`; output channels forward, input
+/// channels in the input gradient): two at subgroup size 8, so each pixel pair, a gather on
+/// lavapipe, feeds twice the multiply-adds (16 channels per subgroup, as the pair GEMM's
+/// rows). On the AMD Zen 3 VM, f32, best of two interleaved runs (`cargo bench --bench nn`,
+/// `DSTYLE_BENCH_CONV`), forward / input gradient: 128→128 at 128² 56.0 → 66.3 / 56.2 →
+/// 65.5 GFLOPS, 64→64 at 256² 54.1 → 63.3 / 54.2 → 63.1, 512→512 at 32² 58.7 → 67.1 /
+/// 52.8 → 64.2, 320→320 at 64² even (58.0 / 56.8, 57.5 / 56.5); the forward's JIT 120 →
+/// 194 ms. At subgroup 16 one channel per lane stays.
 fn pair3_rows_per_lane(sg: u32) -> u32 {
     if sg <= 8 {
         2
