@@ -59,6 +59,12 @@ layout(buffer_reference, std430, buffer_reference_align = 8) readonly buffer Pai
 // Rows per lane: each lane reads RPL elements of A per k (rows lane, SG + lane, ...), so a
 // subgroup owns SG * RPL rows and every B pair feeds RPL times as many multiply-adds.
 layout(constant_id = 7) const uint RPL = 1;
+// PAIR_A: A stored M x K (not transposed), lda and the batch stride even, A 8-byte aligned
+// (the op checks): each lane reads its row's elements k and k + 1 as one pair, half the
+// gathers of A. PAIR_TB: B is stored N x K (the op's trans_b, specialised so that the
+// loop holds only the loads of B's layout).
+layout(constant_id = 8) const bool PAIR_A = false;
+layout(constant_id = 9) const bool PAIR_TB = false;
 #endif
 #ifdef GEMM_ROWS
 // Each workgroup is one subgroup owning ROWS rows, and all lanes read the same A element
@@ -193,7 +199,7 @@ void main() {
         [[unroll]] for (uint j = 0u; j < TP; ++j) bq[j] = base_b / 2u + min(q0 / 2u + j, p.N / 2u - 1u);
         uint bc[TN];
         [[unroll]] for (uint t = 0u; t < TN; ++t) bc[t] = (base_b + min(q0 + t, p.N - 1u) * p.ldb) / 2u;
-        bool tb = p.trans_b != 0u;
+        bool tb = PAIR_TB;
         uint ldp = p.ldb / 2u;
         float acc[ROWS_SG][TN];
         [[unroll]] for (uint r = 0u; r < ROWS_SG; ++r)
@@ -206,8 +212,14 @@ void main() {
         for (uint kp = 0u; kp < p.K / 2u; ++kp) {
             float a0[RPL], a1[RPL];
             [[unroll]] for (uint q = 0u; q < RPL; ++q) {
-                a0[q] = ld_a(ai[q]);
-                a1[q] = ld_a(ai[q] + sak);
+                if (PAIR_A) {
+                    vec2 v = uintBitsToFloat(unpackUint2x32(Pairs(p.addr_a).v[ai[q] / 2u]));
+                    a0[q] = v.x;
+                    a1[q] = v.y;
+                } else {
+                    a0[q] = ld_a(ai[q]);
+                    a1[q] = ld_a(ai[q] + sak);
+                }
                 ai[q] += 2u * sak;
             }
             float b0[TN], b1[TN];

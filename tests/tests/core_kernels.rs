@@ -288,7 +288,8 @@ fn check_gemm_with(p: Gemm, dtype: DType, seed: u64, loads: Option<GemmLoads>) {
 /// CPU devices) with and without B as pairs, and the one-subgroup-per-rows tiling;
 /// whichever the default is. `Address` takes the pairs where ldb is even and, with B
 /// stored K × N, N too (130 columns: the last workgroup's first lane holds 2 of its 8;
-/// 67 k's: the last one by elements); an odd ldb or batch stride the element loads.
+/// 67 k's: the last one by elements), and A as pairs where it is stored M × K with an even
+/// lda (66 k's) and batch stride; an odd ldb or batch stride the element loads.
 #[test]
 fn gemm_storage_buffer_and_address_loads() {
     let mut modes = vec![GemmLoads::Bound];
@@ -312,6 +313,13 @@ fn gemm_storage_buffer_and_address_loads() {
         check_gemm_with(p, DType::F32, seed + 13, Some(loads));
         let p = Gemm { trans_b: true, stride_b: 45 * 50 + 2, ..padded_batched() };
         check_gemm_with(p, DType::F32, seed + 14, Some(loads));
+        // A stored M x K with an even lda and batch stride: A as (k, k + 1) pairs too,
+        // across a batch with gaps (29 k's: the last by elements), B either way.
+        for trans_b in [false, true] {
+            let stride_b = if trans_b { 45 * 50 + 2 } else { 29 * 50 + 4 };
+            let p = Gemm { n: 46, lda: 32, stride_a: 33 * 32 + 2, trans_b, stride_b, ..padded_batched() };
+            check_gemm_with(p, DType::F32, seed + 15 + u64::from(trans_b), Some(loads));
+        }
         check_gemm_with(Gemm::new(1, 1, 1), DType::F32, seed + 11, Some(loads));
         check_gemm_with(Gemm::new(50, 70, 33).transposed(true, true).batched(2), DType::F16, seed + 12, Some(loads));
     }

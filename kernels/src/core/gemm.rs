@@ -512,6 +512,12 @@ impl Gemm {
             && self.ldb % 2 == 0
             && (self.stride_b % 2 == 0 || self.batch == 1)
             && crate::pair_loads(true, a.dtype(), [&b.read().range]);
+        // A read as (k, k + 1) pairs too where it is stored M x K with even strides.
+        let pair_a = pairs
+            && !self.trans_a
+            && self.lda % 2 == 0
+            && (self.stride_a % 2 == 0 || self.batch == 1)
+            && crate::pair_loads(true, a.dtype(), [&a.read().range]);
         let path = if pairs { GemmPath { tn: PAIRS_TN, ..path } } else { path };
         spec[1] = ("TN", Spec::U32(path.tn));
         let (variant, rows_per_group) = match path.loads {
@@ -529,6 +535,8 @@ impl Gemm {
                 spec.push(("NSUB", Spec::U32(path.nsub)));
                 spec.push(("local_size_x", Spec::U32(path.sg * path.nsub)));
                 spec.push(("RPL", Spec::U32(pairs_rows_per_lane(path.sg))));
+                spec.push(("PAIR_A", Spec::Bool(pair_a)));
+                spec.push(("PAIR_TB", Spec::Bool(self.trans_b)));
             }
             _ => {
                 spec.push(("NSUB", Spec::U32(path.nsub)));
