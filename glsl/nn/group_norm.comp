@@ -5,9 +5,10 @@
 // elements, walked as one flat range (so a group of many small channels keeps every
 // invocation busy). WG follows the group size (`GroupNorm::workgroup`): on lavapipe a
 // workgroup costs per invocation at every barrier, and the UNet's low-resolution groups
-// have a few hundred elements. Two passes
-// (mean, then the centred sum of squares) rather than E[x²]−E[x]², which cancels badly
-// for groups of a million elements with a large mean. Saves (mean, rstd) per group for
+// have a few hundred elements. Two passes for the statistics
+// (mean, then the centred sum of squares; one shifted pass in GN_PAIRS, below) rather than
+// E[x²]−E[x]², which cancels badly for groups of a million elements with a large mean.
+// Saves (mean, rstd) per group for
 // the backward. x and y bind a chunk of whole groups starting at global group g_base.
 //
 // GN_PAIRS (`pairs`, f32; CPU devices): x and y by device address as aligned 64-bit pairs
@@ -67,16 +68,28 @@ void main() {
     uint n = p.cpg * p.hw;
     uint e0 = gi * n;                 // the group's first element
     GnSpan gs = gn_span(e0, n);
-    float s = 0.0;
-    for (uint i = tid; i < gs.np; i += WG) { vec2 v = load_x(gs.p0 + i); s += v.x + v.y; }
-    if (tid == 0u && gs.head) s += load_x1(e0);
-    if (tid == 1u && gs.tail) s += load_x1(e0 + n - 1u);
-    float mean = wg_sum(s) / float(n);
-    float q = 0.0;
-    for (uint i = tid; i < gs.np; i += WG) { vec2 d = load_x(gs.p0 + i) - mean; q += dot(d, d); }
-    if (tid == 0u && gs.head) { float d = load_x1(e0) - mean; q += d * d; }
-    if (tid == 1u && gs.tail) { float d = load_x1(e0 + n - 1u) - mean; q += d * d; }
-    float rstd = inversesqrt(wg_sum(q) / float(n) + p.eps);
+    // The statistics in one pass over x: each lane sums its elements shifted by one of
+    // them (k, its first pair's first element), d = x - k, as s1 = sum d and s2 = sum d^2;
+    // its count c, mean m = k + s1 / c and centred sum of squares M2 = s2 - s1^2 / c are
+    // then merged exactly across the lanes: mean = sum(c m) / n, M2 = sum(M2 + c (m -
+    // mean)^2). The shift is one of the data, so the cancellation in a lane's M2 is bounded
+    // by (k - m)^2, which the group's own M2 holds (no E[x^2] - E[x]^2 blow-up for a large
+    // mean or an outlying k).
+    float k = tid < gs.np ? load_x(gs.p0 + tid).x : (gs.head ? load_x1(e0) : 0.0);
+    float c = 0.0, s1 = 0.0, s2 = 0.0;
+    for (uint i = tid; i < gs.np; i += WG) {
+        vec2 d = load_x(gs.p0 + i) - k;
+        s1 += d.x + d.y;
+        s2 += dot(d, d);
+        c += 2.0;
+    }
+    if (tid == 0u && gs.head) { float d = load_x1(e0) - k; s1 += d; s2 += d * d; c += 1.0; }
+    if (tid == 1u && gs.tail) { float d = load_x1(e0 + n - 1u) - k; s1 += d; s2 += d * d; c += 1.0; }
+    float ml = c > 0.0 ? k + s1 / c : 0.0;
+    float m2l = c > 0.0 ? max(s2 - s1 * (s1 / c), 0.0) : 0.0;
+    float mean = wg_sum(c * ml) / float(n);
+    float dm = ml - mean;
+    float rstd = inversesqrt(wg_sum(m2l + c * dm * dm) / float(n) + p.eps);
     uint gg = p.g_base + gi;
     uint c0 = (gg % p.groups) * p.cpg;
     for (uint c = 0u; c < p.cpg; ++c) {

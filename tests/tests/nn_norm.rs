@@ -87,6 +87,34 @@ fn groupnorm_forward_and_input_gradient() {
     assert_no_validation_errors();
 }
 
+/// Statistics that E[x²]−E[x]² would get wrong: groups of 4800 and 60 elements around 300
+/// with a spread of ±1, a few elements outliers at +5 (some lanes' first elements among
+/// them: the shift of the one-pass statistics). f32 forward against the f64 reference;
+/// E[x²]−E[x]², even per lane of the workgroup, misses it (NMSE ~1e-6).
+#[test]
+fn groupnorm_statistics_of_a_large_mean_with_outliers() {
+    for (n, c, h, w, groups) in [(1, 8, 40, 30, 2), (2, 12, 4, 5, 4)] {
+        let mut rng = Rng::new(40 + c as u64);
+        let len = n * c * h * w;
+        let xv: Vec<f32> =
+            rng.vec(len, -1.0, 1.0).iter().enumerate().map(|(i, v)| 300.0 + v + if i % 331 == 2 { 5.0 } else { 0.0 }).collect();
+        let gv = rng.vec(c, 0.5, 1.5);
+        let bv = rng.vec(c, -0.5, 0.5);
+        let gn = GroupNorm { groups, channels: c, eps: 1e-5, silu: false };
+        let x = inp("gn.x", &[n, c, h, w], DType::F32, &xv);
+        let gamma = inp("gn.weight", &[c], DType::F32, &gv);
+        let beta = inp("gn.bias", &[c], DType::F32, &bv);
+        let y = out("gn.y", &[n, c, h, w], DType::F32);
+        let stats = gn.stats(device(), "gn.stats", n).unwrap();
+        run("gn", |g| gn.forward(g, "vae.norm", &x, &gamma, &beta, &y.t, &stats).unwrap());
+        let want = gn_ref(&f64s(&xv), n, c, h * w, groups, 1e-5, &f64s(&gv), &f64s(&bv), false);
+        // The f32 rounding of x * a + b at |x * a| ~ 500 (ulp 6e-5 against outputs of ~1)
+        // bounds this at ~1e-8, the two-pass statistics alike.
+        assert_nmse(&format!("groupnorm large mean n{n} c{c} {h}x{w} g{groups}"), &y.get(), &want, 1e-7);
+    }
+    assert_no_validation_errors();
+}
+
 #[test]
 fn groupnorm_accumulates_into_an_existing_gradient() {
     let (n, c, h, w) = (1, 8, 4, 3);
