@@ -40,7 +40,8 @@
 // per input channel and kernel row for TN pixels and three taps, against 3*TN in `bda`. On lavapipe every load whose address differs
 // across lanes is a gather instruction, and on CPUs with the gather-data-sampling
 // microcode fix one costs about as much as 30-40 cycles whatever its width: the
-// portable convolution is bound by their count, not by its arithmetic.
+// portable convolution is bound by their count, not by its arithmetic. The forward also
+// takes the stride-2 3x3 convolutions (the downsamplers; PAIR_S2, below).
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #include "common.glsl"
@@ -149,13 +150,18 @@ void main() {
 // ...), so a subgroup owns SG * RPL channels and every input pair feeds RPL times the
 // multiply-adds (see core/gemm.comp's RPL).
 layout(constant_id = 7) const uint RPL = 1;
+// PAIR_S2: the stride-2 3x3 convolutions (the downsamplers) with a left padding of 0 or 1
+// on an even width, wo a multiple of TN (the op checks): a lane's TN outputs read the
+// input row's 2 TN + 1 columns from 2 ox0 - pad_left as TN + 1 aligned pairs from
+// 2 ox0 - 2 pad_left, against 3 TN element loads in `bda`.
+layout(constant_id = 8) const bool PAIR_S2 = false;
 void main() {
     uint lane = gl_SubgroupInvocationID;
     const uint ROWS_SG = SG * RPL;
     uint m0 = (gl_WorkGroupID.y * NSUB + gl_SubgroupID) * ROWS_SG;
     uint n0 = gl_WorkGroupID.x * (SG * TN);
     if (m0 >= p.cout) return;  // uniform over the subgroup, no barrier (see below)
-    uint npix = p.ho * p.wo;   // wo == w, a multiple of TN (the op checks)
+    uint npix = p.ho * p.wo;   // wo a multiple of TN (== w at stride 1; the op checks)
     uint hw = p.h * p.w_;
     uint xb = gl_WorkGroupID.z * p.x_img_stride;
     const uint TP = TN / 2u;   // pixel pairs per lane
@@ -176,6 +182,50 @@ void main() {
     [[unroll]] for (uint q = 0u; q < RPL; ++q)
         w_row[q] = ((p.co_base + min(m0 + q * SG + lane, p.cout - 1u)) * p.cin_total + p.ci_base) * 9u;
 
+    if (PAIR_S2) {
+        for (uint ky = 0u; ky < 3u; ++ky) {
+            int iy = 2 * oy - p.pad_top + int(ky);
+            bool ok = pix_ok && iy >= 0 && iy < int(p.h);
+            uint row = xb + uint(clamp(iy, 0, int(p.h) - 1)) * p.w_;
+            int a = 2 * int(ox0) - 2 * p.pad_left;  // the first pair's column (even)
+            // Pair t (columns a + 2t, a + 2t + 1) lies in the row or wholly in the padding.
+            uint poff[TN + 1u];
+            bool pok[TN + 1u];
+            [[unroll]] for (uint t = 0u; t <= TN; ++t) {
+                int col = a + 2 * int(t);
+                pok[t] = ok && col >= 0 && col + 1 < int(p.w_);
+                poff[t] = row + uint(clamp(col, 0, int(p.w_) - 2));
+            }
+            bool sh = p.pad_left != 0;
+            uint wi[RPL];
+            [[unroll]] for (uint q = 0u; q < RPL; ++q) wi[q] = w_row[q] + ky * 3u;
+            for (uint ci = 0u; ci < p.cin; ++ci) {
+                float a0[RPL], a1[RPL], a2[RPL];
+                [[unroll]] for (uint q = 0u; q < RPL; ++q) {
+                    a0[q] = LOAD_W(wi[q]);
+                    a1[q] = LOAD_W(wi[q] + 1u);
+                    a2[q] = LOAD_W(wi[q] + 2u);
+                    wi[q] += 9u;
+                }
+                float wb[2u * TN + 2u];
+                [[unroll]] for (uint t = 0u; t <= TN; ++t) {
+                    vec2 v = load_pair(poff[t]);
+                    wb[2u * t] = pok[t] ? v.x : 0.0;
+                    wb[2u * t + 1u] = pok[t] ? v.y : 0.0;
+                    poff[t] += hw;
+                }
+                // b[j] = x[2 ox0 - pad_left + j]: output i takes b[2i + kx] through tap kx.
+                float b[2u * TN + 1u];
+                [[unroll]] for (uint j = 0u; j <= 2u * TN; ++j) b[j] = sh ? wb[j + 1u] : wb[j];
+                [[unroll]] for (uint q = 0u; q < RPL; ++q)
+                    [[unroll]] for (uint r = 0u; r < SG; ++r) {
+                        float w0 = subgroupBroadcast(a0[q], r), w1 = subgroupBroadcast(a1[q], r), w2 = subgroupBroadcast(a2[q], r);
+                        [[unroll]] for (uint i = 0u; i < TN; ++i)
+                            acc[q * SG + r][i] = fma(w0, b[2u * i], fma(w1, b[2u * i + 1u], fma(w2, b[2u * i + 2u], acc[q * SG + r][i])));
+                    }
+            }
+        }
+    } else
     for (uint ky = 0u; ky < 3u; ++ky) {
         int iy = oy - p.pad_top + int(ky);
         bool ok = pix_ok && iy >= 0 && iy < int(p.h);

@@ -70,6 +70,11 @@ fn cases() -> Vec<Case> {
         },
         Case { label: "3x3 s2 p1", conv: Conv2d::new(6, 9, 3, 2, 1), n: 2, h: 9, w: 10, bias: true },
         Case { label: "3x3 s2 vae pad (0,1,0,1)", conv: Conv2d::vae_down(7), n: 1, h: 10, w: 9, bias: true },
+        // Output widths that PAIR3_TN divides take the stride-2 pair kernel forward
+        // (`PAIR_S2`): left padding 1 (the UNet's downsamplers) and 0 (the VAE's), odd
+        // heights, 20 channels (a partial 16-channel subgroup tile).
+        Case { label: "3x3 s2 p1 width 32", conv: Conv2d::new(6, 20, 3, 2, 1), n: 2, h: 7, w: 32, bias: true },
+        Case { label: "3x3 s2 vae pad width 16", conv: Conv2d::vae_down(20), n: 2, h: 9, w: 16, bias: true },
         Case { label: "1x1", conv: Conv2d::k1(13, 11), n: 3, h: 5, w: 7, bias: false },
         // The portable kernels take the kernel size and stride as push constants: a shape
         // no SD layer has (5x3, stride 3, nine input-gradient phases) runs the same pipeline.

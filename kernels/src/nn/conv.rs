@@ -127,6 +127,10 @@ impl Conv2d {
                 if rpl > 1 {
                     spec.push(("RPL", Spec::U32(rpl)));
                 }
+                // The forward pair kernel's stride-2 form (the downsamplers).
+                if pair3 && self.stride == 2 {
+                    spec.push(("PAIR_S2", Spec::Bool(true)));
+                }
                 let base = variant_for(dev, t)?;
                 let variant = match (Self::addressed(path), base) {
                     (true, "f16") => "bda_f16",
@@ -143,23 +147,34 @@ impl Conv2d {
     }
 
     /// Whether the `bda_pair3` variants apply (see glsl/nn/conv2d.comp): a 3×3, stride-1
-    /// convolution with one column of padding on each side, f32 operands read by address,
-    /// an image width that [`PAIR3_TN`] divides, and every bound range of the pixel operand
-    /// 8-byte aligned (the kernels read it as aligned pairs of elements; [`crate::pair_loads`]).
-    /// `t` is that operand (x, or dy for the input gradient), of `c` channels of `plane`
-    /// pixels, bound per chunk of `parts`.
-    fn pair3(&self, plan: ConvPlan, t: &Tensor, w: usize, parts: &[Chunk], c: usize, plane: usize) -> Result<bool> {
+    /// convolution with one column of padding on each side and an image width that
+    /// [`PAIR3_TN`] divides, or (`forward`) a 3×3 stride-2 one with a left padding of 0 or 1
+    /// on an even width whose output width `wo` [`PAIR3_TN`] divides (`PAIR_S2`); f32
+    /// operands read by address, and every bound range of the pixel operand 8-byte aligned
+    /// (the kernels read it as aligned pairs of elements; [`crate::pair_loads`]). `t` is that
+    /// operand (x, or dy for the input gradient), of `c` channels of `plane` pixels, bound
+    /// per chunk of `parts`.
+    #[allow(clippy::too_many_arguments)]
+    fn pair3(
+        &self,
+        plan: ConvPlan,
+        t: &Tensor,
+        w: usize,
+        wo: usize,
+        forward: bool,
+        parts: &[Chunk],
+        c: usize,
+        plane: usize,
+    ) -> Result<bool> {
         let ConvPlan::Portable(path) = plan else { return Ok(false) };
         let mut ranges = vec![];
         for p in parts {
             ranges.push(bound_chunk(t, p.n0, p.nb, c, p.i0, p.ic, plane, Access::Read)?.range);
         }
-        Ok(crate::pair_loads(Self::addressed(path), t.dtype(), &ranges)
-            && self.k == [3, 3]
-            && self.stride == 1
-            && self.pad[2] == 1
-            && self.pad[3] == 1
-            && w % PAIR3_TN as usize == 0)
+        let tn = PAIR3_TN as usize;
+        let s1 = self.stride == 1 && self.pad[2] == 1 && self.pad[3] == 1 && w % tn == 0;
+        let s2 = forward && self.stride == 2 && self.pad[2] <= 1 && w % 2 == 0 && wo % tn == 0;
+        Ok(crate::pair_loads(Self::addressed(path), t.dtype(), &ranges) && self.k == [3, 3] && (s1 || s2))
     }
 
     /// Whether the portable kernels read the input (or dy) and the weights by device
@@ -242,7 +257,7 @@ impl Conv2d {
         let dev = g.device().clone();
         let max = max_elems(&dev, x);
         let parts = chunks(n, self.cin, h * wd, self.cout, ho * wo, max, x.name())?;
-        let pair3 = self.pair3(plan, x, wd, &parts, self.cin, h * wd)?;
+        let pair3 = self.pair3(plan, x, wd, wo, true, &parts, self.cin, h * wd)?;
         let (k, (tile_n, tile_m)) = self.kernel(&dev, "nn/conv2d", x, plan, pair3)?;
         for (i, c) in parts.iter().enumerate() {
             let first_in = c.i0 == 0;
@@ -310,7 +325,7 @@ impl Conv2d {
         let max = max_elems(&dev, dy);
         // Here the reduction runs over output channels and dx is written.
         let parts = chunks(n, self.cout, ho * wo, self.cin, h * wd, max, dy.name())?;
-        let pair3 = self.pair3(plan, dy, wd, &parts, self.cout, ho * wo)?;
+        let pair3 = self.pair3(plan, dy, wd, wo, false, &parts, self.cout, ho * wo)?;
         let (k, (tile_n, tile_m)) = self.kernel(&dev, "nn/conv2d_bwd", dy, plan, pair3)?;
         for (i, c) in parts.iter().enumerate() {
             let push = ConvBwdPush {
