@@ -13,6 +13,7 @@ use gpu_allocator::vulkan::{Allocator, AllocatorCreateDesc};
 use std::ffi::{c_void, CStr, CString};
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
 
 /// Serialises the calls that make the Khronos validation layer touch its table of
 /// command-buffer debug labels. The layer (at least Debian 12's 1.3.239) erases a command
@@ -30,7 +31,6 @@ static CB_LABELS: Mutex<()> = Mutex::new(());
 pub(crate) fn cb_labels_lock() -> MutexGuard<'static, ()> {
     CB_LABELS.lock().unwrap_or_else(|e| e.into_inner())
 }
-use std::time::{Duration, Instant};
 
 const VALIDATION_LAYER: &CStr = c"VK_LAYER_KHRONOS_validation";
 

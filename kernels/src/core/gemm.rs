@@ -198,8 +198,9 @@ impl GemmPath {
 /// accumulators, spilled). On the AMD Zen 3 VM, 1024³ f32: 5.51 → 4.21 G instructions of
 /// JIT code (callgrind, 1.31× fewer), 36–37 → 40–41 GFLOPS (best runs of six pairs; the
 /// VM's timings are bimodal). At subgroup 16 (512-bit llvmpipe) the tile would be 256
-/// accumulators of 16 lanes: one row per lane there.
-fn pairs_rows_per_lane(sg: u32) -> u32 {
+/// accumulators of 16 lanes: one row per lane there. The pair convolutions take as many
+/// channels per lane (`Conv2d`'s `bda_pair3`).
+pub(crate) fn pairs_rows_per_lane(sg: u32) -> u32 {
     if sg <= 8 {
         2
     } else {

@@ -5,7 +5,7 @@
 //! `glsl/include/tile_mma.glsl`.
 use super::{bound, chunks, dims4, expect_shape, max_elems, Chunk};
 use crate::autodiff::Net;
-use crate::core::gemm::{tile_plan, GemmLoads, GemmPath, TileCfg};
+use crate::core::gemm::{pairs_rows_per_lane, tile_plan, GemmLoads, GemmPath, TileCfg};
 use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
 use dstyle_engine::{Access, Device, EngineError, Graph, Kernel, KernelTier, Result, Spec, Tensor};
@@ -122,8 +122,15 @@ impl Conv2d {
                     ("TN", Spec::U32(path.tn)),
                     ("local_size_x", Spec::U32(path.sg * path.nsub)),
                 ];
-                // The pair kernels' output (forward) or input (gradient) channels per lane.
-                let rpl = if pair3 { pair3_rows_per_lane(path.sg) } else { 1 };
+                // The pair kernels' output (forward) or input (gradient) channels per lane:
+                // the pair GEMM's rows per lane, for the same reason (each pixel pair, a
+                // gather on lavapipe, feeds RPL times the multiply-adds). On the AMD Zen 3
+                // VM, f32, best of two interleaved runs (`cargo bench --bench nn`,
+                // `DSTYLE_BENCH_CONV`), RPL 1 → 2, forward / input gradient: 128→128 at 128²
+                // 56.0 → 66.3 / 56.2 → 65.5 GFLOPS, 64→64 at 256² 54.1 → 63.3 / 54.2 → 63.1,
+                // 512→512 at 32² 58.7 → 67.1 / 52.8 → 64.2, 320→320 at 64² even; the
+                // forward's JIT 120 → 194 ms.
+                let rpl = if pair3 { pairs_rows_per_lane(path.sg) } else { 1 };
                 if rpl > 1 {
                     spec.push(("RPL", Spec::U32(rpl)));
                 }
@@ -376,22 +383,6 @@ impl Conv2d {
             }
         }
         Ok(())
-    }
-}
-
-/// Channels per lane of the `bda_pair3` kernels (`RPL`; output channels forward, input
-/// channels in the input gradient): two at subgroup size 8, so each pixel pair, a gather on
-/// lavapipe, feeds twice the multiply-adds (16 channels per subgroup, as the pair GEMM's
-/// rows). On the AMD Zen 3 VM, f32, best of two interleaved runs (`cargo bench --bench nn`,
-/// `DSTYLE_BENCH_CONV`), forward / input gradient: 128→128 at 128² 56.0 → 66.3 / 56.2 →
-/// 65.5 GFLOPS, 64→64 at 256² 54.1 → 63.3 / 54.2 → 63.1, 512→512 at 32² 58.7 → 67.1 /
-/// 52.8 → 64.2, 320→320 at 64² even (58.0 / 56.8, 57.5 / 56.5); the forward's JIT 120 →
-/// 194 ms. At subgroup 16 one channel per lane stays.
-fn pair3_rows_per_lane(sg: u32) -> u32 {
-    if sg <= 8 {
-        2
-    } else {
-        1
     }
 }
 
