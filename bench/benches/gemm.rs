@@ -6,7 +6,7 @@
 //!
 //! `cargo bench -p dstyle-bench --bench gemm`; `DSTYLE_BENCH_GEMM=MxNxK` runs one shape,
 //! `DSTYLE_BENCH_TIERS=portable,tiled` some tiers, `DSTYLE_PEAK_GFLOPS` sets the peak.
-use dstyle_bench::{bench_tiers, device, peak_gflops, peer, peer_value, time_exec};
+use dstyle_bench::{bench_tiers, device, peer, peer_value, time_exec};
 use dstyle_engine::{DType, Graph, Tensor, Timestamps};
 use dstyle_kernels::core::fill;
 use dstyle_kernels::core::gemm::Gemm;
@@ -15,11 +15,7 @@ fn main() {
     dstyle_bench::per_node_timestamps();
     let dev = device();
     println!("device: {} ({}), default tier {}", dev.info().name, dev.info().driver, dev.kernel_tier());
-    let peak = peak_gflops(&dev);
-    match &peak {
-        Some((p, how)) => println!("peak: {p:.0} GFLOPS f32 ({how})"),
-        None => println!("peak: unknown (set DSTYLE_PEAK_GFLOPS)"),
-    }
+    let peak = dstyle_bench::print_peaks(&dev);
     let shapes: Vec<(usize, usize, usize)> = match std::env::var("DSTYLE_BENCH_GEMM") {
         Ok(v) => {
             let d: Vec<usize> = v.split('x').map(|s| s.trim().parse().expect("DSTYLE_BENCH_GEMM=MxNxK")).collect();

@@ -7,7 +7,7 @@
 //!
 //! `cargo bench -p dstyle-bench --bench nn` (set DSTYLE_PYTHON to a Python with torch);
 //! `DSTYLE_BENCH_CONV=CxHxW` changes the conv case, `DSTYLE_BENCH_TIERS` the tiers.
-use dstyle_bench::{bench_tiers, device, peak_gflops, peer, peer_value, time_exec};
+use dstyle_bench::{bench_tiers, device, peer, peer_value, time_exec};
 use dstyle_engine::{DType, Graph, KernelTier, Tensor};
 use dstyle_kernels::core::fill;
 use dstyle_kernels::nn::{Conv2d, ConvPlan, GroupNorm};
@@ -16,11 +16,7 @@ fn main() {
     dstyle_bench::per_node_timestamps();
     let dev = device();
     println!("device: {} ({}), default tier {}", dev.info().name, dev.info().driver, dev.kernel_tier());
-    let peak = peak_gflops(&dev);
-    match &peak {
-        Some((p, how)) => println!("peak: {p:.0} GFLOPS f32 ({how})"),
-        None => println!("peak: unknown (set DSTYLE_PEAK_GFLOPS)"),
-    }
+    let peak = dstyle_bench::print_peaks(&dev);
     let (c, h, w) = match std::env::var("DSTYLE_BENCH_CONV") {
         Ok(v) => {
             let d: Vec<usize> = v.split('x').map(|s| s.trim().parse().expect("DSTYLE_BENCH_CONV=CxHxW")).collect();
