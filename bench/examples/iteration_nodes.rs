@@ -5,7 +5,9 @@
 //! `cargo run --release -p dstyle-bench --example iteration_nodes`
 //! (`DSTYLE_BENCH_ITER=SIZE,VIEWS,GAUSSIANS`, default 64,4,3000; demo model, f32;
 //! `DSTYLE_BENCH_ROWS=n` rows, default 40; `DSTYLE_BENCH_SORT=count` orders the rows by
-//! their dispatch count instead of their time, to find where dispatches add up).
+//! their dispatch count instead of their time, to find where dispatches add up);
+//! `DSTYLE_BENCH_AROUND=text` also lists the nodes in recorded order around the slowest
+//! whose name contains `text`.
 use dstyle_bench::device;
 use dstyle_vk::bench::iteration::{build, Model, Spec};
 use std::collections::HashMap;
@@ -39,6 +41,16 @@ fn main() {
     for (lo, hi) in [(0.0, 0.1), (0.1, 0.5), (0.5, 2.0), (2.0, 10.0), (10.0, 1e9)] {
         let sel: Vec<f64> = p.nodes.iter().map(|n| n.ms).filter(|&m| m >= lo && m < hi).collect();
         println!("nodes of {lo}..{hi} ms: {} of them, {:.1} ms", sel.len(), sel.iter().sum::<f64>());
+    }
+    // DSTYLE_BENCH_AROUND=text: the nodes in recorded order around the slowest node whose
+    // name contains `text` (what ran just before and after it).
+    if let Ok(pat) = std::env::var("DSTYLE_BENCH_AROUND") {
+        let slowest = p.nodes.iter().enumerate().filter(|(_, n)| n.name.contains(&pat)).max_by(|a, b| a.1.ms.total_cmp(&b.1.ms));
+        if let Some((i, _)) = slowest {
+            for n in &p.nodes[i.saturating_sub(6)..(i + 4).min(p.nodes.len())] {
+                println!("  {:>9.1} µs  {}", 1e3 * n.ms, n.name);
+            }
+        }
     }
     let top = std::env::var("DSTYLE_BENCH_ROWS").ok().and_then(|v| v.parse().ok()).unwrap_or(40);
     for (name, (ms, count)) in rows.iter().take(top) {
