@@ -133,41 +133,12 @@ pub fn peak_gflops(dev: &Device) -> Option<(f64, String)> {
     Some((peak, format!("{threads} threads × {lanes} lanes × 2 FMA pipes × 2 flops × {:.2} GHz (estimate)", mhz / 1e3)))
 }
 
-/// The device's attainable f32 multiply-add rate in GFLOPS, measured with
-/// `glsl/bench/peak.comp` (register-only multiply-add chains, no memory traffic) as the
-/// best of three replays: the ceiling a kernel's GFLOPS can be read against beside the
-/// clock-based [`peak_gflops`]. `chains` independent chains per invocation (12 covers
-/// the latency of a multiply and an add on current x86 cores with 16 vector registers).
+/// The device's attained f32 multiply-add rate in GFLOPS
+/// ([`dstyle_vk::bench::peaks::measure_f32_tflops`]: register-only chains of
+/// `glsl/bench/peak.comp`): the ceiling a kernel's GFLOPS can be read against beside the
+/// clock-based [`peak_gflops`].
 pub fn measured_peak_gflops(dev: &Device, chains: u32) -> dstyle_engine::Result<f64> {
-    use dstyle_engine::{DType, Graph, Spec, Tensor};
-    #[repr(C)]
-    #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-    struct Push {
-        x: f32,
-        y: f32,
-        iters: u32,
-    }
-    let wg = 64u32;
-    // Enough invocations for every worker thread (or GPU core) many times over, enough
-    // steps per invocation to hide the dispatch.
-    let cpu = dev.info().device_type == dstyle_engine::vk::PhysicalDeviceType::CPU;
-    let groups = if cpu { 256u32 } else { 16384 };
-    let iters = 4096u32;
-    let k = dev.kernel_with("bench/peak", "", &[("local_size_x", Spec::U32(wg)), ("CHAINS", Spec::U32(chains))], None)?;
-    let out = Tensor::new(dev, "peak.out", &[(groups * wg) as usize], DType::F32)?;
-    let mut g = Graph::new(dev, "bench.peak");
-    g.dispatch("peak", &k, [groups, 1, 1], &Push { x: 0.999, y: 1e-3, iters }, &[("o", out.write())])?;
-    let exec = g.build()?;
-    exec.run()?;
-    let mut best = f64::INFINITY;
-    for _ in 0..3 {
-        let t = Instant::now();
-        exec.run()?;
-        let ms = exec.profile().ok().map(|p| p.sum_prefix("peak")).filter(|v| v.is_finite() && *v > 0.0).unwrap_or(t.elapsed().as_secs_f64() * 1e3);
-        best = best.min(ms);
-    }
-    let flops = 2.0 * f64::from(groups * wg) * f64::from(iters) * 8.0 * f64::from(chains);
-    Ok(flops / (best * 1e-3) / 1e9)
+    Ok(dstyle_vk::bench::peaks::measure_f32_tflops(dev, chains)? * 1e3)
 }
 
 /// Prints the device's peak: the estimate of [`peak_gflops`] and, on CPU devices, the

@@ -1,6 +1,7 @@
 //! `dstyle-vk bench` on lavapipe: the kernel table and one whole iteration with the
 //! small model, as JSON; every row timed, FLOPs counted, the unknown CPU peak reported as
-//! such (no invented percentages), and bad arguments rejected.
+//! such (no invented percentages), the attained rate measured and each row's share of it
+//! consistent with the row, and bad arguments rejected.
 use serde_json::Value;
 use std::process::{Command, Output};
 
@@ -19,6 +20,10 @@ fn quick_kernels_report_every_op_with_flops_and_no_invented_peak() {
     let r: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(r["peak"], Value::Null, "lavapipe is not in the table of known devices");
     assert_eq!(r["peak_note"], "unknown peak");
+    // The attained rate is measured on every device; each row's share of it follows from
+    // the row's own FLOPs and time.
+    let att = r["attained_f32_tflops"].as_f64().expect("the attained f32 rate is measured");
+    assert!(att.is_finite() && att > 0.0, "{att}");
     let rows = r["kernels"].as_array().unwrap();
     for op in ["gemm", "conv.fwd", "conv.bwd", "attention.fwd", "attention.bwd", "attention_gga.fwd", "attention_gga.bwd"] {
         assert!(rows.iter().any(|k| k["op"] == op), "{op} missing");
@@ -26,6 +31,9 @@ fn quick_kernels_report_every_op_with_flops_and_no_invented_peak() {
     for k in rows {
         assert!(k["ms"].as_f64().unwrap() > 0.0 && k["gflop"].as_f64().unwrap() > 0.0, "{k}");
         assert!(k["pct_f32_peak"].is_null(), "{k}");
+        let want = 100.0 * k["gflop"].as_f64().unwrap() * 1e9 / (k["ms"].as_f64().unwrap() * 1e-3) / (att * 1e12);
+        let got = k["pct_f32_attained"].as_f64().unwrap();
+        assert!((got - want).abs() <= 1e-9 * want.abs().max(1.0), "{k}: {got} vs {want}");
     }
     // The 256×64×64 GEMM is 2·256·64·64 FLOPs.
     let g = rows.iter().find(|k| k["op"] == "gemm" && k["shape"] == "256x64x64").unwrap();
@@ -74,6 +82,12 @@ fn quick_iteration_is_split_by_stage_with_memory_and_projection() {
     let unet = stages.iter().find(|x| x["stage"] == "UNet forward (GGA attn1)").unwrap();
     assert!(unet["gflop"].as_f64().unwrap() > 0.0);
     assert!(unet["pct_f32_peak"].is_null());
+    let att = r["attained_f32_tflops"].as_f64().unwrap();
+    let want = 100.0 * unet["gflop"].as_f64().unwrap() * 1e9 / (unet["ms"].as_f64().unwrap() * 1e-3) / (att * 1e12);
+    assert!((unet["pct_f32_attained"].as_f64().unwrap() - want).abs() <= 1e-9 * want.max(1.0), "{unet}");
+    // Stages without FLOPs have no share.
+    let adam = stages.iter().find(|x| x["stage"] == "Adam").unwrap();
+    assert!(adam["pct_f32_attained"].is_null(), "{adam}");
 }
 
 #[test]

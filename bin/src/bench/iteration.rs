@@ -2,7 +2,7 @@
 //! recorded graph replayed, per-node timestamps grouped by [`crate::stylize::stages`].
 //! [`build`] is the one adapter to the stylisation API.
 use super::flops::{unet, vae_encoder};
-use super::peaks::{percent, Peak};
+use super::peaks::{percent, Peaks};
 use crate::scene::demo::{demo_cameras, demo_scene};
 use crate::sd::config::{ClipConfig, UNetConfig, VaeConfig};
 use crate::sd::Result;
@@ -64,6 +64,8 @@ pub struct StageRow {
     pub pct_f32_peak: Option<f64>,
     /// Percent of the f16 matrix peak (f16 runs).
     pub pct_f16_matrix_peak: Option<f64>,
+    /// Percent of the f32 multiply-add rate measured on the device.
+    pub pct_f32_attained: Option<f64>,
 }
 
 /// The iteration's timings.
@@ -124,7 +126,8 @@ pub fn build(dev: &Device, spec: &Spec) -> Result<(Stylizer, String, Sd15)> {
 }
 
 /// Builds, warms up and times the iteration.
-pub fn run(dev: &Device, spec: &Spec, peak: Option<Peak>) -> Result<Report> {
+pub fn run(dev: &Device, spec: &Spec, peaks: Peaks) -> Result<Report> {
+    let peak = peaks.table;
     let t0 = Instant::now();
     let (st, model, sd) = build(dev, spec)?;
     let setup_s = t0.elapsed().as_secs_f64();
@@ -170,6 +173,7 @@ pub fn run(dev: &Device, spec: &Spec, peak: Option<Peak>) -> Result<Report> {
                 tflops: flops.filter(|&f| ok(f)).map(|f| f / (ms * 1e-3) * 1e-12),
                 pct_f32_peak: flops.filter(|&f| ok(f)).zip(peak).map(|(f, p)| percent(f, ms, p.f32_tflops)),
                 pct_f16_matrix_peak: flops.filter(|&f| ok(f) && spec.f16).zip(peak).map(|(f, p)| percent(f, ms, p.f16_matrix_tflops)),
+                pct_f32_attained: flops.filter(|&f| ok(f)).zip(peaks.attained_f32_tflops).map(|(f, t)| percent(f, ms, t)),
             }
         })
         .collect();

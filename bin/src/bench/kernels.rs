@@ -1,7 +1,7 @@
 //! Kernel benchmarks at SD1.5 shapes (512² renders, N = 4 views): GEMM, convolution
 //! forward and input gradient, plain and geometry-guided attention forward and
 //! backward, each per dtype on the device's current tier.
-use super::peaks::{percent, Peak};
+use super::peaks::{percent, Peaks};
 use super::{median_ms, KernelRow};
 use crate::selfcheck::cpu_ref::Lcg;
 use dstyle_engine::{DType, Device, Graph, Result, Tensor};
@@ -23,7 +23,7 @@ fn filled(dev: &Device, name: &str, shape: &[usize], dt: DType, rng: &mut Lcg) -
 
 struct Ctx<'a> {
     tier: &'a str,
-    peak: Option<Peak>,
+    peaks: Peaks,
     reps: usize,
     rows: Vec<KernelRow>,
 }
@@ -41,8 +41,9 @@ impl Ctx<'_> {
             gflop: flops * 1e-9,
             ms,
             tflops: flops / (ms * 1e-3) * 1e-12,
-            pct_f32_peak: self.peak.map(|p| percent(flops, ms, p.f32_tflops)),
-            pct_f16_matrix_peak: self.peak.filter(|_| f16).map(|p| percent(flops, ms, p.f16_matrix_tflops)),
+            pct_f32_peak: self.peaks.table.map(|p| percent(flops, ms, p.f32_tflops)),
+            pct_f16_matrix_peak: self.peaks.table.filter(|_| f16).map(|p| percent(flops, ms, p.f16_matrix_tflops)),
+            pct_f32_attained: self.peaks.attained_f32_tflops.map(|t| percent(flops, ms, t)),
         });
         Ok(())
     }
@@ -51,8 +52,8 @@ impl Ctx<'_> {
 /// Runs the kernel benchmarks (`quick`: tiny shapes for CPU devices and tests;
 /// `tiered_only`: only the ops whose kernels depend on the tier; today every one here:
 /// GEMM, convolution and attention).
-pub fn run(dev: &Device, tier: &str, quick: bool, reps: usize, peak: Option<Peak>, _tiered_only: bool) -> Result<Vec<KernelRow>> {
-    let mut c = Ctx { tier, peak, reps: reps.max(1), rows: vec![] };
+pub fn run(dev: &Device, tier: &str, quick: bool, reps: usize, peaks: Peaks, _tiered_only: bool) -> Result<Vec<KernelRow>> {
+    let mut c = Ctx { tier, peaks, reps: reps.max(1), rows: vec![] };
     let mut rng = Lcg(11);
     let dtypes: Vec<DType> = if dev.features().storage_f16 { vec![DType::F32, DType::F16] } else { vec![DType::F32] };
     let n = if quick { 1 } else { 4 };

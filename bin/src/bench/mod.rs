@@ -1,6 +1,7 @@
 //! `dstyle-vk bench`: kernel timings per tier at SD1.5 shapes ([`kernels`]) and one
 //! whole iteration split by stage ([`iteration`]), with FLOPs and percent of the
-//! device's peak where the device is in the table of [`peaks`]. The `cargo bench`
+//! device's peak where the device is in the table of [`peaks`], and of the f32 rate
+//! measured on the device. The `cargo bench`
 //! targets in `bench/` measure the same kernels beside their CPU peers; this is the
 //! shipped, GPU-facing form.
 pub mod flops;
@@ -35,6 +36,9 @@ pub struct KernelRow {
     pub pct_f32_peak: Option<f64>,
     /// Percent of the f16 matrix peak (f16 rows of known devices).
     pub pct_f16_matrix_peak: Option<f64>,
+    /// Percent of the f32 multiply-add rate measured on the device
+    /// ([`peaks::measure_f32_tflops`]).
+    pub pct_f32_attained: Option<f64>,
 }
 
 /// Median milliseconds of `reps` replays after `warmup` untimed ones: device time from

@@ -17,7 +17,15 @@
 //! Anything else (CPU devices such as lavapipe, other GPUs) has an "unknown peak": no
 //! estimate from subgroup width and clock is made, because Vulkan reports neither the
 //! clock nor the number of SIMD units.
+//!
+//! Beside the table, every device gets an **attained** f32 rate, measured
+//! ([`measure_f32_tflops`]): register-only multiply-add chains (`glsl/bench/peak.comp`),
+//! the most a kernel's arithmetic can reach through this driver. On lavapipe it is well
+//! below the FMA peak of the CPU (llvmpipe lowers `fma` to a multiply and an add); on a
+//! GPU it comes near the datasheet's f32 figure.
+use dstyle_engine::{DType, Device, Graph, Spec, Tensor};
 use serde::Serialize;
+use std::time::Instant;
 
 /// One known device's peaks.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -57,6 +65,52 @@ fn contains_word(hay: &str, word: &str) -> bool {
         let after = hay[i + word.len()..].chars().next().is_none_or(|c| !c.is_ascii_alphanumeric());
         before && after
     })
+}
+
+/// What the benchmarks' percentages are read against.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct Peaks {
+    /// The datasheet entry of a known device.
+    pub table: Option<Peak>,
+    /// The f32 multiply-add rate measured on the device ([`measure_f32_tflops`]).
+    pub attained_f32_tflops: Option<f64>,
+}
+
+/// The device's attained f32 multiply-add rate in TFLOPS: `glsl/bench/peak.comp`
+/// (`chains` independent `a = a * x + y` chains per invocation, 8 steps per loop trip,
+/// registers only), the best of three replays after a first (JIT) one. 12 chains cover
+/// a multiply's and an add's latency on current x86 cores with 16 vector registers
+/// (llvmpipe: 94-97 GFLOPS on a 2-core AMD EPYC VM for 8, 12 and 16 chains alike).
+pub fn measure_f32_tflops(dev: &Device, chains: u32) -> dstyle_engine::Result<f64> {
+    #[repr(C)]
+    #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+    struct Push {
+        x: f32,
+        y: f32,
+        iters: u32,
+    }
+    let wg = 64u32;
+    // Enough invocations for every worker thread or GPU core many times over, and enough
+    // steps per invocation to hide the dispatch.
+    let cpu = dev.info().device_type == dstyle_engine::vk::PhysicalDeviceType::CPU;
+    let groups = if cpu { 256u32 } else { 16384 };
+    let iters = 4096u32;
+    let k = dev.kernel_with("bench/peak", "", &[("local_size_x", Spec::U32(wg)), ("CHAINS", Spec::U32(chains))], None)?;
+    let out = Tensor::new(dev, "peak.out", &[(groups * wg) as usize], DType::F32)?;
+    let mut g = Graph::new(dev, "bench.peak");
+    g.dispatch("peak", &k, [groups, 1, 1], &Push { x: 0.999, y: 1e-3, iters }, &[("o", out.write())])?;
+    let exec = g.build()?;
+    exec.run()?;
+    let mut best = f64::INFINITY;
+    for _ in 0..3 {
+        let t = Instant::now();
+        exec.run()?;
+        let wall = t.elapsed().as_secs_f64() * 1e3;
+        let ms = exec.profile().ok().map(|p| p.sum_prefix("peak")).filter(|v| v.is_finite() && *v > 0.0).unwrap_or(wall);
+        best = best.min(ms);
+    }
+    let flops = 2.0 * f64::from(groups * wg) * f64::from(iters) * 8.0 * f64::from(chains);
+    Ok(flops / (best * 1e-3) * 1e-12)
 }
 
 /// Percent of `peak_tflops` that `flops` in `ms` reach.

@@ -94,8 +94,18 @@ pub fn bench(g: &Global, a: &BenchArgs) -> anyhow::Result<()> {
         Some(p) => p == dstyle_vk::stylize::Precision::F16,
         None => !a.f32 && probe.features().storage_f16,
     };
-    drop(probe);
     let peak = peaks::lookup(&info.name);
+    // The attained f32 rate, measured on this device (a fraction of a second; the
+    // kernels' "%att" column). A failure is reported, not fatal: it only loses a column.
+    let attained = match peaks::measure_f32_tflops(&probe, 12) {
+        Ok(t) => Some(t),
+        Err(e) => {
+            eprintln!("bench: the attained f32 rate was not measured: {e}");
+            None
+        }
+    };
+    drop(probe);
+    let peaks = peaks::Peaks { table: peak, attained_f32_tflops: attained };
     let model = match a.model.as_deref() {
         Some("demo") => Model::Demo,
         Some("sd15-random") => Model::Sd15Random,
@@ -120,7 +130,7 @@ pub fn bench(g: &Global, a: &BenchArgs) -> anyhow::Result<()> {
         }
     };
     say(format!(
-        "bench on {} ({}), tiers {}{}; peak: {}",
+        "bench on {} ({}), tiers {}{}; peak: {}; attained: {}",
         info.name,
         info.driver,
         run.join(", "),
@@ -128,7 +138,8 @@ pub fn bench(g: &Global, a: &BenchArgs) -> anyhow::Result<()> {
         peak.map_or("unknown peak (not in the table of known devices)".to_string(), |p| format!(
             "{} ({} TFLOPS f32 SIMT, {} TFLOPS f16 matrix, vendor datasheet)",
             p.name, p.f32_tflops, p.f16_matrix_tflops
-        ))
+        )),
+        attained.map_or("not measured".to_string(), |t| format!("{:.3} TFLOPS f32 multiply-add, measured here (%att)", t))
     ));
     let (mut krows, mut iters) = (vec![], vec![]);
     for (i, tier) in run.iter().enumerate() {
@@ -137,14 +148,14 @@ pub fn bench(g: &Global, a: &BenchArgs) -> anyhow::Result<()> {
         if a.what != What::Iteration {
             // Attention kernels do not depend on the tier: timed on the first one only.
             let rows =
-                kernels::run(&dev, tier, a.quick, a.reps, peak, i > 0).with_context(|| format!("kernel benchmarks on tier {tier}"))?;
+                kernels::run(&dev, tier, a.quick, a.reps, peaks, i > 0).with_context(|| format!("kernel benchmarks on tier {tier}"))?;
             say(format!(
-                "\n{:<18} {:<8} {:<4} {:<26} {:>9} {:>10} {:>8} {:>7} {:>8}",
-                "kernel", "tier", "type", "shape", "GFLOP", "ms", "TFLOPS", "%f32pk", "%f16mx"
+                "\n{:<18} {:<8} {:<4} {:<26} {:>9} {:>10} {:>8} {:>7} {:>8} {:>6}",
+                "kernel", "tier", "type", "shape", "GFLOP", "ms", "TFLOPS", "%f32pk", "%f16mx", "%att"
             ));
             for r in &rows {
                 say(format!(
-                    "{:<18} {:<8} {:<4} {:<26} {:>9.2} {:>10.3} {:>8.2} {:>7} {:>8}",
+                    "{:<18} {:<8} {:<4} {:<26} {:>9.2} {:>10.3} {:>8.2} {:>7} {:>8} {:>6}",
                     r.op,
                     r.tier,
                     r.dtype,
@@ -153,27 +164,29 @@ pub fn bench(g: &Global, a: &BenchArgs) -> anyhow::Result<()> {
                     r.ms,
                     r.tflops,
                     pct(r.pct_f32_peak),
-                    pct(r.pct_f16_matrix_peak)
+                    pct(r.pct_f16_matrix_peak),
+                    pct(r.pct_f32_attained)
                 ));
             }
             krows.extend(rows);
         }
         if a.what != What::Kernels {
-            let rep = iteration::run(&dev, &spec, peak).with_context(|| format!("the iteration benchmark on tier {tier}"))?;
+            let rep = iteration::run(&dev, &spec, peaks).with_context(|| format!("the iteration benchmark on tier {tier}"))?;
             say(format!(
                 "\niteration, tier {tier}: {} ({}), {}², N = {}, {} Gaussians; setup {:.1} s",
                 rep.model, rep.dtype, rep.size, rep.views, rep.gaussians, rep.setup_s
             ));
-            say(format!("  {:<30} {:>10} {:>9} {:>8} {:>7} {:>8}", "stage", "ms", "GFLOP", "TFLOPS", "%f32pk", "%f16mx"));
+            say(format!("  {:<30} {:>10} {:>9} {:>8} {:>7} {:>8} {:>6}", "stage", "ms", "GFLOP", "TFLOPS", "%f32pk", "%f16mx", "%att"));
             for s in rep.stages.iter().filter(|s| s.ms > 0.0 || s.gflop.is_some()) {
                 say(format!(
-                    "  {:<30} {:>10.2} {:>9} {:>8} {:>7} {:>8}",
+                    "  {:<30} {:>10.2} {:>9} {:>8} {:>7} {:>8} {:>6}",
                     s.stage,
                     s.ms,
                     s.gflop.map_or("—".into(), |v| format!("{v:.1}")),
                     s.tflops.map_or("—".into(), |v| format!("{v:.2}")),
                     pct(s.pct_f32_peak),
-                    pct(s.pct_f16_matrix_peak)
+                    pct(s.pct_f16_matrix_peak),
+                    pct(s.pct_f32_attained)
                 ));
             }
             say(format!(
@@ -191,6 +204,8 @@ pub fn bench(g: &Global, a: &BenchArgs) -> anyhow::Result<()> {
         "driver": info.driver,
         "peak": peak,
         "peak_note": if peak.is_some() { "vendor datasheet, dense" } else { "unknown peak" },
+        "attained_f32_tflops": attained,
+        "attained_note": "f32 multiply-add chains from registers (glsl/bench/peak.comp), measured on this device",
         "tiers": run,
         "tiers_skipped": skipped,
         "kernels": krows,
