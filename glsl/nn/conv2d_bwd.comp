@@ -32,7 +32,7 @@
 // CONV_PAIR3 (`bda_pair3`, f32): 3x3, stride 1, one column of padding on each side, a
 // width that TN divides: each lane owns TN adjacent input pixels of one row and reads the
 // dy row they need as aligned 64-bit pairs, TN/2 + 2 loads per output channel and kernel
-// row (see conv2d.comp).
+// row (see conv2d.comp). Also the stride-2 3x3 gradients per pixel phase (PAIR_S2, below).
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #include "common.glsl"
@@ -148,13 +148,22 @@ void main() {
 // ...), so a subgroup owns SG * RPL channels and every dy pair feeds RPL times the
 // multiply-adds (see nn/conv2d.comp's RPL).
 layout(constant_id = 7) const uint RPL = 1;
+// PAIR_S2: the stride-2 3x3 input gradient (the downsamplers'), one dispatch per pixel
+// phase (py, px) as in `bda`, with a left padding of 0 or 1 and a phase width wc that TN
+// divides (the op checks). Phase pixel (qy, qx) is dx pixel (2 qy + py, 2 qx + px); its
+// taps are ky = ky0 + 2 jy and kx = kx0 + 2 jx, with ky0 = (py + pad_top) % 2 and
+// cy = (py + pad_top) / 2 (likewise x), and read dy[qy + cy - jy][qx + cx - jx]. A lane's
+// TN phase pixels read the TN + 1 dy columns they need as TP + 1 aligned pairs. S2_X =
+// px + pad_left fixes kx0, cx and the number of x taps at compile time (one pipeline per
+// value, at most 3), so no lane multiplies a tap the phase does not have.
+layout(constant_id = 8) const bool PAIR_S2 = false;
+layout(constant_id = 9) const uint S2_X = 0;
 void main() {
     uint lane = gl_SubgroupInvocationID;
     const uint ROWS_SG = SG * RPL;
     uint m0 = (gl_WorkGroupID.y * NSUB + gl_SubgroupID) * ROWS_SG;
     uint n0 = gl_WorkGroupID.x * (SG * TN);
     if (m0 >= p.cin) return;  // uniform over the subgroup, no barrier
-    uint npix = p.h * p.w_;   // one phase (stride 1); wo == w, a multiple of TN (the op checks)
     uint onpix = p.ho * p.wo;
     uint yb = gl_WorkGroupID.z * p.dy_img_stride;
     const uint TP = TN / 2u;  // pixel pairs per lane
@@ -162,6 +171,86 @@ void main() {
     float acc[ROWS_SG][TN];
     [[unroll]] for (uint r = 0u; r < ROWS_SG; ++r)
         [[unroll]] for (uint t = 0u; t < TN; ++t) acc[r][t] = 0.0;
+    // Rows past cin read the last row's weights and are never stored.
+    uint co_step = p.cin_total * 9u;
+    uint w_row[RPL];
+    [[unroll]] for (uint q = 0u; q < RPL; ++q)
+        w_row[q] = (p.co_base * p.cin_total + p.ci_base + min(m0 + q * SG + lane, p.cin - 1u)) * 9u;
+
+    if (PAIR_S2) {
+        const uint KX0 = S2_X & 1u, CX = S2_X >> 1u;
+        const uint NKX = KX0 == 0u ? 2u : 1u;
+        uint q0 = n0 + TN * lane;
+        bool pix_ok = q0 < p.hc * p.wc;
+        int qy = pix_ok ? int(q0 / p.wc) : 0;
+        int qx0 = pix_ok ? int(q0 % p.wc) : 0;
+        uint ky0 = (p.py + uint(p.pad_top)) & 1u;
+        int cy = int((p.py + uint(p.pad_top)) >> 1u);
+        uint nky = ky0 == 0u ? 2u : 1u;
+        // b[m] = dy[col0 + m] (col0 even, wo even: each pair lies in the row or wholly
+        // outside it, where it reads zeros); phase pixel qx0 + i takes b[i + 2 - CX - jx]
+        // through tap jx.
+        int col0 = qx0 - 2 + 2 * int(CX);
+        uint pcol[TP + 1u];
+        bool pok[TP + 1u];
+        [[unroll]] for (uint j = 0u; j <= TP; ++j) {
+            int col = col0 + 2 * int(j);
+            pok[j] = col >= 0 && col + 1 < int(p.wo);
+            pcol[j] = uint(clamp(col, 0, int(p.wo) - 2));
+        }
+        for (uint jy = 0u; jy < nky; ++jy) {
+            int oy = qy + cy - int(jy);
+            bool ok = pix_ok && oy >= 0 && oy < int(p.ho);
+            uint row = yb + uint(clamp(oy, 0, int(p.ho) - 1)) * p.wo;
+            uint wi[RPL];
+            [[unroll]] for (uint q = 0u; q < RPL; ++q) wi[q] = w_row[q] + (ky0 + 2u * jy) * 3u + KX0;
+            for (uint co = 0u; co < p.cout; ++co) {
+                float a0[RPL], a1[RPL];
+                [[unroll]] for (uint q = 0u; q < RPL; ++q) {
+                    a0[q] = LOAD_W(wi[q]);
+                    a1[q] = NKX > 1u ? LOAD_W(wi[q] + 2u) : 0.0;
+                    wi[q] += co_step;
+                }
+                float b[2u * TP + 2u];
+                [[unroll]] for (uint j = 0u; j <= TP; ++j) {
+                    vec2 v = load_pair(row + pcol[j]);
+                    b[2u * j] = ok && pok[j] ? v.x : 0.0;
+                    b[2u * j + 1u] = ok && pok[j] ? v.y : 0.0;
+                }
+                row += onpix;
+                [[unroll]] for (uint q = 0u; q < RPL; ++q)
+                    [[unroll]] for (uint r = 0u; r < SG; ++r) {
+                        float w0 = subgroupBroadcast(a0[q], r);
+                        if (NKX > 1u) {
+                            float w1 = subgroupBroadcast(a1[q], r);
+                            [[unroll]] for (uint i = 0u; i < TN; ++i)
+                                acc[q * SG + r][i] = fma(w1, b[i + 1u - CX], fma(w0, b[i + 2u - CX], acc[q * SG + r][i]));
+                        } else {
+                            [[unroll]] for (uint i = 0u; i < TN; ++i) acc[q * SG + r][i] = fma(w0, b[i + 2u - CX], acc[q * SG + r][i]);
+                        }
+                    }
+            }
+        }
+        uint xb = gl_WorkGroupID.z * p.dx_img_stride;
+        if (!pix_ok) return;  // after the last subgroup operation
+        uint npix = p.h * p.w_;
+        uint rows = min(ROWS_SG, p.cin - m0);
+        [[dont_unroll]] for (uint r = 0u; r < rows; ++r) {
+            float v[TN];
+            [[unroll]] for (uint i = 0u; i < TN; ++i) v[i] = acc[0][i];
+            uint xi = xb + (m0 + r) * npix + (2u * uint(qy) + p.py) * p.w_ + 2u * uint(qx0) + p.px;
+            [[dont_unroll]] for (uint i = 0u; i < TN; ++i) {
+                float o = v[0];
+                if (p.accumulate != 0u) o += float(dx.v[xi + 2u * i]);
+                dx.v[xi + 2u * i] = TO_STORE(o);
+                TILE_SHIFT(v, TN);
+            }
+            TILE_SHIFT_ROWS(acc, ROWS_SG, TN);
+        }
+        return;
+    }
+
+    uint npix = p.h * p.w_;   // one phase (stride 1); wo == w, a multiple of TN (the op checks)
 
     // The lane's TN input pixels q0 .. q0 + TN - 1 lie in one row.
     uint q0 = n0 + TN * lane;
@@ -170,12 +259,6 @@ void main() {
     uint ix0 = pix_ok ? q0 % p.w_ : 0u;
     bool l_ok = ix0 > 0u;            // dy[ix0 - 1] exists
     bool r_ok = ix0 + TN < p.wo;     // dy[ix0 + TN] exists
-    // Rows past cin read the last row's weights and are never stored.
-    uint co_step = p.cin_total * 9u;
-    uint w_row[RPL];
-    [[unroll]] for (uint q = 0u; q < RPL; ++q)
-        w_row[q] = (p.co_base * p.cin_total + p.ci_base + min(m0 + q * SG + lane, p.cin - 1u)) * 9u;
-
     for (uint ky = 0u; ky < 3u; ++ky) {
         int oy = iy + p.pad_top - int(ky);
         bool ok = pix_ok && oy >= 0 && oy < int(p.ho);

@@ -110,6 +110,20 @@ impl Conv2d {
     }
     /// The kernel of `shader` for `plan` and the pixels × channels each workgroup covers.
     fn kernel(&self, dev: &Device, shader: &str, t: &Tensor, plan: ConvPlan, pair3: bool) -> Result<(Arc<Kernel>, (usize, usize))> {
+        self.kernel_s2(dev, shader, t, plan, pair3, None)
+    }
+
+    /// [`Conv2d::kernel`]; `s2_x`: the stride-2 input gradient's pair kernel for the pixel
+    /// phases with `px + pad_left == s2_x` (its spec constant `S2_X`).
+    fn kernel_s2(
+        &self,
+        dev: &Device,
+        shader: &str,
+        t: &Tensor,
+        plan: ConvPlan,
+        pair3: bool,
+        s2_x: Option<u32>,
+    ) -> Result<(Arc<Kernel>, (usize, usize))> {
         // The tile tiers specialise on the kernel size and stride; the portable variants
         // read them from the push constants (one pipeline for every convolution shape).
         let shape = [("KH", Spec::U32(self.k[0] as u32)), ("KW", Spec::U32(self.k[1] as u32)), ("S", Spec::U32(self.stride as u32))];
@@ -134,9 +148,12 @@ impl Conv2d {
                 if rpl > 1 {
                     spec.push(("RPL", Spec::U32(rpl)));
                 }
-                // The forward pair kernel's stride-2 form (the downsamplers).
+                // The pair kernels' stride-2 form (the downsamplers).
                 if pair3 && self.stride == 2 {
                     spec.push(("PAIR_S2", Spec::Bool(true)));
+                    if let Some(x) = s2_x {
+                        spec.push(("S2_X", Spec::U32(x)));
+                    }
                 }
                 let base = variant_for(dev, t)?;
                 let variant = match (Self::addressed(path), base) {
@@ -155,8 +172,9 @@ impl Conv2d {
 
     /// Whether the `bda_pair3` variants apply (see glsl/nn/conv2d.comp): a 3×3, stride-1
     /// convolution with one column of padding on each side and an image width that
-    /// [`PAIR3_TN`] divides, or (`forward`) a 3×3 stride-2 one with a left padding of 0 or 1
-    /// on an even width whose output width `wo` [`PAIR3_TN`] divides (`PAIR_S2`); f32
+    /// [`PAIR3_TN`] divides, or a 3×3 stride-2 one with a left padding of 0 or 1 on an even
+    /// width (`PAIR_S2`) whose output width `wo` [`PAIR3_TN`] divides (forward), or whose
+    /// width 2 × [`PAIR3_TN`] divides with an even `wo` (input gradient, per phase); f32
     /// operands read by address, and every bound range of the pixel operand 8-byte aligned
     /// (the kernels read it as aligned pairs of elements; [`crate::pair_loads`]). `t` is that
     /// operand (x, or dy for the input gradient), of `c` channels of `plane` pixels, bound
@@ -180,7 +198,13 @@ impl Conv2d {
         }
         let tn = PAIR3_TN as usize;
         let s1 = self.stride == 1 && self.pad[2] == 1 && self.pad[3] == 1 && w % tn == 0;
-        let s2 = forward && self.stride == 2 && self.pad[2] <= 1 && w % 2 == 0 && wo % tn == 0;
+        // Stride 2: the forward's lanes own TN output pixels (wo % TN); the input gradient's
+        // own TN pixels of one phase (w % 2 TN: both phases' widths are w / 2) and read dy
+        // rows as pairs (wo even).
+        let s2 = self.stride == 2
+            && self.pad[2] <= 1
+            && w % 2 == 0
+            && if forward { wo % tn == 0 } else { w % (2 * tn) == 0 && wo % 2 == 0 };
         Ok(crate::pair_loads(Self::addressed(path), t.dtype(), &ranges) && self.k == [3, 3] && (s1 || s2))
     }
 
@@ -333,7 +357,10 @@ impl Conv2d {
         // Here the reduction runs over output channels and dx is written.
         let parts = chunks(n, self.cout, ho * wo, self.cin, h * wd, max, dy.name())?;
         let pair3 = self.pair3(plan, dy, wd, wo, false, &parts, self.cout, ho * wo)?;
-        let (k, (tile_n, tile_m)) = self.kernel(&dev, "nn/conv2d_bwd", dy, plan, pair3)?;
+        // The stride-2 pair kernel specialises on px + pad_left (see conv2d_bwd.comp).
+        let s2 = pair3 && self.stride == 2;
+        let (k, (tile_n, tile_m)) = self.kernel_s2(&dev, "nn/conv2d_bwd", dy, plan, pair3, s2.then_some(self.pad[2] as u32))?;
+        let k_px1 = if s2 { Some(self.kernel_s2(&dev, "nn/conv2d_bwd", dy, plan, pair3, Some(self.pad[2] as u32 + 1))?.0) } else { None };
         for (i, c) in parts.iter().enumerate() {
             let push = ConvBwdPush {
                 cin: c.oc as u32,
@@ -372,12 +399,13 @@ impl Conv2d {
                     if st > 1 {
                         nm = format!("{nm}.phase{py}{px}");
                     }
+                    let k = if px == 1 { k_px1.as_ref().unwrap_or(&k) } else { &k };
                     match plan {
                         ConvPlan::Portable(path) if Self::addressed(path) => {
                             let push = ConvBwdAddrPush { addr_dy: 0, addr_w: 0, base: push, pad: 0 };
-                            g.dispatch_addressed(&nm, &k, groups, &push, &[("dx", dxr)], &[(0, dyr), (8, w.read())])?
+                            g.dispatch_addressed(&nm, k, groups, &push, &[("dx", dxr)], &[(0, dyr), (8, w.read())])?
                         }
-                        _ => g.dispatch(&nm, &k, groups, &push, &[("dy", dyr), ("w", w.read()), ("dx", dxr)])?,
+                        _ => g.dispatch(&nm, k, groups, &push, &[("dy", dyr), ("w", w.read()), ("dx", dxr)])?,
                     }
                 }
             }
