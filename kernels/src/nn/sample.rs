@@ -5,7 +5,7 @@ use super::{bound, chunks, dims4, expect_shape, max_elems};
 use crate::autodiff::Net;
 use crate::{same_dtype, variant_for};
 use bytemuck::{Pod, Zeroable};
-use dstyle_engine::{groups_1d, Access, DType, EngineError, Graph, Result, Tensor};
+use dstyle_engine::{groups_1d, Access, DType, Device, EngineError, Graph, Result, Tensor};
 
 const WG: u64 = 256;
 
@@ -158,43 +158,59 @@ pub enum Resize {
     Bicubic,
 }
 
-fn resize_dispatch(
-    g: &mut Graph,
-    name: &str,
-    shader: &str,
-    src: (&str, &Tensor, Access),
-    dst: (&str, &Tensor, Access),
-    per_src: bool,
-) -> Result<()> {
-    // `src` is read and `dst` written; `per_src` (the backward) runs one invocation per
-    // pixel of the forward's input, which is then `dst`.
-    let (xin, yout) = if per_src { (dst.1, src.1) } else { (src.1, dst.1) };
-    let [n, c, h, w] = dims4(xin, "resize input")?;
-    let [on, oc, ho, wo] = dims4(yout, "resize output")?;
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct ResizeGridPush {
+    h: u32,
+    w: u32,
+    ho: u32,
+    wo: u32,
+    sy: f32,
+    sx: f32,
+}
+
+/// Workgroups of the grid kernels (`resize_bilinear`, `resize_bilinear_bwd`): 64 along
+/// the fast axis by 4 rows, in one plane. On lavapipe each workgroup costs about a
+/// microsecond besides its work (one row per workgroup timed the same here, 4.3-4.5 ms
+/// for the y pass of a 192² render's gradient; 4 rows keep a 64-pixel-wide image from
+/// running workgroups of 8 lanes' work).
+const GRID_WG: usize = 64;
+const GRID_ROWS: usize = 4;
+
+/// The planes of `parts` in runs of at most the device's z workgroup count.
+fn plane_runs(dev: &Device, parts: &[super::Chunk]) -> Vec<(usize, usize)> {
+    let zmax = dev.info().max_workgroup_count[2].max(1) as usize;
+    parts.iter().flat_map(|p| (0..p.nb).step_by(zmax).map(move |o| (p.n0 + o, zmax.min(p.nb - o)))).collect()
+}
+
+fn resize_dispatch(g: &mut Graph, name: &str, shader: &str, x: &Tensor, y: &Tensor) -> Result<()> {
+    let [n, c, h, w] = dims4(x, "resize input")?;
+    let [on, oc, ho, wo] = dims4(y, "resize output")?;
     if on != n || oc != c || h == 0 || w == 0 {
-        return Err(EngineError::Tensor {
-            tensor: yout.name().into(),
-            reason: format!("resize of {:?} into {:?}", xin.shape(), yout.shape()),
-        });
+        return Err(EngineError::Tensor { tensor: y.name().into(), reason: format!("resize of {:?} into {:?}", x.shape(), y.shape()) });
     }
-    same_dtype(&[xin, yout])?;
+    same_dtype(&[x, y])?;
     let dev = g.device().clone();
-    let k = dev.kernel(shader, variant_for(&dev, xin)?, &[])?;
-    let parts = chunks(n * c, 1, h * w, 1, ho * wo, max_elems(&dev, xin), xin.name())?;
-    for (i, p) in parts.iter().enumerate() {
-        let cnt = if per_src { p.nb * h * w } else { p.nb * ho * wo };
-        let push =
-            ResizePush { n: cnt as u32, h: h as u32, w: w as u32, ho: ho as u32, wo: wo as u32, sy: ac_scale(h, ho), sx: ac_scale(w, wo) };
-        let (in_plane, out_plane) = (h * w, ho * wo);
-        let (sp, dp) = if per_src { (out_plane, in_plane) } else { (in_plane, out_plane) };
-        let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
-        g.dispatch(
-            &nm,
-            &k,
-            groups_1d((cnt as u64).div_ceil(WG)),
-            &push,
-            &[(src.0, bound(src.1, p.n0 * sp, p.nb * sp, src.2)?), (dst.0, bound(dst.1, p.n0 * dp, p.nb * dp, dst.2)?)],
-        )?;
+    let k = dev.kernel(shader, variant_for(&dev, x)?, &[])?;
+    let parts = chunks(n * c, 1, h * w, 1, ho * wo, max_elems(&dev, x), x.name())?;
+    let (sp, dp) = (h * w, ho * wo);
+    let grid = shader == "nn/resize_bilinear";
+    let runs = if grid { plane_runs(&dev, &parts) } else { parts.iter().map(|p| (p.n0, p.nb)).collect() };
+    if grid && ho > dev.info().max_workgroup_count[1] as usize {
+        return Err(EngineError::Tensor { tensor: y.name().into(), reason: format!("{ho} rows exceed the device's y workgroup count") });
+    }
+    for (i, &(p0, pn)) in runs.iter().enumerate() {
+        let nm = if runs.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
+        let bindings = [("x", bound(x, p0 * sp, pn * sp, Access::Read)?), ("y", bound(y, p0 * dp, pn * dp, Access::Write)?)];
+        let (sy, sx) = (ac_scale(h, ho), ac_scale(w, wo));
+        if grid {
+            let push = ResizeGridPush { h: h as u32, w: w as u32, ho: ho as u32, wo: wo as u32, sy, sx };
+            g.dispatch(&nm, &k, [wo.div_ceil(GRID_WG) as u32, ho.div_ceil(GRID_ROWS) as u32, pn as u32], &push, &bindings)?;
+        } else {
+            let cnt = pn * dp;
+            let push = ResizePush { n: cnt as u32, h: h as u32, w: w as u32, ho: ho as u32, wo: wo as u32, sy, sx };
+            g.dispatch(&nm, &k, groups_1d((cnt as u64).div_ceil(WG)), &push, &bindings)?;
+        }
     }
     Ok(())
 }
@@ -205,12 +221,62 @@ pub fn resize(g: &mut Graph, name: &str, mode: Resize, x: &Tensor, y: &Tensor) -
         Resize::Bilinear => "nn/resize_bilinear",
         Resize::Bicubic => "nn/resize_bicubic",
     };
-    resize_dispatch(g, name, shader, ("x", x, Access::Read), ("y", y, Access::Write), false)
+    resize_dispatch(g, name, shader, x, y)
 }
 
-/// Gradient of the bilinear [`resize`] with respect to `x` (a deterministic gather).
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct ResizeAxisPush {
+    fast: u32,
+    rows: u32,
+    axis: u32,
+    len: u32,
+    olen: u32,
+    s: f32,
+}
+
+/// Gradient of the bilinear [`resize`] with respect to `x` (a deterministic gather): one
+/// pass per axis (the interpolation is separable), x first into a transient
+/// `{name}.rows` of `[n, c, ho, w]`, then y, each on a [fast, rows, planes] grid. Every
+/// element visits the few outputs of one axis that may read it, where the 2-D form
+/// visited their product, and no integer division per element is left (lavapipe
+/// scalarises vector divisions). 192² renders to 64², N = 4, on the 2-core VM
+/// (`bench --bench iteration`, per-node timestamps): 8.0 ms in the 2-D form, 6.0 ms now
+/// (x 1.6, y 4.4).
 pub fn resize_bilinear_backward(g: &mut Graph, name: &str, dy: &Tensor, dx: &Tensor) -> Result<()> {
-    resize_dispatch(g, name, "nn/resize_bilinear_bwd", ("dy", dy, Access::Read), ("dx", dx, Access::Write), true)
+    let [n, c, h, w] = dims4(dx, "resize input gradient")?;
+    let [on, oc, ho, wo] = dims4(dy, "resize output gradient")?;
+    if on != n || oc != c || h == 0 || w == 0 || ho == 0 || wo == 0 {
+        return Err(EngineError::Tensor { tensor: dy.name().into(), reason: format!("resize gradient of {:?} into {:?}", dy.shape(), dx.shape()) });
+    }
+    same_dtype(&[dy, dx])?;
+    let dev = g.device().clone();
+    if h.max(ho) > dev.info().max_workgroup_count[1] as usize {
+        return Err(EngineError::Tensor { tensor: dx.name().into(), reason: format!("{} rows exceed the device's y workgroup count", h.max(ho)) });
+    }
+    let k = dev.kernel("nn/resize_bilinear_bwd", variant_for(&dev, dx)?, &[])?;
+    let rows = Tensor::transient(&dev, &format!("{name}.rows"), &[n, c, ho, w], dx.dtype());
+    // (source, its plane, destination, its plane, result rows, axis, len, olen, scale, node)
+    let passes = [
+        (dy, ho * wo, &rows, ho * w, ho, 0, w, wo, ac_scale(w, wo), format!("{name}.x")),
+        (&rows, ho * w, dx, h * w, h, 1, h, ho, ac_scale(h, ho), format!("{name}.y")),
+    ];
+    for (src, sp, dst, dp, nrows, axis, len, olen, s, nm) in passes {
+        let parts = chunks(n * c, 1, sp, 1, dp, max_elems(&dev, dx), dx.name())?;
+        let runs = plane_runs(&dev, &parts);
+        for (i, &(p0, pn)) in runs.iter().enumerate() {
+            let push = ResizeAxisPush { fast: w as u32, rows: nrows as u32, axis, len: len as u32, olen: olen as u32, s };
+            let nm = if runs.len() > 1 { format!("{nm}.{i}") } else { nm.clone() };
+            g.dispatch(
+                &nm,
+                &k,
+                [w.div_ceil(GRID_WG) as u32, nrows.div_ceil(GRID_ROWS) as u32, pn as u32],
+                &push,
+                &[("src", bound(src, p0 * sp, pn * sp, Access::Read)?), ("dst", bound(dst, p0 * dp, pn * dp, Access::Write)?)],
+            )?;
+        }
+    }
+    Ok(())
 }
 
 impl Net<'_> {
