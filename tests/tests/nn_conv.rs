@@ -76,6 +76,17 @@ fn cases() -> Vec<Case> {
         Case { label: "3x3 s2 p1 width 32", conv: Conv2d::new(6, 20, 3, 2, 1), n: 2, h: 7, w: 32, bias: true },
         Case { label: "3x3 s2 vae pad width 16", conv: Conv2d::vae_down(20), n: 2, h: 9, w: 16, bias: true },
         Case { label: "1x1", conv: Conv2d::k1(13, 11), n: 3, h: 5, w: 7, bias: false },
+        // Few input channels (the conv_ins): most of the input gradient's channel tile is
+        // past the last channel; 4 channels 3x3, and 1 channel 5x3 with uneven padding.
+        Case { label: "3x3 s1 p1 cin 4", conv: Conv2d::k3(4, 19), n: 2, h: 9, w: 13, bias: true },
+        Case {
+            label: "5x3 s1 pad (2,1,0,2) cin 1",
+            conv: Conv2d { cin: 1, cout: 6, k: [5, 3], stride: 1, pad: [2, 1, 0, 2] },
+            n: 3,
+            h: 8,
+            w: 7,
+            bias: false,
+        },
         // The portable kernels take the kernel size and stride as push constants: a shape
         // no SD layer has (5x3, stride 3, nine input-gradient phases) runs the same pipeline.
         Case {
@@ -206,6 +217,33 @@ fn conv2d_input_gradient_matches_finite_differences() {
         assert_nmse(&format!("conv2d bwd {} f32", c.label), &got, &want, 1e-10);
         let (got, want) = run_backward(&c, DType::F16, 5);
         assert_nmse(&format!("conv2d bwd {} f16", c.label), &got, &want, 1e-6);
+    }
+    assert_no_validation_errors();
+}
+
+/// `dx += ...` (accumulate) onto a prefilled input gradient: the pair kernels (width 16),
+/// the `bda` ones, and few input channels.
+#[test]
+fn conv2d_input_gradient_accumulates() {
+    for c in cases().into_iter().filter(|c| c.label.starts_with("3x3 s1 p1")) {
+        let cv = c.conv;
+        let (ho, wo) = cv.out_hw(c.h, c.w);
+        let mut rng = Rng::new(21);
+        let nx = c.n * cv.cin * c.h * c.w;
+        let wv = rng.vec(cv.cout * cv.cin * 9, -0.5, 0.5);
+        let gv = rng.vec(c.n * cv.cout * ho * wo, -1.0, 1.0);
+        let prev = rng.vec(nx, -2.0, 2.0);
+        let w = inp("conv.w", &[cv.cout, cv.cin, 3, 3], DType::F32, &wv);
+        let dy = inp("conv.dy", &[c.n, cv.cout, ho, wo], DType::F32, &gv);
+        let acc = inp("conv.dx.acc", &[c.n, cv.cin, c.h, c.w], DType::F32, &prev);
+        let fresh = out("conv.dx", &[c.n, cv.cin, c.h, c.w], DType::F32);
+        run("conv.bwd.acc", |g| {
+            cv.backward_input(g, "vae.conv_in.bwd", &dy, &w, &acc, true).unwrap();
+            cv.backward_input(g, "vae.conv_in.bwd2", &dy, &w, &fresh.t, false).unwrap();
+        });
+        let got = acc.download_f32(device()).unwrap();
+        let want: Vec<f64> = fresh.get().iter().zip(&prev).map(|(&a, &b)| a as f64 + b as f64).collect();
+        assert_nmse(&format!("conv2d bwd accumulate {}", c.label), &got, &want, 1e-12);
     }
     assert_no_validation_errors();
 }
