@@ -5,10 +5,12 @@
 // Forward only (the style image is not differentiated).
 // @variant f16: STORAGE_F16
 #include "common.glsl"
-layout(local_size_x = 256) in;
+// One invocation per output pixel, in workgroups of 64 x 4 on a [wo / 64, ho / 4, planes]
+// grid (as resize_bilinear.comp).
+layout(local_size_x = 64, local_size_y = 4) in;
 layout(binding = 0) readonly buffer X { STORE_T v[]; } x;
 layout(binding = 1) writeonly buffer Y { STORE_T v[]; } y;
-layout(push_constant) uniform Push { uint n; uint h; uint w; uint ho; uint wo; float sy; float sx; } p;
+layout(push_constant) uniform Push { uint h; uint w; uint ho; uint wo; float sy; float sx; } p;
 const float A = -0.75;
 float cc1(float t) { return ((A + 2.0) * t - (A + 3.0)) * t * t + 1.0; }          // |t| <= 1
 float cc2(float t) { return ((A * t - 5.0 * A) * t + 8.0 * A) * t - 4.0 * A; }   // 1 < |t| < 2
@@ -16,10 +18,8 @@ void coeffs(float t, out float c[4]) {
     c[0] = cc2(t + 1.0); c[1] = cc1(t); c[2] = cc1(1.0 - t); c[3] = cc2(2.0 - t);
 }
 void main() {
-    uint i = linear_group() * 256u + gl_LocalInvocationID.x;
-    if (i >= p.n) return;
-    uint ox = i % p.wo, r = i / p.wo;
-    uint oy = r % p.ho, pl = r / p.ho;
+    uint ox = gl_GlobalInvocationID.x, oy = gl_GlobalInvocationID.y, pl = gl_WorkGroupID.z;
+    if (ox >= p.wo || oy >= p.ho) return;
     float fy = float(oy) * p.sy, fx = float(ox) * p.sx;
     float iy = floor(fy), ix = floor(fx);
     float cy[4], cx[4];
@@ -36,5 +36,5 @@ void main() {
         }
         acc += cy[a] * row;
     }
-    y.v[i] = TO_STORE(acc);
+    y.v[(pl * p.ho + oy) * p.wo + ox] = TO_STORE(acc);
 }

@@ -128,18 +128,6 @@ pub fn grid_sample_backward_with(
     Ok(())
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct ResizePush {
-    n: u32,
-    h: u32,
-    w: u32,
-    ho: u32,
-    wo: u32,
-    sy: f32,
-    sx: f32,
-}
-
 /// Align-corners scale `(in − 1) / (out − 1)` as PyTorch computes it (0 for `out = 1`).
 fn ac_scale(i: usize, o: usize) -> f32 {
     if o > 1 {
@@ -159,8 +147,8 @@ pub enum Resize {
 }
 
 #[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct ResizeGridPush {
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct ResizePush {
     h: u32,
     w: u32,
     ho: u32,
@@ -169,7 +157,7 @@ struct ResizeGridPush {
     sx: f32,
 }
 
-/// Workgroups of the grid kernels (`resize_bilinear`, `resize_bilinear_bwd`): 64 along
+/// Workgroups of the resize kernels (`resize_bilinear{,_bwd}`, `resize_bicubic`): 64 along
 /// the fast axis by 4 rows, in one plane. On lavapipe each workgroup costs about a
 /// microsecond besides its work (one row per workgroup timed the same here, 4.3-4.5 ms
 /// for the y pass of a 192² render's gradient; 4 rows keep a 64-pixel-wide image from
@@ -194,23 +182,20 @@ fn resize_dispatch(g: &mut Graph, name: &str, shader: &str, x: &Tensor, y: &Tens
     let k = dev.kernel(shader, variant_for(&dev, x)?, &[])?;
     let parts = chunks(n * c, 1, h * w, 1, ho * wo, max_elems(&dev, x), x.name())?;
     let (sp, dp) = (h * w, ho * wo);
-    let grid = shader == "nn/resize_bilinear";
-    let runs = if grid { plane_runs(&dev, &parts) } else { parts.iter().map(|p| (p.n0, p.nb)).collect() };
-    if grid && ho > dev.info().max_workgroup_count[1] as usize {
+    if ho > dev.info().max_workgroup_count[1] as usize * GRID_ROWS {
         return Err(EngineError::Tensor { tensor: y.name().into(), reason: format!("{ho} rows exceed the device's y workgroup count") });
     }
+    let runs = plane_runs(&dev, &parts);
     for (i, &(p0, pn)) in runs.iter().enumerate() {
         let nm = if runs.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
-        let bindings = [("x", bound(x, p0 * sp, pn * sp, Access::Read)?), ("y", bound(y, p0 * dp, pn * dp, Access::Write)?)];
-        let (sy, sx) = (ac_scale(h, ho), ac_scale(w, wo));
-        if grid {
-            let push = ResizeGridPush { h: h as u32, w: w as u32, ho: ho as u32, wo: wo as u32, sy, sx };
-            g.dispatch(&nm, &k, [wo.div_ceil(GRID_WG) as u32, ho.div_ceil(GRID_ROWS) as u32, pn as u32], &push, &bindings)?;
-        } else {
-            let cnt = pn * dp;
-            let push = ResizePush { n: cnt as u32, h: h as u32, w: w as u32, ho: ho as u32, wo: wo as u32, sy, sx };
-            g.dispatch(&nm, &k, groups_1d((cnt as u64).div_ceil(WG)), &push, &bindings)?;
-        }
+        let push = ResizePush { h: h as u32, w: w as u32, ho: ho as u32, wo: wo as u32, sy: ac_scale(h, ho), sx: ac_scale(w, wo) };
+        g.dispatch(
+            &nm,
+            &k,
+            [wo.div_ceil(GRID_WG) as u32, ho.div_ceil(GRID_ROWS) as u32, pn as u32],
+            &push,
+            &[("x", bound(x, p0 * sp, pn * sp, Access::Read)?), ("y", bound(y, p0 * dp, pn * dp, Access::Write)?)],
+        )?;
     }
     Ok(())
 }
@@ -251,7 +236,7 @@ pub fn resize_bilinear_backward(g: &mut Graph, name: &str, dy: &Tensor, dx: &Ten
     }
     same_dtype(&[dy, dx])?;
     let dev = g.device().clone();
-    if h.max(ho) > dev.info().max_workgroup_count[1] as usize {
+    if h.max(ho) > dev.info().max_workgroup_count[1] as usize * GRID_ROWS {
         return Err(EngineError::Tensor { tensor: dx.name().into(), reason: format!("{} rows exceed the device's y workgroup count", h.max(ho)) });
     }
     let k = dev.kernel("nn/resize_bilinear_bwd", variant_for(&dev, dx)?, &[])?;
