@@ -201,10 +201,8 @@ impl Conv2d {
         // Stride 2: the forward's lanes own TN output pixels (wo % TN); the input gradient's
         // own TN pixels of one phase (w % 2 TN: both phases' widths are w / 2) and read dy
         // rows as pairs (wo even).
-        let s2 = self.stride == 2
-            && self.pad[2] <= 1
-            && w % 2 == 0
-            && if forward { wo % tn == 0 } else { w % (2 * tn) == 0 && wo % 2 == 0 };
+        let s2 =
+            self.stride == 2 && self.pad[2] <= 1 && w % 2 == 0 && if forward { wo % tn == 0 } else { w % (2 * tn) == 0 && wo % 2 == 0 };
         Ok(crate::pair_loads(Self::addressed(path), t.dtype(), &ranges) && self.k == [3, 3] && (s1 || s2))
     }
 

@@ -232,12 +232,18 @@ pub fn resize_bilinear_backward(g: &mut Graph, name: &str, dy: &Tensor, dx: &Ten
     let [n, c, h, w] = dims4(dx, "resize input gradient")?;
     let [on, oc, ho, wo] = dims4(dy, "resize output gradient")?;
     if on != n || oc != c || h == 0 || w == 0 || ho == 0 || wo == 0 {
-        return Err(EngineError::Tensor { tensor: dy.name().into(), reason: format!("resize gradient of {:?} into {:?}", dy.shape(), dx.shape()) });
+        return Err(EngineError::Tensor {
+            tensor: dy.name().into(),
+            reason: format!("resize gradient of {:?} into {:?}", dy.shape(), dx.shape()),
+        });
     }
     same_dtype(&[dy, dx])?;
     let dev = g.device().clone();
     if h.max(ho) > dev.info().max_workgroup_count[1] as usize * GRID_ROWS {
-        return Err(EngineError::Tensor { tensor: dx.name().into(), reason: format!("{} rows exceed the device's y workgroup count", h.max(ho)) });
+        return Err(EngineError::Tensor {
+            tensor: dx.name().into(),
+            reason: format!("{} rows exceed the device's y workgroup count", h.max(ho)),
+        });
     }
     let k = dev.kernel("nn/resize_bilinear_bwd", variant_for(&dev, dx)?, &[])?;
     let rows = Tensor::transient(&dev, &format!("{name}.rows"), &[n, c, ho, w], dx.dtype());
