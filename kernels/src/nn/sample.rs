@@ -167,7 +167,11 @@ const GRID_ROWS: usize = 4;
 
 /// The planes of `parts` in runs of at most the device's z workgroup count.
 fn plane_runs(dev: &Device, parts: &[super::Chunk]) -> Vec<(usize, usize)> {
-    let zmax = dev.info().max_workgroup_count[2].max(1) as usize;
+    runs_of(parts, dev.info().max_workgroup_count[2].max(1) as usize)
+}
+
+/// `(first plane, planes)` of `parts` in runs of at most `zmax`.
+fn runs_of(parts: &[super::Chunk], zmax: usize) -> Vec<(usize, usize)> {
     parts.iter().flat_map(|p| (0..p.nb).step_by(zmax).map(move |o| (p.n0 + o, zmax.min(p.nb - o)))).collect()
 }
 
@@ -286,5 +290,21 @@ impl Net<'_> {
             |g, y| resize(g, name, Resize::Bilinear, x, y),
             |g, name, _x, dy, dx| resize_bilinear_backward(g, name, dy, dx),
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::Chunk;
+    use super::runs_of;
+
+    #[test]
+    fn plane_runs_cover_every_plane_once_within_the_z_limit() {
+        let part = |n0, nb| Chunk { n0, nb, i0: 0, ic: 1, o0: 0, oc: 1 };
+        // Two binding chunks of 7 and 5 planes, at most 3 planes per dispatch.
+        let runs = runs_of(&[part(0, 7), part(7, 5)], 3);
+        assert_eq!(runs, vec![(0, 3), (3, 3), (6, 1), (7, 3), (10, 2)]);
+        // A limit above the chunk sizes keeps the chunks as they are.
+        assert_eq!(runs_of(&[part(0, 7), part(7, 5)], 65535), vec![(0, 7), (7, 5)]);
     }
 }
