@@ -5,7 +5,8 @@
 //! tilings (NSUBxTN), `DSTYLE_TUNE_TRANS=tn` the transposes (A, B: t or n),
 //! `DSTYLE_TUNE_LOADS=bound|addr|elems|rows` how A and B are read ([`GemmLoads`]; with
 //! `rows` a tiling is ROWSxTN; `addr` takes the pairs where they apply, with 8 columns
-//! per lane whatever TN says).
+//! per lane whatever TN says); `DSTYLE_TUNE_LDB` stores B with that leading dimension
+//! (rows padded).
 use dstyle_bench::{device, time_exec};
 use dstyle_engine::{DType, Graph, Tensor};
 use dstyle_kernels::core::fill;
@@ -36,8 +37,11 @@ fn main() {
     let trans = std::env::var("DSTYLE_TUNE_TRANS").unwrap_or_else(|_| "nn".into());
     let (ta, tb) = (trans.starts_with('t'), trans.ends_with('t'));
     let dtype = if std::env::var("DSTYLE_TUNE_F16").is_ok() { DType::F16 } else { DType::F32 };
+    // DSTYLE_TUNE_LDB: B's leading dimension as stored (rows padded past K or N).
+    let ldb: Option<usize> = std::env::var("DSTYLE_TUNE_LDB").ok().map(|v| v.parse().expect("DSTYLE_TUNE_LDB=elements"));
     let a = Tensor::new(&dev, "a", &[m, k], dtype).unwrap();
-    let b = Tensor::new(&dev, "b", &[k, n], dtype).unwrap();
+    let b_rows = if tb { n } else { k };
+    let b = Tensor::new(&dev, "b", &[b_rows, ldb.unwrap_or(if tb { k } else { n })], dtype).unwrap();
     let c = Tensor::new(&dev, "c", &[m, n], dtype).unwrap();
     println!("{m}×{n}×{k} {dtype:?} trans {trans}, subgroup {}", dev.info().subgroup_size);
     let mode = std::env::var("DSTYLE_TUNE_LOADS").unwrap_or_else(|_| "bound".into());
@@ -51,7 +55,11 @@ fn main() {
         let mut g = Graph::new(&dev, "tune");
         fill(&mut g, "fa", &a, 0.5).unwrap();
         fill(&mut g, "fb", &b, 0.5).unwrap();
-        let gemm = Gemm::new(m, n, k).transposed(ta, tb);
+        let mut gemm = Gemm::new(m, n, k).transposed(ta, tb);
+        if let Some(ld) = ldb {
+            gemm.ldb = ld;
+            gemm.stride_b = ld * b_rows;
+        }
         let t0 = Instant::now();
         gemm.record_with(&mut g, "gemm", &a, &b, &c, GemmPath { sg: dev.info().subgroup_size, nsub: tm, tn, loads }).unwrap();
         let exec = g.build().unwrap();

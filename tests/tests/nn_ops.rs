@@ -5,7 +5,7 @@ mod nn_common;
 use dstyle_engine::DType;
 use dstyle_kernels::nn::act::{activation, activation_backward, geglu, geglu_backward, upsample2x, upsample2x_backward};
 use dstyle_kernels::nn::sample::{grid_sample, grid_sample_backward_with, resize, resize_bilinear_backward};
-use dstyle_kernels::nn::{Activation, Linear, Resize, TimestepEmbedding};
+use dstyle_kernels::nn::{Activation, Linear, LinearW, Resize, TimestepEmbedding};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, round_f16, Rng};
 use nn_common::{f64s, fd_grad, inp, out, run};
 
@@ -123,8 +123,9 @@ fn geglu_forward_and_gradient() {
 fn linear_forward_and_gradient() {
     // 37 rows and 70 outputs: not multiples of the GEMM tile. 29 inputs: the element-load
     // GEMM on CPU devices, 30: its pair variant (the weight's rows even); both add the
-    // bias in their epilogue there (f16 keeps the separate add).
-    for (dtype, fin) in [(DType::F32, 29), (DType::F16, 29), (DType::F32, 30)] {
+    // bias in their epilogue there (f16 keeps the separate add). 128 inputs: on CPU
+    // devices the loaders' padded weight rows (`LinearW::padded`, stride 144) too.
+    for (dtype, fin) in [(DType::F32, 29), (DType::F16, 29), (DType::F32, 30), (DType::F32, 128), (DType::F16, 128)] {
         let (rows, fout) = (37, 70);
         let mut rng = Rng::new(4);
         let round = |v: Vec<f32>| if dtype == DType::F16 { round_f16(&v) } else { v };
@@ -139,9 +140,18 @@ fn linear_forward_and_gradient() {
         let dy = inp("lin.dy", &[rows, fout], dtype, &dyv);
         let y = out("lin.y", &[rows, fout], dtype);
         let dx = out("lin.dx", &[rows, fin], dtype);
+        let padded = LinearW { lin, w: w.clone(), b: None }.padded(device()).unwrap();
+        let ld = Linear::padded_stride(device(), fin);
+        assert_eq!(padded.w.shape(), &[fout, ld]);
+        if device().info().device_type == dstyle_engine::vk::PhysicalDeviceType::CPU && fin == 128 {
+            assert_eq!(ld, 144, "CPU devices pad rows of 128 floats");
+        }
+        let (yp, dxp) = (out("lin.y.padded", &[rows, fout], dtype), out("lin.dx.padded", &[rows, fin], dtype));
         run("linear", |g| {
             lin.forward(g, "to_q", &x, &w, Some(&b), &y.t, false).unwrap();
             lin.backward_input(g, "to_q.bwd", &dy, &w, &dx.t, false).unwrap();
+            lin.forward(g, "to_q.padded", &x, &padded.w, Some(&b), &yp.t, false).unwrap();
+            lin.backward_input(g, "to_q.padded.bwd", &dy, &padded.w, &dxp.t, false).unwrap();
         });
         let (wd, bd) = (f64s(&wv), f64s(&bv));
         let f = |xx: &[f64]| {
@@ -157,6 +167,8 @@ fn linear_forward_and_gradient() {
         assert_nmse(&format!("linear {dtype:?} fwd"), &y.get(), &f(&f64s(&xv)), tol);
         let want = fd_grad(&f, &f64s(&xv), &f64s(&dyv), 0.5);
         assert_nmse(&format!("linear {dtype:?} bwd"), &dx.get(), &want, tol);
+        assert_nmse(&format!("linear {dtype:?} {fin} padded fwd"), &yp.get(), &f(&f64s(&xv)), tol);
+        assert_nmse(&format!("linear {dtype:?} {fin} padded bwd"), &dxp.get(), &want, tol);
     }
     assert_no_validation_errors();
 }

@@ -37,7 +37,13 @@ impl LoadLayers for VarBuilder<'_> {
     fn load_linear(&self, inp: usize, out: usize, bias: bool) -> Result<LinearW, WeightError> {
         let w = self.get("weight", &[out, inp])?;
         let b = if bias { Some(self.get("bias", &[out])?) } else { None };
-        Ok(LinearW { lin: Linear::new(inp, out), w, b })
+        // Rows padded where their stride would crowd the CPU's cache sets (CPU devices).
+        let name = w.name().to_string();
+        LinearW { lin: Linear::new(inp, out), w, b }.padded(self.device()).map_err(|source| WeightError::Device {
+            tensor: name,
+            file: "(padding the rows on the device)".into(),
+            source: Box::new(source),
+        })
     }
 
     fn load_layer_norm(&self, channels: usize, eps: f32) -> Result<LayerNormW, WeightError> {

@@ -36,6 +36,11 @@ pub struct VarBuilder<'a> {
 }
 
 impl<'a> VarBuilder<'a> {
+    /// The device it uploads to.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
     /// The root of `files`, uploading as `dtype` (F32, or F16 storage).
     pub fn new(files: &'a WeightFiles, device: &Device, dtype: DType) -> VarBuilder<'a> {
         VarBuilder { files, random: None, rename: None, device: device.clone(), dtype, prefix: "".into() }

@@ -52,7 +52,7 @@ impl Linear {
                 reason: format!("{} rows, the input '{}' has {rows}", y.len() / self.out, x.name()),
             });
         }
-        expect_shape(w, &[self.out, self.inp], "linear weight")?;
+        let ldw = self.weight_stride(w)?;
         same_dtype(&[x, w, y])?;
         if let Some(b) = bias {
             expect_shape(b, &[self.out], "linear bias")?;
@@ -63,6 +63,7 @@ impl Linear {
         let mut fused = true;
         for (i, (r0, nr)) in row_chunks(g, x, rows, self.inp.max(self.out)).into_iter().enumerate() {
             let mut gm = Gemm::new(nr, self.out, self.inp).transposed(false, true);
+            gm.ldb = ldw;
             gm.beta = if accumulate { 1.0 } else { 0.0 };
             let xv = x.view(x.name(), r0 * self.inp, &[nr, self.inp])?;
             let yv = y.view(y.name(), r0 * self.out, &[nr, self.out])?;
@@ -87,10 +88,11 @@ impl Linear {
                 reason: format!("{} rows, the gradient '{}' has {rows}", dx.len() / self.inp, dy.name()),
             });
         }
-        expect_shape(w, &[self.out, self.inp], "linear weight")?;
+        let ldw = self.weight_stride(w)?;
         same_dtype(&[dy, w, dx])?;
         for (i, (r0, nr)) in row_chunks(g, dy, rows, self.inp.max(self.out)).into_iter().enumerate() {
             let mut gm = Gemm::new(nr, self.inp, self.out);
+            gm.ldb = ldw;
             gm.beta = if accumulate { 1.0 } else { 0.0 };
             let dyv = dy.view(dy.name(), r0 * self.out, &[nr, self.out])?;
             let dxv = dx.view(dx.name(), r0 * self.inp, &[nr, self.inp])?;
@@ -99,9 +101,58 @@ impl Linear {
         Ok(())
     }
 
+    /// The row stride of a weight `[out, ldw]`: `in`, or more where the rows are padded
+    /// ([`LinearW::padded`]).
+    fn weight_stride(&self, w: &Tensor) -> Result<usize> {
+        match w.shape() {
+            &[o, ld] if o == self.out && ld >= self.inp => Ok(ld),
+            s => Err(EngineError::Tensor {
+                tensor: w.name().into(),
+                reason: format!("linear weight: expected shape [{}, {}] (or rows padded past {}), got {s:?}", self.out, self.inp, self.inp),
+            }),
+        }
+    }
+
+    /// The row stride [`LinearW::padded`] gives a weight of `inp` columns on a device:
+    /// `inp + 16` where `inp` rows of f32 would put many rows in one cache set, else
+    /// `inp`. On CPU devices the by-address GEMM reads, at each k, one element of each of
+    /// 64 rows of the weight (a subgroup's 64 output columns): with a row of `inp` floats
+    /// = `s` cache lines, those rows fall into 64 / gcd(s, 64) of the 64 sets of a 32 KiB
+    /// 8-way L1, so from gcd(s, 64) = 8 (`inp` a multiple of 128) they evict each other
+    /// before the next k reuses the line. On the 2-core AMD VM (`examples/gemm_tune`,
+    /// `DSTYLE_TUNE_TRANS=nt`, 4096×256×K, interleaved runs): K = 1024 23.3–23.6 GFLOPS,
+    /// K = 1040 48.6–49.0; K = 256 22–35, K = 272 31–44. GPUs keep `inp`.
+    pub fn padded_stride(device: &dstyle_engine::Device, inp: usize) -> usize {
+        let cpu = device.info().device_type == dstyle_engine::vk::PhysicalDeviceType::CPU;
+        if cpu && device.addressable_buffers() {
+            conflict_free_stride(inp)
+        } else {
+            inp
+        }
+    }
+
     /// Forward floating-point operations for `rows` rows.
     pub fn flops(&self, rows: usize) -> f64 {
         2.0 * (rows * self.inp * self.out) as f64
+    }
+}
+
+/// `inp`, or `inp + 16` when rows of `inp` f32 are a multiple of 8 cache lines of 64
+/// bytes (see [`Linear::padded_stride`]). `inp + 16` keeps the row a multiple of 16
+/// elements (8-byte pairs, 16-byte vectors stay aligned) and makes it an odd number of
+/// lines, so 64 consecutive rows fall into 64 different sets.
+fn conflict_free_stride(inp: usize) -> usize {
+    fn gcd(a: usize, b: usize) -> usize {
+        if b == 0 {
+            a
+        } else {
+            gcd(b, a % b)
+        }
+    }
+    if inp % 16 == 0 && gcd(inp / 16, 64) >= 8 {
+        inp + 16
+    } else {
+        inp
     }
 }
 
@@ -110,10 +161,37 @@ impl Linear {
 pub struct LinearW {
     /// Shape.
     pub lin: Linear,
-    /// `[out, in]`.
+    /// `[out, in]`, or `[out, ldw]` with rows padded past `in` ([`LinearW::padded`]).
     pub w: Tensor,
     /// `[out]`.
     pub b: Option<Tensor>,
+}
+
+impl LinearW {
+    /// The layer with its weight rows padded to [`Linear::padded_stride`] (a copy on the
+    /// device, the padding zero; the layer itself when no padding applies): what model
+    /// loaders hold on CPU devices. The results are the same; only the weight's row
+    /// stride differs.
+    pub fn padded(self, dev: &dstyle_engine::Device) -> Result<LinearW> {
+        let (inp, out) = (self.lin.inp, self.lin.out);
+        let ld = Linear::padded_stride(dev, inp);
+        if ld == inp || self.w.shape() != [out, inp] {
+            return Ok(self);
+        }
+        let wp = Tensor::new(dev, self.w.name(), &[out, ld], self.w.dtype())?;
+        let mut g = Graph::new(dev, &format!("{}.pad", self.w.name()));
+        crate::core::fill(&mut g, &format!("{}.pad.zero", self.w.name()), &wp, 0.0)?;
+        let st = crate::core::Strided4 {
+            shape: [1, 1, out, inp],
+            src_stride: [0, 0, inp, 1],
+            dst_stride: [0, 0, ld, 1],
+            src_offset: 0,
+            dst_offset: 0,
+        };
+        crate::core::copy_strided(&mut g, &format!("{}.pad.rows", self.w.name()), &self.w, &wp, &st)?;
+        g.build()?.run()?;
+        Ok(LinearW { w: wp, ..self })
+    }
 }
 
 impl Net<'_> {
@@ -147,5 +225,21 @@ fn chunk_name(name: &str, i: usize, rows: usize, nr: usize) -> String {
         format!("{name}.{i}")
     } else {
         name.to_string()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::conflict_free_stride;
+
+    #[test]
+    fn rows_that_share_cache_sets_are_padded() {
+        // Multiples of 128 floats (8 lines) get 16 more; others stay.
+        for (inp, want) in [(1024, 1040), (256, 272), (128, 144), (640, 656), (1280, 1296), (768, 784)] {
+            assert_eq!(conflict_free_stride(inp), want, "{inp}");
+        }
+        for inp in [64, 320, 2880, 40, 33, 1000] {
+            assert_eq!(conflict_free_stride(inp), inp, "{inp}");
+        }
     }
 }
