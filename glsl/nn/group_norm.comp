@@ -77,7 +77,16 @@ void main() {
     // mean or an outlying k).
     float k = tid < gs.np ? load_x(gs.p0 + tid).x : (gs.head ? load_x1(e0) : 0.0);
     float c = 0.0, s1 = 0.0, s2 = 0.0;
-    for (uint i = tid; i < gs.np; i += WG) {
+    // Two pairs per trip: on lavapipe every loop-carried value is blended with the loop's
+    // execution mask once per trip.
+    uint i = tid;
+    for (; i + WG < gs.np; i += 2u * WG) {
+        vec2 d0 = load_x(gs.p0 + i) - k, d1 = load_x(gs.p0 + i + WG) - k;
+        s1 += (d0.x + d0.y) + (d1.x + d1.y);
+        s2 += dot(d0, d0) + dot(d1, d1);
+        c += 4.0;
+    }
+    if (i < gs.np) {
         vec2 d = load_x(gs.p0 + i) - k;
         s1 += d.x + d.y;
         s2 += dot(d, d);
@@ -97,7 +106,15 @@ void main() {
         float b = float(beta.v[c0 + c]) - mean * a;
         uint ce = e0 + c * p.hw;
         GnSpan cs = gn_span(ce, p.hw);
-        for (uint j = tid; j < cs.np; j += WG) {
+        uint j = tid;
+        for (; j + WG < cs.np; j += 2u * WG) {
+            vec2 v0 = load_x(cs.p0 + j), v1 = load_x(cs.p0 + j + WG);
+            vec2 r0 = vec2(gn_act(v0.x * a + b), gn_act(v0.y * a + b));
+            vec2 r1 = vec2(gn_act(v1.x * a + b), gn_act(v1.y * a + b));
+            Pairs(p.addr_y).v[cs.p0 + j] = packUint2x32(floatBitsToUint(r0));
+            Pairs(p.addr_y).v[cs.p0 + j + WG] = packUint2x32(floatBitsToUint(r1));
+        }
+        if (j < cs.np) {
             vec2 v = load_x(cs.p0 + j);
             vec2 r = vec2(gn_act(v.x * a + b), gn_act(v.y * a + b));
             Pairs(p.addr_y).v[cs.p0 + j] = packUint2x32(floatBitsToUint(r));

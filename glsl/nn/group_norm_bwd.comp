@@ -54,6 +54,27 @@ void gn_elem(uint e, float mean, float rstd, float ga, float be, out float gd, o
     gd = Elems(p.addr_dy).v[e] * ga;
     if (p.silu != 0u) gd *= act_grad(0u, xh * ga + be);
 }
+// Pair q's scaled gradient and normalised input, as gn_elem.
+void gn_pair(uint q, float mean, float rstd, float ga, float be, out vec2 gd, out vec2 xh) {
+    xh = (load2(p.addr_x, q) - mean) * rstd;
+    gd = load2(p.addr_dy, q) * ga;
+    if (p.silu != 0u) gd *= vec2(act_grad(0u, xh.x * ga + be), act_grad(0u, xh.y * ga + be));
+}
+// Adds pair q to the sums of g and g * xhat.
+void gn_sums(uint q, float mean, float rstd, float ga, float be, inout float s1, inout float s2) {
+    vec2 gd, xh;
+    gn_pair(q, mean, rstd, ga, be, gd, xh);
+    s1 += gd.x + gd.y;
+    s2 += dot(gd, xh);
+}
+// Writes (or adds) pair q of dx.
+void gn_dx(uint q, float mean, float rstd, float ga, float be, float m1, float m2) {
+    vec2 gd, xh;
+    gn_pair(q, mean, rstd, ga, be, gd, xh);
+    vec2 r = rstd * (gd - m1 - xh * m2);
+    if (p.accumulate != 0u) r += load2(p.addr_dx, q);
+    Pairs(p.addr_dx).v[q] = packUint2x32(floatBitsToUint(r));
+}
 void main() {
     uint gi = linear_group();
     if (gi >= p.ngroups) return;
@@ -68,12 +89,14 @@ void main() {
         float ga = float(gamma.v[c0 + c]), be = float(beta.v[c0 + c]);
         uint ce = e0 + c * p.hw;
         GnSpan cs = gn_span(ce, p.hw);
-        for (uint j = tid; j < cs.np; j += WG) {
-            vec2 xh = (load2(p.addr_x, cs.p0 + j) - mean) * rstd;
-            vec2 gd = load2(p.addr_dy, cs.p0 + j) * ga;
-            if (p.silu != 0u) gd *= vec2(act_grad(0u, xh.x * ga + be), act_grad(0u, xh.y * ga + be));
-            s1 += gd.x + gd.y; s2 += dot(gd, xh);
+        // Two pairs per trip (on lavapipe each loop-carried value is blended with the
+        // loop's execution mask once per trip), then the lane's odd last pair.
+        uint j = tid;
+        for (; j + WG < cs.np; j += 2u * WG) {
+            gn_sums(cs.p0 + j, mean, rstd, ga, be, s1, s2);
+            gn_sums(cs.p0 + j + WG, mean, rstd, ga, be, s1, s2);
         }
+        if (j < cs.np) gn_sums(cs.p0 + j, mean, rstd, ga, be, s1, s2);
         float gd1, xh1;
         if (tid == 0u && cs.head) { gn_elem(ce, mean, rstd, ga, be, gd1, xh1); s1 += gd1; s2 += gd1 * xh1; }
         if (tid == 1u && cs.tail) { gn_elem(ce + p.hw - 1u, mean, rstd, ga, be, gd1, xh1); s1 += gd1; s2 += gd1 * xh1; }
@@ -84,14 +107,12 @@ void main() {
         float ga = float(gamma.v[c0 + c]), be = float(beta.v[c0 + c]);
         uint ce = e0 + c * p.hw;
         GnSpan cs = gn_span(ce, p.hw);
-        for (uint j = tid; j < cs.np; j += WG) {
-            vec2 xh = (load2(p.addr_x, cs.p0 + j) - mean) * rstd;
-            vec2 gd = load2(p.addr_dy, cs.p0 + j) * ga;
-            if (p.silu != 0u) gd *= vec2(act_grad(0u, xh.x * ga + be), act_grad(0u, xh.y * ga + be));
-            vec2 r = rstd * (gd - m1 - xh * m2);
-            if (p.accumulate != 0u) r += load2(p.addr_dx, cs.p0 + j);
-            Pairs(p.addr_dx).v[cs.p0 + j] = packUint2x32(floatBitsToUint(r));
+        uint j = tid;
+        for (; j + WG < cs.np; j += 2u * WG) {
+            gn_dx(cs.p0 + j, mean, rstd, ga, be, m1, m2);
+            gn_dx(cs.p0 + j + WG, mean, rstd, ga, be, m1, m2);
         }
+        if (j < cs.np) gn_dx(cs.p0 + j, mean, rstd, ga, be, m1, m2);
         for (uint k = 0u; k < 2u; ++k) {  // the single head (lane 0) and tail (lane 1) elements
             bool mine = k == 0u ? cs.head : cs.tail;
             if (tid == k && mine) {
