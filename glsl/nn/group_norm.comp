@@ -61,6 +61,12 @@ GnSpan gn_span(uint e, uint len) {
     s.tail = ((len - min(h, len)) & 1u) != 0u;
     return s;
 }
+// Pair q of y: act(x * a + b).
+void gn_norm_pair(uint q, float a, float b) {
+    vec2 v = load_x(q);
+    vec2 r = vec2(gn_act(v.x * a + b), gn_act(v.y * a + b));
+    Pairs(p.addr_y).v[q] = packUint2x32(floatBitsToUint(r));
+}
 void main() {
     uint gi = linear_group();
     if (gi >= p.ngroups) return;      // uniform per workgroup
@@ -108,17 +114,10 @@ void main() {
         GnSpan cs = gn_span(ce, p.hw);
         uint j = tid;
         for (; j + WG < cs.np; j += 2u * WG) {
-            vec2 v0 = load_x(cs.p0 + j), v1 = load_x(cs.p0 + j + WG);
-            vec2 r0 = vec2(gn_act(v0.x * a + b), gn_act(v0.y * a + b));
-            vec2 r1 = vec2(gn_act(v1.x * a + b), gn_act(v1.y * a + b));
-            Pairs(p.addr_y).v[cs.p0 + j] = packUint2x32(floatBitsToUint(r0));
-            Pairs(p.addr_y).v[cs.p0 + j + WG] = packUint2x32(floatBitsToUint(r1));
+            gn_norm_pair(cs.p0 + j, a, b);
+            gn_norm_pair(cs.p0 + j + WG, a, b);
         }
-        if (j < cs.np) {
-            vec2 v = load_x(cs.p0 + j);
-            vec2 r = vec2(gn_act(v.x * a + b), gn_act(v.y * a + b));
-            Pairs(p.addr_y).v[cs.p0 + j] = packUint2x32(floatBitsToUint(r));
-        }
+        if (j < cs.np) gn_norm_pair(cs.p0 + j, a, b);
         if (tid == 0u && cs.head) Elems(p.addr_y).v[ce] = gn_act(load_x1(ce) * a + b);
         if (tid == 1u && cs.tail) Elems(p.addr_y).v[ce + p.hw - 1u] = gn_act(load_x1(ce + p.hw - 1u) * a + b);
     }

@@ -25,7 +25,6 @@
 //! GPU it comes near the datasheet's f32 figure.
 use dstyle_engine::{DType, Device, Graph, Spec, Tensor};
 use serde::Serialize;
-use std::time::Instant;
 
 /// One known device's peaks.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -68,7 +67,7 @@ fn contains_word(hay: &str, word: &str) -> bool {
 }
 
 /// What the benchmarks' percentages are read against.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Peaks {
     /// The datasheet entry of a known device.
     pub table: Option<Peak>,
@@ -78,7 +77,8 @@ pub struct Peaks {
 
 /// The device's attained f32 multiply-add rate in TFLOPS: `glsl/bench/peak.comp`
 /// (`chains` independent `a = a * x + y` chains per invocation, 8 steps per loop trip,
-/// registers only), the best of three replays after a first (JIT) one. 12 chains cover
+/// registers only), the median of three replays after a first (JIT) one
+/// ([`super::median_ms`]). 12 chains cover
 /// a multiply's and an add's latency on current x86 cores with 16 vector registers
 /// (llvmpipe: 94-97 GFLOPS on a 2-core AMD EPYC VM for 8, 12 and 16 chains alike).
 pub fn measure_f32_tflops(dev: &Device, chains: u32) -> dstyle_engine::Result<f64> {
@@ -99,18 +99,9 @@ pub fn measure_f32_tflops(dev: &Device, chains: u32) -> dstyle_engine::Result<f6
     let out = Tensor::new(dev, "peak.out", &[(groups * wg) as usize], DType::F32)?;
     let mut g = Graph::new(dev, "bench.peak");
     g.dispatch("peak", &k, [groups, 1, 1], &Push { x: 0.999, y: 1e-3, iters }, &[("o", out.write())])?;
-    let exec = g.build()?;
-    exec.run()?;
-    let mut best = f64::INFINITY;
-    for _ in 0..3 {
-        let t = Instant::now();
-        exec.run()?;
-        let wall = t.elapsed().as_secs_f64() * 1e3;
-        let ms = exec.profile().ok().map(|p| p.sum_prefix("peak")).filter(|v| v.is_finite() && *v > 0.0).unwrap_or(wall);
-        best = best.min(ms);
-    }
+    let ms = super::median_ms(&g.build()?, 1, 3)?;
     let flops = 2.0 * f64::from(groups * wg) * f64::from(iters) * 8.0 * f64::from(chains);
-    Ok(flops / (best * 1e-3) * 1e-12)
+    Ok(flops / (ms * 1e-3) * 1e-12)
 }
 
 /// Percent of `peak_tflops` that `flops` in `ms` reach.

@@ -175,6 +175,42 @@ fn runs_of(parts: &[super::Chunk], zmax: usize) -> Vec<(usize, usize)> {
     parts.iter().flat_map(|p| (0..p.nb).step_by(zmax).map(move |o| (p.n0 + o, zmax.min(p.nb - o)))).collect()
 }
 
+/// Dispatches `k` over a [fast, rows, planes] grid (workgroups of [`GRID_WG`] × [`GRID_ROWS`])
+/// for the planes of `parts`, in runs within the device's z count, binding `src` and `dst`
+/// (`(binding, tensor, its plane's elements)`) to each run's planes. Too many rows for the
+/// device's y count is an error naming `dst`.
+#[allow(clippy::too_many_arguments)]
+fn grid_dispatch<P: Pod>(
+    g: &mut Graph,
+    name: &str,
+    k: &std::sync::Arc<dstyle_engine::Kernel>,
+    [fast, rows]: [usize; 2],
+    parts: &[super::Chunk],
+    push: &P,
+    src: (&str, &Tensor, usize),
+    dst: (&str, &Tensor, usize),
+) -> Result<()> {
+    let dev = g.device().clone();
+    if rows > dev.info().max_workgroup_count[1] as usize * GRID_ROWS {
+        return Err(EngineError::Tensor {
+            tensor: dst.1.name().into(),
+            reason: format!("{rows} rows exceed the device's y workgroup count"),
+        });
+    }
+    let runs = plane_runs(&dev, parts);
+    for (i, &(p0, pn)) in runs.iter().enumerate() {
+        let nm = if runs.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
+        g.dispatch(
+            &nm,
+            k,
+            [fast.div_ceil(GRID_WG) as u32, rows.div_ceil(GRID_ROWS) as u32, pn as u32],
+            push,
+            &[(src.0, bound(src.1, p0 * src.2, pn * src.2, Access::Read)?), (dst.0, bound(dst.1, p0 * dst.2, pn * dst.2, Access::Write)?)],
+        )?;
+    }
+    Ok(())
+}
+
 fn resize_dispatch(g: &mut Graph, name: &str, shader: &str, x: &Tensor, y: &Tensor) -> Result<()> {
     let [n, c, h, w] = dims4(x, "resize input")?;
     let [on, oc, ho, wo] = dims4(y, "resize output")?;
@@ -185,23 +221,8 @@ fn resize_dispatch(g: &mut Graph, name: &str, shader: &str, x: &Tensor, y: &Tens
     let dev = g.device().clone();
     let k = dev.kernel(shader, variant_for(&dev, x)?, &[])?;
     let parts = chunks(n * c, 1, h * w, 1, ho * wo, max_elems(&dev, x), x.name())?;
-    let (sp, dp) = (h * w, ho * wo);
-    if ho > dev.info().max_workgroup_count[1] as usize * GRID_ROWS {
-        return Err(EngineError::Tensor { tensor: y.name().into(), reason: format!("{ho} rows exceed the device's y workgroup count") });
-    }
-    let runs = plane_runs(&dev, &parts);
-    for (i, &(p0, pn)) in runs.iter().enumerate() {
-        let nm = if runs.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
-        let push = ResizePush { h: h as u32, w: w as u32, ho: ho as u32, wo: wo as u32, sy: ac_scale(h, ho), sx: ac_scale(w, wo) };
-        g.dispatch(
-            &nm,
-            &k,
-            [wo.div_ceil(GRID_WG) as u32, ho.div_ceil(GRID_ROWS) as u32, pn as u32],
-            &push,
-            &[("x", bound(x, p0 * sp, pn * sp, Access::Read)?), ("y", bound(y, p0 * dp, pn * dp, Access::Write)?)],
-        )?;
-    }
-    Ok(())
+    let push = ResizePush { h: h as u32, w: w as u32, ho: ho as u32, wo: wo as u32, sy: ac_scale(h, ho), sx: ac_scale(w, wo) };
+    grid_dispatch(g, name, &k, [wo, ho], &parts, &push, ("x", x, h * w), ("y", y, ho * wo))
 }
 
 /// Resizes `x: [n, c, h, w]` to `y: [n, c, ho, wo]` (align_corners = True).
@@ -214,7 +235,7 @@ pub fn resize(g: &mut Graph, name: &str, mode: Resize, x: &Tensor, y: &Tensor) -
 }
 
 #[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+#[derive(Clone, Copy, Pod, Zeroable)]
 struct ResizeAxisPush {
     fast: u32,
     rows: u32,
@@ -243,12 +264,6 @@ pub fn resize_bilinear_backward(g: &mut Graph, name: &str, dy: &Tensor, dx: &Ten
     }
     same_dtype(&[dy, dx])?;
     let dev = g.device().clone();
-    if h.max(ho) > dev.info().max_workgroup_count[1] as usize * GRID_ROWS {
-        return Err(EngineError::Tensor {
-            tensor: dx.name().into(),
-            reason: format!("{} rows exceed the device's y workgroup count", h.max(ho)),
-        });
-    }
     let k = dev.kernel("nn/resize_bilinear_bwd", variant_for(&dev, dx)?, &[])?;
     let rows = Tensor::transient(&dev, &format!("{name}.rows"), &[n, c, ho, w], dx.dtype());
     // (source, its plane, destination, its plane, result rows, axis, len, olen, scale, node)
@@ -258,18 +273,8 @@ pub fn resize_bilinear_backward(g: &mut Graph, name: &str, dy: &Tensor, dx: &Ten
     ];
     for (src, sp, dst, dp, nrows, axis, len, olen, s, nm) in passes {
         let parts = chunks(n * c, 1, sp, 1, dp, max_elems(&dev, dx), dx.name())?;
-        let runs = plane_runs(&dev, &parts);
-        for (i, &(p0, pn)) in runs.iter().enumerate() {
-            let push = ResizeAxisPush { fast: w as u32, rows: nrows as u32, axis, len: len as u32, olen: olen as u32, s };
-            let nm = if runs.len() > 1 { format!("{nm}.{i}") } else { nm.clone() };
-            g.dispatch(
-                &nm,
-                &k,
-                [w.div_ceil(GRID_WG) as u32, nrows.div_ceil(GRID_ROWS) as u32, pn as u32],
-                &push,
-                &[("src", bound(src, p0 * sp, pn * sp, Access::Read)?), ("dst", bound(dst, p0 * dp, pn * dp, Access::Write)?)],
-            )?;
-        }
+        let push = ResizeAxisPush { fast: w as u32, rows: nrows as u32, axis, len: len as u32, olen: olen as u32, s };
+        grid_dispatch(g, &nm, &k, [w, nrows], &parts, &push, ("src", src, sp), ("dst", dst, dp))?;
     }
     Ok(())
 }
