@@ -7,7 +7,8 @@
 //! `DSTYLE_BENCH_ROWS=n` rows, default 40; `DSTYLE_BENCH_SORT=count` orders the rows by
 //! their dispatch count instead of their time, to find where dispatches add up);
 //! `DSTYLE_BENCH_AROUND=text` also lists the nodes in recorded order around the slowest
-//! whose name contains `text`.
+//! whose name contains `text`; `DSTYLE_BENCH_MATCH=text` lists every node whose name
+//! contains `text`, unfolded.
 use dstyle_bench::device;
 use dstyle_vk::bench::iteration::{build, Model, Spec};
 use std::collections::HashMap;
@@ -50,6 +51,12 @@ fn main() {
             for n in &p.nodes[i.saturating_sub(6)..(i + 4).min(p.nodes.len())] {
                 println!("  {:>9.1} µs  {}", 1e3 * n.ms, n.name);
             }
+        }
+    }
+    // DSTYLE_BENCH_MATCH=text: every node whose name contains `text`, unfolded, in order.
+    if let Ok(pat) = std::env::var("DSTYLE_BENCH_MATCH") {
+        for n in p.nodes.iter().filter(|n| n.name.contains(&pat)) {
+            println!("  {:>9.1} µs  {}", 1e3 * n.ms, n.name);
         }
     }
     let top = std::env::var("DSTYLE_BENCH_ROWS").ok().and_then(|v| v.parse().ok()).unwrap_or(40);

@@ -5,7 +5,8 @@
 // elements, walked as one flat range (so a group of many small channels keeps every
 // invocation busy). WG follows the group size (`GroupNorm::workgroup`): on lavapipe a
 // workgroup costs per invocation at every barrier, and the UNet's low-resolution groups
-// have a few hundred elements. Two passes for the statistics
+// have a few hundred elements. CPU devices run the `pairs` kernel with WG = the subgroup
+// size and ONE_SG (`GroupNorm::one_subgroup`): no barriers at all, 2-4x faster there. Two passes for the statistics
 // (mean, then the centred sum of squares; one shifted pass in GN_PAIRS, below) rather than
 // E[x²]−E[x]², which cancels badly for groups of a million elements with a large mean.
 // Saves (mean, rstd) per group for
@@ -21,6 +22,10 @@
 // @variant f16: STORAGE_F16
 // @variant pairs: GN_PAIRS
 #include "common.glsl"
+// True where the workgroup is one subgroup (WG = the subgroup size; CPU devices): the
+// reductions need no barriers.
+layout(constant_id = 2) const bool ONE_SG = false;
+#define WG_ONE_SG ONE_SG
 #include "nn_common.glsl"
 layout(local_size_x_id = 1) in;
 layout(constant_id = 1) const uint WG = 256;
@@ -47,6 +52,8 @@ layout(push_constant) uniform Push {
 } p;
 float gn_act(float v) { return p.silu != 0u ? act_f(0u, v) : v; }
 #ifdef GN_PAIRS
+// Loop trips per block sum of the statistics (see main).
+const uint GN_BLOCK = 64u;
 vec2 load_x(uint i) { return uintBitsToFloat(unpackUint2x32(Pairs(p.addr_x).v[i])); }
 float load_x1(uint e) { return Elems(p.addr_x).v[e]; }
 // Elements [e, e + len) as a single head element (e odd), pairs [p0, p0 + np), and a
@@ -84,13 +91,21 @@ void main() {
     float k = tid < gs.np ? load_x(gs.p0 + tid).x : (gs.head ? load_x1(e0) : 0.0);
     float c = 0.0, s1 = 0.0, s2 = 0.0;
     // Two pairs per trip: on lavapipe every loop-carried value is blended with the loop's
-    // execution mask once per trip.
+    // execution mask once per trip. The sums go through block sums of GN_BLOCK trips, so
+    // that a lane's long run (a group of a million elements is 131072 per lane where the
+    // workgroup is one subgroup of 8) adds short sums to short sums.
     uint i = tid;
-    for (; i + WG < gs.np; i += 2u * WG) {
-        vec2 d0 = load_x(gs.p0 + i) - k, d1 = load_x(gs.p0 + i + WG) - k;
-        s1 += (d0.x + d0.y) + (d1.x + d1.y);
-        s2 += dot(d0, d0) + dot(d1, d1);
-        c += 4.0;
+    while (i + WG < gs.np) {
+        float b1 = 0.0, b2 = 0.0, bc = 0.0;
+        for (uint t = 0u; t < GN_BLOCK && i + WG < gs.np; ++t, i += 2u * WG) {
+            vec2 d0 = load_x(gs.p0 + i) - k, d1 = load_x(gs.p0 + i + WG) - k;
+            b1 += (d0.x + d0.y) + (d1.x + d1.y);
+            b2 += dot(d0, d0) + dot(d1, d1);
+            bc += 4.0;
+        }
+        s1 += b1;
+        s2 += b2;
+        c += bc;
     }
     if (i < gs.np) {
         vec2 d = load_x(gs.p0 + i) - k;

@@ -12,6 +12,10 @@
 // @variant f16: STORAGE_F16
 // @variant pairs: GN_PAIRS
 #include "common.glsl"
+// True where the workgroup is one subgroup (WG = the subgroup size; CPU devices): the
+// reductions need no barriers.
+layout(constant_id = 2) const bool ONE_SG = false;
+#define WG_ONE_SG ONE_SG
 #include "nn_common.glsl"
 layout(local_size_x_id = 1) in;
 layout(constant_id = 1) const uint WG = 256;
@@ -36,6 +40,7 @@ layout(push_constant) uniform Push {
     uint silu; uint pad_;  // 1: through a fused SiLU (a push constant: see group_norm.comp)
 } p;
 #ifdef GN_PAIRS
+const uint GN_BLOCK = 64u;  // loop trips per block sum (see main)
 vec2 load2(uint64_t a, uint i) { return uintBitsToFloat(unpackUint2x32(Pairs(a).v[i])); }
 // As gn_span in group_norm.comp: [e, e + len) as a head element, pairs, a tail element.
 struct GnSpan { bool head; uint p0; uint np; bool tail; };
@@ -90,11 +95,17 @@ void main() {
         uint ce = e0 + c * p.hw;
         GnSpan cs = gn_span(ce, p.hw);
         // Two pairs per trip (on lavapipe each loop-carried value is blended with the
-        // loop's execution mask once per trip), then the lane's odd last pair.
+        // loop's execution mask once per trip), then the lane's odd last pair. Block sums
+        // of GN_BLOCK trips, as the forward's statistics (group_norm.comp).
         uint j = tid;
-        for (; j + WG < cs.np; j += 2u * WG) {
-            gn_sums(cs.p0 + j, mean, rstd, ga, be, s1, s2);
-            gn_sums(cs.p0 + j + WG, mean, rstd, ga, be, s1, s2);
+        while (j + WG < cs.np) {
+            float b1 = 0.0, b2 = 0.0;
+            for (uint t = 0u; t < GN_BLOCK && j + WG < cs.np; ++t, j += 2u * WG) {
+                gn_sums(cs.p0 + j, mean, rstd, ga, be, b1, b2);
+                gn_sums(cs.p0 + j + WG, mean, rstd, ga, be, b1, b2);
+            }
+            s1 += b1;
+            s2 += b2;
         }
         if (j < cs.np) gn_sums(cs.p0 + j, mean, rstd, ga, be, s1, s2);
         float gd1, xh1;

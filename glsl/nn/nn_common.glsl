@@ -5,10 +5,16 @@
 #extension GL_KHR_shader_subgroup_arithmetic : require
 
 // Workgroup-wide sum: subgroup sums, then one partial per subgroup in shared memory.
-// Every invocation of the workgroup must call it (it contains barriers).
+// Every invocation of the workgroup must call it (it contains barriers). A kernel whose
+// workgroup can be a single subgroup defines WG_ONE_SG to a boolean specialisation
+// constant before including this file: where it is true, the subgroup's sum is the
+// workgroup's and the barriers are compiled out.
 shared float nn_red_partial[128];
 float wg_sum(float v) {
     float s = subgroupAdd(v);
+#ifdef WG_ONE_SG
+    if (WG_ONE_SG) return s;
+#endif
     if (subgroupElect()) nn_red_partial[gl_SubgroupID] = s;
     barrier();
     float t = 0.0;

@@ -47,21 +47,28 @@ fn gn_case(n: usize, c: usize, h: usize, w: usize, groups: usize, silu_on: bool,
     let y = out("gn.y", &[n, c, h, w], dtype);
     let dx = out("gn.dx", &[n, c, h, w], dtype);
     let stats = gn.stats(device(), "gn.stats", n).unwrap();
-    run("gn", |g| {
-        gn.forward(g, "unet.down.0.resnets.0.norm1", &x, &gamma, &beta, &y.t, &stats).unwrap();
-        gn.backward_input(g, "unet.down.0.resnets.0.norm1.bwd", &x, &dy, &gamma, &beta, &stats, &dx.t, false).unwrap();
-    });
     let (gd, bd) = (f64s(&gv), f64s(&bv));
     let f = |xx: &[f64]| gn_ref(xx, n, c, h * w, groups, 1e-5, &gd, &bd, silu_on);
-    let label = format!("groupnorm n{n} c{c} {h}x{w} g{groups} silu={silu_on} {dtype:?}");
-    // f32: two-pass statistics, error ~1e-7 relative; f16: output rounding (2^-11 relative).
-    let tol = if dtype == DType::F16 { 2e-6 } else { 1e-10 };
-    assert_nmse(&format!("{label} fwd"), &y.get(), &f(&f64s(&xv)), tol);
-    let want = fd_grad(&f, &f64s(&xv), &f64s(&dyv), 1e-4);
-    // The gradient subtracts two group means from dy·gamma: cancellation costs a few bits
-    // more than the forward; FD truncation with h = 1e-4 is ~1e-8 relative.
-    let tol = if dtype == DType::F16 { 1e-5 } else { 1e-8 };
-    assert_nmse(&format!("{label} bwd"), &dx.get(), &want, tol);
+    let want_y = f(&f64s(&xv));
+    let want_dx = fd_grad(&f, &f64s(&xv), &f64s(&dyv), 1e-4);
+    // Both workgroup shapes on every device: one subgroup per group (CPU devices' default,
+    // with the `pairs` kernels) and the multi-subgroup workgroup with its barriers.
+    for one in [true, false] {
+        y.t.upload_f32(device(), &vec![f32::NAN; len]).unwrap();
+        dx.t.upload_f32(device(), &vec![f32::NAN; len]).unwrap();
+        run("gn", |g| {
+            gn.forward_with(g, "unet.down.0.resnets.0.norm1", &x, &gamma, &beta, &y.t, &stats, one).unwrap();
+            gn.backward_input_with(g, "unet.down.0.resnets.0.norm1.bwd", &x, &dy, &gamma, &beta, &stats, &dx.t, false, one).unwrap();
+        });
+        let label = format!("groupnorm n{n} c{c} {h}x{w} g{groups} silu={silu_on} {dtype:?} one_subgroup={one}");
+        // f32: two-pass statistics, error ~1e-7 relative; f16: output rounding (2^-11 relative).
+        let tol = if dtype == DType::F16 { 2e-6 } else { 1e-10 };
+        assert_nmse(&format!("{label} fwd"), &y.get(), &want_y, tol);
+        // The gradient subtracts two group means from dy·gamma: cancellation costs a few bits
+        // more than the forward; FD truncation with h = 1e-4 is ~1e-8 relative.
+        let tol = if dtype == DType::F16 { 1e-5 } else { 1e-8 };
+        assert_nmse(&format!("{label} bwd"), &dx.get(), &want_dx, tol);
+    }
 }
 
 #[test]
@@ -106,11 +113,13 @@ fn groupnorm_statistics_of_a_large_mean_with_outliers() {
         let beta = inp("gn.bias", &[c], DType::F32, &bv);
         let y = out("gn.y", &[n, c, h, w], DType::F32);
         let stats = gn.stats(device(), "gn.stats", n).unwrap();
-        run("gn", |g| gn.forward(g, "vae.norm", &x, &gamma, &beta, &y.t, &stats).unwrap());
         let want = gn_ref(&f64s(&xv), n, c, h * w, groups, 1e-5, &f64s(&gv), &f64s(&bv), false);
-        // The f32 rounding of x * a + b at |x * a| ~ 500 (ulp 6e-5 against outputs of ~1)
-        // bounds this at ~1e-8, the two-pass statistics alike.
-        assert_nmse(&format!("groupnorm large mean n{n} c{c} {h}x{w} g{groups}"), &y.get(), &want, 1e-7);
+        for one in [true, false] {
+            run("gn", |g| gn.forward_with(g, "vae.norm", &x, &gamma, &beta, &y.t, &stats, one).unwrap());
+            // The f32 rounding of x * a + b at |x * a| ~ 500 (ulp 6e-5 against outputs of ~1)
+            // bounds this at ~1e-8, the two-pass statistics alike.
+            assert_nmse(&format!("groupnorm large mean n{n} c{c} {h}x{w} g{groups} one_subgroup={one}"), &y.get(), &want, 1e-7);
+        }
     }
     assert_no_validation_errors();
 }

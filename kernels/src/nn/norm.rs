@@ -89,7 +89,8 @@ impl GroupNorm {
     /// Invocations per workgroup for groups of `per` elements: 64 up to
     /// [`SMALL_GROUP`] elements, 256 above. On lavapipe every invocation of a workgroup
     /// costs at each barrier of the reductions, whatever its share of the work; the UNet's
-    /// groups at a small latent have a few hundred elements.
+    /// groups at a small latent have a few hundred elements. CPU devices take one subgroup
+    /// per group instead ([`GroupNorm::one_subgroup`]).
     pub fn workgroup(per: usize) -> u32 {
         if per <= SMALL_GROUP {
             64
@@ -98,8 +99,25 @@ impl GroupNorm {
         }
     }
 
-    fn spec(&self, per: usize) -> [(&'static str, Spec); 1] {
-        [("WG", Spec::U32(Self::workgroup(per)))]
+    /// The subgroup size where a group is one workgroup of one subgroup: on CPU devices
+    /// (lavapipe), where a subgroup is one SIMD register, a workgroup of several is run
+    /// subgroup after subgroup with a context switch at each barrier. One subgroup per
+    /// group needs no barrier, and a dispatch has as many workgroups as groups, enough
+    /// for every core (4 images × 32 groups at the least in SD1.5).
+    /// `DSTYLE_GN_ONE_SG=0` turns it off (read once; side-by-side timings).
+    pub fn one_subgroup(dev: &Device) -> Option<u32> {
+        static OFF: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        let off = *OFF.get_or_init(|| std::env::var("DSTYLE_GN_ONE_SG").is_ok_and(|v| v == "0"));
+        let sg = dev.info().subgroup_size;
+        (!off && dev.info().device_type == dstyle_engine::vk::PhysicalDeviceType::CPU && (4..=128).contains(&sg)).then_some(sg)
+    }
+
+    /// The kernel's workgroup size, and the subgroup size it requires (one subgroup per
+    /// group: the device's) or `None`.
+    fn spec(dev: &Device, per: usize, one_subgroup: bool) -> ([(&'static str, Spec); 2], Option<u32>) {
+        let one = one_subgroup.then(|| dev.info().subgroup_size);
+        let wg = one.unwrap_or_else(|| Self::workgroup(per));
+        ([("WG", Spec::U32(wg)), ("ONE_SG", Spec::Bool(one.is_some()))], one)
     }
 
     /// Whole groups per dispatch so that each binding fits one descriptor range.
@@ -118,6 +136,26 @@ impl GroupNorm {
 
     /// `y = [silu](groupnorm(x) · gamma + beta)`; writes `stats`.
     pub fn forward(&self, g: &mut Graph, name: &str, x: &Tensor, gamma: &Tensor, beta: &Tensor, y: &Tensor, stats: &Tensor) -> Result<()> {
+        let one = Self::one_subgroup(g.device()).is_some();
+        self.forward_with(g, name, x, gamma, beta, y, stats, one)
+    }
+
+    /// [`GroupNorm::forward`] with the workgroup chosen: one subgroup per group
+    /// (`one_subgroup`, the default on CPU devices; taken with the `pairs` kernels only,
+    /// whose sums go through block sums for a lane's long runs) or
+    /// [`GroupNorm::workgroup`]'s invocations (the default elsewhere). Tests run both.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_with(
+        &self,
+        g: &mut Graph,
+        name: &str,
+        x: &Tensor,
+        gamma: &Tensor,
+        beta: &Tensor,
+        y: &Tensor,
+        stats: &Tensor,
+        one_subgroup: bool,
+    ) -> Result<()> {
         let s = self.check(x, gamma, beta, stats)?;
         expect_shape(y, &s, "group norm output")?;
         same_dtype(&[x, y])?;
@@ -129,7 +167,8 @@ impl GroupNorm {
             ranges.push((bound(x, g0 * per, ng * per, Access::Read)?, bound(y, g0 * per, ng * per, Access::Write)?));
         }
         let pairs = Self::pairs(&dev, x, ranges.iter().flat_map(|(a, b)| [a, b]));
-        let k = dev.kernel("nn/group_norm", if pairs { "pairs" } else { variant_for(&dev, x)? }, &self.spec(per))?;
+        let (spec, sg) = Self::spec(&dev, per, one_subgroup && pairs);
+        let k = dev.kernel_with("nn/group_norm", if pairs { "pairs" } else { variant_for(&dev, x)? }, &spec, sg)?;
         for (i, (&(g0, ng), (xr, yr))) in parts.iter().zip(ranges).enumerate() {
             let push = GnPush {
                 ngroups: ng as u32,
@@ -162,6 +201,26 @@ impl GroupNorm {
         dx: &Tensor,
         accumulate: bool,
     ) -> Result<()> {
+        let one = Self::one_subgroup(g.device()).is_some();
+        self.backward_input_with(g, name, x, dy, gamma, beta, stats, dx, accumulate, one)
+    }
+
+    /// [`GroupNorm::backward_input`] with the workgroup chosen (see
+    /// [`GroupNorm::forward_with`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward_input_with(
+        &self,
+        g: &mut Graph,
+        name: &str,
+        x: &Tensor,
+        dy: &Tensor,
+        gamma: &Tensor,
+        beta: &Tensor,
+        stats: &Tensor,
+        dx: &Tensor,
+        accumulate: bool,
+        one_subgroup: bool,
+    ) -> Result<()> {
         let s = self.check(x, gamma, beta, stats)?;
         expect_shape(dy, &s, "group norm output gradient")?;
         expect_shape(dx, &s, "group norm input gradient")?;
@@ -178,7 +237,8 @@ impl GroupNorm {
             ]);
         }
         let pairs = Self::pairs(&dev, x, ranges.iter().flatten());
-        let k = dev.kernel("nn/group_norm_bwd", if pairs { "pairs" } else { variant_for(&dev, x)? }, &self.spec(per))?;
+        let (spec, sg) = Self::spec(&dev, per, one_subgroup && pairs);
+        let k = dev.kernel_with("nn/group_norm_bwd", if pairs { "pairs" } else { variant_for(&dev, x)? }, &spec, sg)?;
         for (i, (&(g0, ng), [xr, dyr, dxr])) in parts.iter().zip(ranges).enumerate() {
             let push = GnPush {
                 ngroups: ng as u32,
