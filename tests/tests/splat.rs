@@ -269,7 +269,10 @@ fn compare_aa(case: &str, s: &GaussianScene, cam: &Camera, img: &[f32], t: &[f32
 
 #[test]
 fn render_matches_cpu_reference_every_degree() {
-    // Degree 2 twice: with and without the CPU devices' broadcast raster kernel.
+    // Degree 2 twice: with and without the CPU devices' broadcast raster kernel, which
+    // must give the same bits (it skips a Gaussian for a subgroup only where every pixel's
+    // alpha test fails anyway).
+    let mut degree2 = vec![];
     for (degree, cpu_forms) in [(0, true), (1, true), (2, true), (3, true), (2, false)] {
         let s = random_scene(300, degree, 10 + degree as u64);
         // Odd size: partial tiles on the right and bottom.
@@ -281,6 +284,9 @@ fn render_matches_cpu_reference_every_degree() {
         let cfg = SplatConfig { background: bg.map(|v| v as f32), sh_chunk, cpu_forms, ..SplatConfig::new(61, 47) };
         let views = [3u32, 0, 4];
         let (img, t, dep) = gpu_render(&s, &cams, &views, cfg);
+        if degree == 2 {
+            degree2.push([img.clone(), t.clone(), dep.clone()]);
+        }
         let hw = 61 * 47;
         for (slot, &v) in views.iter().enumerate() {
             let cam = &cams[v as usize];
@@ -295,6 +301,10 @@ fn render_matches_cpu_reference_every_degree() {
                 bg,
             );
         }
+    }
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for (what, (a, b)) in ["colour", "final T", "depth"].iter().zip(degree2[0].iter().zip(&degree2[1])) {
+        assert!(bits(a) == bits(b), "the broadcast and portable rasterisers' {what} differ");
     }
     assert_no_validation_errors();
 }
@@ -428,7 +438,7 @@ fn key_overflow_is_reported_not_silently_rendered() {
 
 /// L = Σ w ⊙ image over two views; GPU dL/dsh against central differences of the f64
 /// CPU reference (colour is smooth in SH away from the clamp, which the reference shares).
-fn check_sh_gradient(degree: u32, deterministic: bool, portable: bool, cpu_forms: bool) {
+fn check_sh_gradient(degree: u32, deterministic: bool, portable: bool, cpu_forms: bool) -> Vec<f32> {
     let d = device();
     // 100 Gaussians: two SH chunks of 64 for degree 1.
     let mut s = random_scene(100, degree, 100 + degree as u64);
@@ -509,16 +519,24 @@ fn check_sh_gradient(degree: u32, deterministic: bool, portable: bool, cpu_forms
     }
     let nonzero = got.iter().filter(|v| **v != 0.0).count();
     assert!(nonzero > got.len() / 4, "only {nonzero} of {} gradients are nonzero: the test scene is too empty", got.len());
+    got
 }
 
 #[test]
 fn sh_gradient_matches_finite_differences_every_degree() {
+    let mut bcast = vec![];
     for degree in 0..=3 {
-        check_sh_gradient(degree, true, false, true);
+        bcast.push(check_sh_gradient(degree, true, false, true));
     }
     // The per-pixel fixed-point kernel (GPUs), the float-atomic and compare-and-swap
     // accumulations.
-    check_sh_gradient(2, true, false, false);
+    let fixed = check_sh_gradient(2, true, false, false);
+    // The CPU devices' broadcast kernel (which skips the Gaussians that cannot reach a
+    // subgroup's pixels) and the per-pixel one add the same fixed-point terms: the same bits.
+    assert!(
+        bcast[2].iter().zip(&fixed).all(|(a, b)| a.to_bits() == b.to_bits()),
+        "fixed_bcast and fixed gradients differ"
+    );
     check_sh_gradient(1, false, false, true);
     check_sh_gradient(2, false, true, true);
     assert_no_validation_errors();

@@ -20,11 +20,13 @@
 // @variant bcast: RASTER_BCAST
 #include "common.glsl"
 #ifdef RASTER_BCAST
+#extension GL_KHR_shader_subgroup_arithmetic : require
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_KHR_shader_subgroup_vote : require
 #extension GL_EXT_buffer_reference : require
 #extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
+#include "splat_common.glsl"
 layout(buffer_reference, std430, buffer_reference_align = 8) readonly buffer U64s { uint64_t v[]; };
 layout(buffer_reference, std430, buffer_reference_align = 4) readonly buffer U32s { uint v[]; };
 layout(buffer_reference, std430, buffer_reference_align = 4) readonly buffer F32s { float v[]; };
@@ -73,6 +75,14 @@ void main() {
     uint contributor = 0u, last = 0u;
 #ifdef RASTER_BCAST
     uint sg = gl_SubgroupSize, lane = gl_SubgroupInvocationID;
+    // The subgroup's pixel box: a chunk's Gaussians that cannot reach alpha >= 1/255 at any
+    // of its pixels (splat_may_contribute, a bound) are skipped as a whole, the loop running
+    // over the others only (a ballot's bits: a uniform loop, so lavapipe does not execute
+    // the skipped bodies with every lane masked off). Per pixel the skipped ones failed
+    // the alpha test anyway, so every output is bit for bit the same; n_contrib counts
+    // every Gaussian of the range up to the pixel's last contributor (its index + 1).
+    vec2 pmin = vec2(subgroupMin(pixf.x), subgroupMin(pixf.y));
+    vec2 pmax = vec2(subgroupMax(pixf.x), subgroupMax(pixf.y));
     for (uint k0 = range.x; k0 < range.y && subgroupAny(!done); k0 += sg) {
         // Lane c reads Gaussian k0 + c (the last one past the range's end).
         uint id = U32s(p.addr_vals).v[min(k0 + lane, range.y - 1u)];
@@ -82,30 +92,34 @@ void main() {
                         uintBitsToFloat(unpackUint2x32(U64s(p.addr_co).v[2u * g + 1u])));
         vec4 mcd = vec4(F32s(p.addr_rgb).v[3u * g], F32s(p.addr_rgb).v[3u * g + 1u], F32s(p.addr_rgb).v[3u * g + 2u],
                         F32s(p.addr_depth).v[g]);
-        uint m = min(sg, range.y - k0);
-        // Every lane reaches the broadcasts (no lane leaves this loop early): the lane
-        // index c is subgroup-uniform.
-        for (uint c = 0u; c < m; ++c) {
-            vec2 gxy = subgroupBroadcast(mxy, c);
-            vec4 co = subgroupBroadcast(mco, c);
-            vec4 cd = subgroupBroadcast(mcd, c);
-            if (done) continue;
-            contributor++;
-            vec2 d = gxy - pixf;
-            float power = -0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) - co.y * d.x * d.y;
-            if (power > 0.0) continue;
-            float alpha = min(0.99, co.w * exp(power));
-            if (alpha < 1.0 / 255.0) continue;
-            float test_t = T * (1.0 - alpha);
-            if (test_t < 0.0001) {
-                done = true;
-                continue;
+        uvec4 may = subgroupBallot(k0 + lane < range.y && splat_may_contribute(mxy, mco, pmin, pmax));
+        // Every lane runs the same trips (the bits are subgroup-uniform), reaching the
+        // broadcasts together.
+        for (uint w = 0u; w < 2u; ++w) {
+            uint bits = w == 0u ? may.x : may.y;
+            while (bits != 0u) {
+                uint c = 32u * w + uint(findLSB(bits));
+                bits &= bits - 1u;
+                vec2 gxy = subgroupBroadcast(mxy, c);
+                vec4 co = subgroupBroadcast(mco, c);
+                vec4 cd = subgroupBroadcast(mcd, c);
+                if (done) continue;
+                vec2 d = gxy - pixf;
+                float power = -0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) - co.y * d.x * d.y;
+                if (power > 0.0) continue;
+                float alpha = min(0.99, co.w * exp(power));
+                if (alpha < 1.0 / 255.0) continue;
+                float test_t = T * (1.0 - alpha);
+                if (test_t < 0.0001) {
+                    done = true;
+                    continue;
+                }
+                float wt = alpha * T;
+                C += wt * cd.rgb;
+                D += wt * cd.w;
+                T = test_t;
+                last = k0 + c - range.x + 1u;
             }
-            float w = alpha * T;
-            C += w * cd.rgb;
-            D += w * cd.w;
-            T = test_t;
-            last = contributor;
         }
     }
 #else

@@ -20,11 +20,13 @@
 // @variant fixed_bcast: FIXED_ACCUM RASTER_BCAST
 #include "common.glsl"
 #ifdef RASTER_BCAST
+#extension GL_KHR_shader_subgroup_arithmetic : require
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
 #extension GL_KHR_shader_subgroup_vote : require
 #extension GL_EXT_buffer_reference : require
 #extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
+#include "splat_common.glsl"
 layout(buffer_reference, std430, buffer_reference_align = 8) readonly buffer U64s { uint64_t v[]; };
 layout(buffer_reference, std430, buffer_reference_align = 4) readonly buffer U32s { uint v[]; };
 #endif
@@ -113,33 +115,44 @@ void main() {
     uint contributor = todo;
 #ifdef RASTER_BCAST
     uint sg = gl_SubgroupSize, lane = gl_SubgroupInvocationID;
+    // As raster.comp's bcast form: a chunk's Gaussians that cannot reach alpha >= 1/255 at
+    // any pixel of the subgroup's box are skipped (their per-pixel test fails anyway, so
+    // the sums are bit for bit the same), the others visited through the ballot's bits.
+    vec2 pmin = vec2(subgroupMin(pixf.x), subgroupMin(pixf.y));
+    vec2 pmax = vec2(subgroupMax(pixf.x), subgroupMax(pixf.y));
     for (uint k0 = 0u; k0 < todo && subgroupAny(!done); k0 += sg) {
         // Lane c reads the (k0 + c)-th Gaussian from the back (the first one past the end).
         uint mid = U32s(p.addr_vals).v[range.y - min(k0 + lane, todo - 1u) - 1u];
         vec2 mxy = uintBitsToFloat(unpackUint2x32(U64s(p.addr_xy).v[base + mid]));
         vec4 mco = vec4(uintBitsToFloat(unpackUint2x32(U64s(p.addr_co).v[2u * (base + mid)])),
                         uintBitsToFloat(unpackUint2x32(U64s(p.addr_co).v[2u * (base + mid) + 1u])));
-        uint m = min(sg, todo - k0);
-        for (uint c = 0u; c < m; ++c) {
-            // Uniform control flow to the subgroup operations: the skips of the
-            // portable loop are flags here.
-            vec2 gxy = subgroupBroadcast(mxy, c);
-            vec4 co = subgroupBroadcast(mco, c);
-            uint id = subgroupBroadcast(mid, c);
-            bool act = !done;
-            if (act) contributor--;
-            act = act && contributor < last;
-            vec2 d = gxy - pixf;
-            float power = -0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) - co.y * d.x * d.y;
-            act = act && power <= 0.0;
-            float alpha = min(0.99, co.w * exp(power));
-            act = act && alpha >= 1.0 / 255.0;
-            if (act) {
-                T = T / (1.0 - alpha);
-                float w = alpha * T;
-                uint g = (base + id) * 3u;
-                add_rgb(g, w * dpix);
-                if (contributor == 0u) done = true;
+        uvec4 may = subgroupBallot(k0 + lane < todo && splat_may_contribute(mxy, mco, pmin, pmax));
+        for (uint wd = 0u; wd < 2u; ++wd) {
+            uint bits = wd == 0u ? may.x : may.y;
+            while (bits != 0u) {
+                uint c = 32u * wd + uint(findLSB(bits));
+                bits &= bits - 1u;
+                // Uniform control flow to the subgroup operations: the skips of the
+                // portable loop are flags here.
+                vec2 gxy = subgroupBroadcast(mxy, c);
+                vec4 co = subgroupBroadcast(mco, c);
+                uint id = subgroupBroadcast(mid, c);
+                // The portable loop's count after its decrement for this Gaussian (every
+                // lane not done has decremented it once per Gaussian before).
+                uint contributor_c = todo - (k0 + c) - 1u;
+                bool act = !done && contributor_c < last;
+                vec2 d = gxy - pixf;
+                float power = -0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) - co.y * d.x * d.y;
+                act = act && power <= 0.0;
+                float alpha = min(0.99, co.w * exp(power));
+                act = act && alpha >= 1.0 / 255.0;
+                if (act) {
+                    T = T / (1.0 - alpha);
+                    float w = alpha * T;
+                    uint g = (base + id) * 3u;
+                    add_rgb(g, w * dpix);
+                    if (contributor_c == 0u) done = true;
+                }
             }
         }
     }

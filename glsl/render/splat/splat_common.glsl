@@ -18,6 +18,35 @@ const uint CAM_TAN_FOV = 18u;
 const uint CAM_SIZE = 20u;
 const uint TILE = 16u;
 
+// The largest power -0.5 (a dx^2 + c dy^2) - b dx dy (conic (a, b, c), d = g - pixel) over
+// the pixel centres of the box [pmin, pmax], as a bound: the concave quadratic's maximum
+// over the continuous box (its centre if g lies inside; otherwise on one of the four edges,
+// each the clamped 1-D maximum). Every pixel of the box has at most this power.
+float splat_power(vec3 conic, float dx, float dy) {
+    return -0.5 * (conic.x * dx * dx + conic.z * dy * dy) - conic.y * dx * dy;
+}
+float splat_box_max_power(vec2 g, vec3 conic, vec2 pmin, vec2 pmax) {
+    vec2 lo = g - pmax, hi = g - pmin;  // the range of d over the box
+    if (lo.x <= 0.0 && hi.x >= 0.0 && lo.y <= 0.0 && hi.y >= 0.0) return 0.0;
+    float a = max(conic.x, 1e-30), b = conic.y, c = max(conic.z, 1e-30);
+    // Edges dy = lo.y and dy = hi.y (dx at its clamped optimum -b dy / a), then dx = lo.x
+    // and dx = hi.x (dy at -b dx / c).
+    float m = max(splat_power(conic, clamp(-b * lo.y / a, lo.x, hi.x), lo.y),
+                  splat_power(conic, clamp(-b * hi.y / a, lo.x, hi.x), hi.y));
+    m = max(m, splat_power(conic, lo.x, clamp(-b * lo.x / c, lo.y, hi.y)));
+    return max(m, splat_power(conic, hi.x, clamp(-b * hi.x / c, lo.y, hi.y)));
+}
+
+// Whether Gaussian g (conic and opacity co) may pass the rasteriser's per-pixel test
+// alpha = min(0.99, o e^power) >= 1/255 at some pixel of the box [pmin, pmax]. Conservative
+// by a margin of 0.05 in power (the per-pixel powers round differently from the bound);
+// a NaN anywhere counts as possible, so the per-pixel path sees it as before.
+bool splat_may_contribute(vec2 g, vec4 co, vec2 pmin, vec2 pmax) {
+    if (any(isnan(co)) || any(isnan(g))) return true;
+    float maxp = splat_box_max_power(g, co.xyz, pmin, pmax);
+    return !(maxp < log(1.0 / (255.0 * max(co.w, 1e-30))) - 0.05);
+}
+
 const float SH_C0 = 0.28209479177387814;
 const float SH_C1 = 0.4886025119029199;
 const float SH_C2[5] = float[5](1.0925484305920792, -1.0925484305920792, 0.31539156525252005,
