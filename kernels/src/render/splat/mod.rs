@@ -182,12 +182,22 @@ struct DuplicatePush {
     slot: u32,
 }
 
+/// Workgroups of the tile-ranges kernel (256 invocations each, a grid-stride loop over the
+/// view's keys): enough for a GPU's cores at the key capacity, and few on CPU devices,
+/// where each workgroup is a run of its subgroups whatever the key count.
+fn ranges_groups(dev: &Device, capacity: usize) -> u32 {
+    let most = if dev.info().device_type == dstyle_engine::vk::PhysicalDeviceType::CPU { 32 } else { 1024 };
+    (capacity.div_ceil(256) as u32).clamp(1, most)
+}
+
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
 struct RangesPush {
     capacity: u32,
     tiles: u32,
     slot: u32,
+    /// Invocations in the grid (the kernel's grid-stride loop).
+    stride: u32,
 }
 
 #[repr(C)]
@@ -532,11 +542,12 @@ impl Splat {
             self.sort.record_bits(g, &format!("{nm}.sort"), &lo, &hi, &vals, &count, 32, 32 + tile_bits)?;
             let ranges = self.slot_view(&self.ranges, slot, tiles * 2)?;
             g.fill(&format!("{nm}.ranges.clear"), ranges.range(), 0)?;
+            let rg = ranges_groups(&dev, self.capacity);
             g.dispatch(
                 &format!("{nm}.ranges"),
                 &rng,
-                groups_1d(self.capacity.div_ceil(256) as u64),
-                &RangesPush { capacity: self.capacity as u32, tiles: tiles as u32, slot: slot as u32 },
+                [rg, 1, 1],
+                &RangesPush { capacity: self.capacity as u32, tiles: tiles as u32, slot: slot as u32, stride: rg * 256 },
                 &[("keys_hi", hi.read()), ("count", count.read()), ("ranges", self.ranges.write())],
             )?;
             let bg = self.cfg.background;
