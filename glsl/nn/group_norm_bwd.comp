@@ -2,7 +2,8 @@
 // GroupNorm input gradient (gamma/beta frozen), optionally through a fused SiLU:
 //   z = xhat * gamma + beta, dz = dy * act'(z), g = dz * gamma,
 //   dx = rstd * (g - mean(g) - xhat * mean(g * xhat))      (means over the group)
-// (+ the previous dx when accumulate). One workgroup of WG invocations per (image,
+// (+ the previous dx when accumulate is 1; + a separate addend, by address in GN_PAIRS, when
+// it is 2: the sum of two gradients without a pass of its own). One workgroup of WG invocations per (image,
 // group), walking it as one flat range (see group_norm.comp); mean and rstd come from
 // the forward's stats.
 //
@@ -34,7 +35,8 @@ layout(binding = 3) readonly buffer Beta { STORE_T v[]; } beta;
 layout(binding = 4) readonly buffer Stats { float v[]; } stats;
 layout(push_constant) uniform Push {
 #ifdef GN_PAIRS
-    uint64_t addr_x; uint64_t addr_dy; uint64_t addr_dx;
+    // addr_prev: the addend of accumulate == 2 (another tensor's gradient, read only).
+    uint64_t addr_x; uint64_t addr_dy; uint64_t addr_dx; uint64_t addr_prev;
 #endif
     uint ngroups; uint cpg; uint hw; uint groups; uint g_base; uint accumulate;
     uint silu; uint pad_;  // 1: through a fused SiLU (a push constant: see group_norm.comp)
@@ -77,7 +79,7 @@ void gn_dx(uint q, float mean, float rstd, float ga, float be, float m1, float m
     vec2 gd, xh;
     gn_pair(q, mean, rstd, ga, be, gd, xh);
     vec2 r = rstd * (gd - m1 - xh * m2);
-    if (p.accumulate != 0u) r += load2(p.addr_dx, q);
+    if (p.accumulate != 0u) r += load2(p.accumulate == 2u ? p.addr_prev : p.addr_dx, q);
     Pairs(p.addr_dx).v[q] = packUint2x32(floatBitsToUint(r));
 }
 void main() {
@@ -131,7 +133,7 @@ void main() {
                 float gd1, xh1;
                 gn_elem(e, mean, rstd, ga, be, gd1, xh1);
                 float r = rstd * (gd1 - m1 - xh1 * m2);
-                if (p.accumulate != 0u) r += Elems(p.addr_dx).v[e];
+                if (p.accumulate != 0u) r += Elems(p.accumulate == 2u ? p.addr_prev : p.addr_dx).v[e];
                 Elems(p.addr_dx).v[e] = r;
             }
         }

@@ -153,6 +153,45 @@ fn groupnorm_accumulates_into_an_existing_gradient() {
     assert_no_validation_errors();
 }
 
+/// dx = ∂L/∂x + an addend in one kernel (the gradient of a resnet's input, which its
+/// shortcut already has), the addend left as it was.
+#[test]
+fn groupnorm_input_gradient_onto_an_addend() {
+    for (n, c, h, w, groups) in [(1usize, 8usize, 4usize, 3usize, 2usize), (2, 12, 3, 5, 4)] {
+        let mut rng = Rng::new(31 + c as u64);
+        let len = n * c * h * w;
+        let (xv, dyv, prev) = (rng.vec(len, -1.0, 1.0), rng.vec(len, -1.0, 1.0), rng.vec(len, -1.0, 1.0));
+        let gv = rng.vec(c, 0.5, 1.5);
+        let bv = rng.vec(c, -0.5, 0.5);
+        let gn = GroupNorm { groups, channels: c, eps: 1e-6, silu: true };
+        let x = inp("x", &[n, c, h, w], DType::F32, &xv);
+        let dy = inp("dy", &[n, c, h, w], DType::F32, &dyv);
+        let addend = inp("addend", &[n, c, h, w], DType::F32, &prev);
+        let gamma = inp("gamma", &[c], DType::F32, &gv);
+        let beta = inp("beta", &[c], DType::F32, &bv);
+        let y = out("y", &[n, c, h, w], DType::F32);
+        let dx = out("dx", &[n, c, h, w], DType::F32);
+        let stats = gn.stats(device(), "stats", n).unwrap();
+        let mut done = false;
+        run("gn.onto", |g| {
+            gn.forward(g, "gn", &x, &gamma, &beta, &y.t, &stats).unwrap();
+            done = gn.backward_input_onto(g, "gn.bwd", &x, &dy, &gamma, &beta, &stats, &dx.t, &addend).unwrap();
+        });
+        // CPU devices read f32 by address: the one-pass form applies there.
+        let cpu = device().info().device_type == dstyle_engine::vk::PhysicalDeviceType::CPU;
+        assert_eq!(done, cpu, "backward_input_onto applied: {done}");
+        if done {
+            let f = |xx: &[f64]| gn_ref(xx, n, c, h * w, groups, 1e-6, &f64s(&gv), &f64s(&bv), true);
+            let mut want = fd_grad(&f, &f64s(&xv), &f64s(&dyv), 1e-4);
+            want.iter_mut().zip(&prev).for_each(|(a, b)| *a += *b as f64);
+            assert_nmse(&format!("groupnorm bwd onto n{n} c{c} {h}x{w}"), &dx.get(), &want, 1e-8);
+            let kept = addend.download_f32(device()).unwrap();
+            assert!(kept.iter().zip(&prev).all(|(a, b)| a.to_bits() == b.to_bits()), "the addend changed");
+        }
+    }
+    assert_no_validation_errors();
+}
+
 fn ln_ref(x: &[f64], c: usize, eps: f64, gamma: &[f64], beta: &[f64]) -> Vec<f64> {
     let mut y = vec![0.0; x.len()];
     for (r, row) in x.chunks(c).enumerate() {

@@ -77,6 +77,12 @@ impl Grads {
     pub fn has(&self, t: &Tensor) -> bool {
         self.map.contains_key(&t.key())
     }
+    /// Sets the gradient of `t` to `grad`, which the caller computed as `t`'s previous
+    /// gradient plus its own contribution in one kernel (reading the previous tensor, which
+    /// stays as it was: another input may share it).
+    pub fn replace(&mut self, t: &Tensor, grad: Tensor) {
+        self.map.insert(t.key(), grad);
+    }
     /// Adds `grad` to the gradient of `t`. The first contribution is taken as is (no
     /// copy); later ones are summed out of place into a new transient named `name`, so
     /// a gradient tensor handed to several inputs (the two operands of an add) is never

@@ -55,6 +55,7 @@ struct GnPairsBwdPush {
     addr_x: u64,
     addr_dy: u64,
     addr_dx: u64,
+    addr_prev: u64,
     base: GnPush,
 }
 
@@ -221,10 +222,59 @@ impl GroupNorm {
         accumulate: bool,
         one_subgroup: bool,
     ) -> Result<()> {
+        let acc = if accumulate { GnAcc::Accumulate } else { GnAcc::Overwrite };
+        self.backward_impl(g, name, x, dy, gamma, beta, stats, dx, acc, one_subgroup).map(|_| ())
+    }
+
+    /// `dx = ∂L/∂x + addend` in one pass where the kernels can read the addend (the `pairs`
+    /// kernels, CPU devices: by address, with x's layout and dtype), so that a gradient
+    /// with a second contribution (a resnet's input, also its shortcut's) needs no sum
+    /// of its own. Returns whether it did; when it returns false nothing was recorded and
+    /// the caller writes ∂L/∂x and adds.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward_input_onto(
+        &self,
+        g: &mut Graph,
+        name: &str,
+        x: &Tensor,
+        dy: &Tensor,
+        gamma: &Tensor,
+        beta: &Tensor,
+        stats: &Tensor,
+        dx: &Tensor,
+        addend: &Tensor,
+    ) -> Result<bool> {
+        let one = Self::one_subgroup(g.device()).is_some();
+        self.backward_impl(g, name, x, dy, gamma, beta, stats, dx, GnAcc::Onto(addend), one)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn backward_impl(
+        &self,
+        g: &mut Graph,
+        name: &str,
+        x: &Tensor,
+        dy: &Tensor,
+        gamma: &Tensor,
+        beta: &Tensor,
+        stats: &Tensor,
+        dx: &Tensor,
+        acc: GnAcc<'_>,
+        one_subgroup: bool,
+    ) -> Result<bool> {
         let s = self.check(x, gamma, beta, stats)?;
         expect_shape(dy, &s, "group norm output gradient")?;
         expect_shape(dx, &s, "group norm input gradient")?;
         same_dtype(&[x, dy, dx])?;
+        let addend = match acc {
+            GnAcc::Onto(a) => {
+                if a.dtype() != dx.dtype() || a.shape() != dx.shape() {
+                    return Ok(false);
+                }
+                Some(a)
+            }
+            _ => None,
+        };
         let dev = g.device().clone();
         let per = (s[1] / self.groups) * s[2] * s[3];
         let parts = self.group_chunks(&dev, x, s)?;
@@ -234,30 +284,56 @@ impl GroupNorm {
                 bound(x, g0 * per, ng * per, Access::Read)?,
                 bound(dy, g0 * per, ng * per, Access::Read)?,
                 bound(dx, g0 * per, ng * per, Access::Write)?,
+                // The addend, or x again (not read) where there is none.
+                bound(addend.unwrap_or(x), g0 * per, ng * per, Access::Read)?,
             ]);
         }
         let pairs = Self::pairs(&dev, x, ranges.iter().flatten());
+        if addend.is_some() && !pairs {
+            return Ok(false);
+        }
+        let mode = match acc {
+            GnAcc::Overwrite => 0,
+            GnAcc::Accumulate => 1,
+            GnAcc::Onto(_) => 2,
+        };
         let (spec, sg) = Self::spec(&dev, per, one_subgroup && pairs);
         let k = dev.kernel_with("nn/group_norm_bwd", if pairs { "pairs" } else { variant_for(&dev, x)? }, &spec, sg)?;
-        for (i, (&(g0, ng), [xr, dyr, dxr])) in parts.iter().zip(ranges).enumerate() {
+        for (i, (&(g0, ng), [xr, dyr, dxr, pr])) in parts.iter().zip(ranges).enumerate() {
             let push = GnPush {
                 ngroups: ng as u32,
                 cpg: (s[1] / self.groups) as u32,
                 hw: (s[2] * s[3]) as u32,
                 groups: self.groups as u32,
                 g_base: g0 as u32,
-                eps_or_acc: u32::from(accumulate),
+                eps_or_acc: mode,
                 silu: u32::from(self.silu),
                 pad: 0,
             };
             let nm = if parts.len() > 1 { format!("{name}.{i}") } else { name.to_string() };
-            let pp = GnPairsBwdPush { addr_x: 0, addr_dy: 0, addr_dx: 0, base: push };
-            let ops = [("x", xr), ("dy", dyr), ("dx", dxr)];
+            let pp = GnPairsBwdPush { addr_x: 0, addr_dy: 0, addr_dx: 0, addr_prev: 0, base: push };
             let rest = [("gamma", gamma.read()), ("beta", beta.read()), ("stats", stats.read())];
-            crate::dispatch_ops(g, &nm, &k, groups_1d(ng as u64), pairs.then_some(&pp), &push, &ops, &rest)?;
+            if pairs {
+                let ops = [("x", xr), ("dy", dyr), ("dx", dxr), ("prev", pr)];
+                crate::dispatch_ops(g, &nm, &k, groups_1d(ng as u64), Some(&pp), &push, &ops, &rest)?;
+            } else {
+                let ops = [("x", xr), ("dy", dyr), ("dx", dxr)];
+                crate::dispatch_ops(g, &nm, &k, groups_1d(ng as u64), None::<&GnPairsBwdPush>, &push, &ops, &rest)?;
+            }
         }
-        Ok(())
+        Ok(true)
     }
+}
+
+/// How the GroupNorm input gradient meets dx.
+#[derive(Clone, Copy)]
+enum GnAcc<'a> {
+    /// dx = ∂L/∂x.
+    Overwrite,
+    /// dx += ∂L/∂x.
+    Accumulate,
+    /// dx = ∂L/∂x + the tensor (read only).
+    Onto(&'a Tensor),
 }
 
 /// A GroupNorm (optionally with a fused SiLU) with its frozen affine weights.
@@ -277,14 +353,28 @@ impl Net<'_> {
     pub fn group_norm(&mut self, name: &str, n: &GroupNormW, x: &Tensor) -> Result<Tensor> {
         let [batch, ..] = dims4(x, "group norm input")?;
         let stats = self.tensor_f32(&format!("{name}.stats"), &[batch, n.gn.groups, 2]);
-        let (nw, st) = (n.clone(), stats.clone());
-        self.unary(
-            name,
-            x,
-            x.shape(),
-            |g, y| n.gn.forward(g, name, x, &n.w, &n.b, y, &stats),
-            move |g, name, x, dy, dx| nw.gn.backward_input(g, name, x, dy, &nw.w, &nw.b, &st, dx, false),
-        )
+        let y = self.tensor(name, x.shape());
+        n.gn.forward(self.g, name, x, &n.w, &n.b, &y, &stats)?;
+        if self.differentiate {
+            let (nw, st, x, y2, nm) = (n.clone(), stats, x.clone(), y.clone(), name.to_string());
+            // As Net::unary's rule, except that a gradient x already has (a resnet's input
+            // gets its shortcut's first) is added by the kernel as it writes dx
+            // (GroupNorm::backward_input_onto) where it can, instead of by a sum node.
+            self.tape.push(name, move |g, grads| {
+                let Some(dy) = grads.get(&y2) else { return Ok(()) };
+                let dx = Tensor::transient(g.device(), &format!("{nm}.dx"), x.shape(), dy.dtype());
+                let bw = format!("{nm}.backward");
+                if let Some(prev) = grads.get(&x) {
+                    if nw.gn.backward_input_onto(g, &bw, &x, &dy, &nw.w, &nw.b, &st, &dx, &prev)? {
+                        grads.replace(&x, dx);
+                        return Ok(());
+                    }
+                }
+                nw.gn.backward_input(g, &bw, &x, &dy, &nw.w, &nw.b, &st, &dx, false)?;
+                grads.accumulate(g, &format!("{nm}.dx.sum"), &x, dx)
+            });
+        }
+        Ok(y)
     }
 }
 
