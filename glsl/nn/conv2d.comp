@@ -100,6 +100,12 @@ layout(push_constant) uniform Push {
     uint x_img_stride; uint y_img_stride;
     uint has_bias; uint accumulate;
     uint kh; uint kw; uint s;   // kernel size and stride (the portable variants' only)
+#ifdef CONV_BDA
+    // accumulate bit 1 (CONV_PAIR3 only): + this tensor's element at y's index, after
+    // y's own (bit 0): a resnet's shortcut, added in the epilogue instead of by a pass of
+    // its own, in the last input-channel chunk.
+    uint64_t addr_res;
+#endif
 } p;
 #ifdef CONV_BDA
 #define LOAD_X(i_) float(Elems(p.addr_x).v[i_])
@@ -275,7 +281,8 @@ void main() {
         uint yi = yb + m * npix + q0;
         [[dont_unroll]] for (uint i = 0u; i < TN; ++i) {
             float o = v[0] + bsv;
-            if (p.accumulate != 0u) o += float(y.v[yi + i]);
+            if ((p.accumulate & 1u) != 0u) o += float(y.v[yi + i]);
+            if ((p.accumulate & 2u) != 0u) o += float(Elems(p.addr_res).v[yi + i]);
             y.v[yi + i] = TO_STORE(o);
             TILE_SHIFT(v, TN);
         }

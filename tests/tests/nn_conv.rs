@@ -143,6 +143,46 @@ fn conv2d_forward_matches_reference_f32() {
     assert_no_validation_errors();
 }
 
+/// conv + bias + an addend in the epilogue (a resnet's shortcut, `Conv2d::forward_onto`):
+/// the same f32 adds as the forward and a separate add, so the same bits, the addend kept.
+#[test]
+fn conv2d_forward_onto_an_addend_equals_forward_and_add() {
+    let mut applied = 0;
+    for (ci, c) in cases().iter().enumerate() {
+        let cv = c.conv;
+        let (ho, wo) = cv.out_hw(c.h, c.w);
+        let mut rng = Rng::new(70 + ci as u64);
+        let xv = rng.vec(c.n * cv.cin * c.h * c.w, -1.0, 1.0);
+        let wv = rng.vec(cv.cout * cv.cin * cv.k[0] * cv.k[1], -0.5, 0.5);
+        let bv = rng.vec(cv.cout, -1.0, 1.0);
+        let rv = rng.vec(c.n * cv.cout * ho * wo, -1.0, 1.0);
+        let x = inp("conv.x", &[c.n, cv.cin, c.h, c.w], DType::F32, &xv);
+        let w = inp("conv.w", &[cv.cout, cv.cin, cv.k[0], cv.k[1]], DType::F32, &wv);
+        let b = inp("conv.b", &[cv.cout], DType::F32, &bv);
+        let r = inp("conv.res", &[c.n, cv.cout, ho, wo], DType::F32, &rv);
+        let (y1, y2) = (out("conv.y", &[c.n, cv.cout, ho, wo], DType::F32), out("conv.y2", &[c.n, cv.cout, ho, wo], DType::F32));
+        let mut done = false;
+        run("conv.onto", |g| {
+            cv.forward(g, "vae.conv2", &x, &w, c.bias.then_some(&b), &y1.t, false).unwrap();
+            done = cv.forward_onto(g, "vae.conv2.onto", &x, &w, c.bias.then_some(&b), &y2.t, &r).unwrap();
+        });
+        if !done {
+            continue;
+        }
+        applied += 1;
+        let want: Vec<u32> = y1.get().iter().zip(&rv).map(|(a, b)| (a + b).to_bits()).collect();
+        let got: Vec<u32> = y2.get().iter().map(|v| v.to_bits()).collect();
+        assert!(got == want, "{}: conv onto the addend differs from conv + add", c.label);
+        let kept = r.download_f32(device()).unwrap();
+        assert!(kept.iter().zip(&rv).all(|(a, b)| a.to_bits() == b.to_bits()), "{}: the addend changed", c.label);
+    }
+    // CPU devices read f32 by address: the stride-1 and stride-2 pair cases take it.
+    if device().info().device_type == dstyle_engine::vk::PhysicalDeviceType::CPU {
+        assert!(applied >= 4, "forward_onto applied in {applied} cases only");
+    }
+    assert_no_validation_errors();
+}
+
 #[test]
 fn conv2d_forward_matches_reference_f16_storage() {
     for c in cases() {
@@ -313,12 +353,21 @@ fn conv2d_splits_work_beyond_max_storage_buffer_range() {
     let dyv = rng.vec(cout * h * w, -1.0, 1.0);
     let dy = inp("vae.down.0.dy", &[1, cout, h, w], DType::F32, &dyv);
     let dx = dstyle_engine::Tensor::new(d, "vae.down.0.dx", &[1, cin, h, w], DType::F32).unwrap();
+    // The same convolution onto an addend (dy): split over input-channel chunks, only the
+    // first adds it, the later ones accumulate.
+    let y2 = out("vae.down.0.y2", &[1, cout, h, w], DType::F32);
     let mut g = dstyle_engine::Graph::new(d, "big");
     cv.forward(&mut g, "vae.down.0.conv", &x, &wt, Some(&b), &y.t, false).unwrap();
+    let onto = cv.forward_onto(&mut g, "vae.down.0.conv.onto", &x, &wt, Some(&b), &y2.t, &dy).unwrap();
     cv.backward_input(&mut g, "vae.down.0.conv.bwd", &dy, &wt, &dx, false).unwrap();
     let exec = g.build().unwrap();
     exec.run().unwrap();
     let got = y.get();
+    if onto {
+        let got2 = y2.get();
+        let bad = got.iter().zip(&dyv).zip(&got2).filter(|((a, r), o)| (*a + *r).to_bits() != o.to_bits()).count();
+        assert_eq!(bad, 0, "conv onto an addend, split over input channels: {bad} elements differ from conv + add");
+    }
     let gdx = dx.download_f32(d).unwrap();
     let px = |c: usize, yy: isize, xx: isize, plane: &[f32]| -> f64 {
         if yy < 0 || xx < 0 || yy >= h as isize || xx >= w as isize {

@@ -44,11 +44,11 @@ impl Resnet {
             h = net.add_channel_bias(&format!("{name}.temb"), &h, &t)?;
         }
         let h = net.group_norm(&format!("{name}.norm2"), &self.norm2, &h)?;
-        let h = net.conv(&format!("{name}.conv2"), &self.conv2, &h)?;
         let s = match &self.shortcut {
             Some(c) => net.conv(&format!("{name}.conv_shortcut"), c, x)?,
             None => x.clone(),
         };
-        Ok(net.add(&format!("{name}.residual"), &s, &h)?)
+        // conv2(h) + s, the shortcut added in conv2's epilogue where it can be.
+        Ok(net.conv_add(&format!("{name}.conv2"), &self.conv2, &h, &s, &format!("{name}.residual"))?)
     }
 }

@@ -274,6 +274,36 @@ impl Conv2d {
         accumulate: bool,
         plan: ConvPlan,
     ) -> Result<()> {
+        self.forward_impl(g, name, x, w, bias, y, accumulate, None, plan).map(|_| ())
+    }
+
+    /// `y = conv(x, w) + bias + addend` with the addend added in the epilogue where the
+    /// kernel can read it (the `bda_pair3` forms, CPU devices: by address, y's shape and
+    /// dtype), so that a residual connection needs no pass of its own; the same sums in the
+    /// same order as the forward and an add. Returns whether it did; when it returns false
+    /// nothing was recorded and the caller runs the forward and adds.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_onto(&self, g: &mut Graph, name: &str, x: &Tensor, w: &Tensor, bias: Option<&Tensor>, y: &Tensor, addend: &Tensor) -> Result<bool> {
+        if addend.dtype() != y.dtype() || addend.shape() != y.shape() {
+            return Ok(false);
+        }
+        let plan = ConvPlan::for_dtype(g.device(), g.device().kernel_tier(), x.dtype());
+        self.forward_impl(g, name, x, w, bias, y, false, Some(addend), plan)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn forward_impl(
+        &self,
+        g: &mut Graph,
+        name: &str,
+        x: &Tensor,
+        w: &Tensor,
+        bias: Option<&Tensor>,
+        y: &Tensor,
+        accumulate: bool,
+        addend: Option<&Tensor>,
+        plan: ConvPlan,
+    ) -> Result<bool> {
         let xs = dims4(x, "conv2d input")?;
         let (ho, wo) = self.check(xs, x, w)?;
         let [n, _, h, wd] = xs;
@@ -287,9 +317,13 @@ impl Conv2d {
         let max = max_elems(&dev, x);
         let parts = chunks(n, self.cin, h * wd, self.cout, ho * wo, max, x.name())?;
         let pair3 = self.pair3(plan, x, wd, wo, true, &parts, self.cin, h * wd)?;
+        if addend.is_some() && (!pair3 || !matches!(plan, ConvPlan::Portable(path) if Self::addressed(path))) {
+            return Ok(false);
+        }
         let (k, (tile_n, tile_m)) = self.kernel(&dev, "nn/conv2d", x, plan, pair3)?;
         for (i, c) in parts.iter().enumerate() {
             let first_in = c.i0 == 0;
+            let last_in = c.i0 + c.ic == self.cin;
             let push = ConvPush {
                 cin: c.ic as u32,
                 h: h as u32,
@@ -305,7 +339,9 @@ impl Conv2d {
                 x_img_stride: (self.cin * h * wd) as u32,
                 y_img_stride: (self.cout * ho * wo) as u32,
                 has_bias: u32::from(bias.is_some() && first_in),
-                accumulate: u32::from(accumulate || !first_in),
+                // Bit 0: y += (later input-channel chunks); bit 1: + the addend, in the last
+                // chunk, after y's own (the adds of the forward and a separate add, in order).
+                accumulate: u32::from(accumulate || !first_in) | (2 * u32::from(addend.is_some() && last_in)),
                 kh: self.k[0] as u32,
                 kw: self.k[1] as u32,
                 s: self.stride as u32,
@@ -317,13 +353,18 @@ impl Conv2d {
             let bias_r = bias.unwrap_or(w).read();
             match plan {
                 ConvPlan::Portable(path) if Self::addressed(path) => {
-                    let push = ConvAddrPush { addr_x: 0, addr_w: 0, base: push };
-                    g.dispatch_addressed(&nm, &k, groups, &push, &[("bias", bias_r), ("y", yr)], &[(0, xr), (8, w.read())])?
+                    let push = ConvAddrPush { addr_x: 0, addr_w: 0, base: push, addr_res: 0 };
+                    let mut addr = vec![(0, xr), (8, w.read())];
+                    if let (Some(a), true) = (addend, last_in) {
+                        let off = std::mem::offset_of!(ConvAddrPush, addr_res) as u32;
+                        addr.push((off, bound_chunk(a, c.n0, c.nb, self.cout, c.o0, c.oc, ho * wo, Access::Read)?));
+                    }
+                    g.dispatch_addressed(&nm, &k, groups, &push, &[("bias", bias_r), ("y", yr)], &addr)?
                 }
                 _ => g.dispatch(&nm, &k, groups, &push, &[("x", xr), ("w", w.read()), ("bias", bias_r), ("y", yr)])?,
             }
         }
-        Ok(())
+        Ok(true)
     }
 
     /// `dx = conv_transpose(dy, w)`: the gradient of [`Conv2d::forward`] with respect to
@@ -430,6 +471,31 @@ pub struct ConvW {
 
 impl Net<'_> {
     /// `y = conv(x)`; `x: [n, cin, h, w]`. Input gradient: [`Conv2d::backward_input`].
+    /// `conv(x) + residual` (a resnet's output: its second convolution plus the
+    /// shortcut), the residual added in the convolution's epilogue where it can
+    /// ([`Conv2d::forward_onto`]), else by an add node `{res_name}`. Gradients: the
+    /// convolution's input gradient to x, the output gradient itself to the residual.
+    pub fn conv_add(&mut self, name: &str, c: &ConvW, x: &Tensor, residual: &Tensor, res_name: &str) -> Result<Tensor> {
+        let [n, _, h, w] = dims4(x, "conv2d input")?;
+        let (ho, wo) = c.conv.out_hw(h, w);
+        let y = self.tensor(name, &[n, c.conv.cout, ho, wo]);
+        if !c.conv.forward_onto(self.g, name, x, &c.w, c.b.as_ref(), &y, residual)? {
+            let h = self.conv(name, c, x)?;
+            return self.add(res_name, residual, &h);
+        }
+        if self.differentiate {
+            let (cw, x, r, y2, nm) = (c.clone(), x.clone(), residual.clone(), y.clone(), name.to_string());
+            self.tape.push(name, move |g, grads| {
+                let Some(dy) = grads.get(&y2) else { return Ok(()) };
+                let dx = Tensor::transient(g.device(), &format!("{nm}.dx"), x.shape(), dy.dtype());
+                cw.conv.backward_input(g, &format!("{nm}.backward"), &dy, &cw.w, &dx, false)?;
+                grads.accumulate(g, &format!("{nm}.dx.sum"), &x, dx)?;
+                grads.accumulate(g, &format!("{nm}.dres.sum"), &r, dy)
+            });
+        }
+        Ok(y)
+    }
+
     pub fn conv(&mut self, name: &str, c: &ConvW, x: &Tensor) -> Result<Tensor> {
         let [n, _, h, w] = dims4(x, "conv2d input")?;
         let (ho, wo) = c.conv.out_hw(h, w);
@@ -494,6 +560,8 @@ struct ConvAddrPush {
     addr_x: u64,
     addr_w: u64,
     base: ConvPush,
+    /// The addend of the accumulate flags' bit 1 (`bda_pair3`; 0 otherwise).
+    addr_res: u64,
 }
 
 /// [`ConvBwdPush`] with the addresses of dy and w first (variants `bda*`).
