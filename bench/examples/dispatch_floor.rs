@@ -33,13 +33,7 @@ fn main() {
                 let tm = time_exec(&exec, 2, 7);
                 row.push(tm.wall_ms * 1e3 / n as f64);
             }
-            println!(
-                "{:<12} {:<12} {:>12.1} {:>12.1}",
-                len,
-                if chained { "chained" } else { "independent" },
-                row[0],
-                row[1]
-            );
+            println!("{:<12} {:<12} {:>12.1} {:>12.1}", len, if chained { "chained" } else { "independent" }, row[0], row[1]);
         }
     }
 }

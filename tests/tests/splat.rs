@@ -533,10 +533,7 @@ fn sh_gradient_matches_finite_differences_every_degree() {
     let fixed = check_sh_gradient(2, true, false, false);
     // The CPU devices' broadcast kernel (which skips the Gaussians that cannot reach a
     // subgroup's pixels) and the per-pixel one add the same fixed-point terms: the same bits.
-    assert!(
-        bcast[2].iter().zip(&fixed).all(|(a, b)| a.to_bits() == b.to_bits()),
-        "fixed_bcast and fixed gradients differ"
-    );
+    assert!(bcast[2].iter().zip(&fixed).all(|(a, b)| a.to_bits() == b.to_bits()), "fixed_bcast and fixed gradients differ");
     check_sh_gradient(1, false, false, true);
     check_sh_gradient(2, false, true, true);
     assert_no_validation_errors();

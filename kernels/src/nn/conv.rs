@@ -283,7 +283,16 @@ impl Conv2d {
     /// same order as the forward and an add. Returns whether it did; when it returns false
     /// nothing was recorded and the caller runs the forward and adds.
     #[allow(clippy::too_many_arguments)]
-    pub fn forward_onto(&self, g: &mut Graph, name: &str, x: &Tensor, w: &Tensor, bias: Option<&Tensor>, y: &Tensor, addend: &Tensor) -> Result<bool> {
+    pub fn forward_onto(
+        &self,
+        g: &mut Graph,
+        name: &str,
+        x: &Tensor,
+        w: &Tensor,
+        bias: Option<&Tensor>,
+        y: &Tensor,
+        addend: &Tensor,
+    ) -> Result<bool> {
         if addend.dtype() != y.dtype() || addend.shape() != y.shape() {
             return Ok(false);
         }
