@@ -479,7 +479,6 @@ pub struct ConvW {
 }
 
 impl Net<'_> {
-    /// `y = conv(x)`; `x: [n, cin, h, w]`. Input gradient: [`Conv2d::backward_input`].
     /// `conv(x) + residual` (a resnet's output: its second convolution plus the
     /// shortcut), the residual added in the convolution's epilogue where it can
     /// ([`Conv2d::forward_onto`]), else by an add node `{res_name}`. Gradients: the
@@ -505,6 +504,7 @@ impl Net<'_> {
         Ok(y)
     }
 
+    /// `y = conv(x)`; `x: [n, cin, h, w]`. Input gradient: [`Conv2d::backward_input`].
     pub fn conv(&mut self, name: &str, c: &ConvW, x: &Tensor) -> Result<Tensor> {
         let [n, _, h, w] = dims4(x, "conv2d input")?;
         let (ho, wo) = c.conv.out_hw(h, w);
