@@ -13,15 +13,30 @@ layout(push_constant) uniform Push {
     uint src_offset;
     uint dst_offset;
     uint n;
+    uint pad_;
+    // Division by shape.w, .z, .y (components x, y, z) as a multiply and shifts
+    // (kernels/src/core/mod.rs's DivMagic): a 32-bit division is a scalar instruction per
+    // lane on CPU devices (and emulated on GPUs), three per element here.
+    uvec4 magic;
+    uvec4 shifts;  // per divisor: first shift | second shift << 8
 } p;
+// n / d for the divisor with magic m and shifts sh.
+uint div_magic(uint n, uint m, uint sh) {
+    uint hi, lo;
+    umulExtended(n, m, hi, lo);
+    return (hi + ((n - hi) >> (sh & 255u))) >> (sh >> 8u);
+}
 void main() {
     uint i = linear_group() * 256u + gl_LocalInvocationID.x;
     if (i >= p.n) return;
     uint r = i;
-    uint i3 = r % p.shape.w; r /= p.shape.w;
-    uint i2 = r % p.shape.z; r /= p.shape.z;
-    uint i1 = r % p.shape.y;
-    uint i0 = r / p.shape.y;
+    uint q = div_magic(r, p.magic.x, p.shifts.x);
+    uint i3 = r - q * p.shape.w; r = q;
+    q = div_magic(r, p.magic.y, p.shifts.y);
+    uint i2 = r - q * p.shape.z; r = q;
+    q = div_magic(r, p.magic.z, p.shifts.z);
+    uint i1 = r - q * p.shape.y;
+    uint i0 = q;
     uvec4 idx = uvec4(i0, i1, i2, i3);
     uint s = p.src_offset + idx.x * p.src_stride.x + idx.y * p.src_stride.y + idx.z * p.src_stride.z + idx.w * p.src_stride.w;
     uint d = p.dst_offset + idx.x * p.dst_stride.x + idx.y * p.dst_stride.y + idx.z * p.dst_stride.z + idx.w * p.dst_stride.w;

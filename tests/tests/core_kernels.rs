@@ -46,6 +46,48 @@ fn fill_odd_sizes_and_more_than_65535_workgroups() {
     assert_no_validation_errors();
 }
 
+/// Every index decode of the copy (three divisions, by multiply and shifts in the kernel):
+/// 4-D permutations with offsets, extents of 1 and of several hundred, against the
+/// definition.
+#[test]
+fn strided_copy_permutes_four_dims() {
+    let d = device();
+    let mut rng = Rng::new(3);
+    for shape in [[3usize, 5, 7, 11], [2, 1, 300, 3], [1, 4, 1, 129], [5, 2, 3, 1]] {
+        let n: usize = shape.iter().product();
+        let (so, dof) = (7usize, 5usize);
+        let x = rng.vec(n + so, -1.0, 1.0);
+        // Destination axes in the order (2, 0, 3, 1): a permutation mixing every axis.
+        let order = [2usize, 0, 3, 1];
+        let ds = order.map(|a| shape[a]);
+        let dc = Strided4::contiguous(ds);
+        let mut dst_stride = [0; 4];
+        for (k, &a) in order.iter().enumerate() {
+            dst_stride[a] = dc[k];
+        }
+        let s = Strided4 { shape, src_stride: Strided4::contiguous(shape), dst_stride, src_offset: so, dst_offset: dof };
+        let src = input("copy.src", &[n + so], DType::F32, &x);
+        let dst = Guarded::new("copy.dst", &[n + dof], DType::F32);
+        let mut g = Graph::new(d, "copy4");
+        core::copy_strided(&mut g, "copy.p", &src, &dst.t, &s).unwrap();
+        run(g);
+        let got = dst.get();
+        let sc = Strided4::contiguous(shape);
+        for i0 in 0..shape[0] {
+            for i1 in 0..shape[1] {
+                for i2 in 0..shape[2] {
+                    for i3 in 0..shape[3] {
+                        let si = so + i0 * sc[0] + i1 * sc[1] + i2 * sc[2] + i3 * sc[3];
+                        let di = dof + i0 * dst_stride[0] + i1 * dst_stride[1] + i2 * dst_stride[2] + i3 * dst_stride[3];
+                        assert_eq!(got[di], x[si], "{shape:?} at ({i0},{i1},{i2},{i3})");
+                    }
+                }
+            }
+        }
+    }
+    assert_no_validation_errors();
+}
+
 #[test]
 fn strided_copy_transposes() {
     let d = device();

@@ -92,6 +92,39 @@ struct CopyPush {
     src_offset: u32,
     dst_offset: u32,
     n: u32,
+    pad: u32,
+    magic: [u32; 4],
+    shifts: [u32; 4],
+}
+
+/// Unsigned 32-bit division by an invariant divisor as a multiply-high and two shifts (the
+/// round-down method with an add, exact for every u32 dividend): with l = ⌈log2 d⌉,
+/// m = ⌊2^32 (2^l − d) / d⌋ + 1 and t = ⌊n m / 2^32⌋, n / d = (t + ((n − t) >> s1)) >> s2
+/// with s1 = min(l, 1), s2 = max(l − 1, 0). Used by the kernels that decode a flat index
+/// into coordinates (`glsl/core/copy.comp`'s `div_magic`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct DivMagic {
+    /// m.
+    pub magic: u32,
+    /// s1 | s2 << 8.
+    pub shifts: u32,
+}
+
+impl DivMagic {
+    /// The constants for divisor `d` (> 0; 0 is taken as 1).
+    pub(crate) fn new(d: u32) -> DivMagic {
+        let d = d.max(1) as u64;
+        let l = 64 - (d - 1).leading_zeros(); // ⌈log2 d⌉ (0 for d = 1)
+        let magic = ((1u64 << 32) * ((1u64 << l) - d) / d + 1) as u32;
+        DivMagic { magic, shifts: l.min(1) | (l.saturating_sub(1) << 8) }
+    }
+
+    /// n / d the way the kernels compute it.
+    #[cfg(test)]
+    fn apply(self, n: u32) -> u32 {
+        let t = ((n as u64 * self.magic as u64) >> 32) as u32;
+        (t + ((n - t) >> (self.shifts & 255))) >> (self.shifts >> 8)
+    }
 }
 
 /// Strided copy (layout conversions, slices): `dst[o_d + Σ i·sd] = src[o_s + Σ i·ss]`.
@@ -113,6 +146,8 @@ pub fn copy_strided(g: &mut Graph, name: &str, src: &Tensor, dst: &Tensor, s: &S
     let k = dev.kernel("core/copy", variant_for(&dev, src)?, &[])?;
     let n: usize = s.shape.iter().product();
     let u = |a: [usize; 4]| a.map(|v| v as u32);
+    // Divisions by the inner three extents (glsl/core/copy.comp decodes the flat index).
+    let mg = [3, 2, 1].map(|a| DivMagic::new(s.shape[a] as u32));
     let push = CopyPush {
         shape: u(s.shape),
         src_stride: u(s.src_stride),
@@ -120,6 +155,9 @@ pub fn copy_strided(g: &mut Graph, name: &str, src: &Tensor, dst: &Tensor, s: &S
         src_offset: s.src_offset as u32,
         dst_offset: s.dst_offset as u32,
         n: n as u32,
+        pad: 0,
+        magic: [mg[0].magic, mg[1].magic, mg[2].magic, 0],
+        shifts: [mg[0].shifts, mg[1].shifts, mg[2].shifts, 0],
     };
     g.dispatch(name, &k, groups_1d((n as u64).div_ceil(WG)), &push, &[("in_", src.read()), ("out_", dst.write())])
 }
@@ -330,4 +368,30 @@ pub fn mul(g: &mut Graph, name: &str, a: &Tensor, b: &Tensor, out: &Tensor) -> R
 /// `y = alpha * x + y`.
 pub fn axpy(g: &mut Graph, name: &str, alpha: f32, x: &Tensor, y: &Tensor) -> Result<()> {
     binary(g, name, BinaryOp::AddScaled, x, y, y, alpha, 1.0, None)
+}
+
+#[cfg(test)]
+mod div_magic_tests {
+    use super::DivMagic;
+
+    #[test]
+    fn div_magic_equals_division() {
+        let mut ds: Vec<u32> = (1..=1100).collect();
+        ds.extend([4095, 4096, 4097, 65535, 65536, 65537, 1 << 20, (1 << 24) + 1, 0x7fff_ffff, 0x8000_0000, 0xffff_fffe, u32::MAX]);
+        let mut ns: Vec<u32> = (0..=5000).collect();
+        ns.extend([1 << 20, (1 << 25) - 1, 0x7fff_ffff, 0x8000_0000, 0xffff_0000, u32::MAX - 1, u32::MAX]);
+        let mut x: u64 = 0x2545_f491_4f6c_dd1d;
+        for _ in 0..20000 {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            ns.push(x as u32);
+        }
+        for &d in &ds {
+            let m = DivMagic::new(d);
+            for &n in &ns {
+                assert_eq!(m.apply(n), n / d, "{n} / {d}");
+            }
+        }
+    }
 }
