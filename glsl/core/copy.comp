@@ -15,17 +15,10 @@ layout(push_constant) uniform Push {
     uint n;
     uint pad_;
     // Division by shape.w, .z, .y (components x, y, z) as a multiply and shifts
-    // (kernels/src/core/mod.rs's DivMagic): a 32-bit division is a scalar instruction per
-    // lane on CPU devices (and emulated on GPUs), three per element here.
+    // (div_magic in common.glsl): three per element here.
     uvec4 magic;
     uvec4 shifts;  // per divisor: first shift | second shift << 8
 } p;
-// n / d for the divisor with magic m and shifts sh.
-uint div_magic(uint n, uint m, uint sh) {
-    uint hi, lo;
-    umulExtended(n, m, hi, lo);
-    return (hi + ((n - hi) >> (sh & 255u))) >> (sh >> 8u);
-}
 void main() {
     uint i = linear_group() * 256u + gl_LocalInvocationID.x;
     if (i >= p.n) return;

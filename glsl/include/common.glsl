@@ -6,6 +6,15 @@
 // of more than 65,535 workgroups along x are spread over y.
 uint linear_group() { return gl_WorkGroupID.y * gl_NumWorkGroups.x + gl_WorkGroupID.x; }
 
+// n / d for an invariant divisor d as a multiply-high and two shifts (kernels/src/core's
+// DivMagic makes `m` and `sh` = first shift | second shift << 8; exact for every u32 n):
+// a 32-bit division is a scalar instruction per lane on CPU devices (emulated on GPUs).
+uint div_magic(uint n, uint m, uint sh) {
+    uint hi, lo;
+    umulExtended(n, m, hi, lo);
+    return (hi + ((n - hi) >> (sh & 255u))) >> (sh >> 8u);
+}
+
 // Storage element type: f32, or f16 storage with f32 arithmetic (variant STORAGE_F16).
 #ifdef STORAGE_F16
 #extension GL_EXT_shader_16bit_storage : require

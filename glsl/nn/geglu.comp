@@ -7,11 +7,12 @@
 layout(local_size_x = 256) in;
 layout(binding = 0) readonly buffer H { STORE_T v[]; } h;
 layout(binding = 1) writeonly buffer Y { STORE_T v[]; } y;
-layout(push_constant) uniform Push { uint n; uint d; } p;   // n = rows * d
+// magic, shifts: division by d (div_magic in common.glsl).
+layout(push_constant) uniform Push { uint n; uint d; uint magic; uint shifts; } p;   // n = rows * d
 void main() {
     uint i = linear_group() * 256u + gl_LocalInvocationID.x;
     if (i >= p.n) return;
-    uint r = i / p.d, j = i % p.d;
+    uint r = div_magic(i, p.magic, p.shifts), j = i - r * p.d;
     uint ai = r * 2u * p.d + j;
     y.v[i] = TO_STORE(float(h.v[ai]) * gelu_erf(float(h.v[ai + p.d])));
 }

@@ -101,7 +101,7 @@ struct CopyPush {
 /// round-down method with an add, exact for every u32 dividend): with l = ⌈log2 d⌉,
 /// m = ⌊2^32 (2^l − d) / d⌋ + 1 and t = ⌊n m / 2^32⌋, n / d = (t + ((n − t) >> s1)) >> s2
 /// with s1 = min(l, 1), s2 = max(l − 1, 0). Used by the kernels that decode a flat index
-/// into coordinates (`glsl/core/copy.comp`'s `div_magic`).
+/// into coordinates (`div_magic` in `glsl/include/common.glsl`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) struct DivMagic {
     /// m.

@@ -105,6 +105,8 @@ pub fn activation_backward(g: &mut Graph, name: &str, act: Activation, x: &Tenso
 struct GegluPush {
     n: u32,
     d: u32,
+    magic: u32,
+    shifts: u32,
 }
 
 fn geglu_dims(h: &Tensor, y: &Tensor) -> Result<(usize, usize)> {
@@ -129,6 +131,7 @@ fn geglu_dispatch(g: &mut Graph, name: &str, shader: &str, h: &Tensor, others: &
     let dev = g.device().clone();
     let k = dev.kernel(shader, variant_for(&dev, h)?, &[])?;
     let max_rows = (max_elems(&dev, h) / d2).max(1);
+    let dm = crate::core::DivMagic::new(d as u32);
     let parts: Vec<usize> = (0..rows.max(1)).step_by(max_rows).collect();
     for (i, &r0) in parts.iter().enumerate() {
         let nr = max_rows.min(rows - r0.min(rows));
@@ -141,7 +144,7 @@ fn geglu_dispatch(g: &mut Graph, name: &str, shader: &str, h: &Tensor, others: &
             &chunk_name(name, i, parts.len()),
             &k,
             groups_1d(((nr * d) as u64).div_ceil(WG)),
-            &GegluPush { n: (nr * d) as u32, d: d as u32 },
+            &GegluPush { n: (nr * d) as u32, d: d as u32, magic: dm.magic, shifts: dm.shifts },
             &binds,
         )?;
     }
