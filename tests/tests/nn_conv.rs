@@ -363,6 +363,8 @@ fn conv2d_splits_work_beyond_max_storage_buffer_range() {
     let exec = g.build().unwrap();
     exec.run().unwrap();
     let got = y.get();
+    // CPU devices read f32 by address: the pair kernel, and so the addend, apply here.
+    assert!(onto || d.info().device_type != dstyle_engine::vk::PhysicalDeviceType::CPU, "forward_onto did not apply");
     if onto {
         let got2 = y2.get();
         let bad = got.iter().zip(&dyv).zip(&got2).filter(|((a, r), o)| (*a + *r).to_bits() != o.to_bits()).count();

@@ -26,11 +26,11 @@
 #extension GL_KHR_shader_subgroup_vote : require
 #extension GL_EXT_buffer_reference : require
 #extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
-#include "splat_common.glsl"
 layout(buffer_reference, std430, buffer_reference_align = 8) readonly buffer U64s { uint64_t v[]; };
 layout(buffer_reference, std430, buffer_reference_align = 4) readonly buffer U32s { uint v[]; };
 layout(buffer_reference, std430, buffer_reference_align = 4) readonly buffer F32s { float v[]; };
 #endif
+#include "splat_common.glsl"
 layout(local_size_x = 16, local_size_y = 16) in;
 layout(binding = 0) readonly buffer Ranges { uvec2 v[]; } ranges;
 layout(binding = 1) readonly buffer Vals { uint v[]; } vals;
@@ -105,7 +105,7 @@ void main() {
                 vec4 cd = subgroupBroadcast(mcd, c);
                 if (done) continue;
                 vec2 d = gxy - pixf;
-                float power = -0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) - co.y * d.x * d.y;
+                float power = splat_power(co.xyz, d.x, d.y);
                 if (power > 0.0) continue;
                 float alpha = min(0.99, co.w * exp(power));
                 if (alpha < 1.0 / 255.0) continue;
@@ -141,7 +141,7 @@ void main() {
             contributor++;
             vec2 d = s_xy[k] - pixf;
             vec4 co = s_co[k];
-            float power = -0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) - co.y * d.x * d.y;
+            float power = splat_power(co.xyz, d.x, d.y);
             if (power > 0.0) continue;
             float alpha = min(0.99, co.w * exp(power));
             if (alpha < 1.0 / 255.0) continue;

@@ -26,10 +26,10 @@
 #extension GL_KHR_shader_subgroup_vote : require
 #extension GL_EXT_buffer_reference : require
 #extension GL_EXT_shader_explicit_arithmetic_types_int64 : require
-#include "splat_common.glsl"
 layout(buffer_reference, std430, buffer_reference_align = 8) readonly buffer U64s { uint64_t v[]; };
 layout(buffer_reference, std430, buffer_reference_align = 4) readonly buffer U32s { uint v[]; };
 #endif
+#include "splat_common.glsl"
 #ifdef ATOMIC_FLOAT
 #extension GL_EXT_shader_atomic_float : require
 #endif
@@ -142,7 +142,7 @@ void main() {
                 uint contributor_c = todo - (k0 + c) - 1u;
                 bool act = !done && contributor_c < last;
                 vec2 d = gxy - pixf;
-                float power = -0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) - co.y * d.x * d.y;
+                float power = splat_power(co.xyz, d.x, d.y);
                 act = act && power <= 0.0;
                 float alpha = min(0.99, co.w * exp(power));
                 act = act && alpha >= 1.0 / 255.0;
@@ -173,7 +173,7 @@ void main() {
             if (contributor >= last) continue;
             vec2 d = s_xy[k] - pixf;
             vec4 co = s_co[k];
-            float power = -0.5 * (co.x * d.x * d.x + co.z * d.y * d.y) - co.y * d.x * d.y;
+            float power = splat_power(co.xyz, d.x, d.y);
             if (power > 0.0) continue;
             float alpha = min(0.99, co.w * exp(power));
             if (alpha < 1.0 / 255.0) continue;

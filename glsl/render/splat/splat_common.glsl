@@ -18,13 +18,15 @@ const uint CAM_TAN_FOV = 18u;
 const uint CAM_SIZE = 20u;
 const uint TILE = 16u;
 
-// The largest power -0.5 (a dx^2 + c dy^2) - b dx dy (conic (a, b, c), d = g - pixel) over
-// the pixel centres of the box [pmin, pmax], as a bound: the concave quadratic's maximum
-// over the continuous box (its centre if g lies inside; otherwise on one of the four edges,
-// each the clamped 1-D maximum). Every pixel of the box has at most this power.
+// A Gaussian's exponent at offset d = mean - pixel, conic (a, b, c): -0.5 (a dx^2 + c dy^2)
+// - b dx dy (the rasterisers' per-pixel power; Inria's renderCUDA).
 float splat_power(vec3 conic, float dx, float dy) {
     return -0.5 * (conic.x * dx * dx + conic.z * dy * dy) - conic.y * dx * dy;
 }
+// The largest splat_power over the pixel centres of the box [pmin, pmax], as a bound: the
+// concave quadratic's maximum over the continuous box (its centre if g lies inside;
+// otherwise on one of the four edges, each the clamped 1-D maximum). Every pixel of the
+// box has at most this power.
 float splat_box_max_power(vec2 g, vec3 conic, vec2 pmin, vec2 pmax) {
     vec2 lo = g - pmax, hi = g - pmin;  // the range of d over the box
     if (lo.x <= 0.0 && hi.x >= 0.0 && lo.y <= 0.0 && hi.y >= 0.0) return 0.0;

@@ -71,16 +71,41 @@ impl Net<'_> {
     ) -> Result<Tensor> {
         let y = self.tensor(name, shape);
         forward(self.g, &y)?;
-        if self.differentiate {
-            let (x, y, nm) = (x.clone(), y.clone(), name.to_string());
-            self.tape.push(name, move |g, grads| {
-                let Some(dy) = grads.get(&y) else { return Ok(()) };
-                let dx = Tensor::transient(g.device(), &format!("{nm}.dx"), x.shape(), dy.dtype());
-                input_grad(g, &format!("{nm}.backward"), &x, &dy, &dx)?;
-                grads.accumulate(g, &format!("{nm}.dx.sum"), &x, dx)
-            });
-        }
+        self.unary_rule(name, x, &y, input_grad, |_, _, _, _, _, _| Ok(false));
         Ok(y)
+    }
+
+    /// Pushes [`Net::unary`]'s rule for `y = f(x)` recorded by the caller (nothing when not
+    /// differentiating). Where `x` already has a gradient `prev` (from a consumer whose
+    /// rule ran first), `onto(g, name, x, dy, dx, prev)` may write `dx = ∂L/∂x + prev` in
+    /// one kernel and return true: `dx` then replaces `prev` as x's gradient, with no sum
+    /// node (`prev` is only read: another input may share it). When it returns false it
+    /// must have recorded nothing, and the rule runs `input_grad` and sums as usual.
+    pub fn unary_rule(
+        &mut self,
+        name: &str,
+        x: &Tensor,
+        y: &Tensor,
+        input_grad: impl FnOnce(&mut Graph, &str, &Tensor, &Tensor, &Tensor) -> Result<()> + 'static,
+        onto: impl FnOnce(&mut Graph, &str, &Tensor, &Tensor, &Tensor, &Tensor) -> Result<bool> + 'static,
+    ) {
+        if !self.differentiate {
+            return;
+        }
+        let (x, y, nm) = (x.clone(), y.clone(), name.to_string());
+        self.tape.push(name, move |g, grads| {
+            let Some(dy) = grads.get(&y) else { return Ok(()) };
+            let dx = Tensor::transient(g.device(), &format!("{nm}.dx"), x.shape(), dy.dtype());
+            let bw = format!("{nm}.backward");
+            if let Some(prev) = grads.get(&x) {
+                if onto(g, &bw, &x, &dy, &dx, &prev)? {
+                    grads.replace(&x, dx);
+                    return Ok(());
+                }
+            }
+            input_grad(g, &bw, &x, &dy, &dx)?;
+            grads.accumulate(g, &format!("{nm}.dx.sum"), &x, dx)
+        });
     }
 
     /// The rule of an op whose output gradient IS the gradient of each of `inputs` (sums,

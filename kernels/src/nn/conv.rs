@@ -491,16 +491,17 @@ impl Net<'_> {
             let h = self.conv(name, c, x)?;
             return self.add(res_name, residual, &h);
         }
-        if self.differentiate {
-            let (cw, x, r, y2, nm) = (c.clone(), x.clone(), residual.clone(), y.clone(), name.to_string());
-            self.tape.push(name, move |g, grads| {
-                let Some(dy) = grads.get(&y2) else { return Ok(()) };
-                let dx = Tensor::transient(g.device(), &format!("{nm}.dx"), x.shape(), dy.dtype());
-                cw.conv.backward_input(g, &format!("{nm}.backward"), &dy, &cw.w, &dx, false)?;
-                grads.accumulate(g, &format!("{nm}.dx.sum"), &x, dx)?;
-                grads.accumulate(g, &format!("{nm}.dres.sum"), &r, dy)
-            });
-        }
+        // The residual's gradient is the output's (pushed last: it runs first), the
+        // convolution's input gradient as in Net::conv.
+        let cw = c.clone();
+        self.unary_rule(
+            name,
+            x,
+            &y,
+            move |g, name, _x, dy, dx| cw.conv.backward_input(g, name, dy, &cw.w, dx, false),
+            |_, _, _, _, _, _| Ok(false),
+        );
+        self.pass_through(res_name, &[residual], &y);
         Ok(y)
     }
 

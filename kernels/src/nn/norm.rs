@@ -355,25 +355,16 @@ impl Net<'_> {
         let stats = self.tensor_f32(&format!("{name}.stats"), &[batch, n.gn.groups, 2]);
         let y = self.tensor(name, x.shape());
         n.gn.forward(self.g, name, x, &n.w, &n.b, &y, &stats)?;
-        if self.differentiate {
-            let (nw, st, x, y2, nm) = (n.clone(), stats, x.clone(), y.clone(), name.to_string());
-            // As Net::unary's rule, except that a gradient x already has (a resnet's input
-            // gets its shortcut's first) is added by the kernel as it writes dx
-            // (GroupNorm::backward_input_onto) where it can, instead of by a sum node.
-            self.tape.push(name, move |g, grads| {
-                let Some(dy) = grads.get(&y2) else { return Ok(()) };
-                let dx = Tensor::transient(g.device(), &format!("{nm}.dx"), x.shape(), dy.dtype());
-                let bw = format!("{nm}.backward");
-                if let Some(prev) = grads.get(&x) {
-                    if nw.gn.backward_input_onto(g, &bw, &x, &dy, &nw.w, &nw.b, &st, &dx, &prev)? {
-                        grads.replace(&x, dx);
-                        return Ok(());
-                    }
-                }
-                nw.gn.backward_input(g, &bw, &x, &dy, &nw.w, &nw.b, &st, &dx, false)?;
-                grads.accumulate(g, &format!("{nm}.dx.sum"), &x, dx)
-            });
-        }
+        // A gradient x already has (a resnet's input gets its shortcut's first) is added by
+        // the kernel as it writes dx (GroupNorm::backward_input_onto) where it can.
+        let (nw, st, nw2, st2) = (n.clone(), stats.clone(), n.clone(), stats);
+        self.unary_rule(
+            name,
+            x,
+            &y,
+            move |g, name, x, dy, dx| nw.gn.backward_input(g, name, x, dy, &nw.w, &nw.b, &st, dx, false),
+            move |g, name, x, dy, dx, prev| nw2.gn.backward_input_onto(g, name, x, dy, &nw2.w, &nw2.b, &st2, dx, prev),
+        );
         Ok(y)
     }
 }
