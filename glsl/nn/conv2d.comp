@@ -44,6 +44,7 @@
 // takes the stride-2 3x3 convolutions (the downsamplers; PAIR_S2, below).
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
+#extension GL_KHR_shader_subgroup_shuffle_relative : require
 #include "common.glsl"
 
 #if !defined(TILE_SIMT) && !defined(TILE_COOPMAT)
@@ -114,6 +115,18 @@ layout(push_constant) uniform Push {
 layout(buffer_reference, std430, buffer_reference_align = 8) readonly buffer Pairs { uint64_t v[]; };
 // Elements e and e + 1 of x (e even: the op checks that every pair is 8-byte aligned).
 vec2 load_pair(uint e) { return uintBitsToFloat(unpackUint2x32(Pairs(p.addr_x).v[e >> 1u])); }
+// Weights e, e + 1, e + 2 (one kernel row) from the two aligned pairs that hold them:
+// two gathers on lavapipe where three element loads were three. The op checks that w is
+// 8-byte aligned and has an even number of elements, so the second pair of a row that
+// starts at an even e (never the tensor's last row: its e is odd) stays inside w.
+void load_w3(uint e, out float w0, out float w1, out float w2) {
+    vec2 p0 = uintBitsToFloat(unpackUint2x32(Pairs(p.addr_w).v[e >> 1u]));
+    vec2 p1 = uintBitsToFloat(unpackUint2x32(Pairs(p.addr_w).v[(e >> 1u) + 1u]));
+    bool odd = (e & 1u) != 0u;
+    w0 = odd ? p0.y : p0.x;
+    w1 = odd ? p1.x : p0.y;
+    w2 = odd ? p1.y : p1.x;
+}
 #endif
 #else
 #define LOAD_X(i_) float(x.v[i_])
@@ -183,6 +196,7 @@ void main() {
     uint ox0 = pix_ok ? q0 % p.wo : 0u;
     bool l_ok = ox0 > 0u;              // x[ox0 - 1] exists (else it is the left padding)
     bool r_ok = ox0 + TN < p.w_;       // x[ox0 + TN] exists
+    bool first = lane == 0u, last = lane == SG - 1u;
     // Rows past cout read the last row: they feed only accumulators never stored.
     uint w_row[RPL];
     [[unroll]] for (uint q = 0u; q < RPL; ++q)
@@ -208,9 +222,7 @@ void main() {
             for (uint ci = 0u; ci < p.cin; ++ci) {
                 float a0[RPL], a1[RPL], a2[RPL];
                 [[unroll]] for (uint q = 0u; q < RPL; ++q) {
-                    a0[q] = LOAD_W(wi[q]);
-                    a1[q] = LOAD_W(wi[q] + 1u);
-                    a2[q] = LOAD_W(wi[q] + 2u);
+                    load_w3(wi[q], a0[q], a1[q], a2[q]);
                     wi[q] += 9u;
                 }
                 float wb[2u * TN + 2u];
@@ -236,30 +248,33 @@ void main() {
         int iy = oy - p.pad_top + int(ky);
         bool ok = pix_ok && iy >= 0 && iy < int(p.h);
         uint c_off = xb + uint(clamp(iy, 0, int(p.h) - 1)) * p.w_ + ox0;
-        uint l_off = l_ok ? c_off - 2u : c_off;
-        uint r_off = r_ok ? c_off + TN : c_off;
+        // The first lane's left pair, the last lane's right pair (a valid pair where the
+        // image ends there).
+        uint e_off = first ? (l_ok ? c_off - 2u : c_off) : (last && r_ok ? c_off + TN : c_off);
         uint wi[RPL];
         [[unroll]] for (uint q = 0u; q < RPL; ++q) wi[q] = w_row[q] + ky * 3u;
         for (uint ci = 0u; ci < p.cin; ++ci) {
             float a0[RPL], a1[RPL], a2[RPL];
             [[unroll]] for (uint q = 0u; q < RPL; ++q) {
-                a0[q] = LOAD_W(wi[q]);
-                a1[q] = LOAD_W(wi[q] + 1u);
-                a2[q] = LOAD_W(wi[q] + 2u);
+                load_w3(wi[q], a0[q], a1[q], a2[q]);
                 wi[q] += 9u;
             }
-            // b[j] = x[ox0 + j - 1] for j in 0..TN+1, zero outside the image: TP + 2 pair
-            // loads for the lane's TN pixels and three taps.
+            // b[j] = x[ox0 + j - 1] for j in 0..TN+1, zero outside the image: TP pair loads
+            // for the lane's TN pixels and one for the ends. A lane's neighbours in its row
+            // are the lanes beside it (their pixels adjoin), so x[ox0 - 1] and x[ox0 + TN]
+            // come from them by shuffles; only the subgroup's first and last lanes load
+            // theirs, from one pair load (the left one's pair, or the right one's).
             float b[TN + 2u];
             [[unroll]] for (uint t = 0u; t < TP; ++t) {
                 vec2 c = load_pair(c_off + 2u * t);
                 b[1u + 2u * t] = ok ? c.x : 0.0;
                 b[2u + 2u * t] = ok ? c.y : 0.0;
             }
-            vec2 l = load_pair(l_off), r = load_pair(r_off);
-            b[0] = ok && l_ok ? l.y : 0.0;
-            b[TN + 1u] = ok && r_ok ? r.x : 0.0;
-            c_off += hw; l_off += hw; r_off += hw;
+            vec2 e = load_pair(e_off);
+            float left = subgroupShuffleUp(b[TN], 1u), right = subgroupShuffleDown(b[1], 1u);
+            b[0] = l_ok ? (first ? (ok ? e.y : 0.0) : left) : 0.0;
+            b[TN + 1u] = r_ok ? (last ? (ok ? e.x : 0.0) : right) : 0.0;
+            c_off += hw; e_off += hw;
             [[unroll]] for (uint q = 0u; q < RPL; ++q)
                 [[unroll]] for (uint r = 0u; r < SG; ++r) {
                     float w0 = subgroupBroadcast(a0[q], r), w1 = subgroupBroadcast(a1[q], r), w2 = subgroupBroadcast(a2[q], r);

@@ -35,6 +35,7 @@
 // row (see conv2d.comp). Also the stride-2 3x3 gradients per pixel phase (PAIR_S2, below).
 #extension GL_KHR_shader_subgroup_basic : require
 #extension GL_KHR_shader_subgroup_ballot : require
+#extension GL_KHR_shader_subgroup_shuffle_relative : require
 #include "common.glsl"
 
 #if !defined(TILE_SIMT) && !defined(TILE_COOPMAT)
@@ -89,6 +90,16 @@ layout(push_constant) uniform Push {
 layout(buffer_reference, std430, buffer_reference_align = 8) readonly buffer Pairs { uint64_t v[]; };
 // Elements e and e + 1 of dy (e even: the op checks that every pair is 8-byte aligned).
 vec2 load_pair(uint e) { return uintBitsToFloat(unpackUint2x32(Pairs(p.addr_dy).v[e >> 1u])); }
+// Weights e, e + 1, e + 2 (one kernel row) from the two aligned pairs that hold them (see
+// nn/conv2d.comp: w 8-byte aligned with an even number of elements, the op checks).
+void load_w3(uint e, out float w0, out float w1, out float w2) {
+    vec2 p0 = uintBitsToFloat(unpackUint2x32(Pairs(p.addr_w).v[e >> 1u]));
+    vec2 p1 = uintBitsToFloat(unpackUint2x32(Pairs(p.addr_w).v[(e >> 1u) + 1u]));
+    bool odd = (e & 1u) != 0u;
+    w0 = odd ? p0.y : p0.x;
+    w1 = odd ? p1.x : p0.y;
+    w2 = odd ? p1.y : p1.x;
+}
 #endif
 #else
 #define LOAD_DY(i_) float(dy.v[i_])
@@ -259,34 +270,35 @@ void main() {
     uint ix0 = pix_ok ? q0 % p.w_ : 0u;
     bool l_ok = ix0 > 0u;            // dy[ix0 - 1] exists
     bool r_ok = ix0 + TN < p.wo;     // dy[ix0 + TN] exists
+    bool first = lane == 0u, last = lane == SG - 1u;
     for (uint ky = 0u; ky < 3u; ++ky) {
         int oy = iy + p.pad_top - int(ky);
         bool ok = pix_ok && oy >= 0 && oy < int(p.ho);
         uint c_off = yb + uint(clamp(oy, 0, int(p.ho) - 1)) * p.wo + ix0;
-        uint l_off = l_ok ? c_off - 2u : c_off;
-        uint r_off = r_ok ? c_off + TN : c_off;
+        uint e_off = first ? (l_ok ? c_off - 2u : c_off) : (last && r_ok ? c_off + TN : c_off);
         uint wi[RPL];
         [[unroll]] for (uint q = 0u; q < RPL; ++q) wi[q] = w_row[q] + ky * 3u;
         for (uint co = 0u; co < p.cout; ++co) {
             float a0[RPL], a1[RPL], a2[RPL];
             [[unroll]] for (uint q = 0u; q < RPL; ++q) {
-                a0[q] = LOAD_W(wi[q]);
-                a1[q] = LOAD_W(wi[q] + 1u);
-                a2[q] = LOAD_W(wi[q] + 2u);
+                load_w3(wi[q], a0[q], a1[q], a2[q]);
                 wi[q] += co_step;
             }
             // b[j] = dy[ix0 + j - 1], zero outside the image; input pixel ix0 + i takes
-            // dy[ix0 + i + 1 - kx] = b[i + 2 - kx] through tap kx.
+            // dy[ix0 + i + 1 - kx] = b[i + 2 - kx] through tap kx. The ends come from the
+            // neighbouring lanes by shuffles, the subgroup's first and last lanes' from one
+            // pair load (see nn/conv2d.comp).
             float b[TN + 2u];
             [[unroll]] for (uint t = 0u; t < TP; ++t) {
                 vec2 c = load_pair(c_off + 2u * t);
                 b[1u + 2u * t] = ok ? c.x : 0.0;
                 b[2u + 2u * t] = ok ? c.y : 0.0;
             }
-            vec2 l = load_pair(l_off), r = load_pair(r_off);
-            b[0] = ok && l_ok ? l.y : 0.0;
-            b[TN + 1u] = ok && r_ok ? r.x : 0.0;
-            c_off += onpix; l_off += onpix; r_off += onpix;
+            vec2 e = load_pair(e_off);
+            float left = subgroupShuffleUp(b[TN], 1u), right = subgroupShuffleDown(b[1], 1u);
+            b[0] = l_ok ? (first ? (ok ? e.y : 0.0) : left) : 0.0;
+            b[TN + 1u] = r_ok ? (last ? (ok ? e.x : 0.0) : right) : 0.0;
+            c_off += onpix; e_off += onpix;
             [[unroll]] for (uint q = 0u; q < RPL; ++q)
                 [[unroll]] for (uint r = 0u; r < SG; ++r) {
                     float w0 = subgroupBroadcast(a0[q], r), w1 = subgroupBroadcast(a1[q], r), w2 = subgroupBroadcast(a2[q], r);

@@ -60,14 +60,17 @@ fn cases() -> Vec<Case> {
         // bottom; 10 is even but not a multiple of 8 (the `bda` kernels).
         Case { label: "3x3 s1 p1 width 16", conv: Conv2d::k3(5, 70), n: 2, h: 9, w: 16, bias: true },
         Case { label: "3x3 s1 p1 width 10", conv: Conv2d::k3(5, 70), n: 2, h: 9, w: 10, bias: true },
+        // The pair kernels read the weights as pairs too and need an even number of them
+        // (3 x 10 x 9 here); an odd number (3 x 9 x 9, the next case) takes `bda`.
         Case {
             label: "3x3 s1 pad (0,2,1,1) width 40",
-            conv: Conv2d { cin: 3, cout: 9, k: [3, 3], stride: 1, pad: [0, 2, 1, 1] },
+            conv: Conv2d { cin: 3, cout: 10, k: [3, 3], stride: 1, pad: [0, 2, 1, 1] },
             n: 1,
             h: 7,
             w: 40,
             bias: true,
         },
+        Case { label: "3x3 s1 p1 width 16, odd weight count", conv: Conv2d::k3(3, 9), n: 1, h: 5, w: 16, bias: true },
         Case { label: "3x3 s2 p1", conv: Conv2d::new(6, 9, 3, 2, 1), n: 2, h: 9, w: 10, bias: true },
         Case { label: "3x3 s2 vae pad (0,1,0,1)", conv: Conv2d::vae_down(7), n: 1, h: 10, w: 9, bias: true },
         // Output widths that PAIR3_TN divides take the stride-2 pair kernel forward

@@ -178,12 +178,15 @@ impl Conv2d {
     /// operands read by address, and every bound range of the pixel operand 8-byte aligned
     /// (the kernels read it as aligned pairs of elements; [`crate::pair_loads`]). `t` is that
     /// operand (x, or dy for the input gradient), of `c` channels of `plane` pixels, bound
-    /// per chunk of `parts`.
+    /// per chunk of `parts`. The weights `wt` are read as aligned pairs too (a kernel row's
+    /// three from the two pairs that hold them): 8-byte aligned, with an even number of
+    /// elements, so that no row's second pair reaches past the tensor.
     #[allow(clippy::too_many_arguments)]
     fn pair3(
         &self,
         plan: ConvPlan,
         t: &Tensor,
+        wt: &Tensor,
         w: usize,
         wo: usize,
         forward: bool,
@@ -203,7 +206,10 @@ impl Conv2d {
         // rows as pairs (wo even).
         let s2 =
             self.stride == 2 && self.pad[2] <= 1 && w % 2 == 0 && if forward { wo % tn == 0 } else { w % (2 * tn) == 0 && wo % 2 == 0 };
-        Ok(crate::pair_loads(Self::addressed(path), t.dtype(), &ranges) && self.k == [3, 3] && (s1 || s2))
+        let wr = wt.read().range;
+        ranges.push(wr.clone());
+        let w_even = (wr.size / 4) % 2 == 0;
+        Ok(crate::pair_loads(Self::addressed(path), t.dtype(), &ranges) && w_even && self.k == [3, 3] && (s1 || s2))
     }
 
     /// Whether the portable kernels read the input (or dy) and the weights by device
@@ -325,7 +331,7 @@ impl Conv2d {
         let dev = g.device().clone();
         let max = max_elems(&dev, x);
         let parts = chunks(n, self.cin, h * wd, self.cout, ho * wo, max, x.name())?;
-        let pair3 = self.pair3(plan, x, wd, wo, true, &parts, self.cin, h * wd)?;
+        let pair3 = self.pair3(plan, x, w, wd, wo, true, &parts, self.cin, h * wd)?;
         if addend.is_some() && (!pair3 || !matches!(plan, ConvPlan::Portable(path) if Self::addressed(path))) {
             return Ok(false);
         }
@@ -404,7 +410,7 @@ impl Conv2d {
         let max = max_elems(&dev, dy);
         // Here the reduction runs over output channels and dx is written.
         let parts = chunks(n, self.cout, ho * wo, self.cin, h * wd, max, dy.name())?;
-        let pair3 = self.pair3(plan, dy, wd, wo, false, &parts, self.cout, ho * wo)?;
+        let pair3 = self.pair3(plan, dy, w, wd, wo, false, &parts, self.cout, ho * wo)?;
         // The stride-2 pair kernel specialises on px + pad_left (see conv2d_bwd.comp).
         let s2 = pair3 && self.stride == 2;
         let (k, (tile_n, tile_m)) = self.kernel_s2(&dev, "nn/conv2d_bwd", dy, plan, pair3, s2.then_some(self.pad[2] as u32))?;
