@@ -21,7 +21,8 @@
 //! Environment: `DSTYLE_BENCH_ITER=128:4,64:4` (working size:views cases, default
 //! `128:4`), `DSTYLE_BENCH_ITER_K` (timed iterations, default 5),
 //! `DSTYLE_BENCH_ITER_WARMUP` (default 1), `DSTYLE_BENCH_GAUSSIANS` (default 6000),
-//! `DSTYLE_BENCH_ITER_NODES=1` prints the slowest nodes of the last replay.
+//! `DSTYLE_BENCH_ITER_NODES=1` prints the slowest nodes of the last replay,
+//! `DSTYLE_BENCH_ITER_MATCH=text` every node whose name contains `text`, in recorded order.
 use dstyle_bench::{device, peer, peer_value};
 use dstyle_engine::{Device, Profile};
 use dstyle_vk::io::write_safetensors;
@@ -206,6 +207,12 @@ fn ours(dev: &Device, size: usize, views: usize, gaussians: usize, warmup: usize
         n.sort_by(|a, b| b.ms.total_cmp(&a.ms));
         for x in n.iter().take(30) {
             println!("    {:<72} {:>9.2} ms", x.name, x.ms);
+        }
+    }
+    // DSTYLE_BENCH_ITER_MATCH=text: every node whose name contains text, in recorded order.
+    if let Ok(m) = std::env::var("DSTYLE_BENCH_ITER_MATCH") {
+        for x in last.nodes.iter().filter(|x| x.name.contains(m.as_str())) {
+            println!("    {:<72} {:>9.3} ms", x.name, x.ms);
         }
     }
     let others: Vec<&str> = last.nodes.iter().filter(|n| stages::stage_of(n) == stages::OTHER).map(|n| n.name.as_str()).collect();
