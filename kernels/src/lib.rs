@@ -53,6 +53,17 @@ pub(crate) fn cpu_forms(dev: &Device) -> bool {
     dev.info().device_type == dstyle_engine::vk::PhysicalDeviceType::CPU && !pairs_off()
 }
 
+/// Workgroups at most of the streaming kernels that loop over their elements by grid
+/// stride (Adam, the brightness guard's scale): enough to fill a GPU, few enough that
+/// lavapipe's cost per workgroup (about a microsecond, whatever it does) stays small.
+pub(crate) const STREAM_MAX_GROUPS: usize = 1024;
+
+/// Workgroups of `wg` invocations for a grid-stride loop over `len` elements: one
+/// element per invocation up to [`STREAM_MAX_GROUPS`] workgroups, at least one.
+pub(crate) fn stream_groups(len: usize, wg: usize) -> usize {
+    len.div_ceil(wg).clamp(1, STREAM_MAX_GROUPS)
+}
+
 /// The condition every pair kernel shares (the `bda_pair3` variants of the 3×3
 /// convolutions, `pairs` of GroupNorm and the binary ops, `rows` of LayerNorm, which read
 /// f32 operands as aligned 64-bit pairs by device address): the op reads its operands by

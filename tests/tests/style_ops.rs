@@ -64,8 +64,11 @@ fn brightness_guard_matches_the_percentile_rule() {
     let hist = Tensor::new(d, "t.hist", &[n, BRIGHTNESS_BINS], DType::U32).unwrap();
     let out = Tensor::new(d, "t.out", &[2], DType::F32).unwrap();
     let sh = Guarded::new("t.sh", &[7, 4, 3], DType::F32);
+    // More elements than the scale's grid has invocations (1024 workgroups of 256): its
+    // grid-stride loop takes two trips for the tail, an odd length besides.
+    let big = Guarded::new("t.big", &[300_007], DType::F32);
     let mut g = Graph::new(d, "t.guard");
-    brightness_guard(&mut g, "guard", &img, &step, &hist, &out, &[&sh.t], &cfg).unwrap();
+    brightness_guard(&mut g, "guard", &img, &step, &hist, &out, &[&sh.t, &big.t], &cfg).unwrap();
     let exec = g.build().unwrap();
     // Bright views (statistic above 0.9), dim views, black backgrounds, values beyond [0, 1].
     for (case, bright, it) in
@@ -87,6 +90,8 @@ fn brightness_guard_matches_the_percentile_rule() {
         step.upload_u32(d, &[it]).unwrap();
         let sh0 = rng.vec(sh.t.len(), -1.0, 1.0);
         sh.t.upload_f32(d, &sh0).unwrap();
+        let big0 = rng.vec(big.t.len(), -1.0, 1.0);
+        big.t.upload_f32(d, &big0).unwrap();
         exec.run().unwrap();
         // CPU reference from the definition.
         let mut per_view: Vec<f64> = (0..n)
@@ -107,6 +112,8 @@ fn brightness_guard_matches_the_percentile_rule() {
         let sh1 = sh.get();
         let f = if fire { 0.8f32 } else { 1.0 };
         assert!(sh0.iter().zip(&sh1).all(|(a, b)| (a * f - b).abs() <= 1e-7), "{case}: SH not scaled by {f}");
+        let big1 = big.get();
+        assert!(big0.iter().zip(&big1).all(|(a, b)| (a * f).to_bits() == b.to_bits()), "{case}: the large parameter not scaled by {f}");
     }
     assert_no_validation_errors();
 }

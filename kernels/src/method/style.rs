@@ -134,6 +134,7 @@ struct GuardPush {
 struct ScaleByPush {
     n: u32,
     index: u32,
+    stride: u32,
 }
 
 /// The brightness guard: from `image` (`[N, 3, H, W]`, clamped to [0, 1] inside) and
@@ -192,11 +193,12 @@ pub fn brightness_guard(
         for (ci, start) in (0..p.len()).step_by(max).enumerate() {
             let len = max.min(p.len() - start);
             let range = dstyle_engine::Bound { range: p.elem_range(start, len)?, access: dstyle_engine::Access::Write };
+            let groups = crate::stream_groups(len, 256);
             g.dispatch(
                 &format!("{name}.apply.{i}.{ci}"),
                 &ks,
-                groups_1d(len.div_ceil(256) as u64),
-                &ScaleByPush { n: len as u32, index: 1 },
+                [groups as u32, 1, 1],
+                &ScaleByPush { n: len as u32, index: 1, stride: 256 * groups as u32 },
                 &[("x", range), ("factor", out.read())],
             )?;
         }
