@@ -54,8 +54,11 @@ pub(crate) fn cpu_forms(dev: &Device) -> bool {
 }
 
 /// Workgroups at most of the streaming kernels that loop over their elements by grid
-/// stride (Adam, the brightness guard's scale): enough to fill a GPU, few enough that
-/// lavapipe's cost per workgroup (about a microsecond, whatever it does) stays small.
+/// stride (the brightness guard's scale, which mostly writes nothing): enough to fill a
+/// GPU, few enough that lavapipe's cost per workgroup (about a microsecond, whatever it
+/// does) stays small. Not for kernels whose every element does work: on lavapipe the
+/// loop's body costs more per element than a workgroup saves (Adam in this form was
+/// 1.1-1.2x slower side by side in one process at 288K and 4.8M parameters).
 pub(crate) const STREAM_MAX_GROUPS: usize = 1024;
 
 /// Workgroups of `wg` invocations for a grid-stride loop over `len` elements: one

@@ -1,7 +1,7 @@
 //! Adam for the SH parameters (`glsl/optim/adam.comp`), docs/method.md §6: β = (0.9, 0.999),
 //! ε = 1e-15, a learning rate per parameter group, the step count on the device.
 use bytemuck::{Pod, Zeroable};
-use dstyle_engine::{DType, EngineError, Graph, Result, Tensor};
+use dstyle_engine::{groups_1d, DType, EngineError, Graph, Result, Tensor};
 
 /// Adam hyper-parameters with two learning-rate groups.
 #[derive(Debug, Clone, Copy)]
@@ -40,8 +40,6 @@ struct AdamPush {
     beta1: f32,
     beta2: f32,
     eps: f32,
-    stride: u32,
-    stride_mod: u32,
 }
 
 /// Records one Adam step on `param` with gradient `grad` and moments `m`, `v` (all f32,
@@ -57,23 +55,6 @@ pub fn adam_step(
     step: &Tensor,
     cfg: &AdamConfig,
 ) -> Result<()> {
-    adam_step_with(g, name, param, grad, m, v, step, cfg, crate::STREAM_MAX_GROUPS)
-}
-
-/// [`adam_step`] in at most `max_groups` workgroups (≥ 1; each invocation then takes every
-/// `256 · groups`-th element): for tests of the grid-stride loop on small tensors.
-#[allow(clippy::too_many_arguments)]
-pub fn adam_step_with(
-    g: &mut Graph,
-    name: &str,
-    param: &Tensor,
-    grad: &Tensor,
-    m: &Tensor,
-    v: &Tensor,
-    step: &Tensor,
-    cfg: &AdamConfig,
-    max_groups: usize,
-) -> Result<()> {
     for t in [grad, m, v] {
         if t.len() != param.len() || t.dtype() != DType::F32 || param.dtype() != DType::F32 {
             return Err(EngineError::Tensor {
@@ -88,14 +69,6 @@ pub fn adam_step_with(
             reason: "the step count must be u32 [1] (and the group period positive)".into(),
         });
     }
-    let groups = param.len().div_ceil(256).clamp(1, max_groups.max(1));
-    let stride = 256 * groups;
-    if param.len() + stride > u32::MAX as usize {
-        return Err(EngineError::Tensor {
-            tensor: param.name().into(),
-            reason: format!("Adam over {} elements: more than a 32-bit index reaches", param.len()),
-        });
-    }
     let dev = g.device().clone();
     let k = dev.kernel("optim/adam", "", &[])?;
     let push = AdamPush {
@@ -107,13 +80,11 @@ pub fn adam_step_with(
         beta1: cfg.beta1,
         beta2: cfg.beta2,
         eps: cfg.eps,
-        stride: stride as u32,
-        stride_mod: (stride % cfg.period as usize) as u32,
     };
     g.dispatch(
         name,
         &k,
-        [groups as u32, 1, 1],
+        groups_1d(param.len().div_ceil(256) as u64),
         &push,
         &[("param", param.write()), ("grad", grad.read()), ("m1", m.write()), ("m2", v.write()), ("step_", step.read())],
     )?;

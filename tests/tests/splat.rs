@@ -3,7 +3,7 @@
 //! composites them), the SH backward against central differences of that reference,
 //! and the renderer's properties (determinism, occlusion, replays, overflow).
 use dstyle_engine::{DType, Graph, Tensor};
-use dstyle_kernels::optim::{adam_step, adam_step_with, AdamConfig};
+use dstyle_kernels::optim::{adam_step, AdamConfig};
 use dstyle_kernels::render::splat::{Splat, SplatConfig};
 use dstyle_tests::{assert_nmse, assert_no_validation_errors, device, Guarded, Rng};
 use dstyle_vk::render::{camera_table_row, upload_scene};
@@ -539,43 +539,30 @@ fn sh_gradient_matches_finite_differences_every_degree() {
     assert_no_validation_errors();
 }
 
-/// Three Adam steps on `p0` with `grads` in at most `max_groups` workgroups (None: the
-/// op's default grid); the parameters after them and the device's step count.
-fn run_adam(p0: &[f32], grads: &[Vec<f32>], k: usize, max_groups: Option<usize>) -> (Vec<f32>, Vec<u32>) {
-    let d = device();
-    let len = p0.len();
-    let param = Tensor::new(d, "adam.p", &[len], DType::F32).unwrap();
-    param.upload_f32(d, p0).unwrap();
-    let grad = Tensor::new(d, "adam.g", &[len], DType::F32).unwrap();
-    let m = Tensor::new(d, "adam.m", &[len], DType::F32).unwrap();
-    let v = Tensor::new(d, "adam.v", &[len], DType::F32).unwrap();
-    m.upload_f32(d, &vec![0.0; len]).unwrap();
-    v.upload_f32(d, &vec![0.0; len]).unwrap();
-    let step = Tensor::new(d, "adam.step", &[1], DType::U32).unwrap();
-    step.upload_u32(d, &[0]).unwrap();
-    let cfg = AdamConfig::sh(k);
-    let mut g = Graph::new(d, "adam");
-    match max_groups {
-        Some(mg) => adam_step_with(&mut g, "adam", &param, &grad, &m, &v, &step, &cfg, mg).unwrap(),
-        None => adam_step(&mut g, "adam", &param, &grad, &m, &v, &step, &cfg).unwrap(),
-    }
-    let exec = g.build().unwrap();
-    for gr in grads {
-        grad.upload_f32(d, gr).unwrap();
-        exec.run().unwrap();
-    }
-    (param.download_f32(d).unwrap(), step.download_u32(d).unwrap())
-}
-
 #[test]
 fn adam_matches_reference_with_two_groups_and_device_step() {
+    let d = device();
     let (n, k) = (1000usize, 4usize);
     let mut rng = Rng::new(8);
     let p0 = rng.vec(n * k * 3, -1.0, 1.0);
     let grads: Vec<Vec<f32>> = (0..3).map(|_| rng.vec(n * k * 3, -0.1, 0.1)).collect();
-    let (got, steps) = run_adam(&p0, &grads, k, None);
+    let param = Tensor::new(d, "adam.p", &[n * k * 3], DType::F32).unwrap();
+    param.upload_f32(d, &p0).unwrap();
+    let grad = Tensor::new(d, "adam.g", &[n * k * 3], DType::F32).unwrap();
+    let m = Tensor::new(d, "adam.m", &[n * k * 3], DType::F32).unwrap();
+    let v = Tensor::new(d, "adam.v", &[n * k * 3], DType::F32).unwrap();
+    m.upload_f32(d, &vec![0.0; n * k * 3]).unwrap();
+    v.upload_f32(d, &vec![0.0; n * k * 3]).unwrap();
+    let step = Tensor::new(d, "adam.step", &[1], DType::U32).unwrap();
+    step.upload_u32(d, &[0]).unwrap();
+    let cfg = AdamConfig::sh(k);
+    let mut g = Graph::new(d, "adam");
+    adam_step(&mut g, "adam", &param, &grad, &m, &v, &step, &cfg).unwrap();
+    let exec = g.build().unwrap();
     let (mut p, mut mm, mut vv) = (p0.iter().map(|&x| x as f64).collect::<Vec<_>>(), vec![0.0f64; n * k * 3], vec![0.0f64; n * k * 3]);
     for (t, gr) in grads.iter().enumerate() {
+        grad.upload_f32(d, gr).unwrap();
+        exec.run().unwrap();
         let t = t as i32 + 1;
         for i in 0..p.len() {
             let gi = gr[i] as f64;
@@ -585,21 +572,13 @@ fn adam_matches_reference_with_two_groups_and_device_step() {
             p[i] -= lr / (1.0 - 0.9f64.powi(t)) * mm[i] / (vv[i].sqrt() / (1.0 - 0.999f64.powi(t)).sqrt() + 1e-15);
         }
     }
-    assert_eq!(steps, vec![3]);
+    assert_eq!(step.download_u32(d).unwrap(), vec![3]);
+    let got = param.download_f32(d).unwrap();
     let delta_got: Vec<f32> = got.iter().zip(&p0).map(|(a, b)| a - b).collect();
     let delta_want: Vec<f64> = p.iter().zip(&p0).map(|(a, &b)| a - b as f64).collect();
     // The update is ~lr per step; f32 rounding of p (~1e-7 absolute) against deltas of
     // 1e-4..6e-2 gives a relative error well under 1e-4.
     assert_nmse("adam parameter update", &delta_got, &delta_want, 1e-6);
-    // The grid-stride loop: one workgroup (each invocation takes every 256th of the 12,000
-    // elements; 256 % 12 = 4, so the group index wraps between trips) and five (1280 % 12
-    // = 8) give every element the same arithmetic, so the same bits.
-    for mg in [1, 5] {
-        let (other, steps) = run_adam(&p0, &grads, k, Some(mg));
-        assert_eq!(steps, vec![3]);
-        let same = other.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits());
-        assert!(same, "Adam in at most {mg} workgroups differs from the default grid");
-    }
     assert_no_validation_errors();
 }
 
