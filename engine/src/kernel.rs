@@ -167,6 +167,23 @@ impl KernelCache {
     }
 }
 
+/// Shader aliases for side-by-side benchmarks: `(from, to)` pairs.
+static ALIASES: Mutex<Vec<(String, String)>> = Mutex::new(Vec::new());
+
+/// Benchmark hook (`bench/examples/ab_kernels.rs`): from now on, kernels requested from
+/// shader `from` are built from shader `to` instead (the same variant, constants and
+/// subgroup size), in this process, until the next call; `&[]` clears. Graphs built
+/// while an alias is set keep the kernels they got. This is how two versions of a
+/// kernel are timed in one process, replay by replay, where timings of separate runs move
+/// with the machine's state.
+pub fn set_kernel_aliases(pairs: &[(&str, &str)]) {
+    *ALIASES.lock().unwrap() = pairs.iter().map(|(a, b)| (a.to_string(), b.to_string())).collect();
+}
+
+fn aliased(name: &str) -> String {
+    ALIASES.lock().unwrap().iter().find(|(a, _)| a == name).map(|(_, b)| b.clone()).unwrap_or_else(|| name.to_string())
+}
+
 impl Device {
     /// The kernel for a shader variant with specialization constants given by name.
     /// Created once and cached on the device.
@@ -177,6 +194,8 @@ impl Device {
     /// As [`Device::kernel`], requiring a subgroup size (when the device can require one;
     /// otherwise the device's default subgroup size must equal it).
     pub fn kernel_with(&self, name: &str, variant: &str, spec: &[(&str, Spec)], subgroup: Option<u32>) -> Result<Arc<Kernel>> {
+        let name = aliased(name);
+        let name = name.as_str();
         let key: Key = (name.into(), variant.into(), spec.iter().map(|(k, v)| (k.to_string(), *v)).collect(), subgroup);
         if let Some(k) = self.kernels.kernels.lock().unwrap().get(&key) {
             return Ok(k.clone());

@@ -34,7 +34,7 @@ pub use dstyle_glsl as shaders;
 pub use error::{EngineError, Result};
 pub use graph::{groups_1d, Exec, Graph, NodeTime, Profile, Timestamps};
 pub use interop::{requirements, HostEnabled, QueueLock, Requirements, SemaphoreSignal, SemaphoreWait};
-pub use kernel::{Kernel, Spec};
+pub use kernel::{set_kernel_aliases, Kernel, Spec};
 pub use memory::{Buffer, ExportedMemory, MemoryKind, PendingCopy};
 pub use planner::MemoryReport;
 pub use tensor::{Access, Bound, DType, Tensor, TensorKey, TensorRange};

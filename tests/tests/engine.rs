@@ -526,3 +526,22 @@ fn timestamps_per_node_per_stage_or_none() {
     assert!(build(Timestamps::Off).nodes.is_empty());
     assert_no_validation_errors();
 }
+
+/// The benchmarks' shader aliases (`set_kernel_aliases`, examples/ab_kernels): a name
+/// with no shader of its own builds the aliased shader while the alias is set, and is an
+/// unknown shader again once it is cleared. (A name no other test asks for, since the
+/// aliases are process-wide and the tests of a binary share threads.)
+#[test]
+fn kernel_aliases_redirect_a_shader_name_until_cleared() {
+    let d = device();
+    let name = "test/aliased_fill";
+    assert!(matches!(d.kernel(name, "", &[]), Err(EngineError::NoShader { .. })));
+    dstyle_engine::set_kernel_aliases(&[(name, "core/fill")]);
+    let k = d.kernel(name, "", &[]);
+    dstyle_engine::set_kernel_aliases(&[]);
+    let k = k.expect("the alias builds core/fill");
+    let direct = d.kernel("core/fill", "", &[]).unwrap();
+    assert!(std::sync::Arc::ptr_eq(&k, &direct), "the aliased kernel is core/fill's (one cache entry)");
+    assert!(matches!(d.kernel(name, "", &[]), Err(EngineError::NoShader { .. })));
+    assert_no_validation_errors();
+}
