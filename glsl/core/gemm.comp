@@ -114,6 +114,9 @@ layout(push_constant) uniform Push {
     // A bias per column of C added after the product (a linear layer's; has_bias != 0),
     // by address: one pass over C fewer than a separate add.
     uint has_bias; uint64_t addr_bias;
+    // An addend laid out as C (has_res != 0), by address, added last: a residual
+    // connection in the epilogue instead of an add node (the same f32 adds, in order).
+    uint has_res; uint pad_res_; uint64_t addr_res;
 #endif
 } p;
 
@@ -125,6 +128,7 @@ void store_c(uint base_c, uint m, uint n, float acc, float bias_v) {
     if (p.beta != 0.0) v += p.beta * float(c.v[ci]);
 #ifdef GEMM_BDA
     v += bias_v;
+    if (p.has_res != 0u) v += float(Elems(p.addr_res).v[ci]);
 #endif
     c.v[ci] = TO_STORE(v);
 }

@@ -173,6 +173,45 @@ fn linear_forward_and_gradient() {
     assert_no_validation_errors();
 }
 
+/// linear + bias + an addend in the GEMM's epilogue (a transformer block's residual,
+/// `Linear::forward_onto`): the same f32 adds as the forward and a separate add, so the
+/// same bits, the addend kept; applied on CPU devices (the portable by-address GEMMs:
+/// element loads at 29 inputs, pairs at 30, padded weight rows at 128).
+#[test]
+fn linear_forward_onto_an_addend_equals_forward_and_add() {
+    let cpu = device().info().device_type == dstyle_engine::vk::PhysicalDeviceType::CPU;
+    for (fin, bias) in [(29, true), (30, true), (30, false), (128, true)] {
+        let (rows, fout) = (37, 70);
+        let mut rng = Rng::new(40 + fin as u64);
+        let xv = rng.vec(rows * fin, -1.0, 1.0);
+        let wv = rng.vec(fout * fin, -0.5, 0.5);
+        let bv = rng.vec(fout, -1.0, 1.0);
+        let rv = rng.vec(rows * fout, -1.0, 1.0);
+        let lin = Linear::new(fin, fout);
+        let x = inp("lin.x", &[rows, fin], DType::F32, &xv);
+        let w = inp("to_out.weight", &[fout, fin], DType::F32, &wv);
+        let w = LinearW { lin, w, b: None }.padded(device()).unwrap().w;
+        let b = inp("to_out.bias", &[fout], DType::F32, &bv);
+        let r = inp("lin.res", &[rows, fout], DType::F32, &rv);
+        let (y1, y2) = (out("lin.y", &[rows, fout], DType::F32), out("lin.y2", &[rows, fout], DType::F32));
+        let mut done = false;
+        run("linear.onto", |g| {
+            lin.forward(g, "to_out", &x, &w, bias.then_some(&b), &y1.t, false).unwrap();
+            done = lin.forward_onto(g, "to_out.onto", &x, &w, bias.then_some(&b), &y2.t, &r).unwrap();
+        });
+        assert!(done || !cpu, "{fin} inputs: forward_onto did not apply on a CPU device");
+        if !done {
+            continue;
+        }
+        let want: Vec<u32> = y1.get().iter().zip(&rv).map(|(a, b)| (a + b).to_bits()).collect();
+        let got: Vec<u32> = y2.get().iter().map(|v| v.to_bits()).collect();
+        assert!(got == want, "{fin} inputs, bias {bias}: linear onto the addend differs from linear + add");
+        let kept = r.download_f32(device()).unwrap();
+        assert!(kept.iter().zip(&rv).all(|(a, b)| a.to_bits() == b.to_bits()), "{fin} inputs: the addend changed");
+    }
+    assert_no_validation_errors();
+}
+
 #[test]
 fn upsample2x_forward_and_gradient() {
     let (n, c, h, w) = (2, 3, 5, 7);

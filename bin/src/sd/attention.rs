@@ -79,6 +79,13 @@ impl CrossAttention {
         Ok(net.linear(&format!("{name}.to_out.0"), &self.out, &o)?)
     }
 
+    /// [`CrossAttention::project_out`] plus the block's residual `t` (in the projection's
+    /// epilogue where the GEMM takes it, else the add node `{name}.residual`).
+    fn project_out_add(&self, net: &mut Net<'_>, name: &str, o: &Tensor, t: &Tensor) -> Result<Tensor> {
+        let o = net.merge_heads(&format!("{name}.merge"), o)?;
+        Ok(net.linear_add(&format!("{name}.to_out.0"), &self.out, &o, t, &format!("{name}.residual"))?)
+    }
+
     /// Cross-attention keys and values of the text `[1, 77, kv_dim]` for `n` views,
     /// `[n, heads, 77, d]` (constants of the run: no gradient).
     fn text_kv(&self, net: &mut Net<'_>, name: &str, text: &Tensor, n: usize) -> Result<(Tensor, Tensor)> {
@@ -124,10 +131,12 @@ impl FeedForward {
         Ok(FeedForward { proj: ff.pp(0).pp("proj").load_linear(c, 8 * c, true)?, out: ff.pp(2).load_linear(4 * c, c, true)? })
     }
 
-    fn forward(&self, net: &mut Net<'_>, name: &str, x: &Tensor) -> Result<Tensor> {
+    /// The feed-forward of `x` plus the block's residual `t` (in the last projection's
+    /// epilogue where the GEMM takes it, else the add node `{name}.residual`).
+    fn forward_add(&self, net: &mut Net<'_>, name: &str, x: &Tensor, t: &Tensor) -> Result<Tensor> {
         let f = net.linear(&format!("{name}.net.0.proj"), &self.proj, x)?;
         let f = net.geglu(&format!("{name}.net.0"), &f)?;
-        Ok(net.linear(&format!("{name}.net.2"), &self.out, &f)?)
+        Ok(net.linear_add(&format!("{name}.net.2"), &self.out, &f, t, &format!("{name}.residual"))?)
     }
 }
 
@@ -179,20 +188,17 @@ impl BasicTransformerBlock {
             None => net.attention(&format!("{p}.attn1"), &q, &k, &v)?,
         };
         taps.push(Tap { name: format!("{p}.attn1"), q, k, v, out: o.clone(), res });
-        let o = self.attn1.project_out(net, &format!("{p}.attn1"), &o)?;
-        let t = net.add(&format!("{p}.attn1.residual"), &o, t)?;
+        let t = self.attn1.project_out_add(net, &format!("{p}.attn1"), &o, t)?;
         // attn2: cross-attention to the (constant) text embedding.
         let a = net.layer_norm(&format!("{p}.norm2"), &self.norm2, &t)?;
         let q = net.linear(&format!("{p}.attn2.to_q"), &self.attn2.q, &a)?;
         let q = net.split_heads(&format!("{p}.attn2.q"), &q, self.attn2.heads)?;
         let (kc, vc) = self.attn2.text_kv(net, &format!("{p}.attn2"), text, t.shape()[0])?;
         let o = net.attention(&format!("{p}.attn2"), &q, &kc, &vc)?;
-        let o = self.attn2.project_out(net, &format!("{p}.attn2"), &o)?;
-        let t = net.add(&format!("{p}.attn2.residual"), &o, &t)?;
+        let t = self.attn2.project_out_add(net, &format!("{p}.attn2"), &o, &t)?;
         // Feed-forward with GEGLU.
         let a = net.layer_norm(&format!("{p}.norm3"), &self.norm3, &t)?;
-        let f = self.ff.forward(net, &format!("{p}.ff"), &a)?;
-        Ok(net.add(&format!("{p}.ff.residual"), &f, &t)?)
+        self.ff.forward_add(net, &format!("{p}.ff"), &a, &t)
     }
 }
 

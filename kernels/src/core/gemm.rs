@@ -384,6 +384,10 @@ struct GemmAddrPush {
     /// A bias per column of C, by address (`addr_bias`), added after the product.
     has_bias: u32,
     addr_bias: u64,
+    /// An addend laid out as C, by address (`addr_res`), added last.
+    has_res: u32,
+    pad_res: u32,
+    addr_res: u64,
 }
 
 impl Gemm {
@@ -399,14 +403,48 @@ impl Gemm {
     /// and the caller adds the bias.
     pub fn record_bias(&self, g: &mut Graph, name: &str, a: &Tensor, b: &Tensor, c: &Tensor, bias: &Tensor) -> Result<bool> {
         let path = GemmPath::for_dtype(g.device(), a.dtype());
-        let fuse = g.device().kernel_tier() == KernelTier::Portable
-            && path.loads != GemmLoads::Bound
-            && bias.dtype() == c.dtype()
-            && bias.len() == self.n;
+        let fuse = Self::epilogue_ops(g, path) && bias.dtype() == c.dtype() && bias.len() == self.n;
         if fuse {
-            self.record_path(g, name, a, b, c, path, Some(bias))?;
+            self.record_path(g, name, a, b, c, path, Some(bias), None)?;
         } else {
             self.record(g, name, a, b, c)?;
+        }
+        Ok(fuse)
+    }
+
+    /// Whether the kernel of `path` takes operands in its epilogue (the portable
+    /// by-address variants, CPU devices).
+    fn epilogue_ops(g: &Graph, path: GemmPath) -> bool {
+        g.device().kernel_tier() == KernelTier::Portable && path.loads != GemmLoads::Bound
+    }
+
+    /// `C = op(A) op(B) (+ bias) + addend` in one kernel where its epilogue takes the
+    /// addend (the portable by-address variants, CPU devices; `addend` of C's dtype and
+    /// shape, C and the addend contiguous, beta 0), with the same f32 adds in the same
+    /// order as the GEMM followed by an add, so the same bits; the addend is only read.
+    /// Returns false, recording nothing, where it does not apply.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_onto(
+        &self,
+        g: &mut Graph,
+        name: &str,
+        a: &Tensor,
+        b: &Tensor,
+        c: &Tensor,
+        bias: Option<&Tensor>,
+        addend: &Tensor,
+    ) -> Result<bool> {
+        let path = GemmPath::for_dtype(g.device(), a.dtype());
+        let contiguous = self.ldc == self.n && (self.batch == 1 || self.stride_c == self.m * self.n);
+        let fuse = Self::epilogue_ops(g, path)
+            && contiguous
+            && self.beta == 0.0
+            && addend.dtype() == c.dtype()
+            && addend.len() == c.len()
+            && c.len() == self.batch * self.m * self.n
+            && bias.iter().all(|bb| bb.dtype() == c.dtype() && bb.len() == self.n);
+        if fuse {
+            self.record_path(g, name, a, b, c, path, bias, Some(addend))?;
         }
         Ok(fuse)
     }
@@ -486,7 +524,7 @@ impl Gemm {
     /// Adds the GEMM in the portable tier with an explicit register tiling (benchmarks
     /// and variant tests).
     pub fn record_with(&self, g: &mut Graph, name: &str, a: &Tensor, b: &Tensor, c: &Tensor, path: GemmPath) -> Result<()> {
-        self.record_path(g, name, a, b, c, path, None)
+        self.record_path(g, name, a, b, c, path, None, None)
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -499,6 +537,7 @@ impl Gemm {
         c: &Tensor,
         path: GemmPath,
         bias: Option<&Tensor>,
+        addend: Option<&Tensor>,
     ) -> Result<()> {
         self.validate(g.device(), a, b, c)?;
         let dev = g.device().clone();
@@ -553,11 +592,15 @@ impl Gemm {
             GemmLoads::Bound => g.dispatch(name, &k, groups, &push, &[("a", a.read()), ("b", b.read()), ("c", c.write())]),
             _ => {
                 let (trans_a, trans_b) = (u32::from(self.trans_a), u32::from(self.trans_b));
-                let has_bias = u32::from(bias.is_some());
-                let push = GemmAddrPush { addr_a: 0, addr_b: 0, base: push, trans_a, trans_b, has_bias, addr_bias: 0 };
+                let (has_bias, has_res) = (u32::from(bias.is_some()), u32::from(addend.is_some()));
+                let push =
+                    GemmAddrPush { addr_a: 0, addr_b: 0, base: push, trans_a, trans_b, has_bias, addr_bias: 0, has_res, pad_res: 0, addr_res: 0 };
                 let mut addr = vec![(0, a.read()), (8, b.read())];
                 if let Some(bias) = bias {
                     addr.push((std::mem::offset_of!(GemmAddrPush, addr_bias) as u32, bias.read()));
+                }
+                if let Some(r) = addend {
+                    addr.push((std::mem::offset_of!(GemmAddrPush, addr_res) as u32, r.read()));
                 }
                 g.dispatch_addressed(name, &k, groups, &push, &[("c", c.write())], &addr)
             }

@@ -45,19 +45,7 @@ impl Linear {
         y: &Tensor,
         accumulate: bool,
     ) -> Result<()> {
-        let rows = self.rows(x, self.inp, "linear input")?;
-        if self.rows(y, self.out, "linear output")? != rows {
-            return Err(EngineError::Tensor {
-                tensor: y.name().into(),
-                reason: format!("{} rows, the input '{}' has {rows}", y.len() / self.out, x.name()),
-            });
-        }
-        let ldw = self.weight_stride(w)?;
-        same_dtype(&[x, w, y])?;
-        if let Some(b) = bias {
-            expect_shape(b, &[self.out], "linear bias")?;
-            same_dtype(&[x, b])?;
-        }
+        let (rows, ldw) = self.check(x, w, bias, y)?;
         // The bias goes into the GEMM's epilogue where the kernel takes one (the portable
         // by-address GEMM of CPU devices), else into one broadcast add over y.
         let mut fused = true;
@@ -77,6 +65,60 @@ impl Linear {
             binary(g, &format!("{name}.bias"), BinaryOp::AddScaled, y, b, y, 1.0, 1.0, Some(Broadcast { len: self.out, div: 1 }))?;
         }
         Ok(())
+    }
+
+    /// The rows of `x` and the weight's row stride, after checking the shapes and dtypes.
+    fn check(&self, x: &Tensor, w: &Tensor, bias: Option<&Tensor>, y: &Tensor) -> Result<(usize, usize)> {
+        let rows = self.rows(x, self.inp, "linear input")?;
+        if self.rows(y, self.out, "linear output")? != rows {
+            return Err(EngineError::Tensor {
+                tensor: y.name().into(),
+                reason: format!("{} rows, the input '{}' has {rows}", y.len() / self.out, x.name()),
+            });
+        }
+        let ldw = self.weight_stride(w)?;
+        same_dtype(&[x, w, y])?;
+        if let Some(b) = bias {
+            expect_shape(b, &[self.out], "linear bias")?;
+            same_dtype(&[x, b])?;
+        }
+        Ok((rows, ldw))
+    }
+
+    /// `y = x Wᵀ + b + addend` with the addend added in the GEMM's epilogue
+    /// ([`Gemm::record_onto`]: the portable by-address kernels of CPU devices), the same
+    /// f32 adds in the same order as [`Linear::forward`] and an add, so the same bits; the
+    /// addend (y's shape and dtype) is only read. Returns false, recording nothing, where
+    /// the epilogue does not take it.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_onto(
+        &self,
+        g: &mut Graph,
+        name: &str,
+        x: &Tensor,
+        w: &Tensor,
+        bias: Option<&Tensor>,
+        y: &Tensor,
+        addend: &Tensor,
+    ) -> Result<bool> {
+        let (rows, ldw) = self.check(x, w, bias, y)?;
+        if addend.dtype() != y.dtype() || addend.shape() != y.shape() {
+            return Ok(false);
+        }
+        for (i, (r0, nr)) in row_chunks(g, x, rows, self.inp.max(self.out)).into_iter().enumerate() {
+            let mut gm = Gemm::new(nr, self.out, self.inp).transposed(false, true);
+            gm.ldb = ldw;
+            let xv = x.view(x.name(), r0 * self.inp, &[nr, self.inp])?;
+            let yv = y.view(y.name(), r0 * self.out, &[nr, self.out])?;
+            let av = addend.view(addend.name(), r0 * self.out, &[nr, self.out])?;
+            let nm = chunk_name(name, i, rows, nr);
+            // The conditions are the same for every chunk: the first decides.
+            if !gm.record_onto(g, &nm, &xv, w, &yv, bias, &av)? {
+                debug_assert!(i == 0, "record_onto took one row chunk of {name} and not a later one");
+                return Ok(false);
+            }
+        }
+        Ok(true)
     }
 
     /// `dx (+)= dy W`: the gradient of [`Linear::forward`] with respect to `x`.
@@ -211,6 +253,33 @@ impl Net<'_> {
             |g, y| l.lin.forward(g, name, x, &l.w, l.b.as_ref(), y, false),
             move |g, name, _x, dy, dx| lw.lin.backward_input(g, name, dy, &lw.w, dx, false),
         )
+    }
+
+    /// `y = linear(x) + residual` (a transformer block's residual connection), the add
+    /// in the GEMM's epilogue where it takes one ([`Linear::forward_onto`]), else by an
+    /// add node `{res_name}`. Gradients: the linear layer's input gradient to x, the
+    /// output gradient itself to the residual.
+    pub fn linear_add(&mut self, name: &str, l: &LinearW, x: &Tensor, residual: &Tensor, res_name: &str) -> Result<Tensor> {
+        l.lin.rows(x, l.lin.inp, "linear input")?;
+        let mut shape = x.shape().to_vec();
+        if let Some(last) = shape.last_mut() {
+            *last = l.lin.out;
+        }
+        let y = self.tensor(name, &shape);
+        if !l.lin.forward_onto(self.g, name, x, &l.w, l.b.as_ref(), &y, residual)? {
+            let h = self.linear(name, l, x)?;
+            return self.add(res_name, &h, residual);
+        }
+        let lw = l.clone();
+        self.unary_rule(
+            name,
+            x,
+            &y,
+            move |g, name, _x, dy, dx| lw.lin.backward_input(g, name, dy, &lw.w, dx, false),
+            |_, _, _, _, _, _| Ok(false),
+        );
+        self.pass_through(res_name, &[residual], &y);
+        Ok(y)
     }
 }
 
