@@ -438,7 +438,7 @@ fn key_overflow_is_reported_not_silently_rendered() {
 
 /// L = Σ w ⊙ image over two views; GPU dL/dsh against central differences of the f64
 /// CPU reference (colour is smooth in SH away from the clamp, which the reference shares).
-fn check_sh_gradient(degree: u32, deterministic: bool, portable: bool, cpu_forms: bool) -> Vec<f32> {
+fn check_sh_gradient(degree: u32, deterministic: bool, portable: bool, cpu_forms: bool, fused: bool) -> Vec<f32> {
     let d = device();
     // 100 Gaussians: two SH chunks of 64 for degree 1.
     let mut s = random_scene(100, degree, 100 + degree as u64);
@@ -460,6 +460,7 @@ fn check_sh_gradient(degree: u32, deterministic: bool, portable: bool, cpu_forms
         portable_atomics: portable,
         cpu_forms,
         sh_chunk: Some(if degree == 1 { 1 } else { 1 << 20 }),
+        fused_sh_backward: fused,
         ..SplatConfig::new(w, h)
     };
     let splat = Splat::new(d, "grad", &sc, cams.len(), cfg).unwrap();
@@ -509,7 +510,7 @@ fn check_sh_gradient(degree: u32, deterministic: bool, portable: bool, cpu_forms
     // f32 accumulation of hundreds of pixel terms against f64 central differences
     // (the colour is linear in SH, so the difference quotient is exact up to rounding).
     assert_nmse(
-        &format!("dL/dsh degree {degree} deterministic={deterministic} portable={portable} cpu_forms={cpu_forms}"),
+        &format!("dL/dsh degree {degree} deterministic={deterministic} portable={portable} cpu_forms={cpu_forms} fused={fused}"),
         &got,
         &want,
         1e-6,
@@ -526,16 +527,24 @@ fn check_sh_gradient(degree: u32, deterministic: bool, portable: bool, cpu_forms
 fn sh_gradient_matches_finite_differences_every_degree() {
     let mut bcast = vec![];
     for degree in 0..=3 {
-        bcast.push(check_sh_gradient(degree, true, false, true));
+        bcast.push(check_sh_gradient(degree, true, false, true, true));
     }
     // The per-pixel fixed-point kernel (GPUs), the float-atomic and compare-and-swap
     // accumulations.
-    let fixed = check_sh_gradient(2, true, false, false);
+    let fixed = check_sh_gradient(2, true, false, false, true);
     // The CPU devices' broadcast kernel (which skips the Gaussians that cannot reach a
     // subgroup's pixels) and the per-pixel one add the same fixed-point terms: the same bits.
     assert!(bcast[2].iter().zip(&fixed).all(|(a, b)| a.to_bits() == b.to_bits()), "fixed_bcast and fixed gradients differ");
-    check_sh_gradient(1, false, false, true);
-    check_sh_gradient(2, false, true, true);
+    // The SH backward one dispatch per slot (summing through d_sh) against all slots in
+    // one (summing in registers): the same adds in the same order, the same bits; degree 1
+    // in SH chunks of 64 Gaussians, degree 3 whole.
+    for degree in [1, 3] {
+        let per_slot = check_sh_gradient(degree, true, false, true, false);
+        let same = per_slot.iter().zip(&bcast[degree as usize]).all(|(a, b)| a.to_bits() == b.to_bits());
+        assert!(same, "degree {degree}: the fused SH backward differs from the per-slot one");
+    }
+    check_sh_gradient(1, false, false, true, true);
+    check_sh_gradient(2, false, true, true, false);
     assert_no_validation_errors();
 }
 

@@ -65,6 +65,11 @@ pub struct SplatConfig {
     /// float-atomic backwards keep the per-pixel loads. Tests clear it to run those on the
     /// same device.
     pub cpu_forms: bool,
+    /// The SH backward of every slot in one dispatch (`sh_backward.comp`'s `all`
+    /// variants: one pass over the SH gradient, the same bits) where the per-slot state
+    /// fits one binding; off: one dispatch per slot. On by default; tests clear it to
+    /// compare.
+    pub fused_sh_backward: bool,
 }
 
 impl SplatConfig {
@@ -81,6 +86,7 @@ impl SplatConfig {
             portable_atomics: false,
             sh_chunk: None,
             cpu_forms: true,
+            fused_sh_backward: true,
         }
     }
 }
@@ -250,6 +256,9 @@ struct ShBackwardPush {
     slot: u32,
     accumulate: u32,
     num_cameras: u32,
+    /// The `all` variants: the slots, and the elements per slot of the per-slot state.
+    slots: u32,
+    n_pad: u32,
 }
 
 /// The renderer's device state for one scene, size and slot count.
@@ -608,7 +617,20 @@ impl Splat {
             ""
         };
         let rb = dev.kernel("render/splat/raster_backward", variant, &[])?;
-        let shb = dev.kernel("render/splat/sh_backward", if self.cfg.deterministic { "fixed" } else { "" }, &[])?;
+        // The SH backward of every slot at once where the whole per-slot state fits one
+        // binding (slot s's clamped flags and d_rgb at element s·n_pad).
+        let max_bytes = dev.info().max_storage_buffer_range;
+        let fused = self.cfg.fused_sh_backward
+            && self.cfg.slots > 1
+            && self.clamped.bytes() <= max_bytes
+            && self.d_rgb.bytes() <= max_bytes;
+        let shb_variant = match (self.cfg.deterministic, fused) {
+            (true, true) => "fixed_all",
+            (true, false) => "fixed",
+            (false, true) => "all",
+            (false, false) => "",
+        };
+        let shb = dev.kernel("render/splat/sh_backward", shb_variant, &[])?;
         let n = self.n as u32;
         g.fill(&format!("{}.backward.d_rgb.clear", self.name), self.d_rgb.range(), 0)?;
         for slot in 0..self.cfg.slots {
@@ -633,8 +655,12 @@ impl Splat {
             crate::dispatch_ops(g, &node, &rb, groups, bcast.then_some(&bp), &push, &ins, &rest)?;
         }
         let chunks = self.sh_chunks();
-        for slot in 0..self.cfg.slots {
-            let (clamped, d_rgb) = (self.state(&self.clamped, slot)?, self.state(&self.d_rgb, slot)?);
+        for slot in 0..if fused { 1 } else { self.cfg.slots } {
+            let (clamped, d_rgb) = if fused {
+                (self.clamped.clone(), self.d_rgb.clone())
+            } else {
+                (self.state(&self.clamped, slot)?, self.state(&self.d_rgb, slot)?)
+            };
             for (ci, &(first, count)) in chunks.iter().enumerate() {
                 let k3 = self.coeffs * 3;
                 let out = dstyle_engine::Bound { range: d_sh.elem_range(first * k3, count * k3)?, access: dstyle_engine::Access::Write };
@@ -646,11 +672,14 @@ impl Splat {
                     slot: slot as u32,
                     accumulate: u32::from(slot > 0),
                     num_cameras: self.cameras.shape()[0] as u32,
+                    slots: self.cfg.slots as u32,
+                    n_pad: self.n_pad as u32,
                 };
+                let views = if fused { "views".to_string() } else { format!("view.{slot}") };
                 let node = if chunks.len() > 1 {
-                    format!("{}.view.{slot}.sh_backward.{ci}", self.name)
+                    format!("{}.{views}.sh_backward.{ci}", self.name)
                 } else {
-                    format!("{}.view.{slot}.sh_backward", self.name)
+                    format!("{}.{views}.sh_backward", self.name)
                 };
                 g.dispatch(
                     &node,
