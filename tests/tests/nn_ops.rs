@@ -181,8 +181,8 @@ fn linear_forward_and_gradient() {
 fn linear_forward_onto_an_addend_equals_forward_and_add() {
     // CPU devices read the portable GEMM's operands by address unless DSTYLE_GEMM_LOADS
     // says otherwise: there the epilogue takes the addend.
-    let by_address = dstyle_kernels::core::gemm::GemmPath::for_dtype(device(), DType::F32).loads
-        != dstyle_kernels::core::gemm::GemmLoads::Bound;
+    let by_address =
+        dstyle_kernels::core::gemm::GemmPath::for_dtype(device(), DType::F32).loads != dstyle_kernels::core::gemm::GemmLoads::Bound;
     let cpu = device().info().device_type == dstyle_engine::vk::PhysicalDeviceType::CPU && by_address;
     for (fin, bias) in [(29, true), (30, true), (30, false), (128, true)] {
         let (rows, fout) = (37, 70);

@@ -593,8 +593,18 @@ impl Gemm {
             _ => {
                 let (trans_a, trans_b) = (u32::from(self.trans_a), u32::from(self.trans_b));
                 let (has_bias, has_res) = (u32::from(bias.is_some()), u32::from(addend.is_some()));
-                let push =
-                    GemmAddrPush { addr_a: 0, addr_b: 0, base: push, trans_a, trans_b, has_bias, addr_bias: 0, has_res, pad_res: 0, addr_res: 0 };
+                let push = GemmAddrPush {
+                    addr_a: 0,
+                    addr_b: 0,
+                    base: push,
+                    trans_a,
+                    trans_b,
+                    has_bias,
+                    addr_bias: 0,
+                    has_res,
+                    pad_res: 0,
+                    addr_res: 0,
+                };
                 let mut addr = vec![(0, a.read()), (8, b.read())];
                 if let Some(bias) = bias {
                     addr.push((std::mem::offset_of!(GemmAddrPush, addr_bias) as u32, bias.read()));

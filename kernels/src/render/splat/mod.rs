@@ -620,10 +620,8 @@ impl Splat {
         // The SH backward of every slot at once where the whole per-slot state fits one
         // binding (slot s's clamped flags and d_rgb at element s·n_pad).
         let max_bytes = dev.info().max_storage_buffer_range;
-        let fused = self.cfg.fused_sh_backward
-            && self.cfg.slots > 1
-            && self.clamped.bytes() <= max_bytes
-            && self.d_rgb.bytes() <= max_bytes;
+        let fused =
+            self.cfg.fused_sh_backward && self.cfg.slots > 1 && self.clamped.bytes() <= max_bytes && self.d_rgb.bytes() <= max_bytes;
         let shb_variant = match (self.cfg.deterministic, fused) {
             (true, true) => "fixed_all",
             (true, false) => "fixed",
