@@ -434,19 +434,26 @@ impl Gemm {
         bias: Option<&Tensor>,
         addend: &Tensor,
     ) -> Result<bool> {
+        let fuse = self.takes_addend(g, a, c, bias, addend);
+        if fuse {
+            let path = GemmPath::for_dtype(g.device(), a.dtype());
+            self.record_path(g, name, a, b, c, path, bias, Some(addend))?;
+        }
+        Ok(fuse)
+    }
+
+    /// Whether [`Gemm::record_onto`] applies to these operands (it records nothing
+    /// otherwise): a caller splitting one product into several can ask before any part.
+    pub fn takes_addend(&self, g: &Graph, a: &Tensor, c: &Tensor, bias: Option<&Tensor>, addend: &Tensor) -> bool {
         let path = GemmPath::for_dtype(g.device(), a.dtype());
         let contiguous = self.ldc == self.n && (self.batch == 1 || self.stride_c == self.m * self.n);
-        let fuse = Self::epilogue_ops(g, path)
+        Self::epilogue_ops(g, path)
             && contiguous
             && self.beta == 0.0
             && addend.dtype() == c.dtype()
             && addend.len() == c.len()
             && c.len() == self.batch * self.m * self.n
-            && bias.iter().all(|bb| bb.dtype() == c.dtype() && bb.len() == self.n);
-        if fuse {
-            self.record_path(g, name, a, b, c, path, bias, Some(addend))?;
-        }
-        Ok(fuse)
+            && bias.iter().all(|bb| bb.dtype() == c.dtype() && bb.len() == self.n)
     }
 
     /// Adds the GEMM in an explicit tier (tests, benchmarks; `tiled` with the device's

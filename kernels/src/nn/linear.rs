@@ -49,13 +49,9 @@ impl Linear {
         // The bias goes into the GEMM's epilogue where the kernel takes one (the portable
         // by-address GEMM of CPU devices), else into one broadcast add over y.
         let mut fused = true;
-        for (i, (r0, nr)) in row_chunks(g, x, rows, self.inp.max(self.out)).into_iter().enumerate() {
-            let mut gm = Gemm::new(nr, self.out, self.inp).transposed(false, true);
-            gm.ldb = ldw;
+        for c in self.chunks(g, name, x, y, rows, ldw)? {
+            let ChunkGemm { mut gm, nm, xv, yv, .. } = c;
             gm.beta = if accumulate { 1.0 } else { 0.0 };
-            let xv = x.view(x.name(), r0 * self.inp, &[nr, self.inp])?;
-            let yv = y.view(y.name(), r0 * self.out, &[nr, self.out])?;
-            let nm = chunk_name(name, i, rows, nr);
             match bias {
                 Some(b) => fused &= gm.record_bias(g, &nm, &xv, w, &yv, b)?,
                 None => gm.record(g, &nm, &xv, w, &yv)?,
@@ -105,20 +101,39 @@ impl Linear {
         if addend.dtype() != y.dtype() || addend.shape() != y.shape() {
             return Ok(false);
         }
-        for (i, (r0, nr)) in row_chunks(g, x, rows, self.inp.max(self.out)).into_iter().enumerate() {
-            let mut gm = Gemm::new(nr, self.out, self.inp).transposed(false, true);
-            gm.ldb = ldw;
-            let xv = x.view(x.name(), r0 * self.inp, &[nr, self.inp])?;
-            let yv = y.view(y.name(), r0 * self.out, &[nr, self.out])?;
-            let av = addend.view(addend.name(), r0 * self.out, &[nr, self.out])?;
-            let nm = chunk_name(name, i, rows, nr);
-            // The conditions are the same for every chunk: the first decides.
-            if !gm.record_onto(g, &nm, &xv, w, &yv, bias, &av)? {
-                debug_assert!(i == 0, "record_onto took one row chunk of {name} and not a later one");
-                return Ok(false);
-            }
+        let chunks = self.chunks(g, name, x, y, rows, ldw)?;
+        let addends =
+            chunks.iter().map(|c| addend.view(addend.name(), c.r0 * self.out, &[c.nr, self.out])).collect::<Result<Vec<_>>>()?;
+        // Every chunk or none: asked of each before any is recorded.
+        if !chunks.iter().zip(&addends).all(|(c, av)| c.gm.takes_addend(g, &c.xv, &c.yv, bias, av)) {
+            return Ok(false);
+        }
+        for (c, av) in chunks.iter().zip(&addends) {
+            let applied = c.gm.record_onto(g, &c.nm, &c.xv, w, &c.yv, bias, av)?;
+            debug_assert!(applied, "takes_addend and record_onto disagree on {}", c.nm);
         }
         Ok(true)
+    }
+
+    /// The row chunks of one product `y = x Wᵀ` whose slices fit one binding: each with
+    /// its GEMM (beta 0), node name, first row, rows and views of x and y.
+    fn chunks(&self, g: &Graph, name: &str, x: &Tensor, y: &Tensor, rows: usize, ldw: usize) -> Result<Vec<ChunkGemm>> {
+        row_chunks(g, x, rows, self.inp.max(self.out))
+            .into_iter()
+            .enumerate()
+            .map(|(i, (r0, nr))| {
+                let mut gm = Gemm::new(nr, self.out, self.inp).transposed(false, true);
+                gm.ldb = ldw;
+                Ok(ChunkGemm {
+                    gm,
+                    nm: chunk_name(name, i, rows, nr),
+                    r0,
+                    nr,
+                    xv: x.view(x.name(), r0 * self.inp, &[nr, self.inp])?,
+                    yv: y.view(y.name(), r0 * self.out, &[nr, self.out])?,
+                })
+            })
+            .collect()
     }
 
     /// `dx (+)= dy W`: the gradient of [`Linear::forward`] with respect to `x`.
@@ -281,6 +296,16 @@ impl Net<'_> {
         self.pass_through(res_name, &[residual], &y);
         Ok(y)
     }
+}
+
+/// One row chunk of a linear layer's product ([`Linear::chunks`]).
+struct ChunkGemm {
+    gm: Gemm,
+    nm: String,
+    r0: usize,
+    nr: usize,
+    xv: Tensor,
+    yv: Tensor,
 }
 
 /// Row ranges whose `width`-wide slices fit one binding (`core/gemm` binds whole tensors).
