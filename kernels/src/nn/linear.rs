@@ -102,8 +102,7 @@ impl Linear {
             return Ok(false);
         }
         let chunks = self.chunks(g, name, x, y, rows, ldw)?;
-        let addends =
-            chunks.iter().map(|c| addend.view(addend.name(), c.r0 * self.out, &[c.nr, self.out])).collect::<Result<Vec<_>>>()?;
+        let addends = chunks.iter().map(|c| addend.view(addend.name(), c.r0 * self.out, &[c.nr, self.out])).collect::<Result<Vec<_>>>()?;
         // Every chunk or none: asked of each before any is recorded.
         if !chunks.iter().zip(&addends).all(|(c, av)| c.gm.takes_addend(g, &c.xv, &c.yv, bias, av)) {
             return Ok(false);
